@@ -1,0 +1,102 @@
+"""Dynamics terms: contact Jacobians by finite differences, RNEA against CRBA + NLE, batches,
+bad inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from conftest import random_stances
+from tolerances import EXACT, FD, rel_err
+
+import castigliano as cg
+
+
+@pytest.fixture(scope="module")
+def states(model: cg.RobotModel):  # type: ignore[no-untyped-def]
+    return random_stances(model, 5, seed=3)
+
+
+def test_contact_jacobian_matches_finite_differences(model: cg.RobotModel, states) -> None:  # type: ignore[no-untyped-def]
+    dyn = cg.Dynamics(model)
+    Q, QD, QDD = states
+    data = model.pin.createData()
+    rows = list(model.wrench_rows)
+    h = 1e-7
+    for q in Q[:3]:
+        terms = dyn(q, np.zeros(model.nv), np.zeros(model.nv))
+        J = np.hstack([terms.jac_base, terms.jac_joints])
+        for c, contact in enumerate(model.contacts):
+            fd = np.zeros((6, model.nv))
+            for i in range(model.nv):
+                dv = np.zeros(model.nv)
+                dv[i] = h
+                poses = []
+                for sign in (1, -1):
+                    pin.framesForwardKinematics(model.pin, data, pin.integrate(model.pin, q, sign * dv))
+                    poses.append(data.oMf[contact.frame_id].copy())
+                fd[:3, i] = (poses[0].translation - poses[1].translation) / (2 * h)
+                fd[3:, i] = pin.log3(poses[0].rotation @ poses[1].rotation.T) / (2 * h)
+            d = model.wrench_dim
+            assert rel_err(J[c * d : (c + 1) * d], fd[rows]) < FD
+
+
+def test_dynamic_torque_is_mass_matrix_times_acceleration_plus_bias(model: cg.RobotModel, states) -> None:  # type: ignore[no-untyped-def]
+    dyn = cg.Dynamics(model)
+    data = model.pin.createData()
+    for q, qd, qdd in zip(*states):
+        t = dyn(q, qd, qdd)
+        M = pin.crba(model.pin, data, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        ref = M @ qdd + pin.nonLinearEffects(model.pin, data, q, qd)
+        assert rel_err(np.concatenate([t.tau_base, t.tau_joints]), ref) < EXACT * 100
+
+
+def test_static_dynamic_torque_is_gravity(model: cg.RobotModel, states) -> None:  # type: ignore[no-untyped-def]
+    dyn = cg.Dynamics(model)
+    q = states[0][0]
+    z = np.zeros(model.nv)
+    t = dyn(q, z, z)
+    g = pin.computeGeneralizedGravity(model.pin, model.pin.createData(), q)
+    assert rel_err(np.concatenate([t.tau_base, t.tau_joints]), g) < EXACT
+    # the vertical base row carries the whole weight
+    assert t.tau_base[1] == pytest.approx(model.weight, rel=EXACT)
+
+
+def test_batch_equals_single(model: cg.RobotModel, states) -> None:  # type: ignore[no-untyped-def]
+    dyn = cg.Dynamics(model)
+    Q, QD, QDD = states
+    b = dyn.batch(Q, QD, QDD)
+    assert b.n_samples == len(Q)
+    for i in range(len(Q)):
+        s = dyn(Q[i], QD[i], QDD[i])
+        for f in ("tau_base", "tau_joints", "jac_base", "jac_joints", "contact_position"):
+            assert np.array_equal(getattr(b, f)[i], getattr(s, f)), f
+    assert b[1:3].n_samples == 2
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (("q", np.zeros(12)), r"\[q\].*shape \(13,\)"),
+        (("qd", np.zeros((2, 13))), "batches of equal length"),
+        (("qdd", "abc"), "qdd"),
+    ],
+)
+def test_bad_shapes(model: cg.RobotModel, args, match: str) -> None:  # type: ignore[no-untyped-def]
+    state = {"q": model.neutral(), "qd": np.zeros(model.nv), "qdd": np.zeros(model.nv)}
+    state[args[0]] = args[1]
+    with pytest.raises(cg.InputError, match=match):
+        cg.Dynamics(model)(state["q"], state["qd"], state["qdd"])
+
+
+def test_nan_names_sample_and_component(model: cg.RobotModel, states) -> None:  # type: ignore[no-untyped-def]
+    Q, QD, QDD = (x.copy() for x in states)
+    QDD[3, 7] = np.nan
+    with pytest.raises(cg.InputError) as info:
+        cg.Dynamics(model).batch(Q, QD, QDD)
+    assert (info.value.parameter, info.value.sample, info.value.index) == ("qdd", 3, 7)
+    assert "sample 3" in str(info.value)
+    Q[0, 0] = np.inf
+    with pytest.raises(cg.InputError, match=r"\[q, sample 0, component 0\] NaN or inf"):
+        cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
