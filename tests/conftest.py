@@ -11,8 +11,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-import castigliano as cg  # noqa: E402
-from castigliano import exo2d  # noqa: E402
+import castigliano as cg
+from castigliano import exo2d
 
 
 @pytest.fixture(scope="session")

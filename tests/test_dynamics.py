@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
-from conftest import random_stances
-from tolerances import EXACT, FD, rel_err
 
 import castigliano as cg
+from conftest import random_stances
+from tolerances import EXACT, FD, rel_err
 
 
 @pytest.fixture(scope="module")

@@ -9,14 +9,14 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import scipy.linalg
-from conftest import random_stances, stance_q
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from tolerances import EXACT, NLP, SOLVER, rel_err
 
 import castigliano as cg
 from castigliano.estimators.nlp import NlpEstimator
 from castigliano.modelfile import model_from_spec
+from conftest import random_stances, stance_q
+from tolerances import EXACT, NLP, SOLVER, rel_err
 
 Z = None  # zero velocity placeholder, set per model
 
@@ -132,10 +132,12 @@ def test_static_pose_balances_weight_and_gravity_torques(model: cg.RobotModel) -
     z = zeros(model)
     data = model.pin.createData()
     g = pin.computeGeneralizedGravity(model.pin, data, q)
-    J = np.vstack([
-        pin.computeFrameJacobian(model.pin, data, q, c.frame_id, pin.LOCAL_WORLD_ALIGNED)[list(model.wrench_rows)]
-        for c in model.contacts
-    ])
+    J = np.vstack(
+        [
+            pin.computeFrameJacobian(model.pin, data, q, c.frame_id, pin.LOCAL_WORLD_ALIGNED)[list(model.wrench_rows)]
+            for c in model.contacts
+        ]
+    )
     for est in (cg.EnergyEstimator(model), cg.PinvEstimator(model)):
         e = est.estimate(q, z, z)
         w = e.wrench.ravel()
@@ -183,10 +185,13 @@ def test_scaling_all_stiffnesses_leaves_the_split_unchanged(model: cg.RobotModel
     assert rel_err(x.wrench, y.wrench) < SOLVER
     assert rel_err(y.deflection, c * x.deflection) < SOLVER
     # whereas scaling the load axis of a nonlinear law does change the split
-    stiff = model.with_laws({
-        e.joint: cg.CubicLaw(*(3 * k for k in e.law.k), deflection_range=e.law.deflection_range)
-        for e in model.elements if isinstance(e.law, cg.CubicLaw)
-    })
+    stiff = model.with_laws(
+        {
+            e.joint: cg.CubicLaw(*(3 * k for k in e.law.k), deflection_range=e.law.deflection_range)
+            for e in model.elements
+            if isinstance(e.law, cg.CubicLaw)
+        }
+    )
     s = cg.EnergyEstimator(stiff).estimate_batch(Q, QD, QDD)
     assert rel_err(s.wrench, x.wrench) > 1e-4
 
@@ -269,7 +274,9 @@ def test_no_contact(model: cg.RobotModel) -> None:
 
 
 def test_rigid_pelvis_and_stretched_legs_leave_one_direction_unresolved(model: cg.RobotModel, geometry) -> None:  # type: ignore[no-untyped-def]
-    rigid = model_from_spec({**model.spec, "compliance": [c for c in model.spec["compliance"] if "pelvis" not in c["joint"]]})
+    rigid = model_from_spec(
+        {**model.spec, "compliance": [c for c in model.spec["compliance"] if "pelvis" not in c["joint"]]}
+    )
     height = geometry.thigh + geometry.shank + geometry.ankle_height
     q = stance_q(rigid, (0.0, height - 1e-12, 0.0), 0.0, 0.0)
     z = zeros(model)
@@ -344,7 +351,9 @@ def test_flags_out_of_range_cop_outside_sole_and_tension(model: cg.RobotModel) -
     k3_scale=st.floats(0.0, 3.0),
     right_scale=st.floats(0.3, 3.0),
 )
-def test_solver_properties(model: cg.RobotModel, feet, height: float, pitch: float, k3_scale: float, right_scale: float) -> None:  # type: ignore[no-untyped-def]
+def test_solver_properties(
+    model: cg.RobotModel, feet, height: float, pitch: float, k3_scale: float, right_scale: float
+) -> None:  # type: ignore[no-untyped-def]
     laws = {}
     for e in model.elements:
         if isinstance(e.law, cg.CubicLaw):

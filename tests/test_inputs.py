@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import stance_q
 
 import castigliano as cg
+from conftest import stance_q
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +74,15 @@ def test_result_accessors(model: cg.RobotModel, state) -> None:  # type: ignore[
 
 
 def test_errors_share_one_root() -> None:
-    for exc in (cg.ModelError, cg.UnknownNameError, cg.LawError, cg.NonMonotoneLawError, cg.InputError,
-                cg.SolverError, cg.MissingExtraError, cg.SingularPoseError):
+    for exc in (
+        cg.ModelError,
+        cg.UnknownNameError,
+        cg.LawError,
+        cg.NonMonotoneLawError,
+        cg.InputError,
+        cg.SolverError,
+        cg.MissingExtraError,
+        cg.SingularPoseError,
+    ):
         assert issubclass(exc, cg.CastiglianoError)
     assert "pip install 'castigliano[nlp]'" in str(cg.MissingExtraError("casadi", "nlp"))

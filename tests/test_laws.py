@@ -6,15 +6,17 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from tolerances import EXACT, FD, rel_err
 
 import castigliano as cg
+from tolerances import EXACT, FD, rel_err
 
 LAWS = {
     "linear": cg.LinearLaw(500.0, preload=3.0),
     "cubic": cg.CubicLaw(0.0, 350.0, 0.0, 12000.0, (-0.3, 0.3)),
     "cubic_asym": cg.CubicLaw(2.0, 400.0, 300.0, 8000.0, (-0.25, 0.35)),
-    "tabulated": cg.TabulatedLaw([-0.3, -0.2, -0.05, 0.0, 0.04, 0.15, 0.3], [-150.0, -80.0, -15.0, 0.0, 14.0, 70.0, 190.0]),
+    "tabulated": cg.TabulatedLaw(
+        [-0.3, -0.2, -0.05, 0.0, 0.04, 0.15, 0.3], [-150.0, -80.0, -15.0, 0.0, 14.0, 70.0, 190.0]
+    ),
 }
 
 
@@ -184,7 +186,7 @@ monotone_cubics = st.tuples(
     st.floats(50, 2000),
     st.floats(-3000, 3000),
     st.floats(0, 50000),
-).filter(lambda k: 4 * k[2] ** 2 - 12 * k[1] * k[3] < -1e-6 * k[1] ** 2 or k[3] == 0 and abs(k[2]) < k[1] / 0.8)
+).filter(lambda k: 4 * k[2] ** 2 - 12 * k[1] * k[3] < -1e-6 * k[1] ** 2 or (k[3] == 0 and abs(k[2]) < k[1] / 0.8))
 
 
 @settings(max_examples=150, deadline=None)

@@ -83,7 +83,11 @@ def _mutate(spec: dict, fn) -> dict:  # type: ignore[no-untyped-def]
         (lambda s: s["exo2d"]["thigh"].pop("mass"), cg.ModelError, "exo2d.thigh.mass"),
         (lambda s: s["exo2d"]["shank"].update(mass=-3.0), cg.ModelError, "exo2d.shank.mass"),
         (lambda s: s["exo2d"]["foot"].update(inertia=[0.1, -0.1, 0.1]), cg.ModelError, "exo2d.foot.inertia"),
-        (lambda s: s["compliance"][0].update(k=[0.0, 300.0, 0.0, -20000.0]), cg.NonMonotoneLawError, "compliance.left_hip"),
+        (
+            lambda s: s["compliance"][0].update(k=[0.0, 300.0, 0.0, -20000.0]),
+            cg.NonMonotoneLawError,
+            "compliance.left_hip",
+        ),
         (lambda s: s["compliance"][1].update(k=[0.0, -300.0, 0.0, 100.0]), cg.ModelError, "compliance.left_knee.k"),
         (lambda s: s["compliance"][6].update(stiffness=0.0), cg.ModelError, "compliance.left_pelvis_x.stiffness"),
         (lambda s: s["compliance"][2].update(law="quintic"), cg.ModelError, "compliance.left_ankle.law"),

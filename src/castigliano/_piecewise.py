@@ -85,36 +85,24 @@ def end_slope_lo(X, C, NK, AS, e):  # pragma: no cover - compiled
     return C[e, 0, 1] + h * (2.0 * C[e, 0, 2] + 3.0 * C[e, 0, 3] * h)
 
 
-@njit(cache=True)
-def law_load(X, C, Y, NK, AS, e, a):  # pragma: no cover - compiled
-    """f(a): load at deflection ``a`` for law ``e``."""
-    k = piece_of_deflection(X, NK, e, a)
+@njit(cache=True, inline="always")
+def eval_piece(X, C, Y, NK, AS, e, k, a):  # pragma: no cover - compiled
+    """(f(a), f'(a)) on piece ``k`` (-1 / NK[e]: the straight continuations)."""
     K = NK[e]
     if k < 0:
-        return Y[e, 0] + end_slope_lo(X, C, NK, AS, e) * (a - X[e, 0])
+        s = end_slope_lo(X, C, NK, AS, e)
+        return Y[e, 0] + s * (a - X[e, 0]), s
     if k >= K:
-        return Y[e, K] + end_slope_hi(X, C, NK, AS, e) * (a - X[e, K])
+        s = end_slope_hi(X, C, NK, AS, e)
+        return Y[e, K] + s * (a - X[e, K]), s
     t = a - X[e, k + AS[e, k]]
-    return C[e, k, 0] + t * (C[e, k, 1] + t * (C[e, k, 2] + t * C[e, k, 3]))
+    f = C[e, k, 0] + t * (C[e, k, 1] + t * (C[e, k, 2] + t * C[e, k, 3]))
+    return f, C[e, k, 1] + t * (2.0 * C[e, k, 2] + 3.0 * C[e, k, 3] * t)
 
 
-@njit(cache=True)
-def law_stiffness(X, C, Y, NK, AS, e, a):  # pragma: no cover - compiled
-    """f'(a): tangent stiffness at deflection ``a``."""
-    k = piece_of_deflection(X, NK, e, a)
-    K = NK[e]
-    if k < 0:
-        return end_slope_lo(X, C, NK, AS, e)
-    if k >= K:
-        return end_slope_hi(X, C, NK, AS, e)
-    t = a - X[e, k + AS[e, k]]
-    return C[e, k, 1] + t * (2.0 * C[e, k, 2] + 3.0 * C[e, k, 3] * t)
-
-
-@njit(cache=True)
-def law_strain_energy(X, C, Y, UK, NK, AS, e, a):  # pragma: no cover - compiled
-    """U(a) = integral of f from the unloaded deflection a0 to ``a``."""
-    k = piece_of_deflection(X, NK, e, a)
+@njit(cache=True, inline="always")
+def energy_piece(X, C, Y, UK, NK, AS, e, k, a):  # pragma: no cover - compiled
+    """U(a) on piece ``k``."""
     K = NK[e]
     if k < 0:
         d = a - X[e, 0]
@@ -124,20 +112,37 @@ def law_strain_energy(X, C, Y, UK, NK, AS, e, a):  # pragma: no cover - compiled
         return UK[e, K] + d * (Y[e, K] + 0.5 * end_slope_hi(X, C, NK, AS, e) * d)
     j = k + AS[e, k]
     t = a - X[e, j]
-    return UK[e, j] + t * (
-        C[e, k, 0] + t * (0.5 * C[e, k, 1] + t * (C[e, k, 2] / 3.0 + 0.25 * C[e, k, 3] * t))
-    )
+    return UK[e, j] + t * (C[e, k, 0] + t * (0.5 * C[e, k, 1] + t * (C[e, k, 2] / 3.0 + 0.25 * C[e, k, 3] * t)))
 
 
 @njit(cache=True)
-def law_deflection(X, C, Y, NK, AS, e, load):  # pragma: no cover - compiled
-    """f^-1(load): the exact inverse, to round-off (safeguarded Newton inside one piece)."""
-    k = piece_of_load(Y, NK, e, load)
+def law_load(X, C, Y, NK, AS, e, a):  # pragma: no cover - compiled
+    """f(a): load at deflection ``a`` for law ``e``."""
+    return eval_piece(X, C, Y, NK, AS, e, piece_of_deflection(X, NK, e, a), a)[0]
+
+
+@njit(cache=True)
+def law_stiffness(X, C, Y, NK, AS, e, a):  # pragma: no cover - compiled
+    """f'(a): tangent stiffness at deflection ``a``."""
+    return eval_piece(X, C, Y, NK, AS, e, piece_of_deflection(X, NK, e, a), a)[1]
+
+
+@njit(cache=True)
+def law_strain_energy(X, C, Y, UK, NK, AS, e, a):  # pragma: no cover - compiled
+    """U(a) = integral of f from the unloaded deflection a0 to ``a``."""
+    return energy_piece(X, C, Y, UK, NK, AS, e, piece_of_deflection(X, NK, e, a), a)
+
+
+@njit(cache=True)
+def deflection_piece(X, C, Y, NK, AS, e, load):  # pragma: no cover - compiled
+    """(f^-1(load), piece): the exact inverse, to round-off (safeguarded Newton inside one
+    piece)."""
     K = NK[e]
+    k = piece_of_load(Y, NK, e, load)
     if k < 0:
-        return X[e, 0] + (load - Y[e, 0]) / end_slope_lo(X, C, NK, AS, e)
+        return X[e, 0] + (load - Y[e, 0]) / end_slope_lo(X, C, NK, AS, e), k
     if k >= K:
-        return X[e, K] + (load - Y[e, K]) / end_slope_hi(X, C, NK, AS, e)
+        return X[e, K] + (load - Y[e, K]) / end_slope_hi(X, C, NK, AS, e), k
     xa = X[e, k + AS[e, k]]
     lo = X[e, k] - xa  # bracket in the local variable t = a - x_anchor
     hi = X[e, k + 1] - xa
@@ -164,7 +169,13 @@ def law_deflection(X, C, Y, NK, AS, e, load):  # pragma: no cover - compiled
         t = tn
         if step <= 4.0 * _EPS * scale:
             break
-    return xa + t
+    return xa + t, k
+
+
+@njit(cache=True)
+def law_deflection(X, C, Y, NK, AS, e, load):  # pragma: no cover - compiled
+    """f^-1(load): the exact inverse, to round-off."""
+    return deflection_piece(X, C, Y, NK, AS, e, load)[0]
 
 
 @njit(cache=True)

@@ -51,8 +51,12 @@ def weight_shift(model: RobotModel, duration: float = 4.0, rate: float = 200.0) 
     pz = np.full_like(t, CONFIG2.pelvis_z)
     pitch = np.full_like(t, CONFIG2.pelvis_pitch)
     ang = exo2d.stance_trajectory(g, t, px, pz, pitch, CONFIG2.left_sole_x, CONFIG2.right_sole_x)
-    Q = np.stack([model.configuration(base=[px[i], pz[i], pitch[i]], joints={n: v[i] for n, v in ang.items()})
-                  for i in range(t.size)])
+    Q = np.stack(
+        [
+            model.configuration(base=[px[i], pz[i], pitch[i]], joints={n: v[i] for n, v in ang.items()})
+            for i in range(t.size)
+        ]
+    )
     QD = np.gradient(Q, t, axis=0)
     QDD = np.gradient(QD, t, axis=0)
     return t, Q, QD, QDD
@@ -67,7 +71,9 @@ def _wrench_table(title: str, model: RobotModel, pinv: Estimate, energy: Estimat
     units = {"Fx": "N", "Fy": "N", "Fz": "N", "Mx": "N m", "My": "N m", "Mz": "N m"}
     for c in model.contact_names:
         for comp in model.wrench_components:
-            tab.add_row(c, f"{comp} [{units[comp]}]", f"{pinv.component(c, comp):9.2f}", f"{energy.component(c, comp):9.2f}")
+            tab.add_row(
+                c, f"{comp} [{units[comp]}]", f"{pinv.component(c, comp):9.2f}", f"{energy.component(c, comp):9.2f}"
+            )
         i = model.contact_names.index(c)
         tab.add_row(c, "CoP x [m]", f"{pinv.cop[i, 0]:9.3f}", f"{energy.cop[i, 0]:9.3f}", end_section=True)
     return tab
@@ -106,8 +112,7 @@ def run_demo(console: Console | None = None) -> None:
         console.print(_torque_table(model, ep, ee))
         fz = sum(ee.component(c, "Fz") for c in model.contact_names)
         console.print(
-            f"weight check: sum Fz = {fz:.3f} N, weight = {model.weight:.3f} N "
-            f"(difference {fz - model.weight:+.2e} N)"
+            f"weight check: sum Fz = {fz:.3f} N, weight = {model.weight:.3f} N (difference {fz - model.weight:+.2e} N)"
         )
         console.print(
             f"energy stored: {ee.energy:.4f} J (minimum) vs {ep.energy:.4f} J with the pinv split; "
@@ -116,9 +121,7 @@ def run_demo(console: Console | None = None) -> None:
         )
 
     # the stiffer leg carries more of the internal load
-    stiff = model.with_laws({
-        f"right_{j}": _scaled(model, f"right_{j}", 2.0) for j in ("hip", "knee", "ankle")
-    })
+    stiff = model.with_laws({f"right_{j}": _scaled(model, f"right_{j}", 2.0) for j in ("hip", "knee", "ankle")})
     q = CONFIG1.configuration(model)
     e_same = energy.estimate(q, zero, zero)
     e_stiff = EnergyEstimator(stiff).estimate(q, zero, zero)
@@ -136,15 +139,27 @@ def run_demo(console: Console | None = None) -> None:
     be = energy.estimate_batch(Q, QD, QDD)
     console.print()
     tab = Table(title="slow weight shift in configuration 2 (pelvis x +/- 8 cm over 4 s)", title_justify="left")
-    for col in ("t [s]", "pelvis x [m]", "Fz left pinv", "Fz left energy", "Fz right pinv", "Fz right energy",
-                "Fx left energy", "energy [J]"):
+    for col in (
+        "t [s]",
+        "pelvis x [m]",
+        "Fz left pinv",
+        "Fz left energy",
+        "Fz right pinv",
+        "Fz right energy",
+        "Fx left energy",
+        "energy [J]",
+    ):
         tab.add_column(col, justify="right")
     for i in np.linspace(0, t.size - 1, 9).astype(int):
         tab.add_row(
-            f"{t[i]:.2f}", f"{Q[i, 0]:+.3f}",
-            f"{bp.wrench[i, 0, 1]:.1f}", f"{be.wrench[i, 0, 1]:.1f}",
-            f"{bp.wrench[i, 1, 1]:.1f}", f"{be.wrench[i, 1, 1]:.1f}",
-            f"{be.wrench[i, 0, 0]:+.1f}", f"{be.complementary_energy[i].sum():.3f}",
+            f"{t[i]:.2f}",
+            f"{Q[i, 0]:+.3f}",
+            f"{bp.wrench[i, 0, 1]:.1f}",
+            f"{be.wrench[i, 0, 1]:.1f}",
+            f"{bp.wrench[i, 1, 1]:.1f}",
+            f"{be.wrench[i, 1, 1]:.1f}",
+            f"{be.wrench[i, 0, 0]:+.1f}",
+            f"{be.complementary_energy[i].sum():.3f}",
         )
     console.print(tab)
     ok = np.all(be.ok)

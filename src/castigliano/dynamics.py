@@ -66,7 +66,9 @@ class DynamicsTerms:
 _FIELDS = ("tau_base", "tau_joints", "jac_base", "jac_joints", "contact_position", "contact_rotation")
 
 
-def check_state(model: RobotModel, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+def check_state(
+    model: RobotModel, q: FloatArray, qd: FloatArray, qdd: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Validate a state or a batch of states; returns float arrays (copies when converted).
 
     Raises :class:`InputError` naming the argument, the first bad sample and component.
@@ -122,8 +124,16 @@ class Dynamics:
         self._rows = np.array(model.wrench_rows)
         self._nb = model.n_base
 
-    def _eval_into(self, q: FloatArray, v: FloatArray, a: FloatArray, tau: FloatArray, jac: FloatArray,
-                   pos: FloatArray, rot: FloatArray) -> None:
+    def _eval_into(
+        self,
+        q: FloatArray,
+        v: FloatArray,
+        a: FloatArray,
+        tau: FloatArray,
+        jac: FloatArray,
+        pos: FloatArray,
+        rot: FloatArray,
+    ) -> None:
         m, d = self.model.pin, self.data
         pin.computeJointJacobians(m, d, q)  # forward kinematics + joint Jacobians
         tau[:] = pin.rnea(m, d, q, v, a)  # RNEA does not update the world placements d.oMi
@@ -178,5 +188,10 @@ class Dynamics:
                 progress(i + 1)
         nb = self._nb
         return DynamicsTerms(
-            tau[:, :nb], tau[:, nb:], np.ascontiguousarray(jac[:, :, :nb]), np.ascontiguousarray(jac[:, :, nb:]), pos, rot
+            tau[:, :nb],
+            tau[:, nb:],
+            np.ascontiguousarray(jac[:, :, :nb]),
+            np.ascontiguousarray(jac[:, :, nb:]),
+            pos,
+            rot,
         )

@@ -137,6 +137,5 @@ class MissingExtraError(CastiglianoError):
         self.package = package
         self.extra = extra
         super().__init__(
-            f"this feature needs the optional package {package!r}; "
-            f"install it with: pip install 'castigliano[{extra}]'"
+            f"this feature needs the optional package {package!r}; install it with: pip install 'castigliano[{extra}]'"
         )

@@ -83,16 +83,15 @@ class LawTable:
 def _shift(c: FloatArray, h: float) -> FloatArray:
     """Coefficients of the same cubic expanded about ``x + h`` instead of ``x``."""
     c0, c1, c2, c3 = c
-    return np.array(
-        [c0 + h * (c1 + h * (c2 + h * c3)), c1 + h * (2 * c2 + 3 * c3 * h), c2 + 3 * c3 * h, c3]
-    )
+    return np.array([c0 + h * (c1 + h * (c2 + h * c3)), c1 + h * (2 * c2 + 3 * c3 * h), c2 + 3 * c3 * h, c3])
 
 
-def _table_from_pieces(knots: FloatArray, coef: FloatArray, rng: tuple[float, float]) -> LawTable:
+def _table_from_pieces(knots: FloatArray, coef: FloatArray, rng: tuple[float, float], n_sub: int = 8) -> LawTable:
     """Single-law table from knots and coefficients about each piece's left knot.
 
-    Inserts the unloaded deflection ``a0`` as a knot, anchors the pieces left of it on their
-    right knot, and sets the knot energies ``U(x_j) = integral_{a0}^{x_j} f``.
+    Inserts the unloaded deflection ``a0`` as a knot, splits curved pieces in ``n_sub``, anchors
+    the pieces left of ``a0`` on their right knot, and sets the knot energies
+    ``U(x_j) = integral_{a0}^{x_j} f``.
     """
     knots = np.asarray(knots, dtype=float)
     coef = np.asarray(coef, dtype=float)
@@ -101,8 +100,14 @@ def _table_from_pieces(knots: FloatArray, coef: FloatArray, rng: tuple[float, fl
         K = c.shape[0]
         h = np.diff(x)
         Y = np.concatenate([c[:, 0], [c[-1, 0] + h[-1] * (c[-1, 1] + h[-1] * (c[-1, 2] + h[-1] * c[-1, 3]))]])
-        return (x.reshape(1, -1), c.reshape(1, K, 4), Y.reshape(1, -1), np.zeros((1, K + 1)),
-                np.array([K], dtype=np.int64), np.zeros((1, K), dtype=np.int64))
+        return (
+            x.reshape(1, -1),
+            c.reshape(1, K, 4),
+            Y.reshape(1, -1),
+            np.zeros((1, K + 1)),
+            np.array([K], dtype=np.int64),
+            np.zeros((1, K), dtype=np.int64),
+        )
 
     X, C, Y, _, NK, AS = provisional(knots, coef)
     a0 = pw.law_deflection(X, C, Y, NK, AS, 0, 0.0)
@@ -114,6 +119,16 @@ def _table_from_pieces(knots: FloatArray, coef: FloatArray, rng: tuple[float, fl
         if 1e-9 * span < s < (1 - 1e-9) * span:
             knots = np.insert(knots, k + 1, a0)
             coef = np.insert(coef, k + 1, _shift(coef[k], s), axis=0)
+    # subdivide curved pieces: the secant start of the inverse's Newton iteration is then good
+    # to a few digits and the inverse converges in 2-3 steps (the law itself is unchanged)
+    if n_sub > 1 and np.any(coef[:, 2:] != 0.0):
+        sub_knots, sub_coef = [knots[0]], []
+        for i in range(coef.shape[0]):
+            hk = (knots[i + 1] - knots[i]) / n_sub
+            for j in range(n_sub):
+                sub_coef.append(_shift(coef[i], j * hk))
+                sub_knots.append(knots[i] + (j + 1) * hk if j < n_sub - 1 else knots[i + 1])
+        knots, coef = np.array(sub_knots), np.array(sub_coef)
     X, C, Y, _, NK, AS = provisional(knots, coef)
     K = coef.shape[0]
     h = np.diff(knots)
@@ -136,8 +151,14 @@ def _table_from_pieces(knots: FloatArray, coef: FloatArray, rng: tuple[float, fl
     for i in np.flatnonzero(anchor):
         C2[i] = _shift(coef[i], h[i])
     return LawTable(
-        X, C2.reshape(1, K, 4), Y, UK.reshape(1, K + 1), NK, anchor.reshape(1, K),
-        np.array([rng[0]]), np.array([rng[1]]),
+        X,
+        C2.reshape(1, K, 4),
+        Y,
+        UK.reshape(1, K + 1),
+        NK,
+        anchor.reshape(1, K),
+        np.array([rng[0]]),
+        np.array([rng[1]]),
     )
 
 
@@ -149,6 +170,27 @@ def _check_finite(value: float, parameter: str | None, what: str) -> float:
     if not math.isfinite(v):
         raise LawError(f"{what} must be finite, got {v}", parameter=parameter, value=v)
     return v
+
+
+def _check_monotone(knots: FloatArray, coef: FloatArray, parameter: str | None, what: str) -> None:
+    """Refuse a piecewise cubic (coefficients about left knots) whose slope is not positive."""
+    for k in range(coef.shape[0]):
+        c = coef[k]
+        h = knots[k + 1] - knots[k]
+        cands = [0.0, h]
+        if c[3] != 0.0:
+            tv = -c[2] / (3.0 * c[3])
+            if 0.0 < tv < h:
+                cands.append(tv)
+        for tt in cands:
+            slope = c[1] + tt * (2 * c[2] + 3 * c[3] * tt)
+            if not slope > 0.0:
+                raise NonMonotoneLawError(
+                    f"{what} is not strictly increasing over its declared range",
+                    parameter=parameter,
+                    deflection=knots[k] + tt,
+                    stiffness=slope,
+                )
 
 
 class ComplianceLaw:
@@ -197,28 +239,6 @@ class ComplianceLaw:
             out = fn(t.X, t.C, t.Y, t.NK, t.AS, 0, flat)
         return out.reshape(arr.shape)
 
-    def _check_monotone(self, parameter: str | None) -> None:
-        """Refuse a law whose stiffness is not positive somewhere in its pieces."""
-        t = self.table
-        for k in range(int(t.NK[0])):
-            c = t.C[0, k]
-            xa = t.X[0, k + t.AS[0, k]]
-            lo, hi = t.X[0, k] - xa, t.X[0, k + 1] - xa
-            cands = [lo, hi]
-            if c[3] != 0.0:
-                tv = -c[2] / (3.0 * c[3])
-                if lo < tv < hi:
-                    cands.append(tv)
-            for tt in cands:
-                s = c[1] + tt * (2 * c[2] + 3 * c[3] * tt)
-                if not s > 0.0:
-                    raise NonMonotoneLawError(
-                        f"{type(self).__name__} is not strictly increasing over its declared range",
-                        parameter=parameter,
-                        deflection=xa + tt,
-                        stiffness=s,
-                    )
-
 
 class LinearLaw(ComplianceLaw):
     """``f(a) = k0 + k a`` on the whole real line (``k > 0``)."""
@@ -261,7 +281,9 @@ class CubicLaw(ComplianceLaw):
         lo = _check_finite(deflection_range[0], parameter, "deflection range minimum")
         hi = _check_finite(deflection_range[1], parameter, "deflection range maximum")
         if not lo < hi:
-            raise LawError(f"deflection range must have min < max, got [{lo}, {hi}]", parameter=parameter, value=(lo, hi))
+            raise LawError(
+                f"deflection range must have min < max, got [{lo}, {hi}]", parameter=parameter, value=(lo, hi)
+            )
         self.deflection_range = (lo, hi)
         knots = np.array([lo, hi])  # the unloaded deflection is inserted as a knot
         _, k1_, k2_, k3_ = self.k
@@ -275,8 +297,8 @@ class CubicLaw(ComplianceLaw):
             ],
             axis=1,
         )
+        _check_monotone(knots, coef, parameter, "CubicLaw")
         self.table = _table_from_pieces(knots, coef, self.deflection_range)
-        self._check_monotone(parameter)
 
     def _f(self, a: FloatArray) -> FloatArray:
         k0, k1, k2, k3 = self.k
@@ -337,8 +359,8 @@ class TabulatedLaw(ComplianceLaw):
             ],
             axis=1,
         )
+        _check_monotone(a, coef, parameter, "TabulatedLaw")
         self.table = _table_from_pieces(a, coef, self.deflection_range)
-        self._check_monotone(parameter)
 
     def __repr__(self) -> str:
         return f"TabulatedLaw(<{self.points[0].size} points over {self.deflection_range}>)"

@@ -33,8 +33,16 @@ WRENCH_COMPONENTS: dict[str, tuple[tuple[str, ...], tuple[int, ...]]] = {
 }
 N_BASE = {"planar": 3, "spatial": 6}
 
-_REVOLUTE = ("JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned",
-             "JointModelRUBX", "JointModelRUBY", "JointModelRUBZ", "JointModelRevoluteUnboundedUnaligned")
+_REVOLUTE = (
+    "JointModelRX",
+    "JointModelRY",
+    "JointModelRZ",
+    "JointModelRevoluteUnaligned",
+    "JointModelRUBX",
+    "JointModelRUBY",
+    "JointModelRUBZ",
+    "JointModelRevoluteUnboundedUnaligned",
+)
 _PRISMATIC = ("JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned")
 
 
@@ -132,7 +140,9 @@ class RobotModel:
                 raise ModelError(f"duplicate contact name {cname!r}", parameter="contact", value=cname)
             seen.add(cname)
             if not pin_model.existFrame(frame):
-                raise UnknownNameError(frame, "frame", [f.name for f in pin_model.frames], parameter=f"contact.{cname}.frame")
+                raise UnknownNameError(
+                    frame, "frame", [f.name for f in pin_model.frames], parameter=f"contact.{cname}.frame"
+                )
             cts.append(Contact(cname, frame, pin_model.getFrameId(frame), sole))
         if not cts:
             raise ModelError("a model needs at least one contact", parameter="contact")
@@ -143,7 +153,9 @@ class RobotModel:
         for el in compliance:
             self._check_joint(el.joint, f"compliance.{el.joint}.joint")
             if el.joint in seen:
-                raise ModelError(f"joint {el.joint!r} has two compliance entries", parameter="compliance", value=el.joint)
+                raise ModelError(
+                    f"joint {el.joint!r} has two compliance entries", parameter="compliance", value=el.joint
+                )
             seen.add(el.joint)
             kind = self._joint_kind(el.joint)
             els.append(replace(el, kind=kind))
@@ -165,7 +177,9 @@ class RobotModel:
             return "rotational"
         if short in _PRISMATIC:
             return "translational"
-        raise ModelError(f"joint {name!r} of type {short} cannot carry a spring", parameter=f"compliance.{name}", value=short)
+        raise ModelError(
+            f"joint {name!r} of type {short} cannot carry a spring", parameter=f"compliance.{name}", value=short
+        )
 
     def with_law(self, joint: str, law: ComplianceLaw) -> RobotModel:
         """A copy of this model with the law of ``joint``'s compliant element replaced."""

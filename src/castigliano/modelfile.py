@@ -27,7 +27,6 @@ Format (documented in full in ``docs/model-file.md``)::
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
@@ -35,6 +34,7 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
+import tomllib
 
 from castigliano import _params as P
 from castigliano import exo2d
@@ -48,7 +48,9 @@ BUILTIN_MODELS = ("exo2d",)
 def builtin_model_path(name: str) -> Path:
     """Path of a built-in model file shipped in the package."""
     if name not in BUILTIN_MODELS:
-        raise ModelError(f"no built-in model {name!r}; built-in models: {', '.join(BUILTIN_MODELS)}", parameter="model", value=name)
+        raise ModelError(
+            f"no built-in model {name!r}; built-in models: {', '.join(BUILTIN_MODELS)}", parameter="model", value=name
+        )
     return Path(str(resources.files("castigliano") / "models" / f"{name}.toml"))
 
 
@@ -176,9 +178,13 @@ def _multibody(spec: Mapping[str, Any], base: str, base_dir: Path | None) -> pin
     if "builder" in mb:
         builder = P.string(mb, "builder", "multibody")
         if builder != "exo2d":
-            raise ModelError(f"unknown builder {builder!r}; available: exo2d", parameter="multibody.builder", value=builder)
+            raise ModelError(
+                f"unknown builder {builder!r}; available: exo2d", parameter="multibody.builder", value=builder
+            )
         if base != "planar":
-            raise ModelError("the exo2d builder makes a planar model: set base = 'planar'", parameter="model.base", value=base)
+            raise ModelError(
+                "the exo2d builder makes a planar model: set base = 'planar'", parameter="model.base", value=base
+            )
         xml = exo2d.urdf(P.table(spec, "exo2d", ""), name=str(spec["model"].get("name", "exo2d")))
     else:
         rel = Path(P.string(mb, "urdf", "multibody"))

@@ -26,7 +26,7 @@ class Status(IntFlag):
     LINE_SEARCH_FAILED = K.LINE_SEARCH_FAILED  #: no descent found (should not happen)
     OUT_OF_RANGE = K.OUT_OF_RANGE  #: a deflection left its law's declared range
     COP_OUTSIDE_SOLE = K.COP_OUTSIDE_SOLE  #: a centre of pressure lies outside its sole
-    TENSILE_CONTACT = 512  #: an active contact pulls on the ground (Fz < 0)
+    TENSILE_CONTACT = K.TENSILE_CONTACT  #: an active contact pulls on the ground (Fz < 0)
 
     @classmethod
     def failures(cls) -> Status:
@@ -182,7 +182,13 @@ class Estimate:
             axis = "xyz".index(comp[1].lower())
             (f if comp[0] == "F" else mo)[axis] = self.wrench[c, d]
         return ContactWrench(
-            name, f, mo, self.contact_point[c].copy(), self.cop[c].copy(), bool(self.active[c]), bool(self.cop_inside_sole[c])
+            name,
+            f,
+            mo,
+            self.contact_point[c].copy(),
+            self.cop[c].copy(),
+            bool(self.active[c]),
+            bool(self.cop_inside_sole[c]),
         )
 
     def status_text(self) -> str | list[str]:

@@ -3,15 +3,24 @@
 Per sample, with the active contact components ``cols`` and the wrench in scaled units
 ``w_hat = w / wscale`` (forces in N, moments / length_scale):
 
-1. Known rows ``A w = b`` (base rows, and passive joints): SVD of ``A_hat``; particular
-   solution ``w_p`` of minimum ``|w_hat|`` and orthonormal null-space basis ``N``;
-   ``w_hat = w_p + N z``. Rank < rows flags BASE_UNBALANCED if a residual remains.
+1. Known rows ``A w = b`` (base rows, and passive joints): Householder QR of ``A_hat^T``
+   (SVD when it is rank-deficient); particular solution ``w_p`` of minimum ``|w_hat|`` and
+   orthonormal null-space basis ``N``; ``w_hat = w_p + N z``. Rank < rows flags
+   BASE_UNBALANCED if a residual remains.
 2. Spring loads ``l = l0 - B z`` with ``l0 = tau_c - G_c^T w_p``, ``B = G_c^T N``.
-3. ``method == 1`` (energy): minimize ``Psi(z) = sum_e Psi_e(l_e(z))`` by Newton with
-   backtracking (Armijo) line search: gradient ``-B^T a(l)``, Hessian ``B^T diag(da/dl) B``.
-   Directions that no spring resolves (Hessian eigenvalue <= rank_tol * largest) are left at
-   ``z = 0`` there: among all energy minimizers, the one of minimum ``|w_hat|``.
-   ``method == 0`` (pinv): ``z = 0``.
+3. ``method == 1`` (energy): minimize ``Psi(z) = sum_e Psi_e(l_e(z))``; stationarity is the
+   compatibility ``B^T a = 0`` with ``f_e(a_e) = l_e``. Fast path: Newton on the pair
+   ``(z, a)`` (no inversion of the laws inside the loop)::
+
+       [diag f'(a)  B] [da]     [f(a) - l0 + B z]
+       [B^T         0] [dz] = - [B^T a          ]
+
+   whose Schur complement is the Hessian ``H = B^T diag(1/f') B`` of ``Psi(z)``. If it does
+   not converge (or diverges) the safeguarded path runs: Newton on ``z`` alone with exact
+   inverses ``a(l)`` and a backtracking (Armijo) line search on ``Psi``, globally convergent
+   since ``Psi`` is strictly convex. Directions that no spring resolves (Hessian eigenvalue
+   <= rank_tol * largest) are left at ``z = 0``: among all energy minimizers, the one of
+   minimum ``|w_hat|``. ``method == 0`` (pinv): ``z = 0``.
 """
 
 from __future__ import annotations
@@ -19,7 +28,15 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from castigliano._piecewise import law_deflection, law_stiffness, law_strain_energy
+from castigliano._piecewise import (
+    deflection_piece,
+    energy_piece,
+    eval_piece,
+    law_deflection,
+    law_stiffness,
+    law_strain_energy,
+    piece_of_deflection,
+)
 
 CONVERGED = 1
 DETERMINATE = 2
@@ -30,6 +47,7 @@ MAX_ITER = 32
 LINE_SEARCH_FAILED = 64
 OUT_OF_RANGE = 128
 COP_OUTSIDE_SOLE = 256
+TENSILE_CONTACT = 512
 
 METHOD_PINV = 0
 METHOD_ENERGY = 1
@@ -55,7 +73,7 @@ def _loads_state(l0, B, z, X, C, Y, UK, NK, AS, l, a, c):  # pragma: no cover - 
     return psi, mag
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _compat_residual(B, a, g):  # pragma: no cover - compiled
     """g = B^T a; returns max|g_j| / max_j sum_e |B_ej a_e| (0 when nothing is loaded)."""
     m, n = B.shape
@@ -76,7 +94,7 @@ def _compat_residual(B, a, g):  # pragma: no cover - compiled
     return gmax / smax
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _cholesky_solve(H, rhs, out):  # pragma: no cover - compiled
     """Solve H x = rhs (H symmetric positive definite, overwritten). False if not SPD."""
     n = H.shape[0]
@@ -106,7 +124,7 @@ def _cholesky_solve(H, rhs, out):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _hessian(B, c, H):  # pragma: no cover - compiled
     m, n = B.shape
     for i in range(n):
@@ -119,10 +137,197 @@ def _hessian(B, c, H):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _householder_nullspace(Ah, b, rank_tol, wp):  # pragma: no cover - compiled
+    """QR of ``Ah^T`` (p x n_r, p >= n_r). Fills the minimum-norm ``wp`` of ``Ah w = b`` and
+    returns the orthonormal null-space basis (p x (p - n_r)), or an empty (p x 0) array with
+    ``ok = False`` when a pivot is below ``rank_tol`` (the caller then uses the SVD)."""
+    n_r, p = Ah.shape
+    R = np.ascontiguousarray(Ah.T)  # (p, n_r), reduced in place to R
+    Q = np.eye(p)
+    v = np.empty(p)
+    rmax = 0.0
+    for j in range(n_r):
+        nrm = 0.0
+        for i in range(j, p):
+            nrm += R[i, j] * R[i, j]
+        nrm = np.sqrt(nrm)
+        alpha = -nrm if R[j, j] >= 0.0 else nrm
+        vv = 0.0
+        for i in range(j, p):
+            v[i] = R[i, j]
+        v[j] -= alpha
+        for i in range(j, p):
+            vv += v[i] * v[i]
+        if vv > 0.0:
+            for c in range(j, n_r):  # R <- H R
+                d = 0.0
+                for i in range(j, p):
+                    d += v[i] * R[i, c]
+                d *= 2.0 / vv
+                for i in range(j, p):
+                    R[i, c] -= d * v[i]
+            for r in range(p):  # Q <- Q H
+                d = 0.0
+                for i in range(j, p):
+                    d += Q[r, i] * v[i]
+                d *= 2.0 / vv
+                for i in range(j, p):
+                    Q[r, i] -= d * v[i]
+        rmax = max(rmax, abs(R[j, j]))
+    for j in range(n_r):
+        if not abs(R[j, j]) > rank_tol * rmax:
+            return False, np.empty((p, 0))
+    # R^T y = b (forward substitution), wp = Q[:, :n_r] y
+    y = np.empty(n_r)
+    for i in range(n_r):
+        s = b[i]
+        for k in range(i):
+            s -= R[k, i] * y[k]
+        y[i] = s / R[i, i]
+    for r in range(p):
+        s = 0.0
+        for i in range(n_r):
+            s += Q[r, i] * y[i]
+        wp[r] = s
+    return True, np.ascontiguousarray(Q[:, n_r:])
+
+
+@njit(cache=True)
+def _primal_dual_newton(l0, B, z, a, X, C, Y, NK, AS, tol, max_iter):  # pragma: no cover - compiled
+    """Newton on (z, a); returns (converged, iterations). ``z``, ``a`` updated in place."""
+    m, n = B.shape
+    r1 = np.empty(m)
+    cinv = np.empty(m)
+    g = np.empty(n)
+    rhs = np.empty(n)
+    dz = np.empty(n)
+    H = np.empty((n, n))
+    best = np.inf
+    worse = 0
+    for it in range(max_iter + 1):
+        lmag = 0.0
+        rmax = 0.0
+        for e in range(m):
+            le = l0[e]
+            for j in range(n):
+                le -= B[e, j] * z[j]
+            fa, fp = eval_piece(X, C, Y, NK, AS, e, piece_of_deflection(X, NK, e, a[e]), a[e])
+            r1[e] = fa - le
+            cinv[e] = 1.0 / fp
+            lmag = max(lmag, abs(le) + abs(fp * a[e]))
+            rmax = max(rmax, abs(r1[e]))
+        res = _compat_residual(B, a, g)
+        cres = rmax / lmag if lmag > 0.0 else 0.0
+        if res <= tol and cres <= 1e-13:
+            return True, it
+        if it == max_iter or not np.isfinite(res + cres):
+            return False, it
+        merit = res + cres
+        if merit < best:
+            best = merit
+            worse = 0
+        else:
+            worse += 1
+            if worse >= 3:
+                return False, it
+        _hessian(B, cinv, H)
+        for j in range(n):
+            s = g[j]
+            for e in range(m):
+                s -= B[e, j] * cinv[e] * r1[e]
+            rhs[j] = s
+        if not _cholesky_solve(H, rhs, dz):
+            return False, it
+        for j in range(n):
+            z[j] += dz[j]
+        for e in range(m):
+            s = r1[e]
+            for j in range(n):
+                s += B[e, j] * dz[j]
+            a[e] -= cinv[e] * s
+    return False, max_iter
+
+
+@njit(cache=True)
+def _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter):  # pragma: no cover - compiled
+    """Safeguarded Newton on z with exact inverses and an Armijo line search on Psi.
+    Returns (status flags, iterations, residual)."""
+    m, n_z = B.shape
+    status = 0
+    g = np.empty(n_z)
+    dz = np.empty(n_z)
+    zt = np.empty(n_z)
+    l = np.empty(m)
+    a = np.empty(m)
+    c = np.empty(m)
+    lt = np.empty(m)
+    at = np.empty(m)
+    ct = np.empty(m)
+    H = np.empty((n_z, n_z))
+    iters = 0
+    psi, mag = _loads_state(l0, B, z, X, C, Y, UK, NK, AS, l, a, c)
+    residual = _compat_residual(B, a, g)
+    while residual > tol and iters < max_iter:
+        _hessian(B, c, H)
+        if not _cholesky_solve(H, g, dz):  # dz = H^-1 B^T a: the Newton step
+            status |= LINE_SEARCH_FAILED
+            break
+        slope = 0.0
+        for k in range(n_z):
+            slope -= g[k] * dz[k]  # directional derivative of Psi, < 0
+        t = 1.0
+        accepted = False
+        for _ in range(40):
+            for k in range(n_z):
+                zt[k] = z[k] + t * dz[k]
+            psi_t, mag_t = _loads_state(l0, B, zt, X, C, Y, UK, NK, AS, lt, at, ct)
+            if psi_t <= psi + 1e-4 * t * slope + 1e-13 * (mag + mag_t):
+                accepted = True
+                break
+            t *= 0.5
+        iters += 1
+        if not accepted:
+            status |= LINE_SEARCH_FAILED
+            break
+        z[:] = zt
+        l[:] = lt
+        a[:] = at
+        c[:] = ct
+        psi = psi_t
+        mag = mag_t
+        residual = _compat_residual(B, a, g)
+    return status, iters, residual
+
+
+@njit(cache=True)
 def solve_sample(
-    A, b, G, tau_j, cols, wscale, eidx, X, C, Y, UK, NK, AS, rlo, rhi,
-    method, tol, max_iter, rank_tol, w_start, use_start,
-    w_out, tau_out, l_out, a_out, psi_out,
+    A,
+    b,
+    G,
+    tau_j,
+    cols,
+    wscale,
+    eidx,
+    X,
+    C,
+    Y,
+    UK,
+    NK,
+    AS,
+    rlo,
+    rhi,
+    method,
+    tol,
+    max_iter,
+    rank_tol,
+    w_start,
+    a_start,
+    use_start,
+    w_out,
+    tau_out,
+    l_out,
+    a_out,
+    psi_out,
 ):  # pragma: no cover - compiled
     """Solve one sample. Returns (status, iterations, residual, eq_residual, n_null, n_unresolved)."""
     n_r = A.shape[0]
@@ -136,70 +341,81 @@ def solve_sample(
         for j in range(p):
             Ah[i, j] = A[i, cols[j]] * wscale[cols[j]]
     wp = np.zeros(p)
-    n_z = 0
+    rank = n_r
+    ok = False
     N = np.empty((p, 0))
-    if p == 0:
-        status |= NO_CONTACT
-        eq_res = np.sqrt(np.sum(b * b))
+    if p >= n_r and n_r > 0:
+        ok, N = _householder_nullspace(Ah, b, rank_tol, wp)
+    if not ok:
+        for j in range(p):
+            wp[j] = 0.0
         rank = 0
-    else:
-        U, s, Vt = np.linalg.svd(Ah, True)
-        rank = 0
-        smax = s[0] if s.size > 0 else 0.0
-        for i in range(s.size):
-            if s[i] > rank_tol * smax and s[i] > 0.0:
-                rank += 1
-        for i in range(rank):
-            coef = 0.0
-            for r in range(n_r):
-                coef += U[r, i] * b[r]
-            coef /= s[i]
-            for j in range(p):
-                wp[j] += coef * Vt[i, j]
-        n_z = p - rank
-        N = np.ascontiguousarray(Vt[rank:, :].T)
-        eq = Ah @ wp - b
-        eq_res = np.sqrt(np.sum(eq * eq))
+        if p == 0:
+            status |= NO_CONTACT
+        else:
+            U, s, Vt = np.linalg.svd(Ah, True)
+            smax = s[0] if s.size > 0 else 0.0
+            for i in range(s.size):
+                if s[i] > rank_tol * smax and s[i] > 0.0:
+                    rank += 1
+            for i in range(rank):
+                coef = 0.0
+                for r in range(n_r):
+                    coef += U[r, i] * b[r]
+                coef /= s[i]
+                for j in range(p):
+                    wp[j] += coef * Vt[i, j]
+            N = np.ascontiguousarray(Vt[rank:, :].T)
+    n_z = N.shape[1]
+    eq_res = 0.0
+    for i in range(n_r):
+        r_ = -b[i]
+        for j in range(p):
+            r_ += Ah[i, j] * wp[j]
+        eq_res += r_ * r_
+    eq_res = np.sqrt(eq_res)
     bnorm = np.sqrt(np.sum(b * b))
     if rank < n_r and eq_res > 1e-9 * bnorm + 1e-12:
         status |= BASE_UNBALANCED
     # -- 2. spring loads as affine functions of z ---------------------------------------
     l0 = np.empty(m)
+    B = np.zeros((m, n_z))
     for e in range(m):
         s_ = tau_j[eidx[e]]
         for j in range(p):
-            s_ -= G[cols[j], eidx[e]] * wscale[cols[j]] * wp[j]
+            gje = G[cols[j], eidx[e]] * wscale[cols[j]]
+            s_ -= gje * wp[j]
+            for k in range(n_z):
+                B[e, k] += gje * N[j, k]
         l0[e] = s_
-    Gc = np.empty((p, m))
-    for j in range(p):
-        for e in range(m):
-            Gc[j, e] = G[cols[j], eidx[e]] * wscale[cols[j]]
-    B = np.ascontiguousarray(Gc.T @ N)  # (m, n_z)
     z = np.zeros(n_z)
     iters = 0
     residual = 0.0
     n_unres = 0
-    l = np.empty(m)
+    have_a = False
     a = np.empty(m)
-    c = np.empty(m)
     if n_z == 0:
         status |= DETERMINATE
     elif method == METHOD_ENERGY:
-        # -- rank of the energy in null-space directions --------------------------------
-        _loads_state(l0, B, z, X, C, Y, UK, NK, AS, l, a, c)
+        # -- rank of the energy in null-space directions (compliance at the start loads) --
+        c0 = np.empty(m)
+        for e in range(m):
+            c0[e] = 1.0 / law_stiffness(
+                X, C, Y, NK, AS, e, a_start[e] if use_start else law_deflection(X, C, Y, NK, AS, e, l0[e])
+            )
         H = np.empty((n_z, n_z))
-        _hessian(B, c, H)
+        _hessian(B, c0, H)
         hmax = 0.0
         for i in range(n_z):
             hmax = max(hmax, H[i, i])
         Hc = H.copy()
         tmp = np.zeros(n_z)
-        ok = hmax > 0.0 and _cholesky_solve(Hc, np.zeros(n_z), tmp)
-        if ok:
+        full = hmax > 0.0 and _cholesky_solve(Hc, np.zeros(n_z), tmp)
+        if full:
             for i in range(n_z):
                 if not Hc[i, i] * Hc[i, i] > rank_tol * hmax:
-                    ok = False
-        if not ok:
+                    full = False
+        if not full:
             lam, V = np.linalg.eigh(H)
             lmax = lam[-1] if lam.size > 0 else 0.0
             keep = 0
@@ -214,62 +430,40 @@ def solve_sample(
                 B = np.ascontiguousarray(B @ Vr)
                 n_z = keep
                 z = np.zeros(n_z)
+        # -- 3. start point: the previous sample's wrench and deflections, or exact inverses -
         if use_start:
-            # warm start: project the previous wrench onto this sample's feasible set
             for k in range(n_z):
                 s_ = 0.0
                 for j in range(p):
                     s_ += N[j, k] * (w_start[cols[j]] / wscale[cols[j]] - wp[j])
                 z[k] = s_
-        # -- 3. Newton with line search -----------------------------------------------------
-        g = np.empty(n_z)
-        dz = np.empty(n_z)
-        zt = np.empty(n_z)
-        lt = np.empty(m)
-        at = np.empty(m)
-        ct = np.empty(m)
-        H = np.empty((n_z, n_z))
-        psi, mag = _loads_state(l0, B, z, X, C, Y, UK, NK, AS, l, a, c)
-        residual = _compat_residual(B, a, g)
-        while residual > tol and iters < max_iter:
-            _hessian(B, c, H)
-            if not _cholesky_solve(H, g, dz):  # dz = H^-1 B^T a: the Newton step
-                status |= LINE_SEARCH_FAILED
-                break
-            slope = 0.0
-            for k in range(n_z):
-                slope -= g[k] * dz[k]  # directional derivative of Psi, < 0
-            t = 1.0
-            accepted = False
-            for _ in range(40):
+            for e in range(m):
+                a[e] = a_start[e]
+        else:
+            for e in range(m):
+                le = l0[e]
                 for k in range(n_z):
-                    zt[k] = z[k] + t * dz[k]
-                psi_t, mag_t = _loads_state(l0, B, zt, X, C, Y, UK, NK, AS, lt, at, ct)
-                if psi_t <= psi + 1e-4 * t * slope + 1e-13 * (mag + mag_t):
-                    accepted = True
-                    break
-                t *= 0.5
-            iters += 1
-            if not accepted:
-                status |= LINE_SEARCH_FAILED
-                break
-            z[:] = zt
-            l[:] = lt
-            a[:] = at
-            c[:] = ct
-            psi = psi_t
-            mag = mag_t
-            residual = _compat_residual(B, a, g)
-        if residual <= tol:
-            status |= CONVERGED
-        elif iters >= max_iter:
-            status |= MAX_ITER
+                    le -= B[e, k] * z[k]
+                a[e] = law_deflection(X, C, Y, NK, AS, e, le)
+        z_start = z.copy()
+        converged, iters = _primal_dual_newton(l0, B, z, a, X, C, Y, NK, AS, tol, min(max_iter, 12))
+        if converged:
+            have_a = True
+        else:  # safeguarded path from the start point
+            z[:] = z_start
+            st, it2, residual = _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter)
+            status |= st
+            iters += it2
+            if residual > tol and not st & LINE_SEARCH_FAILED:
+                status |= MAX_ITER
     # -- 4. outputs in SI units ---------------------------------------------------------
-    wh = wp + N @ z
     for i in range(w_out.shape[0]):
         w_out[i] = 0.0
     for j in range(p):
-        w_out[cols[j]] = wh[j] * wscale[cols[j]]
+        s_ = wp[j]
+        for k in range(n_z):
+            s_ += N[j, k] * z[k]
+        w_out[cols[j]] = s_ * wscale[cols[j]]
     for i in range(n_j):
         s_ = tau_j[i]
         for j in range(p):
@@ -277,12 +471,24 @@ def solve_sample(
         tau_out[i] = s_
     for e in range(m):
         le = tau_out[eidx[e]]
-        ae = law_deflection(X, C, Y, NK, AS, e, le)
+        if have_a:  # one Newton correction of the converged deflection: exact to round-off
+            fa, fp = eval_piece(X, C, Y, NK, AS, e, piece_of_deflection(X, NK, e, a[e]), a[e])
+            ae = a[e] + (le - fa) / fp
+            k = piece_of_deflection(X, NK, e, ae)
+        else:
+            ae, k = deflection_piece(X, C, Y, NK, AS, e, le)
         l_out[e] = le
         a_out[e] = ae
-        psi_out[e] = le * ae - law_strain_energy(X, C, Y, UK, NK, AS, e, ae)
+        psi_out[e] = le * ae - energy_piece(X, C, Y, UK, NK, AS, e, k, ae)
         if ae < rlo[e] or ae > rhi[e]:
             status |= OUT_OF_RANGE
+    if method == METHOD_ENERGY and n_z > 0:
+        g = np.empty(n_z)
+        residual = _compat_residual(B, a_out, g)
+        if residual <= tol:
+            status |= CONVERGED
+        elif not status & (MAX_ITER | LINE_SEARCH_FAILED):
+            status |= MAX_ITER
     return status, iters, residual, eq_res, n_z + n_unres, n_unres
 
 
@@ -304,14 +510,47 @@ def active_columns(active, dim):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def solve_batch(
-    A, b, G, tau_j, active, dim, wscale, eidx, X, C, Y, UK, NK, AS, rlo, rhi,
-    method, tol, max_iter, rank_tol, warm, w_start, use_start,
-    W, TAU, L, AD, PSI, ST, IT, RES, EQ, NZ, NU,
+    A,
+    b,
+    G,
+    tau_j,
+    active,
+    dim,
+    wscale,
+    eidx,
+    X,
+    C,
+    Y,
+    UK,
+    NK,
+    AS,
+    rlo,
+    rhi,
+    method,
+    tol,
+    max_iter,
+    rank_tol,
+    warm,
+    w_start,
+    a_start,
+    use_start,
+    W,
+    TAU,
+    L,
+    AD,
+    PSI,
+    ST,
+    IT,
+    RES,
+    EQ,
+    NZ,
+    NU,
 ):  # pragma: no cover - compiled
     """Loop :func:`solve_sample` over samples; warm-starts from the previous sample when the
-    active contact set is unchanged (``warm``), or from ``w_start`` for the first sample."""
+    active contact set is unchanged (``warm``), or from ``w_start, a_start`` for the first."""
     S = A.shape[0]
-    prev = w_start.copy()
+    prev_w = w_start.copy()
+    prev_a = a_start.copy()
     for i in range(S):
         cols = active_columns(active[i], dim)
         if i == 0:
@@ -322,9 +561,33 @@ def solve_batch(
                 if active[i, c] != active[i - 1, c]:
                     start = False
         st, it, res, eq, nz, nu = solve_sample(
-            A[i], b[i], G[i], tau_j[i], cols, wscale, eidx, X, C, Y, UK, NK, AS, rlo, rhi,
-            method, tol, max_iter, rank_tol, prev, start,
-            W[i], TAU[i], L[i], AD[i], PSI[i],
+            A[i],
+            b[i],
+            G[i],
+            tau_j[i],
+            cols,
+            wscale,
+            eidx,
+            X,
+            C,
+            Y,
+            UK,
+            NK,
+            AS,
+            rlo,
+            rhi,
+            method,
+            tol,
+            max_iter,
+            rank_tol,
+            prev_w,
+            prev_a,
+            start,
+            W[i],
+            TAU[i],
+            L[i],
+            AD[i],
+            PSI[i],
         )
         ST[i] = st
         IT[i] = it
@@ -332,4 +595,62 @@ def solve_batch(
         EQ[i] = eq
         NZ[i] = nz
         NU[i] = nu
-        prev[:] = W[i]
+        prev_w[:] = W[i]
+        prev_a[:] = AD[i]
+
+
+@njit(cache=True)
+def _inside_polygon(x, y, poly, n):  # pragma: no cover - compiled
+    """Point in polygon (crossing number), boundary included."""
+    inside = False
+    for i in range(n):
+        x1 = poly[i, 0]
+        y1 = poly[i, 1]
+        x2 = poly[(i + 1) % n, 0]
+        y2 = poly[(i + 1) % n, 1]
+        cross = (x2 - x1) * (y - y1) - (y2 - y1) * (x - x1)
+        if (
+            min(x1, x2) - 1e-12 <= x <= max(x1, x2) + 1e-12
+            and min(y1, y2) - 1e-12 <= y <= max(y1, y2) + 1e-12
+            and abs(cross) <= 1e-12 * max(1.0, abs(x2 - x1) + abs(y2 - y1))
+        ):
+            return True
+        if (y1 > y) != (y2 > y):
+            if x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
+                inside = not inside
+    return inside
+
+
+@njit(cache=True)
+def contact_outputs(
+    W, pos, rot, active, dim, i_fz, i_my, i_mx, soles, nsole, min_fz, COP, INSIDE, ST
+):  # pragma: no cover - compiled
+    """Centres of pressure on the horizontal plane through each contact point,
+    ``p_x = c_x - M_y / F_z``, ``p_y = c_y + M_x / F_z``; sole test in the contact frame;
+    COP_OUTSIDE_SOLE and TENSILE_CONTACT flags."""
+    S, k = active.shape
+    for i in range(S):
+        for c in range(k):
+            fz = W[i, c * dim + i_fz]
+            INSIDE[i, c] = True
+            if active[i, c] and fz < -min_fz:
+                ST[i] |= TENSILE_CONTACT
+            if not (active[i, c] and fz > min_fz):
+                COP[i, c, 0] = np.nan
+                COP[i, c, 1] = np.nan
+                COP[i, c, 2] = np.nan
+                continue
+            my = W[i, c * dim + i_my]
+            mx = W[i, c * dim + i_mx] if i_mx >= 0 else 0.0
+            dx = -my / fz
+            dy = mx / fz
+            COP[i, c, 0] = pos[i, c, 0] + dx
+            COP[i, c, 1] = pos[i, c, 1] + dy
+            COP[i, c, 2] = pos[i, c, 2]
+            if nsole[c] >= 3:
+                # offset in the contact frame: R^T (p - c)
+                lx = rot[i, c, 0, 0] * dx + rot[i, c, 1, 0] * dy
+                ly = rot[i, c, 0, 1] * dx + rot[i, c, 1, 1] * dy
+                if not _inside_polygon(lx, ly, soles[c], nsole[c]):
+                    INSIDE[i, c] = False
+                    ST[i] |= COP_OUTSIDE_SOLE

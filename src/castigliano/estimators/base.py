@@ -20,7 +20,7 @@ from castigliano.dynamics import Dynamics, DynamicsTerms, check_state
 from castigliano.errors import InputError, UnknownNameError
 from castigliano.estimators import _kernel as K
 from castigliano.model import RobotModel
-from castigliano.results import Estimate, Status
+from castigliano.results import Estimate
 
 ContactSpec = Sequence[str] | Mapping[str, object] | np.ndarray | None
 
@@ -68,15 +68,25 @@ class Estimator:
         k = len(model.contacts)
         self._k = k
         self._dim = model.wrench_dim
-        self._fz = model.wrench_components.index("Fz")
         self._wscale = model.wrench_scale if self._code == K.METHOD_ENERGY else np.ones(k * self._dim)
         self._eidx = model.element_indices
         self._pidx = model.passive_indices
         lt = model.laws
         self._laws = (*lt.arrays, lt.range_lo, lt.range_hi)
         self._prev_w = np.zeros(k * self._dim)
+        self._prev_a = np.zeros(self._eidx.size)
         self._prev_active: np.ndarray | None = None
-        self._soles = [c.sole for c in model.contacts]
+        comps = model.wrench_components
+        self._i_fz = comps.index("Fz")
+        self._i_my = comps.index("My")
+        self._i_mx = comps.index("Mx") if "Mx" in comps else -1
+        nmax = max([c.sole.shape[0] for c in model.contacts if c.sole is not None] + [1])
+        self._soles = np.zeros((k, nmax, 2))
+        self._nsole = np.zeros(k, dtype=np.int64)
+        for i, c in enumerate(model.contacts):
+            if c.sole is not None:
+                self._soles[i, : c.sole.shape[0]] = c.sole
+                self._nsole[i] = c.sole.shape[0]
 
     # -- public API ------------------------------------------------------------------------
     def reset(self) -> None:
@@ -131,6 +141,7 @@ class Estimator:
         if single:
             est = est[0]
             self._prev_w = est.wrench.reshape(-1).copy()
+            self._prev_a = est.deflection.copy()
             self._prev_active = active[0].copy()
         return est
 
@@ -148,7 +159,9 @@ class Estimator:
                     raise UnknownNameError(str(name), "contact", list(names), parameter="contacts")
                 vv = np.asarray(v, dtype=bool)
                 if S is not None and vv.shape not in ((), (S,)):
-                    raise InputError(f"contact {name!r} flags must have shape ({S},), got {vv.shape}", parameter="contacts")
+                    raise InputError(
+                        f"contact {name!r} flags must have shape ({S},), got {vv.shape}", parameter="contacts"
+                    )
                 arr[..., names.index(name)] = vv
             return arr
         if isinstance(contacts, np.ndarray) and contacts.dtype == bool:
@@ -196,22 +209,58 @@ class Estimator:
             and bool(np.array_equal(self._prev_active, active[0]))
         )
         K.solve_batch(
-            A, b, np.ascontiguousarray(t.jac_joints), np.ascontiguousarray(t.tau_joints), active, self._dim,
-            self._wscale, self._eidx, *self._laws,
-            self._code, self.tol, self.max_iter, self.rank_tol, self.warm_start, self._prev_w, use_start,
-            out["W"], out["TAU"], out["L"], out["AD"], out["PSI"], out["ST"], out["IT"], out["RES"], out["EQ"],
-            out["NZ"], out["NU"],
+            A,
+            b,
+            np.ascontiguousarray(t.jac_joints),
+            np.ascontiguousarray(t.tau_joints),
+            active,
+            self._dim,
+            self._wscale,
+            self._eidx,
+            *self._laws,
+            self._code,
+            self.tol,
+            self.max_iter,
+            self.rank_tol,
+            self.warm_start,
+            self._prev_w,
+            self._prev_a,
+            use_start,
+            out["W"],
+            out["TAU"],
+            out["L"],
+            out["AD"],
+            out["PSI"],
+            out["ST"],
+            out["IT"],
+            out["RES"],
+            out["EQ"],
+            out["NZ"],
+            out["NU"],
         )
         return out
 
     def _assemble(self, t: DynamicsTerms, active: np.ndarray, out: dict[str, np.ndarray]) -> Estimate:
         S, k, d = active.shape[0], self._k, self._dim
-        wrench = out["W"].reshape(S, k, d)
-        status = out["ST"].copy()
-        cop, inside = self._cop(wrench, t.contact_position, t.contact_rotation, active)
-        loaded = active & (wrench[..., self._fz] > self.min_normal_force)
-        status[np.any(active & ~inside & loaded, axis=1)] |= int(Status.COP_OUTSIDE_SOLE)
-        status[np.any(active & (wrench[..., self._fz] < -self.min_normal_force), axis=1)] |= int(Status.TENSILE_CONTACT)
+        status = out["ST"]
+        cop = np.empty((S, k, 3))
+        inside = np.empty((S, k), dtype=bool)
+        K.contact_outputs(
+            out["W"],
+            t.contact_position,
+            t.contact_rotation,
+            active,
+            d,
+            self._i_fz,
+            self._i_my,
+            self._i_mx,
+            self._soles,
+            self._nsole,
+            self.min_normal_force,
+            cop,
+            inside,
+            status,
+        )
         m = self.model
         return Estimate(
             method=self.method,
@@ -219,7 +268,7 @@ class Estimator:
             wrench_components=m.wrench_components,
             joint_names=m.joint_names,
             element_names=m.element_names,
-            wrench=wrench,
+            wrench=out["W"].reshape(S, k, d),
             contact_point=t.contact_position,
             cop=cop,
             cop_inside_sole=inside,
@@ -236,51 +285,8 @@ class Estimator:
             status=status,
         )
 
-    def _cop(self, wrench: np.ndarray, pos: np.ndarray, rot: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Centre of pressure on the horizontal plane through each contact point.
-
-        ``p_x = c_x - M_y / F_z``, ``p_y = c_y + M_x / F_z``, ``p_z = c_z``.
-        """
-        comps = self.model.wrench_components
-        fz = wrench[..., comps.index("Fz")]
-        my = wrench[..., comps.index("My")]
-        mx = wrench[..., comps.index("Mx")] if "Mx" in comps else np.zeros_like(fz)
-        loaded = active & (fz > self.min_normal_force)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cop = pos.copy()
-            cop[..., 0] = pos[..., 0] - my / fz
-            cop[..., 1] = pos[..., 1] + mx / fz
-        cop[~loaded] = np.nan
-        inside = np.ones(loaded.shape, dtype=bool)
-        for c, sole in enumerate(self._soles):
-            if sole is None:
-                continue
-            rel = np.einsum("sji,sj->si", rot[:, c], np.nan_to_num(cop[:, c] - pos[:, c]))
-            inside[:, c] = _in_polygon(rel[:, 0], rel[:, 1], sole) | ~loaded[:, c]
-        return cop, inside
-
 
 _TERM_FIELDS = ("tau_base", "tau_joints", "jac_base", "jac_joints", "contact_position", "contact_rotation")
-
-
-def _in_polygon(x: np.ndarray, y: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Points inside (or on the boundary of) a polygon, vectorized over points."""
-    inside = np.zeros(x.shape, dtype=bool)
-    on_edge = np.zeros(x.shape, dtype=bool)
-    n = poly.shape[0]
-    for i in range(n):
-        x1, y1 = poly[i]
-        x2, y2 = poly[(i + 1) % n]
-        cross = (x2 - x1) * (y - y1) - (y2 - y1) * (x - x1)
-        within = (np.minimum(x1, x2) - 1e-12 <= x) & (x <= np.maximum(x1, x2) + 1e-12) & (
-            np.minimum(y1, y2) - 1e-12 <= y
-        ) & (y <= np.maximum(y1, y2) + 1e-12)
-        on_edge |= within & (np.abs(cross) <= 1e-12 * max(1.0, abs(x2 - x1) + abs(y2 - y1)))
-        crosses = (y1 > y) != (y2 > y)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xint = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
-        inside ^= crosses & (x < xint)
-    return inside | on_edge
 
 
 class PinvEstimator(Estimator):

@@ -143,9 +143,17 @@ class NlpEstimator(Estimator):
         AD = np.stack([laws[e].deflection(L[:, e]) for e in range(m)], axis=1) if m else np.zeros((S, 0))
         PSI = np.stack([laws[e].complementary_energy(L[:, e]) for e in range(m)], axis=1) if m else np.zeros((S, 0))
         return {
-            "W": W, "TAU": TAU, "L": L, "AD": AD, "PSI": PSI, "ST": ST, "IT": IT,
-            "RES": np.full(S, np.nan), "EQ": np.linalg.norm(np.einsum("sij,sj->si", A_all, W) - b_all, axis=1),
-            "NZ": active.sum(axis=1) * self._dim - n_r, "NU": np.zeros(S, dtype=np.int64),
+            "W": W,
+            "TAU": TAU,
+            "L": L,
+            "AD": AD,
+            "PSI": PSI,
+            "ST": ST,
+            "IT": IT,
+            "RES": np.full(S, np.nan),
+            "EQ": np.linalg.norm(np.einsum("sij,sj->si", A_all, W) - b_all, axis=1),
+            "NZ": active.sum(axis=1) * self._dim - n_r,
+            "NU": np.zeros(S, dtype=np.int64),
         }
 
 
