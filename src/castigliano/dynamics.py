@@ -36,34 +36,61 @@ class DynamicsTerms:
     """Dynamics terms of one sample, or of ``S`` samples with a leading axis.
 
     Attributes:
-        tau_base: ``(..., n_b)`` base rows of ``M qdd + h`` [N | N m] (base velocity coordinates:
-            planar ``(vx, vz, wy)`` in world axes; spatial: Pinocchio's free flyer, body axes).
-        tau_joints: ``(..., n_j)`` joint rows of ``M qdd + h`` [N m | N].
-        jac_base: ``(..., m_w, n_b)`` base columns of the stacked contact Jacobian.
-        jac_joints: ``(..., m_w, n_j)`` joint columns of the stacked contact Jacobian.
+        tau: ``(..., nv)`` dynamic torque ``M qdd + h`` [N | N m]; the first ``n_base`` entries
+            are the base rows (planar ``(vx, vz, wy)`` in world axes; spatial: Pinocchio's free
+            flyer, body axes), the rest the joint rows in the model's joint order.
+        jacobian: ``(..., m_w, nv)`` stacked contact Jacobians, world-aligned axes at each
+            contact point, rows = the wrench components of every contact in turn.
         contact_position: ``(..., k, 3)`` contact points in the world frame [m].
         contact_rotation: ``(..., k, 3, 3)`` contact frame orientations (world from contact).
+        n_base: number of base rows.
     """
 
-    tau_base: FloatArray
-    tau_joints: FloatArray
-    jac_base: FloatArray
-    jac_joints: FloatArray
+    tau: FloatArray
+    jacobian: FloatArray
     contact_position: FloatArray
     contact_rotation: FloatArray
+    n_base: int
+
+    @property
+    def tau_base(self) -> FloatArray:
+        """``(..., n_b)`` base rows of ``M qdd + h``."""
+        return self.tau[..., : self.n_base]
+
+    @property
+    def tau_joints(self) -> FloatArray:
+        """``(..., n_j)`` joint rows of ``M qdd + h``."""
+        return self.tau[..., self.n_base :]
+
+    @property
+    def jac_base(self) -> FloatArray:
+        """``(..., m_w, n_b)`` base columns of the contact Jacobian (``J_b``)."""
+        return self.jacobian[..., : self.n_base]
+
+    @property
+    def jac_joints(self) -> FloatArray:
+        """``(..., m_w, n_j)`` joint columns of the contact Jacobian (``J_j``)."""
+        return self.jacobian[..., self.n_base :]
 
     @property
     def n_samples(self) -> int | None:
         """Number of samples, or ``None`` for a single sample."""
-        return None if self.tau_base.ndim == 1 else int(self.tau_base.shape[0])
+        return None if self.tau.ndim == 1 else int(self.tau.shape[0])
 
     def __getitem__(self, i: int | slice | np.ndarray) -> DynamicsTerms:
         if self.n_samples is None:
             raise TypeError("a single-sample DynamicsTerms cannot be indexed")
-        return DynamicsTerms(*(getattr(self, f)[i] for f in _FIELDS))
+        return DynamicsTerms(
+            self.tau[i], self.jacobian[i], self.contact_position[i], self.contact_rotation[i], self.n_base
+        )
 
-
-_FIELDS = ("tau_base", "tau_joints", "jac_base", "jac_joints", "contact_position", "contact_rotation")
+    def as_batch(self) -> DynamicsTerms:
+        """A one-sample batch view of a single sample (or ``self`` for a batch)."""
+        if self.n_samples is not None:
+            return self
+        return DynamicsTerms(
+            self.tau[None], self.jacobian[None], self.contact_position[None], self.contact_rotation[None], self.n_base
+        )
 
 
 def check_state(
@@ -121,7 +148,9 @@ class Dynamics:
         self.model = model
         self.data = model.pin.createData()
         self._fids = [c.frame_id for c in model.contacts]
-        self._rows = np.array(model.wrench_rows)
+        rows = model.wrench_rows
+        self._rows = slice(0, 5, 2) if rows == (0, 2, 4) else slice(None) if rows == tuple(range(6)) else list(rows)
+        self._dim = len(rows)
         self._nb = model.n_base
 
     def _eval_into(
@@ -134,16 +163,14 @@ class Dynamics:
         pos: FloatArray,
         rot: FloatArray,
     ) -> None:
-        m, d = self.model.pin, self.data
+        m, d, dim, rows = self.model.pin, self.data, self._dim, self._rows
         pin.computeJointJacobians(m, d, q)  # forward kinematics + joint Jacobians
         tau[:] = pin.rnea(m, d, q, v, a)  # RNEA does not update the world placements d.oMi
-        dim = self._rows.size
         for c, fid in enumerate(self._fids):
-            J6 = pin.getFrameJacobian(m, d, fid, _LWA)  # also updates d.oMf[fid]
-            jac[c * dim : (c + 1) * dim] = J6[self._rows]
-            oMf = d.oMf[fid]
-            pos[c] = oMf.translation
-            rot[c] = oMf.rotation
+            jac[c * dim : (c + 1) * dim] = pin.getFrameJacobian(m, d, fid, _LWA)[rows]  # updates d.oMf[fid]
+            H = d.oMf[fid].homogeneous
+            pos[c] = H[:3, 3]
+            rot[c] = H[:3, :3]
 
     def __call__(self, q: FloatArray, qd: FloatArray, qdd: FloatArray, *, check: bool = True) -> DynamicsTerms:
         """Dynamics terms of one state ``q (nq,), qd (nv,), qdd (nv,)``."""
@@ -151,14 +178,13 @@ class Dynamics:
             q, qd, qdd = check_state(self.model, q, qd, qdd)
             if q.ndim != 1:
                 raise InputError("use Dynamics.batch for arrays of samples", parameter="q")
-        k, nv, dim = len(self._fids), self.model.nv, self._rows.size
+        k, nv, dim = len(self._fids), self.model.nv, self._dim
         tau = np.empty(nv)
         jac = np.empty((k * dim, nv))
         pos = np.empty((k, 3))
         rot = np.empty((k, 3, 3))
         self._eval_into(q, qd, qdd, tau, jac, pos, rot)
-        nb = self._nb
-        return DynamicsTerms(tau[:nb], tau[nb:], jac[:, :nb], jac[:, nb:], pos, rot)
+        return DynamicsTerms(tau, jac, pos, rot, self._nb)
 
     def batch(
         self,
@@ -177,7 +203,7 @@ class Dynamics:
             Q, QD, QDD = check_state(self.model, Q, QD, QDD)
             if Q.ndim != 2:
                 raise InputError("use Dynamics.__call__ for a single sample", parameter="q")
-        S, k, nv, dim = Q.shape[0], len(self._fids), self.model.nv, self._rows.size
+        S, k, nv, dim = Q.shape[0], len(self._fids), self.model.nv, self._dim
         tau = np.empty((S, nv))
         jac = np.empty((S, k * dim, nv))
         pos = np.empty((S, k, 3))
@@ -186,12 +212,4 @@ class Dynamics:
             self._eval_into(Q[i], QD[i], QDD[i], tau[i], jac[i], pos[i], rot[i])
             if progress is not None and (i + 1) % 1000 == 0:
                 progress(i + 1)
-        nb = self._nb
-        return DynamicsTerms(
-            tau[:, :nb],
-            tau[:, nb:],
-            np.ascontiguousarray(jac[:, :, :nb]),
-            np.ascontiguousarray(jac[:, :, nb:]),
-            pos,
-            rot,
-        )
+        return DynamicsTerms(tau, jac, pos, rot, self._nb)

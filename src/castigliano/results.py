@@ -27,11 +27,12 @@ class Status(IntFlag):
     OUT_OF_RANGE = K.OUT_OF_RANGE  #: a deflection left its law's declared range
     COP_OUTSIDE_SOLE = K.COP_OUTSIDE_SOLE  #: a centre of pressure lies outside its sole
     TENSILE_CONTACT = K.TENSILE_CONTACT  #: an active contact pulls on the ground (Fz < 0)
+    BAD_INPUT = K.BAD_INPUT  #: the dynamics terms were not finite: no estimate (NaN)
 
     @classmethod
     def failures(cls) -> Status:
         """Flags that mean the numbers should not be trusted."""
-        return cls.BASE_UNBALANCED | cls.MAX_ITER | cls.LINE_SEARCH_FAILED
+        return cls.BASE_UNBALANCED | cls.MAX_ITER | cls.LINE_SEARCH_FAILED | cls.BAD_INPUT
 
     @classmethod
     def describe(cls, value: int) -> str:
@@ -60,7 +61,7 @@ class ContactWrench:
     cop_inside_sole: bool
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Estimate:
     """Estimated contact wrenches, joint torques and spring states.
 
@@ -126,6 +127,12 @@ class Estimate:
             v = getattr(self, f.name)
             kw[f.name] = v[i] if isinstance(v, np.ndarray) else v
         return Estimate(**kw)
+
+    def copy(self) -> Estimate:
+        """A deep copy (the arrays of a :class:`~castigliano.estimators.base.Stream` result are
+        overwritten by its next step)."""
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        return Estimate(**{k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in kw.items()})
 
     # -- derived -----------------------------------------------------------------------------
     @property

@@ -48,6 +48,7 @@ LINE_SEARCH_FAILED = 64
 OUT_OF_RANGE = 128
 COP_OUTSIDE_SOLE = 256
 TENSILE_CONTACT = 512
+BAD_INPUT = 1024
 
 METHOD_PINV = 0
 METHOD_ENERGY = 1
@@ -301,45 +302,27 @@ def _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter):  # pragma
 
 @njit(cache=True)
 def solve_sample(
-    A,
-    b,
-    G,
-    tau_j,
-    cols,
-    wscale,
-    eidx,
-    X,
-    C,
-    Y,
-    UK,
-    NK,
-    AS,
-    rlo,
-    rhi,
-    method,
-    tol,
-    max_iter,
-    rank_tol,
-    w_start,
-    a_start,
-    use_start,
-    w_out,
-    tau_out,
-    l_out,
-    a_out,
-    psi_out,
+    J, tau, nb, pidx, cols, wscale, eidx, X, C, Y, UK, NK, AS, rlo, rhi,
+    method, tol, max_iter, rank_tol, w_start, a_start, use_start,
+    w_out, tau_out, l_out, a_out, psi_out,
 ):  # pragma: no cover - compiled
-    """Solve one sample. Returns (status, iterations, residual, eq_residual, n_null, n_unresolved)."""
-    n_r = A.shape[0]
+    """Solve one sample from its contact Jacobian ``J (m_w, nv)`` and dynamic torque
+    ``tau (nv,)``; known rows = the ``nb`` base rows and the passive joints ``pidx``.
+    Returns (status, iterations, residual, eq_residual, n_null, n_unresolved)."""
+    n_p = pidx.shape[0]
+    n_r = nb + n_p
     m = eidx.shape[0]
-    n_j = tau_j.shape[0]
+    n_j = tau.shape[0] - nb
     p = cols.shape[0]
     status = 0
     # -- 1. known rows: particular solution and null space -------------------------------
     Ah = np.empty((n_r, p))
+    b = np.empty(n_r)
     for i in range(n_r):
+        row = i if i < nb else nb + pidx[i - nb]
+        b[i] = tau[row]
         for j in range(p):
-            Ah[i, j] = A[i, cols[j]] * wscale[cols[j]]
+            Ah[i, j] = J[cols[j], row] * wscale[cols[j]]
     wp = np.zeros(p)
     rank = n_r
     ok = False
@@ -381,9 +364,9 @@ def solve_sample(
     l0 = np.empty(m)
     B = np.zeros((m, n_z))
     for e in range(m):
-        s_ = tau_j[eidx[e]]
+        s_ = tau[nb + eidx[e]]
         for j in range(p):
-            gje = G[cols[j], eidx[e]] * wscale[cols[j]]
+            gje = J[cols[j], nb + eidx[e]] * wscale[cols[j]]
             s_ -= gje * wp[j]
             for k in range(n_z):
                 B[e, k] += gje * N[j, k]
@@ -465,9 +448,9 @@ def solve_sample(
             s_ += N[j, k] * z[k]
         w_out[cols[j]] = s_ * wscale[cols[j]]
     for i in range(n_j):
-        s_ = tau_j[i]
+        s_ = tau[nb + i]
         for j in range(p):
-            s_ -= G[cols[j], i] * w_out[cols[j]]
+            s_ -= J[cols[j], nb + i] * w_out[cols[j]]
         tau_out[i] = s_
     for e in range(m):
         le = tau_out[eidx[e]]
@@ -508,95 +491,87 @@ def active_columns(active, dim):  # pragma: no cover - compiled
     return cols
 
 
+# layout of the packed arguments of solve_batch
+IP_NB, IP_DIM, IP_METHOD, IP_MAX_ITER, IP_WARM, IP_USE_START, IP_FZ, IP_MY, IP_MX = range(9)
+FP_TOL, FP_RANK_TOL, FP_MIN_FZ = range(3)
+
+
 @njit(cache=True)
 def solve_batch(
-    A,
-    b,
-    G,
-    tau_j,
-    active,
-    dim,
-    wscale,
-    eidx,
-    X,
-    C,
-    Y,
-    UK,
-    NK,
-    AS,
-    rlo,
-    rhi,
-    method,
-    tol,
-    max_iter,
-    rank_tol,
-    warm,
-    w_start,
-    a_start,
-    use_start,
-    W,
-    TAU,
-    L,
-    AD,
-    PSI,
-    ST,
-    IT,
-    RES,
-    EQ,
-    NZ,
-    NU,
+    J, TAU_DYN, pidx, active, wscale, eidx, X, C, Y, UK, NK, AS, RNG, IP, FP, START,
+    pos, rot, soles, nsole, OF, OI, COP, INSIDE,
 ):  # pragma: no cover - compiled
-    """Loop :func:`solve_sample` over samples; warm-starts from the previous sample when the
-    active contact set is unchanged (``warm``), or from ``w_start, a_start`` for the first."""
-    S = A.shape[0]
-    prev_w = w_start.copy()
-    prev_a = a_start.copy()
+    """Loop :func:`solve_sample` and :func:`_contact_sample` over samples.
+
+    Arguments are packed to keep the call overhead low (numba types every argument):
+    ``IP`` int parameters (IP_* indices), ``FP`` float parameters (FP_*), ``RNG (m, 2)`` the
+    laws' declared deflection ranges, ``START = [w_start, a_start]`` the start point of the
+    first sample. Outputs: ``OF (S, m_w + n_j + 3 m + 2) = [W, TAU, L, AD, PSI, RES, EQ]``,
+    ``OI (S, 4) = [status, iterations, n_null, n_unresolved]``, ``COP``, ``INSIDE``. Later
+    samples warm-start from the previous one when the active contact set is unchanged and
+    ``IP[IP_WARM]``; ``START`` is overwritten with the last sample's solution. A sample whose
+    dynamics terms are not finite gets BAD_INPUT and NaN outputs.
+    """
+    S = J.shape[0]
+    nb = IP[IP_NB]
+    dim = IP[IP_DIM]
+    warm = IP[IP_WARM] != 0
+    mw = J.shape[1]
+    nj = TAU_DYN.shape[1] - nb
+    m = eidx.shape[0]
+    o_tau = mw
+    o_l = o_tau + nj
+    o_a = o_l + m
+    o_psi = o_a + m
+    o_res = o_psi + m
+    rlo = np.ascontiguousarray(RNG[:, 0])
+    rhi = np.ascontiguousarray(RNG[:, 1])
+    prev_w = START[:mw].copy()
+    prev_a = START[mw : mw + m].copy()
     for i in range(S):
         cols = active_columns(active[i], dim)
         if i == 0:
-            start = use_start
+            start = IP[IP_USE_START] != 0
         else:
             start = warm
             for c in range(active.shape[1]):
                 if active[i, c] != active[i - 1, c]:
                     start = False
+        row = OF[i]
+        finite = True
+        for r in range(TAU_DYN.shape[1]):
+            if not np.isfinite(TAU_DYN[i, r]):
+                finite = False
+            for c in range(mw):
+                if not np.isfinite(J[i, c, r]):
+                    finite = False
+        if not finite:  # NaN or inf in the dynamics terms: flag, never a silent number
+            row[:] = np.nan
+            COP[i] = np.nan
+            INSIDE[i] = False
+            OI[i, 0] = BAD_INPUT
+            OI[i, 1] = 0
+            OI[i, 2] = 0
+            OI[i, 3] = 0
+            continue
         st, it, res, eq, nz, nu = solve_sample(
-            A[i],
-            b[i],
-            G[i],
-            tau_j[i],
-            cols,
-            wscale,
-            eidx,
-            X,
-            C,
-            Y,
-            UK,
-            NK,
-            AS,
-            rlo,
-            rhi,
-            method,
-            tol,
-            max_iter,
-            rank_tol,
-            prev_w,
-            prev_a,
-            start,
-            W[i],
-            TAU[i],
-            L[i],
-            AD[i],
-            PSI[i],
+            J[i], TAU_DYN[i], nb, pidx, cols, wscale, eidx, X, C, Y, UK, NK, AS, rlo, rhi,
+            IP[IP_METHOD], FP[FP_TOL], IP[IP_MAX_ITER], FP[FP_RANK_TOL], prev_w, prev_a, start,
+            row[:mw], row[o_tau:o_l], row[o_l:o_a], row[o_a:o_psi], row[o_psi:o_res],
         )
-        ST[i] = st
-        IT[i] = it
-        RES[i] = res
-        EQ[i] = eq
-        NZ[i] = nz
-        NU[i] = nu
-        prev_w[:] = W[i]
-        prev_a[:] = AD[i]
+        OI[i, 0] = st | _contact_sample(
+            row[:mw], pos[i], rot[i], active[i], dim, IP[IP_FZ], IP[IP_MY], IP[IP_MX], soles, nsole, FP[FP_MIN_FZ],
+            COP[i], INSIDE[i],
+        )
+        OI[i, 1] = it
+        OI[i, 2] = nz
+        OI[i, 3] = nu
+        row[o_res] = res
+        row[o_res + 1] = eq
+        prev_w[:] = row[:mw]
+        prev_a[:] = row[o_a:o_psi]
+    START[:mw] = prev_w  # the start point of the next call (streaming)
+    START[mw : mw + m] = prev_a
 
 
 @njit(cache=True)
@@ -622,35 +597,40 @@ def _inside_polygon(x, y, poly, n):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def contact_outputs(
-    W, pos, rot, active, dim, i_fz, i_my, i_mx, soles, nsole, min_fz, COP, INSIDE, ST
-):  # pragma: no cover - compiled
-    """Centres of pressure on the horizontal plane through each contact point,
-    ``p_x = c_x - M_y / F_z``, ``p_y = c_y + M_x / F_z``; sole test in the contact frame;
-    COP_OUTSIDE_SOLE and TENSILE_CONTACT flags."""
-    S, k = active.shape
-    for i in range(S):
-        for c in range(k):
-            fz = W[i, c * dim + i_fz]
-            INSIDE[i, c] = True
-            if active[i, c] and fz < -min_fz:
-                ST[i] |= TENSILE_CONTACT
-            if not (active[i, c] and fz > min_fz):
-                COP[i, c, 0] = np.nan
-                COP[i, c, 1] = np.nan
-                COP[i, c, 2] = np.nan
-                continue
-            my = W[i, c * dim + i_my]
-            mx = W[i, c * dim + i_mx] if i_mx >= 0 else 0.0
-            dx = -my / fz
-            dy = mx / fz
-            COP[i, c, 0] = pos[i, c, 0] + dx
-            COP[i, c, 1] = pos[i, c, 1] + dy
-            COP[i, c, 2] = pos[i, c, 2]
-            if nsole[c] >= 3:
-                # offset in the contact frame: R^T (p - c)
-                lx = rot[i, c, 0, 0] * dx + rot[i, c, 1, 0] * dy
-                ly = rot[i, c, 0, 1] * dx + rot[i, c, 1, 1] * dy
-                if not _inside_polygon(lx, ly, soles[c], nsole[c]):
-                    INSIDE[i, c] = False
-                    ST[i] |= COP_OUTSIDE_SOLE
+def _contact_sample(w, pos, rot, active, dim, i_fz, i_my, i_mx, soles, nsole, min_fz, cop, inside):  # pragma: no cover - compiled
+    """Centres of pressure of one sample on the horizontal plane through each contact point,
+    ``p_x = c_x - M_y / F_z``, ``p_y = c_y + M_x / F_z``; sole test in the contact frame.
+    Returns the COP_OUTSIDE_SOLE and TENSILE_CONTACT flags."""
+    flags = 0
+    for c in range(active.shape[0]):
+        fz = w[c * dim + i_fz]
+        inside[c] = True
+        if active[c] and fz < -min_fz:
+            flags |= TENSILE_CONTACT
+        if not (active[c] and fz > min_fz):
+            cop[c, 0] = np.nan
+            cop[c, 1] = np.nan
+            cop[c, 2] = np.nan
+            continue
+        my = w[c * dim + i_my]
+        mx = w[c * dim + i_mx] if i_mx >= 0 else 0.0
+        dx = -my / fz
+        dy = mx / fz
+        cop[c, 0] = pos[c, 0] + dx
+        cop[c, 1] = pos[c, 1] + dy
+        cop[c, 2] = pos[c, 2]
+        if nsole[c] >= 3:
+            # offset in the contact frame: R^T (p - c)
+            lx = rot[c, 0, 0] * dx + rot[c, 1, 0] * dy
+            ly = rot[c, 0, 1] * dx + rot[c, 1, 1] * dy
+            if not _inside_polygon(lx, ly, soles[c], nsole[c]):
+                inside[c] = False
+                flags |= COP_OUTSIDE_SOLE
+    return flags
+
+
+@njit(cache=True)
+def contact_outputs(W, pos, rot, active, dim, i_fz, i_my, i_mx, soles, nsole, min_fz, COP, INSIDE, ST):  # pragma: no cover - compiled
+    """:func:`_contact_sample` over a batch (for estimators that solve elsewhere)."""
+    for i in range(active.shape[0]):
+        ST[i] |= _contact_sample(W[i], pos[i], rot[i], active[i], dim, i_fz, i_my, i_mx, soles, nsole, min_fz, COP[i], INSIDE[i])

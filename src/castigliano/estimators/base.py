@@ -11,6 +11,7 @@ assembly); they differ in how they pick the split of the total contact wrench:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import ClassVar
 
@@ -42,6 +43,7 @@ class Estimator:
 
     method: ClassVar[str] = ""
     _code: ClassVar[int] = K.METHOD_PINV
+    _compiled: ClassVar[bool] = True  # solved by the compiled kernel (streamable)
 
     def __init__(
         self,
@@ -72,14 +74,23 @@ class Estimator:
         self._eidx = model.element_indices
         self._pidx = model.passive_indices
         lt = model.laws
-        self._laws = (*lt.arrays, lt.range_lo, lt.range_hi)
-        self._prev_w = np.zeros(k * self._dim)
-        self._prev_a = np.zeros(self._eidx.size)
+        self._laws = (*lt.arrays, np.ascontiguousarray(np.stack([lt.range_lo, lt.range_hi], axis=1)))
         self._prev_active: np.ndarray | None = None
+        self._all_active = np.ones(k, dtype=bool)
+        self._stream: Stream | None = None
+        mw, m = k * self._dim, self._eidx.size
+        self._start = np.zeros(mw + m)  # [w, a] of the previous streaming sample
+        self._of_offsets = np.cumsum([0, mw, model.n_joints, m, m, m, 1, 1]).tolist()  # layout of K.solve_batch's OF
+        self._of_size = self._of_offsets[-1]
         comps = model.wrench_components
         self._i_fz = comps.index("Fz")
         self._i_my = comps.index("My")
         self._i_mx = comps.index("Mx") if "Mx" in comps else -1
+        self._ip = np.zeros(9, dtype=np.int64)  # packed int parameters of the kernel (K.IP_*)
+        self._ip[[K.IP_DIM, K.IP_METHOD, K.IP_MAX_ITER, K.IP_WARM, K.IP_FZ, K.IP_MY, K.IP_MX]] = (
+            self._dim, self._code, self.max_iter, int(self.warm_start), self._i_fz, self._i_my, self._i_mx,
+        )  # fmt: skip
+        self._fp = np.array([self.tol, self.rank_tol, self.min_normal_force])
         nmax = max([c.sole.shape[0] for c in model.contacts if c.sole is not None] + [1])
         self._soles = np.zeros((k, nmax, 2))
         self._nsole = np.zeros(k, dtype=np.int64)
@@ -92,6 +103,7 @@ class Estimator:
     def reset(self) -> None:
         """Forget the warm start of the streaming :meth:`estimate`."""
         self._prev_active = None
+        self._stream = None
 
     def estimate(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, contacts: ContactSpec = None) -> Estimate:
         """Estimate one sample (streaming: warm-starts from the previous call).
@@ -99,13 +111,25 @@ class Estimator:
         Args:
             q, qd, qdd: state ``(nq,), (nv,), (nv,)`` in Pinocchio's order.
             contacts: names of the contacts in contact (default: all), or a boolean per contact.
+
+        Returns a fresh :class:`Estimate`; for a real-time loop without allocations use
+        :meth:`stream`.
         """
-        q, qd, qdd = check_state(self.model, q, qd, qdd)
-        if q.ndim != 1:
-            raise InputError("estimate() takes one sample; use estimate_batch() for arrays", parameter="q")
-        terms = self.dynamics(q, qd, qdd, check=False)
-        active = self._active(contacts, None)
-        return self.solve(terms, active)
+        if not self._compiled:  # estimators that solve elsewhere (nlp)
+            q, qd, qdd = check_state(self.model, q, qd, qdd)
+            if q.ndim != 1:
+                raise InputError("estimate() takes one sample; use estimate_batch() for arrays", parameter="q")
+            return self.solve(self.dynamics(q, qd, qdd, check=False), self._active(contacts, None))
+        if self._stream is None:
+            self._stream = Stream(self)
+        return self._stream.step(q, qd, qdd, contacts).copy()
+
+    def stream(self) -> Stream:
+        """A real-time stepper: one sample per :meth:`Stream.step`, warm-started, no allocation;
+        each step overwrites and returns the same :class:`Estimate`."""
+        if not self._compiled:
+            raise InputError(f"the {self.method!r} estimator has no real-time stream", parameter="method")
+        return Stream(self)
 
     def estimate_batch(
         self,
@@ -129,21 +153,31 @@ class Estimator:
         return self.solve(terms, active)
 
     def solve(self, terms: DynamicsTerms, active: np.ndarray | None = None) -> Estimate:
-        """Estimate from precomputed dynamics terms (one sample or a batch)."""
+        """Estimate from precomputed dynamics terms (one sample or a batch).
+
+        A single sample warm-starts from the previous single-sample call (streaming).
+        """
         single = terms.n_samples is None
         S = 1 if single else int(terms.n_samples)  # type: ignore[arg-type]
         if active is None:
             active = np.ones((S, self._k), dtype=bool)
-        active = np.asarray(active, dtype=bool).reshape(S, self._k)
-        t = terms if not single else DynamicsTerms(*(np.asarray(getattr(terms, f))[None] for f in _TERM_FIELDS))
-        out = self._solve(t, active)
-        est = self._assemble(t, active, out)
+        else:
+            active = np.asarray(active, dtype=bool).reshape(S, self._k)
+        t = terms.as_batch()
+        out = self._solve(t, active, single)
+        if "COP" not in out:  # estimators that solve elsewhere (nlp): centres of pressure here
+            out["COP"] = np.empty((S, self._k, 3))
+            out["INSIDE"] = np.empty((S, self._k), dtype=bool)
+            K.contact_outputs(
+                out["W"], t.contact_position, t.contact_rotation, active, self._dim, self._i_fz, self._i_my,
+                self._i_mx, self._soles, self._nsole, self.min_normal_force, out["COP"], out["INSIDE"], out["ST"],
+            )  # fmt: skip
+            if single:
+                out = {key: v[0] for key, v in out.items()}
         if single:
-            est = est[0]
-            self._prev_w = est.wrench.reshape(-1).copy()
-            self._prev_a = est.deflection.copy()
-            self._prev_active = active[0].copy()
-        return est
+            self._prev_active = active[0]
+            return self._assemble(terms, active[0], out)
+        return self._assemble(t, active, out)
 
     # -- internals -------------------------------------------------------------------------
     def _active(self, contacts: ContactSpec, S: int | None) -> np.ndarray:
@@ -184,109 +218,112 @@ class Estimator:
             b = np.concatenate([b, t.tau_joints[..., self._pidx]], axis=-1)
         return np.ascontiguousarray(A), np.ascontiguousarray(b)
 
-    def _solve(self, t: DynamicsTerms, active: np.ndarray) -> dict[str, np.ndarray]:
-        S = active.shape[0]
-        A, b = self._rows(t)
-        m = self._eidx.size
-        mw = self._k * self._dim
-        out = {
-            "W": np.empty((S, mw)),
-            "TAU": np.empty((S, self.model.n_joints)),
-            "L": np.empty((S, m)),
-            "AD": np.empty((S, m)),
-            "PSI": np.empty((S, m)),
-            "ST": np.empty(S, dtype=np.int64),
-            "IT": np.empty(S, dtype=np.int64),
-            "RES": np.empty(S),
-            "EQ": np.empty(S),
-            "NZ": np.empty(S, dtype=np.int64),
-            "NU": np.empty(S, dtype=np.int64),
-        }
-        use_start = (
-            self.warm_start
-            and S == 1
-            and self._prev_active is not None
-            and bool(np.array_equal(self._prev_active, active[0]))
-        )
+    def _solve(self, t: DynamicsTerms, active: np.ndarray, single: bool) -> dict[str, np.ndarray]:
+        S, k = active.shape
+        OF = np.empty((S, self._of_size))
+        OI = np.empty((S, 4), dtype=np.int64)
+        COP = np.empty((S, k, 3))
+        INSIDE = np.empty((S, k), dtype=bool)
+        prev = self._prev_active
+        ip = self._ip
+        ip[K.IP_NB] = t.n_base
+        ip[K.IP_USE_START] = single and self.warm_start and prev is not None and bool((prev == active[0]).all())
         K.solve_batch(
-            A,
-            b,
-            np.ascontiguousarray(t.jac_joints),
-            np.ascontiguousarray(t.tau_joints),
-            active,
-            self._dim,
-            self._wscale,
-            self._eidx,
-            *self._laws,
-            self._code,
-            self.tol,
-            self.max_iter,
-            self.rank_tol,
-            self.warm_start,
-            self._prev_w,
-            self._prev_a,
-            use_start,
-            out["W"],
-            out["TAU"],
-            out["L"],
-            out["AD"],
-            out["PSI"],
-            out["ST"],
-            out["IT"],
-            out["RES"],
-            out["EQ"],
-            out["NZ"],
-            out["NU"],
-        )
+            t.jacobian, t.tau, self._pidx, active, self._wscale, self._eidx, *self._laws, ip, self._fp,
+            self._start if single else self._start.copy(),
+            t.contact_position, t.contact_rotation, self._soles, self._nsole, OF, OI, COP, INSIDE,
+        )  # fmt: skip
+        if single:  # one-sample views, no leading axis
+            OF, OI, COP, INSIDE = OF[0], OI[0], COP[0], INSIDE[0]
+        o = self._of_offsets
+        out = {n: OF[..., o[i] : o[i + 1]] for i, n in enumerate(("W", "TAU", "L", "AD", "PSI"))}
+        out.update(RES=OF[..., o[5]], EQ=OF[..., o[6]], ST=OI[..., 0], IT=OI[..., 1], NZ=OI[..., 2], NU=OI[..., 3])
+        out.update(COP=COP, INSIDE=INSIDE)
         return out
 
     def _assemble(self, t: DynamicsTerms, active: np.ndarray, out: dict[str, np.ndarray]) -> Estimate:
-        S, k, d = active.shape[0], self._k, self._dim
-        status = out["ST"]
-        cop = np.empty((S, k, 3))
-        inside = np.empty((S, k), dtype=bool)
-        K.contact_outputs(
-            out["W"],
-            t.contact_position,
-            t.contact_rotation,
-            active,
-            d,
-            self._i_fz,
-            self._i_my,
-            self._i_mx,
-            self._soles,
-            self._nsole,
-            self.min_normal_force,
-            cop,
-            inside,
-            status,
-        )
         m = self.model
+        wrench = out["W"].reshape(active.shape + (self._dim,))
         return Estimate(
-            method=self.method,
-            contact_names=m.contact_names,
-            wrench_components=m.wrench_components,
-            joint_names=m.joint_names,
-            element_names=m.element_names,
-            wrench=out["W"].reshape(S, k, d),
-            contact_point=t.contact_position,
-            cop=cop,
-            cop_inside_sole=inside,
-            active=active,
-            joint_torque=out["TAU"],
-            spring_load=out["L"],
-            deflection=out["AD"],
-            complementary_energy=out["PSI"],
-            compatibility_residual=out["RES"],
-            equilibrium_residual=out["EQ"],
-            iterations=out["IT"],
-            null_space_dim=out["NZ"],
-            unresolved_dim=out["NU"],
-            status=status,
-        )
+            self.method, m.contact_names, m.wrench_components, m.joint_names, m.element_names,
+            wrench, t.contact_position, out["COP"], out["INSIDE"], active, out["TAU"], out["L"], out["AD"],
+            out["PSI"], out["RES"], out["EQ"], out["IT"], out["NZ"], out["NU"], out["ST"],
+        )  # fmt: skip
 
 
-_TERM_FIELDS = ("tau_base", "tau_joints", "jac_base", "jac_joints", "contact_position", "contact_rotation")
+class Stream:
+    """One sample per :meth:`step`, for a real-time loop.
+
+    All buffers are allocated once; :meth:`step` overwrites and returns the same
+    :class:`Estimate` (take ``.copy()`` to keep one). Each step warm-starts from the previous
+    one while the contact set is unchanged. Cost: the dynamics terms (Pinocchio) plus one
+    compiled call (see ``make bench``).
+    """
+
+    def __init__(self, estimator: Estimator):
+        e = self.estimator = estimator
+        m = e.model
+        k, dim, nv = e._k, e._dim, m.nv
+        self._tau = np.empty((1, nv))
+        self._jac = np.empty((1, k * dim, nv))
+        self._pos = np.empty((1, k, 3))
+        self._rot = np.empty((1, k, 3, 3))
+        self._active = np.ones((1, k), dtype=bool)
+        self._OF = np.empty((1, e._of_size))
+        self._OI = np.zeros((1, 4), dtype=np.int64)
+        self._COP = np.empty((1, k, 3))
+        self._INSIDE = np.empty((1, k), dtype=bool)
+        self._start = np.zeros(e._start.size)
+        self._ip = e._ip.copy()
+        self._have_prev = False
+        self._prev_active = np.ones(k, dtype=bool)
+        self._eval = e.dynamics._eval_into
+        self._args = (e._pidx, self._active, e._wscale, e._eidx, *e._laws, self._ip, e._fp, self._start,
+                      self._pos, self._rot, e._soles, e._nsole, self._OF, self._OI, self._COP, self._INSIDE)  # fmt: skip
+        self._ip[K.IP_NB] = m.n_base
+        o, row, oi = e._of_offsets, self._OF[0], self._OI[0]
+        self.result = Estimate(
+            e.method, m.contact_names, m.wrench_components, m.joint_names, m.element_names,
+            row[o[0] : o[1]].reshape(k, dim), self._pos[0], self._COP[0], self._INSIDE[0], self._active[0],
+            row[o[1] : o[2]], row[o[2] : o[3]], row[o[3] : o[4]], row[o[4] : o[5]],
+            row[o[5] : o[6]].reshape(()), row[o[6] : o[7]].reshape(()),
+            oi[1:2].reshape(()), oi[2:3].reshape(()), oi[3:4].reshape(()), oi[0:1].reshape(()),
+        )  # fmt: skip
+
+    def reset(self) -> None:
+        """Forget the warm start."""
+        self._have_prev = False
+
+    def step(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, contacts: ContactSpec = None) -> Estimate:
+        """Estimate one sample; returns :attr:`result`, overwritten in place."""
+        e = self.estimator
+        m = e.model
+        q = np.asarray(q, dtype=float)
+        qd = np.asarray(qd, dtype=float)
+        qdd = np.asarray(qdd, dtype=float)
+        if (
+            q.shape != (m.nq,)
+            or qd.shape != (m.nv,)
+            or qdd.shape != (m.nv,)
+            or (m.base == "spatial" and abs(q[3:7] @ q[3:7] - 1.0) > 1e-6)
+        ):
+            check_state(m, q, qd, qdd)  # raises with the details
+            raise InputError("step() takes one sample; use estimate_batch() for arrays", parameter="q")
+        act = self._active[0]
+        if contacts is None:
+            act[:] = True
+        else:
+            act[:] = e._active(contacts, None)
+        self._eval(q, qd, qdd, self._tau[0], self._jac[0], self._pos[0], self._rot[0])
+        self._ip[K.IP_USE_START] = self._have_prev and e.warm_start and bool((act == self._prev_active).all())
+        K.solve_batch(self._jac, self._tau, *self._args)
+        if self._OI[0, 0] & K.BAD_INPUT:
+            self._have_prev = False
+            check_state(m, q, qd, qdd)  # names the NaN or inf
+            raise InputError("the dynamics terms are not finite at this state", parameter="q")
+        self._have_prev = True
+        self._prev_active[:] = act
+        return self.result
 
 
 class PinvEstimator(Estimator):

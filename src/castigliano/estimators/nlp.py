@@ -52,7 +52,7 @@ class NlpEstimator(Estimator):
     """
 
     method = "nlp"
-    _code = K.METHOD_PINV  # only used for the warm-start bookkeeping of the base class
+    _compiled = False
 
     def __init__(self, model: RobotModel, *, tol: float = 1e-12, max_iter: int = 200, **options: Any):
         super().__init__(model, tol=tol, max_iter=max_iter, **options)
@@ -103,7 +103,7 @@ class NlpEstimator(Estimator):
         self._solvers[active] = solver
         return solver
 
-    def _solve(self, t: DynamicsTerms, active: np.ndarray) -> dict[str, np.ndarray]:
+    def _solve(self, t: DynamicsTerms, active: np.ndarray, single: bool) -> dict[str, np.ndarray]:
         S = active.shape[0]
         A_all, b_all = self._rows(t)
         eidx = self._eidx
