@@ -11,7 +11,6 @@ assembly); they differ in how they pick the split of the total contact wrench:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import ClassVar
 
@@ -243,7 +242,7 @@ class Estimator:
 
     def _assemble(self, t: DynamicsTerms, active: np.ndarray, out: dict[str, np.ndarray]) -> Estimate:
         m = self.model
-        wrench = out["W"].reshape(active.shape + (self._dim,))
+        wrench = out["W"].reshape((*active.shape, self._dim))
         return Estimate(
             self.method, m.contact_names, m.wrench_components, m.joint_names, m.element_names,
             wrench, t.contact_position, out["COP"], out["INSIDE"], active, out["TAU"], out["L"], out["AD"],
@@ -278,8 +277,10 @@ class Stream:
         self._have_prev = False
         self._prev_active = np.ones(k, dtype=bool)
         self._eval = e.dynamics._eval_into
-        self._args = (e._pidx, self._active, e._wscale, e._eidx, *e._laws, self._ip, e._fp, self._start,
-                      self._pos, self._rot, e._soles, e._nsole, self._OF, self._OI, self._COP, self._INSIDE)  # fmt: skip
+        self._args = (
+            e._pidx, self._active, e._wscale, e._eidx, *e._laws, self._ip, e._fp, self._start,
+            self._pos, self._rot, e._soles, e._nsole, self._OF, self._OI, self._COP, self._INSIDE,
+        )  # fmt: skip
         self._ip[K.IP_NB] = m.n_base
         o, row, oi = e._of_offsets, self._OF[0], self._OI[0]
         self.result = Estimate(
