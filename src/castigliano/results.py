@@ -114,6 +114,9 @@ class Estimate:
     def is_batch(self) -> bool:
         return self.joint_torque.ndim == 2
 
+    def __bool__(self) -> bool:
+        return True
+
     def __len__(self) -> int:
         if not self.is_batch:
             raise TypeError("a single-sample Estimate has no length")
