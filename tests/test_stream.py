@@ -16,6 +16,7 @@ def test_stream_matches_batch_and_reuses_its_result(model: cg.RobotModel) -> Non
     batch = est.estimate_batch(Q, QD, QDD)
     stream = est.stream()
     first = None
+    iters = []
     for i in range(len(Q)):
         r = stream.step(Q[i], QD[i], QDD[i])
         first = first or r
@@ -23,7 +24,8 @@ def test_stream_matches_batch_and_reuses_its_result(model: cg.RobotModel) -> Non
         assert rel_err(r.wrench, batch.wrench[i]) < SOLVER
         assert rel_err(r.joint_torque, batch.joint_torque[i]) < SOLVER
         assert int(r.status) & cg.Status.CONVERGED
-    assert int(r.iterations) <= 2  # warm-started
+        iters.append(int(r.iterations))
+    assert np.median(iters[1:]) <= 2  # warm-started
     kept = r.copy()
     stream.step(Q[0], QD[0], QDD[0])
     assert not np.array_equal(kept.wrench, r.wrench)  # the copy did not move
