@@ -25,7 +25,7 @@ def test_stream_matches_batch_and_reuses_its_result(model: cg.RobotModel) -> Non
         assert rel_err(r.joint_torque, batch.joint_torque[i]) < SOLVER
         assert int(r.status) & cg.Status.CONVERGED
         iters.append(int(r.iterations))
-    assert np.median(iters[1:]) <= 2  # warm-started
+    assert iters == batch.iterations.tolist()  # warm-started exactly like the batch
     kept = r.copy()
     stream.step(Q[0], QD[0], QDD[0])
     assert not np.array_equal(kept.wrench, r.wrench)  # the copy did not move
