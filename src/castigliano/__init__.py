@@ -11,9 +11,11 @@ indeterminate split of the contact wrench between the feet in double stance.
 
 from castigliano.dynamics import Dynamics, DynamicsTerms
 from castigliano.errors import (
+    BenchError,
     CastiglianoError,
     InputError,
     LawError,
+    LogError,
     MissingExtraError,
     ModelError,
     NonMonotoneLawError,
@@ -31,6 +33,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BUILTIN_MODELS",
+    "BenchError",
     "CastiglianoError",
     "ComplianceLaw",
     "CompliantElement",
@@ -45,6 +48,7 @@ __all__ = [
     "InputError",
     "LawError",
     "LinearLaw",
+    "LogError",
     "MissingExtraError",
     "ModelError",
     "NonMonotoneLawError",

@@ -105,6 +105,56 @@ class InputError(CastiglianoError):
         super().__init__(f"{prefix}{message}")
 
 
+class LogError(InputError):
+    """A log table does not follow the documented schema (docs/log-format.md).
+
+    Attributes:
+        column: the offending column, if one is at fault.
+        row: the first offending row (0-based data row, header not counted), if known.
+        path: the file the log came from, if any.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        column: str | None = None,
+        row: int | None = None,
+        path: str | None = None,
+    ):
+        self.column = column
+        self.row = row
+        self.path = path
+        where = []
+        if path:
+            where.append(str(path))
+        if column:
+            where.append(f"column {column!r}")
+        if row is not None:
+            where.append(f"row {row}")
+        self.parameter = column
+        self.sample = row
+        self.index = None
+        prefix = f"[{', '.join(where)}] " if where else ""
+        CastiglianoError.__init__(self, f"{prefix}{message}")
+
+
+class BenchError(CastiglianoError):
+    """The simulated bench failed (the robot fell, a foot slipped off its plate, a bad scenario).
+
+    Attributes:
+        scenario: the scenario being simulated.
+        time: simulated time of the failure [s], if known.
+    """
+
+    def __init__(self, message: str, *, scenario: str | None = None, time: float | None = None):
+        self.scenario = scenario
+        self.time = time
+        where = [w for w in (scenario, f"t={time:.3f} s" if time is not None else None) if w]
+        prefix = f"[{', '.join(where)}] " if where else ""
+        super().__init__(f"{prefix}{message}")
+
+
 class SingularPoseError(CastiglianoError):
     """The contacts cannot balance the floating base at this pose (rank-deficient base rows).
 
