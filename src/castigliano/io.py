@@ -1,0 +1,658 @@
+"""Log tables: reading, writing and validation against the schema of ``docs/log-format.md``.
+
+>>> df = read_log("walk.parquet")              # CSV (.csv, .csv.gz) or Parquet (.parquet, .pq)
+>>> info = validate_log(df, model)             # LogError naming the column and row if bad
+>>> info.rate, info.has_velocities, info.warnings
+
+Every failure on bad input is a :class:`~castigliano.errors.LogError` carrying ``path``,
+``column`` and ``row`` (0-based data row, header not counted); no pandas or numpy exception
+escapes for a bad file or a bad table.
+"""
+
+from __future__ import annotations
+
+import csv
+import difflib
+import gzip
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from castigliano.errors import LogError
+from castigliano.model import RobotModel
+
+#: file name endings read and written by :func:`read_log` / :func:`write_table`
+SUPPORTED_EXTENSIONS: tuple[str, ...] = (".csv", ".csv.gz", ".parquet", ".pq")
+
+#: column groups whose values must be numbers (everything else, e.g. ``phase``, is carried as is)
+NUMERIC_PREFIXES: tuple[str, ...] = ("q.", "qd.", "qdd.", "motor.", "base.", "contact.", "meas.", "true.")
+
+#: default longest run of consecutive NaN samples bridged (interpolated and flagged) in a used column
+DEFAULT_MAX_NAN_GAP = 3
+
+_TWO_PI = 2.0 * math.pi
+_DEGREE_LIMIT = _TWO_PI * 1.1  # |angle| above this looks like degrees
+_IRREGULAR = 0.10  # relative deviation of a time step from the median that counts as irregular
+_PANDAS_MAJOR = int(pd.__version__.split(".")[0])
+
+
+def is_numeric_column(name: str) -> bool:
+    """Whether the schema requires column ``name`` to hold numbers (``time`` and the
+    ``q. qd. qdd. motor. base. contact. meas. true.`` groups)."""
+    return name == "time" or name.startswith(NUMERIC_PREFIXES)
+
+
+# -- file formats ----------------------------------------------------------------------------
+
+
+def _format(path: Path) -> str:
+    name = path.name.lower()
+    if name.endswith(".csv.gz"):
+        return "csv.gz"
+    if name.endswith(".csv"):
+        return "csv"
+    if name.endswith((".parquet", ".pq")):
+        return "parquet"
+    raise LogError(
+        f"unknown log file extension {''.join(path.suffixes) or '(none)'!r}; supported: "
+        + ", ".join(SUPPORTED_EXTENSIONS),
+        path=str(path),
+    )
+
+
+def _check_names(names: Sequence[object], path: str) -> list[str]:
+    """Column names as stripped strings; LogError on empty or duplicated names."""
+    out: list[str] = []
+    seen: dict[str, int] = {}
+    for i, raw in enumerate(names):
+        name = str(raw).strip()
+        if not name:
+            hint = " (a pandas index written without index=False?)" if i == 0 else ""
+            raise LogError(f"column {i + 1} of the header has no name{hint}", path=path)
+        if name in seen:
+            raise LogError(
+                f"duplicated column name (columns {seen[name] + 1} and {i + 1} of the header)", column=name, path=path
+            )
+        seen[name] = i
+        out.append(name)
+    return out
+
+
+def _csv_header(path: Path, compressed: bool) -> list[str]:
+    """The raw header row (pandas would silently rename duplicates to ``x.1``)."""
+    opener = gzip.open if compressed else open
+    try:
+        with opener(path, "rt", encoding="utf-8-sig", newline="") as fh:  # type: ignore[operator]
+            header = next(csv.reader(fh), None)
+    except (OSError, UnicodeDecodeError, EOFError, csv.Error) as exc:
+        raise LogError(f"cannot read the file: {exc}", path=str(path)) from exc
+    if not header or all(not h.strip() for h in header):
+        raise LogError("empty log: no header row", path=str(path))
+    return header
+
+
+def _first_bad_value(values: pd.Series) -> tuple[int, object] | None:
+    """Row and value of the first entry that is neither a number nor missing."""
+    coerced = pd.to_numeric(values, errors="coerce")
+    bad = np.flatnonzero(np.asarray(coerced.isna()) & np.asarray(values.notna()))
+    if bad.size == 0:
+        return None
+    i = int(bad[0])
+    return i, values.iloc[i]
+
+
+def _to_float(series: pd.Series, column: str, path: str | None) -> np.ndarray:
+    """A column as a float64 array; LogError naming the first non-numeric row and value."""
+    dtype = series.dtype
+    if pd.api.types.is_bool_dtype(dtype) or pd.api.types.is_numeric_dtype(dtype):
+        try:
+            return series.to_numpy(dtype=np.float64, na_value=np.nan)
+        except (TypeError, ValueError):  # pragma: no cover - exotic extension dtypes
+            pass
+    if pd.api.types.is_datetime64_any_dtype(dtype) or pd.api.types.is_timedelta64_dtype(dtype):
+        raise LogError(
+            f"must hold numbers in SI units (seconds for time), got {dtype} values", column=column, path=path
+        )
+    bad = _first_bad_value(series)
+    if bad is not None:
+        row, value = bad
+        raise LogError(f"non-numeric value {value!r}", column=column, row=row, path=path)
+    try:
+        return pd.to_numeric(series, errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
+    except (TypeError, ValueError) as exc:  # pragma: no cover - defensive
+        raise LogError(f"cannot convert to numbers: {exc}", column=column, path=path) from exc
+
+
+def coerce_numeric(df: pd.DataFrame, *, path: str | None = None) -> pd.DataFrame:
+    """A copy of ``df`` whose schema columns (:func:`is_numeric_column`) are float64.
+
+    Raises :class:`LogError` naming the first non-numeric value (column, row)."""
+    names = _check_names(list(df.columns), path or "")
+    out = df.copy()
+    out.columns = names
+    for name in names:
+        if is_numeric_column(name) and out[name].dtype != np.float64:
+            out[name] = _to_float(out[name], name, path)
+    return out
+
+
+def _read_csv(path: Path, compressed: bool) -> pd.DataFrame:
+    where = str(path)
+    names = _check_names(_csv_header(path, compressed), where)
+    numeric = [n for n in names if is_numeric_column(n)]
+    kw: dict[str, object] = {"header": 0, "names": names, "index_col": False, "skipinitialspace": True}
+    if _PANDAS_MAJOR < 3:
+        kw["float_precision"] = "round_trip"  # pandas 3's default parser is already exact
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", pd.errors.ParserWarning)
+            try:
+                df = pd.read_csv(path, dtype=dict.fromkeys(numeric, "float64"), **kw)  # type: ignore[arg-type]
+            except ValueError as exc:
+                if isinstance(exc, pd.errors.ParserError):
+                    raise
+                # a non-numeric entry: read the numeric columns as text to say where it is
+                df = pd.read_csv(path, dtype=dict.fromkeys(numeric, str), **kw)  # type: ignore[arg-type]
+                for name in numeric:
+                    bad = _first_bad_value(df[name])
+                    if bad is not None:
+                        raise LogError(f"non-numeric value {bad[1]!r}", column=name, row=bad[0], path=where) from None
+                raise LogError(f"cannot parse the numbers: {exc}", path=where) from exc
+    except LogError:
+        raise
+    except pd.errors.EmptyDataError as exc:
+        raise LogError("empty log: no header row", path=where) from exc
+    except pd.errors.ParserWarning as exc:
+        raise LogError("a row has more fields than the header", path=where) from exc
+    except pd.errors.ParserError as exc:
+        msg = " ".join(str(exc).split())
+        row = None
+        marker = "in line "
+        if marker in msg:
+            digits = msg.split(marker, 1)[1].split(",")[0].strip()
+            row = int(digits) - 2 if digits.isdigit() else None
+        raise LogError(f"malformed CSV: {msg}", row=row, path=where) from exc
+    except (OSError, UnicodeDecodeError, EOFError) as exc:
+        raise LogError(f"cannot read the file: {exc}", path=where) from exc
+    except Exception as exc:  # any other reader failure on a corrupt file
+        raise LogError(f"cannot read the file: {type(exc).__name__}: {exc}", path=where) from exc
+    return df
+
+
+def _read_parquet(path: Path) -> pd.DataFrame:
+    where = str(path)
+    try:
+        import pyarrow.parquet as pq
+
+        schema = pq.read_schema(path)
+        _check_names(schema.names, where)
+        df = pq.read_table(path).to_pandas()
+    except LogError:
+        raise
+    except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ... on a corrupt file
+        raise LogError(f"cannot read the Parquet file: {type(exc).__name__}: {exc}", path=where) from exc
+    if not isinstance(df.index, pd.RangeIndex):
+        df = df.reset_index(drop=True)
+    return coerce_numeric(df, path=where)
+
+
+def read_log(path: str | Path) -> pd.DataFrame:
+    """Read a log table (CSV, gzipped CSV or Parquet, chosen by the file name's ending).
+
+    Schema columns (``time``, ``q.*``, ``base.*``, ... see :data:`NUMERIC_PREFIXES`) come back as
+    float64, other columns as read. Missing entries (empty, ``nan``, ``NA``) are NaN; whether
+    they are acceptable is :func:`validate_log`'s business.
+
+    Raises:
+        LogError: unreadable file, unknown extension, empty or duplicated column names,
+            non-numeric value in a schema column (its row and value), no data rows.
+    """
+    p = Path(path)
+    kind = _format(p)
+    if not p.is_file():
+        raise LogError("no such file" if not p.exists() else "not a file", path=str(p))
+    df = _read_parquet(p) if kind == "parquet" else _read_csv(p, compressed=kind == "csv.gz")
+    if len(df.columns) == 0:
+        raise LogError("empty log: no columns", path=str(p))
+    if len(df) == 0:
+        raise LogError("empty log: no data rows", path=str(p))
+    return df
+
+
+def write_table(df: pd.DataFrame, path: str | Path) -> Path:
+    """Write ``df`` as CSV (``.csv``, ``.csv.gz``) or Parquet (``.parquet``, ``.pq``); parent
+    directories are created. Floats are written exactly: CSV uses the shortest decimal that
+    reads back to the same float64 (at most 17 significant digits), NaN as an empty field.
+    The index is not written. Returns the path."""
+    p = Path(path)
+    kind = _format(p)
+    where = str(p)
+    _check_names(list(df.columns), where)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise LogError(f"cannot create the directory: {exc}", path=where) from exc
+    try:
+        if kind == "parquet":
+            df.to_parquet(p, index=False)
+        else:
+            _write_csv(df, p, compressed=kind == "csv.gz")
+    except OSError as exc:
+        raise LogError(f"cannot write the file: {exc}", path=where) from exc
+    return p
+
+
+def _write_csv(df: pd.DataFrame, path: Path, compressed: bool) -> None:
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    try:
+        table = pa.Table.from_pandas(df, preserve_index=False)
+    except (pa.ArrowException, TypeError, ValueError):  # mixed object columns: let pandas format them
+        df.to_csv(path, index=False, float_format="%.17g", compression="gzip" if compressed else None)
+        return
+    if compressed:
+        with pa.CompressedOutputStream(str(path), "gzip") as out:
+            pacsv.write_csv(table, out)
+    else:
+        pacsv.write_csv(table, str(path))
+
+
+# -- schema ----------------------------------------------------------------------------------
+
+_OPTIONAL_GROUPS = (
+    "velocities",
+    "accelerations",
+    "base_position",
+    "contact_flags",
+    "unmeasured_positions",
+    "motor_encoders",
+    "measured_wrenches",
+    "measured_torques",
+    "ground_truth",
+)
+#: groups :func:`castigliano.signals.prepare` uses only when every column is present
+USED_GROUPS = ("velocities", "accelerations", "base_position", "contact_flags", "unmeasured_positions")
+SPATIAL_POSE = ("base.x", "base.y", "base.z", "base.qx", "base.qy", "base.qz", "base.qw")
+
+
+@dataclass(frozen=True)
+class LogSchema:
+    """The columns of a log for one model (``docs/log-format.md``).
+
+    Attributes:
+        base: ``"planar"`` or ``"spatial"``.
+        joints: every joint, in the model's (Pinocchio) order.
+        encoder_joints: joints whose position is measured (``q.<joint>`` required).
+        unmeasured_joints: compliant joints declared ``encoder = false`` (taken at zero when
+            their ``q.<joint>`` is absent).
+        angle_joints: joints whose ``q`` is a bounded revolute angle (checked for degrees).
+        contacts: contact names.
+        components: wrench components (``Fx, Fz, My`` planar).
+        required: the columns a log must have.
+        optional: optional column groups, ``{group: columns}``; see :data:`USED_GROUPS`.
+    """
+
+    base: str
+    joints: tuple[str, ...]
+    encoder_joints: tuple[str, ...]
+    unmeasured_joints: tuple[str, ...]
+    angle_joints: tuple[str, ...]
+    contacts: tuple[str, ...]
+    components: tuple[str, ...]
+    elements: tuple[str, ...]
+    required: tuple[str, ...]
+    optional: Mapping[str, tuple[str, ...]] = field(repr=False)
+
+    @classmethod
+    def for_model(cls, model: RobotModel) -> LogSchema:
+        """The schema of ``model``'s logs."""
+        unmeasured = tuple(e.joint for e in model.elements if not e.encoder)
+        encoder = tuple(j for j in model.joint_names if j not in unmeasured)
+        angles = []
+        for j in model.joint_names:
+            jm = model.pin.joints[model.pin.getJointId(j)]
+            if jm.shortname() in ("JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned"):
+                angles.append(j)
+        contacts = model.contact_names
+        comps = model.wrench_components
+        elements = model.element_names
+        if model.base == "planar":
+            base_req: tuple[str, ...] = ("base.pitch",)
+            base_pos: tuple[str, ...] = ("base.x", "base.z")
+            true_base = ("true.base.x", "true.base.z", "true.base.pitch")
+        else:
+            base_req, base_pos = SPATIAL_POSE, ()
+            true_base = tuple("true." + c for c in SPATIAL_POSE)
+        optional = {
+            "velocities": tuple(f"qd.{j}" for j in encoder),
+            "accelerations": tuple(f"qdd.{j}" for j in encoder),
+            "base_position": base_pos,
+            "contact_flags": tuple(f"contact.{c}" for c in contacts),
+            "unmeasured_positions": tuple(f"q.{j}" for j in unmeasured),
+            "motor_encoders": tuple(f"motor.{e.joint}" for e in model.elements if e.encoder),
+            "measured_wrenches": tuple(f"meas.{c}.{k}" for c in contacts for k in comps),
+            "measured_torques": tuple(f"meas.tau.{e}" for e in elements),
+            "ground_truth": (
+                *(f"true.q.{j}" for j in model.joint_names),
+                *true_base,
+                *(f"true.{c}.{k}" for c in contacts for k in comps),
+                *(f"true.tau.{e}" for e in elements),
+                *(f"true.defl.{e}" for e in elements),
+                *(f"true.damp.{e}" for e in elements),
+                *(f"true.contact.{c}" for c in contacts),
+                "phase",
+            ),
+        }
+        required = ("time", *(f"q.{j}" for j in encoder), *base_req)
+        return cls(model.base, model.joint_names, encoder, unmeasured, tuple(angles), contacts, comps, elements,
+                   required, optional)  # fmt: skip
+
+    @property
+    def known_columns(self) -> tuple[str, ...]:
+        """Every column the schema names (required first, then the optional groups)."""
+        cols = list(self.required)
+        for group in _OPTIONAL_GROUPS:
+            cols.extend(self.optional[group])
+        return tuple(cols)
+
+    @property
+    def angle_columns(self) -> tuple[str, ...]:
+        """Columns holding revolute angles [rad] (checked for degrees)."""
+        cols = [f"q.{j}" for j in self.angle_joints]
+        cols += [f"motor.{j}" for j in self.angle_joints if f"motor.{j}" in self.optional["motor_encoders"]]
+        if self.base == "planar":
+            cols.append("base.pitch")
+        return tuple(cols)
+
+
+@dataclass
+class LogInfo:
+    """What :func:`validate_log` found in a log.
+
+    Attributes:
+        n_rows: number of samples.
+        rate: sample rate [Hz] from the median time step.
+        dt: the median time step [s].
+        groups: columns found per optional group of :attr:`LogSchema.optional`.
+        used: the groups :func:`castigliano.signals.prepare` will use (present in full).
+        gaps: short NaN runs bridged in used columns, ``(column, first row, length)``.
+        gap_rows: ``(n_rows,)`` bool, rows inside such a gap (not estimated).
+        irregular: whether some time steps differ from the median by more than 10 %.
+        extra_columns: columns outside the schema (carried through untouched).
+        warnings: human-readable warnings.
+        schema: the model's :class:`LogSchema`.
+    """
+
+    n_rows: int
+    rate: float
+    dt: float
+    groups: dict[str, tuple[str, ...]]
+    used: tuple[str, ...]
+    gaps: list[tuple[str, int, int]]
+    gap_rows: np.ndarray
+    irregular: bool
+    extra_columns: tuple[str, ...]
+    warnings: list[str]
+    schema: LogSchema = field(repr=False)
+
+    @property
+    def has_velocities(self) -> bool:
+        return "velocities" in self.used
+
+    @property
+    def has_accelerations(self) -> bool:
+        return "accelerations" in self.used
+
+    @property
+    def has_base_position(self) -> bool:
+        return "base_position" in self.used
+
+    @property
+    def has_contact_flags(self) -> bool:
+        return "contact_flags" in self.used
+
+    @property
+    def has_motor_encoders(self) -> bool:
+        return bool(self.groups["motor_encoders"])
+
+    @property
+    def has_measured_wrenches(self) -> bool:
+        return bool(self.groups["measured_wrenches"])
+
+    @property
+    def has_measured_torques(self) -> bool:
+        return bool(self.groups["measured_torques"])
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return bool(self.groups["ground_truth"])
+
+
+def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Starts and lengths of the runs of True in a 1-D bool array."""
+    if not mask.any():
+        return np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
+    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+    starts = np.flatnonzero(d == 1)
+    ends = np.flatnonzero(d == -1)
+    return starts, ends - starts
+
+
+def _span(start: int, length: int) -> str:
+    return f"row {start}" if length == 1 else f"rows {start}-{start + length - 1} ({length} rows)"
+
+
+def _column_values(df: pd.DataFrame, name: str) -> np.ndarray:
+    s = df[name]
+    if isinstance(s, pd.DataFrame):
+        raise LogError("duplicated column name", column=name)
+    if s.dtype == np.float64:
+        return s.to_numpy()
+    return _to_float(s, name, None)
+
+
+def validate_log(df: pd.DataFrame, model: RobotModel, *, max_nan_gap: int = DEFAULT_MAX_NAN_GAP) -> LogInfo:
+    """Check a log table against ``model``'s schema; return what it holds.
+
+    Args:
+        df: the log (from :func:`read_log` or built in memory).
+        model: the robot model the log belongs to.
+        max_nan_gap: longest run of consecutive NaN samples accepted in a used column; such
+            rows are listed in ``gap_rows`` (prepare bridges them by interpolation and does not
+            estimate them). 0 refuses any NaN.
+
+    Raises:
+        LogError: missing required columns (all listed, with close matches), non-numeric
+            values, non-increasing or repeated time, inf or long NaN runs in used columns,
+            angles that look like degrees, contact flags other than 0/1, a non-unit base
+            quaternion, fewer than 2 rows.
+    """
+    if not isinstance(df, pd.DataFrame):
+        raise LogError(f"a log must be a pandas DataFrame, got {type(df).__name__}")
+    if isinstance(max_nan_gap, bool) or not isinstance(max_nan_gap, int) or max_nan_gap < 0:
+        raise LogError(f"max_nan_gap must be an integer >= 0, got {max_nan_gap!r}")
+    schema = LogSchema.for_model(model)
+    columns = _check_names(list(df.columns), "")
+    present = set(columns)
+    warn: list[str] = []
+
+    missing = [c for c in schema.required if c not in present]
+    if missing:
+        candidates = [c for c in columns if c not in schema.known_columns]
+        parts = []
+        for m in missing:
+            tail = m.split(".", 1)[-1]
+            close = [c for c in candidates if c == tail or c.endswith("." + tail)]
+            close = close or difflib.get_close_matches(m, candidates, n=1, cutoff=0.7)
+            parts.append(f"{m} (close match in the log: {close[0]!r})" if close else m)
+        raise LogError(
+            f"missing required column(s) for model {model.name!r} ({len(missing)} of {len(schema.required)}): "
+            + ", ".join(parts),
+            column=missing[0],
+        )
+    n = len(df)
+    if n == 0:
+        raise LogError("empty log: no data rows")
+    if n < 2:
+        raise LogError("a log needs at least 2 rows to define a sample rate", row=0)
+
+    groups = {g: tuple(c for c in cols if c in present) for g, cols in schema.optional.items()}
+    used = []
+    for g in USED_GROUPS:
+        found, want = groups[g], schema.optional[g]
+        if want and len(found) == len(want):
+            used.append(g)
+        elif found:
+            absent = [c for c in want if c not in present]
+            warn.append(f"{g}: only {len(found)} of {len(want)} columns present (missing {', '.join(absent)}); ignored")
+    known = set(schema.known_columns)
+    extra = tuple(c for c in columns if c not in known)
+    for c in extra:
+        if is_numeric_column(c):  # a typo of a schema column? (others are carried through silently)
+            close = difflib.get_close_matches(c, schema.known_columns, n=1, cutoff=0.8)
+            if close:
+                warn.append(
+                    f"column {c!r} is not in the schema of model {model.name!r} (did you mean {close[0]!r}?); "
+                    "carried through"
+                )
+
+    # time
+    t = _column_values(df, "time")
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        raise LogError(f"time must be finite, got {t[bad[0]]}", column="time", row=int(bad[0]))
+    dt = np.diff(t)
+    bad = np.flatnonzero(dt <= 0)
+    if bad.size:
+        r = int(bad[0]) + 1
+        what = "repeated" if dt[bad[0]] == 0 else "decreasing"
+        raise LogError(
+            f"time must be strictly increasing: {what} time {t[r]!r} s after {t[r - 1]!r} s at row {r - 1}",
+            column="time",
+            row=r,
+        )
+    step = float(np.median(dt))
+    rate = 1.0 / step
+    dev = np.abs(dt - step) > _IRREGULAR * step
+    irregular = bool(dev.any())
+    if irregular:
+        first = int(np.flatnonzero(dev)[0])
+        warn.append(
+            f"irregular sampling: {int(dev.sum())} of {dt.size} time steps differ from the median "
+            f"{step:.6g} s by more than {_IRREGULAR:.0%} (first after row {first}: {dt[first]:.6g} s); "
+            "derivatives assume the median step"
+        )
+
+    # used numeric columns: values, inf, NaN runs
+    checked = [c for c in schema.required if c != "time"]
+    for g in used:
+        checked.extend(schema.optional[g])
+    values: dict[str, np.ndarray] = {}
+    gaps: list[tuple[str, int, int]] = []
+    gap_rows = np.zeros(n, dtype=bool)
+    for c in checked:
+        x = _column_values(df, c)
+        values[c] = x
+        inf = np.flatnonzero(np.isinf(x))
+        if inf.size:
+            raise LogError(f"infinite value {x[inf[0]]}", column=c, row=int(inf[0]))
+        nan = np.isnan(x)
+        if not nan.any():
+            continue
+        if nan.all():
+            raise LogError("no value at all (every row is NaN)", column=c)
+        starts, lengths = _runs(nan)
+        long = np.flatnonzero(lengths > max_nan_gap)
+        if long.size:
+            shown = ", ".join(_span(int(starts[i]), int(lengths[i])) for i in long[:5])
+            more = f" and {long.size - 5} more" if long.size > 5 else ""
+            raise LogError(
+                f"missing values (NaN) in {shown}{more}; at most {max_nan_gap} consecutive missing samples are bridged",
+                column=c,
+                row=int(starts[long[0]]),
+            )
+        gaps.extend((c, int(s), int(k)) for s, k in zip(starts, lengths))
+        gap_rows |= nan
+    if gaps:
+        warn.append(
+            f"{int(gap_rows.sum())} row(s) with short NaN gaps (first: column {gaps[0][0]!r}, "
+            f"{_span(gaps[0][1], gaps[0][2])}) are bridged by interpolation and not estimated"
+        )
+
+    # angles in radians
+    for c in schema.angle_columns:
+        if c not in present:
+            continue
+        x = values[c] if c in values else _column_values(df, c)
+        if not np.isfinite(x).any():
+            continue
+        amax = float(np.nanmax(np.abs(x)))
+        span = float(np.nanmax(x) - np.nanmin(x))
+        if amax > _DEGREE_LIMIT or span > _TWO_PI:
+            row = int(np.nanargmax(np.abs(x)))
+            raise LogError(
+                f"looks like degrees; convert to radians (max |value| {amax:.4g}, range {span:.4g})",
+                column=c,
+                row=row,
+            )
+
+    # contact flags
+    for c in schema.optional["contact_flags"] if "contact_flags" in used else ():
+        x = values[c]
+        bad = np.flatnonzero(np.isfinite(x) & (x != 0.0) & (x != 1.0))
+        if bad.size:
+            raise LogError(f"contact flags must be 0 or 1, got {x[bad[0]]!r}", column=c, row=int(bad[0]))
+
+    # spatial base quaternion
+    if schema.base == "spatial":
+        quat = np.stack([values[c] for c in SPATIAL_POSE[3:]], axis=1)
+        norm = np.linalg.norm(quat, axis=1)
+        bad = np.flatnonzero(np.isfinite(norm) & (np.abs(norm - 1.0) > 1e-2))
+        if bad.size:
+            raise LogError(
+                f"base quaternion (base.qx, base.qy, base.qz, base.qw) must have unit norm, got {norm[bad[0]]:.6g}",
+                column="base.qw",
+                row=int(bad[0]),
+            )
+
+    return LogInfo(
+        n_rows=n,
+        rate=rate,
+        dt=step,
+        groups=groups,
+        used=tuple(used),
+        gaps=gaps,
+        gap_rows=gap_rows,
+        irregular=irregular,
+        extra_columns=extra,
+        warnings=warn,
+        schema=schema,
+    )
+
+
+def column(df: pd.DataFrame, name: str) -> np.ndarray:
+    """Column ``name`` as a float64 array (LogError naming the first non-numeric row)."""
+    if name not in df.columns:
+        raise LogError("missing column", column=name)
+    return _column_values(df, name)
+
+
+__all__ = [
+    "DEFAULT_MAX_NAN_GAP",
+    "NUMERIC_PREFIXES",
+    "SUPPORTED_EXTENSIONS",
+    "LogInfo",
+    "LogSchema",
+    "coerce_numeric",
+    "column",
+    "is_numeric_column",
+    "read_log",
+    "validate_log",
+    "write_table",
+]
