@@ -12,8 +12,8 @@ from castigliano.cli import app
 runner = CliRunner()
 
 
-def test_demo_prints_both_configurations_and_checks() -> None:
-    result = runner.invoke(app, ["demo"])
+def test_tour_prints_both_configurations_and_checks() -> None:
+    result = runner.invoke(app, ["tour"])
     assert result.exit_code == 0, result.output
     out = result.output
     assert "configuration 1" in out and "configuration 2" in out

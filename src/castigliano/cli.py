@@ -2,13 +2,23 @@
 
 Examples:
 
-  castigliano demo                 # exo2d in two double stances and a weight shift
-  castigliano model exo2d          # summary of a model (built-in name or model file)
+  castigliano demo                                   # the main job: simulate, estimate, validate, report to ./out
+  castigliano simulate config2 -o log.parquet        # a force-plate bench run of the exo2d model (MuJoCo)
+  castigliano estimate log.parquet --model exo2d -o est.parquet --method all
+  castigliano validate est.parquet                   # RMSE, % body weight, max error, correlation per method
+  castigliano report est.parquet -o report/          # HTML page with the seeds' figures
+  castigliano sensitivity log.parquet -o sens/       # error growth with a deliberately wrong model
+  castigliano model exo2d                            # summary of a model (built-in name or model file)
+  castigliano tour                                   # static stances printed as tables (no simulator)
 """
 
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -16,22 +26,198 @@ from castigliano.errors import CastiglianoError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__, rich_markup_mode=None)
 
+MODEL_HELP = "built-in model name (exo2d) or path of a model file (TOML)"
+
 
 @app.callback()
 def _root() -> None:
     """castigliano command-line interface."""
 
 
+@contextmanager
+def _progress(description: str, total: float | None, *, enabled: bool = True) -> Iterator[Any]:
+    """A rich progress bar on stderr; yields ``update(completed)``."""
+    if not enabled:
+        yield lambda *_: None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TaskProgressColumn(),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    ) as bar:
+        task = bar.add_task(description, total=total)
+        yield lambda completed: bar.update(task, completed=completed)
+
+
 @app.command()
-def demo() -> None:
-    """Static double stances and a slow weight shift of the built-in exo2d model."""
+def demo(
+    out: Path = typer.Option(Path("out"), "--out", "-o", help="output directory of logs, estimates and report"),
+    scenarios: str = typer.Option("config1,config2,dynamic", help="comma-separated bench scenarios"),
+    duration: float | None = typer.Option(None, help="override each scenario's duration [s]"),
+    seed: int = typer.Option(0, help="seed of the sensor noise"),
+    model: str = typer.Option("exo2d", help=MODEL_HELP),
+) -> None:
+    """The main job: simulate the force-plate bench, estimate, validate and write the report.
+
+    Example: castigliano demo -o out/
+    """
+    from castigliano.mainjob import run_main_job
+
+    run_main_job(out, [s.strip() for s in scenarios.split(",") if s.strip()], model=model, duration=duration, seed=seed)
+
+
+@app.command()
+def tour() -> None:
+    """Static double stances and a slow weight shift of exo2d, pinv vs energy, as tables."""
     from castigliano.demo import run_demo
 
     run_demo()
 
 
 @app.command()
-def model(name: str = typer.Argument("exo2d", help="built-in model name or path of a model file")) -> None:
+def simulate(
+    scenario: str = typer.Argument(..., help="config1 | config2 | dynamic | step"),
+    output: Path = typer.Option(..., "--output", "-o", help="log file (.parquet, .csv or .csv.gz)"),
+    model: str = typer.Option("exo2d", help=MODEL_HELP),
+    duration: float | None = typer.Option(None, help="simulated time [s] (default: the scenario's)"),
+    rate: float = typer.Option(1000.0, help="log rate [Hz]"),
+    noise: float = typer.Option(1.0, help="sensor noise scale (0: ideal sensors, 1: the default sensor model)"),
+    seed: int = typer.Option(0, help="seed of the sensor noise"),
+) -> None:
+    """Simulate a force-plate bench run (MuJoCo) and write its log: sensors + ground truth.
+
+    Example: castigliano simulate config2 -o log.parquet --duration 10
+    """
+    from castigliano.io import write_table
+    from castigliano.mainjob import simulate_scenario
+    from castigliano.modelfile import load_model
+
+    m = load_model(model)
+    run = simulate_scenario(m, scenario, duration=duration, rate=rate, noise=noise, seed=seed)
+    path = write_table(run.log, output)
+    typer.echo(str(run.sanity))
+    typer.echo(f"wrote {len(run.log)} rows to {path}")
+
+
+@app.command()
+def estimate(
+    log: Path = typer.Argument(..., help="log file (.parquet, .csv or .csv.gz), schema in docs/log-format.md"),
+    model: str = typer.Option("exo2d", "--model", "-m", help=MODEL_HELP),
+    output: Path = typer.Option(..., "--output", "-o", help="estimate table (.parquet, .csv or .csv.gz)"),
+    method: str = typer.Option("all", help="energy | pinv | nlp | all (= energy,pinv), or a comma-separated list"),
+    cutoff: float | None = typer.Option(None, help="low-pass cutoff of the encoder signals [Hz] (default: see docs)"),
+) -> None:
+    """Estimate contact wrenches and spring loads for every row of a log.
+
+    Example: castigliano estimate log.parquet --model exo2d -o est.parquet --method all
+    """
+    from castigliano.io import read_log, write_table
+    from castigliano.modelfile import load_model
+    from castigliano.pipeline import estimate_log, parse_methods
+    from castigliano.signals import SignalOptions
+
+    m = load_model(model)
+    df = read_log(log)
+    meths = parse_methods(method)
+    opts = SignalOptions() if cutoff is None else SignalOptions(cutoff_hz=cutoff)
+    with _progress("estimating", len(df) * len(meths)) as update:
+        done: dict[str, int] = {}
+
+        def progress(name: str, n: int) -> None:
+            done[name] = n
+            update(sum(done.values()))
+
+        run = estimate_log(df, m, meths, options=opts, progress=progress)
+    path = write_table(run.table, output)
+    typer.echo(run.summary())
+    typer.echo(f"wrote {len(run.table)} rows to {path}")
+
+
+@app.command()
+def validate(
+    estimates: Path = typer.Argument(..., help="estimate table written by `castigliano estimate`"),
+    reference: str = typer.Option("meas", help="reference columns: meas (plates, SEA encoders) or true (simulator)"),
+    model: str | None = typer.Option(None, help="model whose weight scales '% BW' (default: from the table)"),
+    by_phase: bool = typer.Option(False, "--by-phase", help="metrics per phase label"),
+    output: Path | None = typer.Option(None, "--output", "-o", help="also write the metrics as CSV"),
+) -> None:
+    """Metrics of each method against the measured columns: RMSE, % body weight, max error, correlation.
+
+    Example: castigliano validate est.parquet --reference meas
+    """
+    from castigliano.io import read_log
+    from castigliano.modelfile import load_model
+    from castigliano.validation import validate as _validate
+
+    df = read_log(estimates)
+    weight = load_model(model).weight if model else None
+    v = _validate(df, reference=reference, weight=weight, by_phase=by_phase)
+    typer.echo(str(v))
+    if output is not None:
+        v.to_csv(output)
+        typer.echo(f"wrote {output}")
+
+
+@app.command()
+def report(
+    estimates: list[Path] = typer.Argument(..., help="one or more estimate tables (one report section each)"),
+    output: Path = typer.Option(Path("report"), "--output", "-o", help="output directory"),
+    reference: str = typer.Option("meas", help="reference columns: meas or true"),
+    model: str | None = typer.Option(None, help="model whose weight scales '% BW' (default: from the tables)"),
+) -> None:
+    """Write an HTML report with the seeds' figures: measured vs pseudo-inverse vs estimated.
+
+    Example: castigliano report out/config1-estimates.parquet out/config2-estimates.parquet -o report/
+    """
+    from castigliano.io import read_log
+    from castigliano.modelfile import load_model
+    from castigliano.report import write_report
+
+    runs = {p.name.split(".")[0]: read_log(p) for p in estimates}
+    weight = load_model(model).weight if model else None
+    index = write_report(runs, output, reference=reference, weight=weight)
+    typer.echo(f"wrote {index}")
+
+
+@app.command()
+def sensitivity(
+    log: Path = typer.Argument(..., help="a log with validation columns (e.g. from `castigliano simulate`)"),
+    model: str = typer.Option("exo2d", "--model", "-m", help="the true model: " + MODEL_HELP),
+    output: Path = typer.Option(Path("sensitivity"), "--output", "-o", help="output directory (CSV + PNG)"),
+    reference: str = typer.Option("meas", help="reference columns: meas or true"),
+    seed: int = typer.Option(0, help="seed of the added encoder noise"),
+) -> None:
+    """Estimate a log with deliberately wrong models (masses, COMs, stiffnesses, noise); tabulate the error growth.
+
+    Example: castigliano sensitivity out/config2-log.parquet -o out/sensitivity
+    """
+    from castigliano.io import read_log
+    from castigliano.mainjob import sensitivity_outputs
+    from castigliano.modelfile import load_model
+    from castigliano.sensitivity import default_perturbations, run_sensitivity
+
+    m = load_model(model)
+    df = read_log(log)
+    perts = default_perturbations(m)
+    with _progress("sensitivity", len(perts)) as update:
+        count = [0]
+
+        def progress(_: str) -> None:
+            update(count[0])
+            count[0] += 1
+
+        res = run_sensitivity(df, m, perts, reference=reference, seed=seed, progress=progress)
+    typer.echo(sensitivity_outputs(res, output))
+
+
+@app.command("model")
+def model_cmd(name: str = typer.Argument("exo2d", help=MODEL_HELP)) -> None:
     """Print a summary of a model: base, mass, contacts, compliant elements and their laws."""
     from castigliano.modelfile import load_model
 

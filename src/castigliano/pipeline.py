@@ -1,0 +1,157 @@
+"""The main job, log to estimates: log → signals → dynamics terms → estimators → estimate table.
+
+The estimate table follows ``docs/log-format.md``: one row per input row, in input order; the
+input's ``time``, ``phase``, ``meas.*`` and ``true.*`` columns are copied, then per method ``m``
+the wrench components ``m.<contact>.<comp>``, centres of pressure ``m.<contact>.cop_x``, spring
+loads ``m.tau.<joint>``, deflections ``m.defl.<joint>``, ``m.energy``, ``m.status`` and ``m.ok``.
+Rows that cannot be estimated (flagged invalid by the signal stage) keep their place with NaN
+values and the ``BAD_INPUT`` status.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from castigliano.errors import InputError
+from castigliano.estimators import make_estimator
+from castigliano.model import RobotModel
+from castigliano.results import Estimate, Status
+from castigliano.signals import SignalOptions, Signals, prepare
+
+METHODS = ("energy", "pinv")
+COPIED_PREFIXES = ("meas.", "true.")
+COPIED_COLUMNS = ("time", "phase")
+
+
+@dataclass
+class EstimateRun:
+    """Result of :func:`estimate_log`: the estimate table, the signals it came from and notes."""
+
+    table: pd.DataFrame
+    signals: Signals
+    methods: tuple[str, ...]
+    notes: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        lines = [f"{len(self.table)} rows, methods: {', '.join(self.methods)}"]
+        for m in self.methods:
+            ok = self.table[f"{m}.ok"].to_numpy()
+            lines.append(f"  {m}: {int(ok.sum())} rows ok, {int((~ok).sum())} not ok")
+        lines += [f"  note: {n}" for n in self.notes]
+        return "\n".join(lines)
+
+
+def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:
+    """``"energy"``, ``"pinv"``, ``"all"`` or a comma-separated list / sequence of those."""
+    items = [m.strip() for m in methods.split(",")] if isinstance(methods, str) else [str(m) for m in methods]
+    out: list[str] = []
+    for m in items:
+        for name in METHODS if m == "all" else (m,):
+            if name not in (*METHODS, "nlp"):
+                raise InputError(f"unknown method {name!r}; use energy, pinv, nlp or all", parameter="method")
+            if name not in out:
+                out.append(name)
+    if not out:
+        raise InputError("no method given", parameter="method")
+    return tuple(out)
+
+
+def estimate_table(
+    model: RobotModel,
+    signals: Signals,
+    methods: Sequence[str] = METHODS,
+    *,
+    source: pd.DataFrame | None = None,
+    estimator_options: Mapping[str, Any] | None = None,
+    progress: Callable[[str, int], None] | None = None,
+) -> pd.DataFrame:
+    """Estimate every valid row of ``signals`` with each method and lay the results out as columns."""
+    S = signals.time.shape[0]
+    cols: dict[str, Any] = {"time": signals.time, "signal_flags": np.asarray(signals.flags, dtype=np.int64)}
+    if source is not None:
+        for c in source.columns:
+            if c in COPIED_COLUMNS[1:] or c.startswith(COPIED_PREFIXES):
+                cols[c] = source[c].to_numpy()
+    idx = np.flatnonzero(estimable_rows(signals))
+    for m in methods:
+        est = make_estimator(m, model, **dict(estimator_options or {}))
+        res: Estimate | None = None
+        if idx.size:
+            cb = (lambda n, m=m: progress(m, n)) if progress else None
+            res = est.estimate_batch(
+                signals.Q[idx], signals.QD[idx], signals.QDD[idx], contacts=signals.contacts[idx], progress=cb
+            )
+        cols.update(_method_columns(model, m, res, idx, S))
+    return pd.DataFrame(cols)
+
+
+def estimable_rows(signals: Signals) -> np.ndarray:
+    """Rows whose states are finite and not bridged over a NaN gap. Rows without contact are
+    estimable: the estimators flag them ``NO_CONTACT`` (zero wrenches, torques = ``tau_dyn``)."""
+    from castigliano.signals import RowFlag
+
+    finite = np.isfinite(signals.Q).all(axis=1) & np.isfinite(signals.QD).all(axis=1)
+    finite &= np.isfinite(signals.QDD).all(axis=1)
+    filled = (np.asarray(signals.flags).astype(np.int64) & int(RowFlag.FILLED)) != 0
+    return finite & ~filled
+
+
+def _method_columns(model: RobotModel, m: str, res: Estimate | None, idx: np.ndarray, S: int) -> dict[str, Any]:
+    def full(values: np.ndarray | None) -> np.ndarray:
+        out = np.full(S, np.nan)
+        if values is not None:
+            out[idx] = values
+        return out
+
+    cols: dict[str, Any] = {}
+    for k, c in enumerate(model.contact_names):
+        for j, comp in enumerate(model.wrench_components):
+            cols[f"{m}.{c}.{comp}"] = full(None if res is None else res.wrench[:, k, j])
+        cols[f"{m}.{c}.cop_x"] = full(None if res is None else res.cop[:, k, 0])
+        if model.base == "spatial":
+            cols[f"{m}.{c}.cop_y"] = full(None if res is None else res.cop[:, k, 1])
+    for e, name in enumerate(model.element_names):
+        cols[f"{m}.tau.{name}"] = full(None if res is None else res.spring_load[:, e])
+        if m != "pinv":
+            cols[f"{m}.defl.{name}"] = full(None if res is None else res.deflection[:, e])
+    if m != "pinv":
+        cols[f"{m}.energy"] = full(None if res is None else res.energy)
+    status = np.full(S, int(Status.BAD_INPUT), dtype=np.int64)
+    ok = np.zeros(S, dtype=bool)
+    if res is not None:
+        status[idx] = res.status
+        ok[idx] = res.ok
+    cols[f"{m}.status"] = status
+    cols[f"{m}.ok"] = ok
+    return cols
+
+
+def estimate_log(
+    log: pd.DataFrame,
+    model: RobotModel,
+    methods: str | Sequence[str] = METHODS,
+    *,
+    options: SignalOptions | None = None,
+    estimator_options: Mapping[str, Any] | None = None,
+    progress: Callable[[str, int], None] | None = None,
+) -> EstimateRun:
+    """The whole pipeline on a log table (validated against the model's schema first)."""
+    from castigliano.io import validate_log
+
+    meths = parse_methods(methods)
+    opts = options or SignalOptions()
+    info = validate_log(log, model, max_nan_gap=opts.max_nan_gap)
+    sig = prepare(log, model, opts, info=info)
+    table = estimate_table(model, sig, meths, source=log, estimator_options=estimator_options, progress=progress)
+    table.attrs["weight"] = model.weight
+    table.attrs["model"] = model.name
+    notes = list(sig.notes)
+    n_bad = int((~estimable_rows(sig)).sum())
+    if n_bad:
+        notes.append(f"{n_bad} rows could not be estimated (bad input); they are kept with status BAD_INPUT")
+    return EstimateRun(table=table, signals=sig, methods=meths, notes=notes)
