@@ -53,10 +53,10 @@ def test_errors_are_zero_for_the_true_model_and_grow_with_the_perturbation(model
     log = reference_log(model)
     perts = [
         Perturbation(
-            "right-leg SEA stiffness", "x1.1", 0.1, edit_spec=scale_laws(1.1, str.startswith.__get__("right"))
+            "right-leg SEA stiffness", "x1.1", 0.1, edit_spec=scale_laws(1.1, lambda j: j.startswith("right"))
         ),
         Perturbation(
-            "right-leg SEA stiffness", "x1.5", 0.5, edit_spec=scale_laws(1.5, str.startswith.__get__("right"))
+            "right-leg SEA stiffness", "x1.5", 0.5, edit_spec=scale_laws(1.5, lambda j: j.startswith("right"))
         ),
         Perturbation("encoder noise", "1 mrad", 1e-3, edit_log=encoder_noise(1e-3)),
     ]
