@@ -1,0 +1,33 @@
+"""``python -m castigliano.bench [scenario ...]``: simulate, print the sanity report and the
+true-kinematics estimator check (the table of ``docs/bench.md``). Default: config1, config2,
+dynamic (``step`` is not reliable yet, see ``docs/bench.md``)."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from castigliano.bench.check import truth_check
+from castigliano.bench.scenarios import SCENARIOS
+from castigliano.bench.simulate import simulate
+from castigliano.modelfile import load_model
+
+
+def main(argv: list[str] | None = None) -> None:
+    names = (argv if argv is not None else sys.argv[1:]) or [n for n in SCENARIOS if n != "step"]
+    model = load_model("exo2d")
+    for name in names:
+        t0 = time.perf_counter()
+        run = simulate(model, name)
+        t1 = time.perf_counter()
+        chk = truth_check(model, run.log, scenario=name)
+        t2 = time.perf_counter()
+        print(f"=== {name}: {run.scenario.description}")
+        print(f"simulation {t1 - t0:.1f} s wall for {run.sanity.sim_time:.1f} s simulated; estimation {t2 - t1:.1f} s")
+        print(run.sanity)
+        print(chk)
+        print()
+
+
+if __name__ == "__main__":
+    main()

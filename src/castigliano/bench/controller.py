@@ -1,0 +1,275 @@
+"""The bench's controller: motor trajectories that close the chain, a posture loop, a step schedule.
+
+Motors are ideal position sources. Their configuration always comes from the closed-form
+inverse kinematics of the motor side (pelvis slides at zero, feet flat):
+
+    q_motor,leg = IK(base_ref,leg, foot_target,leg)
+
+In double stance both legs use the same commanded base pose
+
+    base_cmd = base_des + Kp e + Ki int(e),     e = base_des - base_meas
+
+so the motor configuration is itself a closed chain with the feet where they are: the springs
+deflect only under load (no pre-stress). ``base_meas``: pitch from the IMU, ``x, z`` from the
+stance-foot kinematics of the link encoders (``base = sole - FK_leg(pitch, hip, knee, ankle)``,
+averaged over the feet the controller believes in contact, slides taken at zero).
+
+Steps (:class:`~castigliano.bench.scenarios.StepCycle`): to unload a foot the controller blends
+that leg's base reference from ``base_cmd`` to ``base_des`` (``s: 0 -> 1``): at ``s = 1`` its
+motor pose equals its link pose, its springs carry only the leg itself and the other leg takes
+the body. Then the foot target rises ``height``, holds, comes down; on touchdown (plate ``Fz`` above
+a threshold) the controller re-measures where the foot landed (kinematics from the stance foot)
+and uses that as the foot target; finally ``s: 1 -> 0`` reloads the leg. During the blends the
+motor pose of the two legs is not one closed chain: the controller deliberately sets an
+internal force (that is how a weight shift between two feet at the same x is made), which no
+estimator working from link kinematics alone can observe.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from castigliano import exo2d
+from castigliano.bench.scenarios import Scenario, StepCycle, smoothstep
+from castigliano.errors import BenchError
+
+LEG_JOINTS = ("hip", "knee", "ankle")
+
+
+@dataclass(frozen=True)
+class PostureGains:
+    """Posture loop gains per base axis ``(x, z, pitch)``.
+
+    Attributes:
+        kp: proportional gains [-].
+        ki: integral gains [1/s].
+        kd: derivative gains [s], on the base velocity from the stance-leg kinematics of the link
+            encoders (pitch rate ``-(hip + knee + ankle)'`` of a flat stance foot), low-passed.
+        velocity_cutoff: first-order low-pass cut-off of the velocities [Hz].
+        joint_damping: collocated damping injection ``Kv`` [s]: each motor command is offset by
+            ``-Kv (qd_link - qd_ref)`` (link velocity from the encoders, low-passed; ``qd_ref`` the
+            velocity of the IK reference), which through the spring acts as a joint damper
+            ``k Kv``. A closed chain's velocity is a compatible motion, so the offset keeps the
+            motor configuration compatible to first order.
+        limit: clamp of the correction ``|base_cmd - base_des|`` [m, m, rad].
+        liftoff_force: the controller flags a foot off the plate below this measured ``Fz`` [N].
+        touchdown_force: and on the plate again above this one [N].
+    """
+
+    kp: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    ki: tuple[float, float, float] = (0.3, 1.0, 0.3)
+    kd: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    velocity_cutoff: float = 80.0
+    joint_damping: float = 0.05
+    limit: tuple[float, float, float] = (0.06, 0.10, 0.25)
+    liftoff_force: float = 5.0
+    touchdown_force: float = 15.0
+
+
+def sole_offset(
+    g: exo2d.Exo2dGeometry, pitch: float, hip: float, knee: float, ankle: float
+) -> tuple[float, float, float]:
+    """Sole point relative to the hip (= pelvis origin in x, z) and foot pitch, slides at zero.
+
+    ``phi_t = pitch + hip``, ``phi_s = phi_t + knee``, ``phi_f = phi_s + ankle``; a segment of
+    length L at absolute pitch phi spans ``(-L sin phi, -L cos phi)``. Returns ``(dx, dz, phi_f)``
+    [m, m, rad].
+    """
+    pt = pitch + hip
+    ps = pt + knee
+    pf = ps + ankle
+    dx = -g.thigh * math.sin(pt) - g.shank * math.sin(ps) - g.ankle_height * math.sin(pf)
+    dz = -g.thigh * math.cos(pt) - g.shank * math.cos(ps) - g.ankle_height * math.cos(pf)
+    return dx, dz, pf
+
+
+@dataclass
+class _FootState:
+    target_x: float  # [m] where the controller believes the sole point is (or goes)
+    contact: bool = True  # the controller's contact flag
+
+
+@dataclass
+class ControlOutput:
+    """One control tick: motor angles (SEA joint order) [rad], phase label, contact flags."""
+
+    q_motor: np.ndarray
+    phase: str
+    contacts: dict[str, bool]
+    base_meas: np.ndarray
+    base_cmd: np.ndarray
+
+
+@dataclass
+class Controller:
+    """Posture loop + step schedule of one run (see the module docstring).
+
+    Args:
+        geometry: exo2d leg geometry.
+        scenario: the scenario.
+        sea_joints: SEA joint names in the order of ``q_motor``.
+        dt: control period [s].
+        gains: posture loop gains.
+    """
+
+    geometry: exo2d.Exo2dGeometry
+    scenario: Scenario
+    sea_joints: Sequence[str]
+    dt: float
+    gains: PostureGains = field(default_factory=PostureGains)
+
+    def __post_init__(self) -> None:
+        self.feet = {c: _FootState(float(x)) for c, x in self.scenario.sole_x.items()}
+        self.sides = tuple(self.feet)
+        self._integ = np.zeros(3)
+        self._kp = np.asarray(self.gains.kp, dtype=float)
+        self._ki = np.asarray(self.gains.ki, dtype=float)
+        self._kd = np.asarray(self.gains.kd, dtype=float)
+        self._vel = np.zeros(3)
+        self._kin_prev: np.ndarray | None = None
+        self._key: tuple[bool, ...] = ()
+        self._qd = np.zeros(len(self.sea_joints))
+        self._q_prev: np.ndarray | None = None
+        self._ref_prev: np.ndarray | None = None
+        self._des_prev: np.ndarray | None = None
+        wc = 2 * math.pi * self.gains.velocity_cutoff * self.dt
+        self._alpha = wc / (1.0 + wc)
+        self._lim = np.asarray(self.gains.limit, dtype=float)
+        self._index = {j: i for i, j in enumerate(self.sea_joints)}
+        for side in self.sides:
+            for j in LEG_JOINTS:
+                if f"{side}_{j}" not in self._index:
+                    raise BenchError(f"controller: no SEA joint {side}_{j}", scenario=self.scenario.name)
+        self.base_cmd = np.asarray(self.scenario.nominal, dtype=float)
+        self._touched: set[int] = set()
+
+    # -- kinematics ----------------------------------------------------------------------
+    def motor_pose(self, base_ref: Mapping[str, np.ndarray], sole: Mapping[str, tuple[float, float]]) -> np.ndarray:
+        """``q_motor`` [rad] from each leg's base reference ``(x, z, pitch)`` and sole target ``(x, z)``."""
+        q = np.empty(len(self.sea_joints))
+        for side in self.sides:
+            b = base_ref[side]
+            a = exo2d.leg_inverse_kinematics(
+                self.geometry, b[0], b[1], b[2], sole[side][0], sole[side][1], leg=f"{side} leg"
+            )
+            q[self._index[f"{side}_hip"]] = a.hip
+            q[self._index[f"{side}_knee"]] = a.knee
+            q[self._index[f"{side}_ankle"]] = a.ankle
+        return q
+
+    def initial_motor_pose(self) -> np.ndarray:
+        """The undeflected IK pose at the nominal base and the scenario's foot positions."""
+        b = np.asarray(self.scenario.nominal, dtype=float)
+        return self.motor_pose({s: b for s in self.sides}, {s: (f.target_x, 0.0) for s, f in self.feet.items()})
+
+    def _leg_offset(self, side: str, pitch: float, q_link: np.ndarray) -> tuple[float, float, float]:
+        i = self._index
+        return sole_offset(
+            self.geometry, pitch, q_link[i[f"{side}_hip"]], q_link[i[f"{side}_knee"]], q_link[i[f"{side}_ankle"]]
+        )
+
+    def measure_base(self, q_link: np.ndarray, pitch: float) -> np.ndarray:
+        """Base pose from the stance-foot kinematics of the link encoders and the IMU pitch."""
+        return self._measure(q_link, pitch)[0]
+
+    def _measure(self, q_link: np.ndarray, pitch: float) -> tuple[np.ndarray, np.ndarray]:
+        """(base pose with the IMU pitch, base pose from the link encoders only: pitch
+        ``-(hip + knee + ankle)`` of a flat stance foot; far less noisy, used for velocities)."""
+        xs, zs, ps = [], [], []
+        i = self._index
+        for side, f in self.feet.items():
+            if f.contact:
+                dx, dz, _ = self._leg_offset(side, pitch, q_link)
+                xs.append(f.target_x - dx)
+                zs.append(0.0 - dz)
+                pk = -(q_link[i[f"{side}_hip"]] + q_link[i[f"{side}_knee"]] + q_link[i[f"{side}_ankle"]])
+                kx, kz, _ = self._leg_offset(side, pk, q_link)
+                ps.append((f.target_x - kx, -kz, pk))
+        if not xs:
+            raise BenchError("controller: no foot in contact", scenario=self.scenario.name)
+        n = len(xs)
+        meas = np.array([sum(xs) / n, sum(zs) / n, pitch])
+        return meas, np.array(ps).mean(axis=0)
+
+    # -- schedule ------------------------------------------------------------------------
+    def _cycle(self, tau: float) -> tuple[int, StepCycle, str, float, float] | None:
+        """Active step cycle at motion time ``tau``: (index, cycle, segment, blend s, lift dz)."""
+        for k, c in enumerate(self.scenario.steps):
+            if c.start <= tau < c.end:
+                u = tau - c.start
+                for seg, dur in (("unload", c.unload), ("lift", c.lift), ("hold", c.hold), ("lower", c.lower)):
+                    if u < dur:
+                        r = u / dur
+                        s = smoothstep(r) if seg == "unload" else 1.0
+                        dz = {"unload": 0.0, "lift": smoothstep(r), "hold": 1.0, "lower": 1.0 - smoothstep(r)}[seg]
+                        return k, c, seg, s, dz * c.height
+                    u -= dur
+                return k, c, "load", 1.0 - smoothstep(u / c.load), 0.0
+        return None
+
+    # -- one tick ------------------------------------------------------------------------
+    def update(self, t: float, q_link: np.ndarray, pitch: float, plate_fz: Mapping[str, float]) -> ControlOutput:
+        """One control tick at time ``t`` [s] from the link encoders (SEA order) [rad], the IMU
+        pitch [rad] and the measured plate ``Fz`` [N] (previous sample)."""
+        sc = self.scenario
+        tau = t - sc.settle
+        des = np.asarray(sc.base_desired(tau), dtype=float)
+        cyc = self._cycle(tau) if tau >= 0 else None
+        # contact events of the swinging foot
+        if cyc is not None:
+            k, c, seg, s, dz = cyc
+            foot = self.feet[c.swing]
+            if seg in ("lift", "hold") and foot.contact and plate_fz[c.swing] < self.gains.liftoff_force:
+                foot.contact = False
+            elif seg in ("lower", "load") and not foot.contact and plate_fz[c.swing] > self.gains.touchdown_force:
+                # touchdown: re-measure where the foot landed, from the stance foot's kinematics
+                base = self.measure_base(q_link, pitch)
+                dx, _, _ = self._leg_offset(c.swing, pitch, q_link)
+                foot.target_x = float(base[0] + dx)
+                foot.contact = True
+                self._touched.add(k)
+            if seg == "load" and not foot.contact and s < 0.5:
+                raise BenchError(f"the {c.swing} foot did not touch down", scenario=sc.name, time=t)
+        base, kin = self._measure(q_link, pitch)
+        key = tuple(f.contact for f in self.feet.values())
+        if self._kin_prev is None or key != self._key:
+            self._kin_prev = kin  # the kinematic estimate jumps when the stance set changes
+        if self._des_prev is None:
+            self._des_prev = des
+        self._key = key
+        raw = (kin - self._kin_prev) / self.dt
+        self._vel += self._alpha * (raw - self._vel)
+        v_des = (des - self._des_prev) / self.dt
+        self._kin_prev, self._des_prev = kin, des
+        e = des - base
+        self._integ = np.clip(
+            self._integ + e * self.dt, -self._lim / np.maximum(self._ki, 1e-12), self._lim / np.maximum(self._ki, 1e-12)
+        )
+        corr = np.clip(self._kp * e + self._ki * self._integ + self._kd * (v_des - self._vel), -self._lim, self._lim)
+        self.base_cmd = des + corr
+        refs = {side: self.base_cmd for side in self.sides}
+        soles = {side: (f.target_x, 0.0) for side, f in self.feet.items()}
+        phase = "settle" if tau < 0 else "double"
+        if cyc is not None:
+            k, c, seg, s, dz = cyc
+            refs[c.swing] = (1.0 - s) * self.base_cmd + s * des
+            soles[c.swing] = (self.feet[c.swing].target_x, dz)
+            other = next(side for side in self.sides if side != c.swing)
+            if not self.feet[c.swing].contact:
+                phase = f"single_{other}"
+            elif seg in ("unload", "lift", "hold"):
+                phase = f"unloading_{c.swing}"
+            else:
+                phase = f"loading_{c.swing}"
+        q_ref = self.motor_pose(refs, soles)
+        if self._q_prev is None:
+            self._q_prev, self._ref_prev = q_link.copy(), q_ref
+        self._qd += self._alpha * ((q_link - self._q_prev) / self.dt - self._qd)
+        qd_ref = (q_ref - self._ref_prev) / self.dt
+        self._q_prev, self._ref_prev = q_link.copy(), q_ref
+        q_motor = q_ref - self.gains.joint_damping * (self._qd - qd_ref)
+        return ControlOutput(q_motor, phase, {s: f.contact for s, f in self.feet.items()}, base, self.base_cmd.copy())

@@ -1,0 +1,579 @@
+"""Run a scenario in MuJoCo and write a log in the ``docs/log-format.md`` schema.
+
+Physics per step (timestep ``ContactSettings.timestep``, control and logging at ``rate``):
+
+* SEA ``e`` on joint ``j``: ideal position-source motor ``q_m`` (held over a control period) and
+  the model's law in series, applied as the generalized force on the link joint
+  ``qfrc_applied[j] = f_e(a) + c_e da/dt``, ``a = q_m - q_j``;
+* pelvis slide: ``qfrc_applied[j] = f_e(a) + c_e da/dt``, ``a = -q_j``;
+* ``c_e = 2 zeta sqrt(k_e I_e)``: structural damping, ``zeta`` of critical w.r.t. the tangent
+  stiffness at zero load ``k_e`` and the joint's own inertia ``I_e = M_jj`` (Pinocchio CRBA at the
+  initial pose). ``true.tau.<joint>`` is the total load the joint receives (spring + damper);
+  ``true.damp.<joint>`` is the damper share.
+
+Wrenches at the contact point ``p`` (the sole frame), world axes, ON the foot:
+
+* from contacts (``true.*``): ``mj_contactForce`` gives the force geom1 exerts on geom2 in the
+  contact frame (rows of ``contact.frame``: normal from geom1 to geom2, then the tangents), so
+  ``F_i = +/- frame^T f_i`` (``+`` if the foot is geom2), ``F = sum F_i``,
+  ``M_p = sum (x_i - p) x F_i``;
+* from the plate (``meas.*``): MuJoCo's force/torque sensors at a site of a body give the force
+  and torque the parent (here the world) exerts on that body, in the site frame, torque about
+  the site (checked by a test). The plate is static, so the ground's wrench on the foot is
+  ``F = R F_s + m_plate g_vec`` (the plate's weight subtracted) and
+  ``M_p = R T_s + (s - p) x F`` with the site ``s`` at the plate's centre of mass.
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pinocchio as pin
+from numba import njit
+
+from castigliano import exo2d
+from castigliano._piecewise import law_load
+from castigliano.bench.controller import Controller, PostureGains
+from castigliano.bench.mjcf import ContactSettings, PlateSpec, build_mjcf, plates_under_feet
+from castigliano.bench.scenarios import Scenario, get_scenario
+from castigliano.bench.sensors import SensorModel, SensorReader
+from castigliano.errors import BenchError, InputError, MissingExtraError
+from castigliano.model import RobotModel
+
+
+def import_mujoco() -> Any:
+    """Import MuJoCo or raise :class:`MissingExtraError` (``pip install 'castigliano[sim]'``)."""
+    try:
+        import mujoco
+    except ImportError as exc:
+        raise MissingExtraError("mujoco", "sim") from exc
+    return mujoco
+
+
+@njit(cache=True)
+def _servo(qm, qmd, cmd, sea, w, dt):  # pragma: no cover
+    """Stiff motor servo, critically damped: ``qm'' = w^2 (cmd - qm) - 2 w qm'`` (semi-implicit)."""
+    for e in sea:
+        qmd[e] += dt * (w * w * (cmd[e] - qm[e]) - 2.0 * w * qmd[e])
+        qm[e] += dt * qmd[e]
+
+
+@njit(cache=True)
+def _spring_forces(
+    qpos, qvel, qm, qmd, qadr, vadr, damp, brake, X, C, Y, NK, AS, qfrc, defl, elastic, damper
+):  # pragma: no cover
+    """Loads of all compliant elements: ``a = qm - q``, ``l = f(a) + c (qmd - qd)``; plus a
+    settling brake ``-b qd`` on the joint (zero after settling)."""
+    for e in range(qadr.size):
+        a = qm[e] - qpos[qadr[e]]
+        ad = qmd[e] - qvel[vadr[e]]
+        f = law_load(X, C, Y, NK, AS, e, a)
+        defl[e] = a
+        elastic[e] = f
+        damper[e] = damp[e] * ad - brake[e] * qvel[vadr[e]]
+        qfrc[vadr[e]] = f + damper[e]
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class SanityReport:
+    """Physical checks of one run (settled samples: phase != ``settle``).
+
+    Attributes:
+        weight: total robot weight [N].
+        fz_sum_mean, fz_sum_max: mean and max |sum of plate Fz - weight| in double stance [N].
+        fz_sum_dyn_max: max |sum Fz - weight - m a_com,z| over contact samples [N].
+        plate_vs_contact: max |plate - contact-force wrench| per component over all samples
+            ``{"Fx", "Fz", "My"}`` [N, N, N m] (noise-free plate).
+        drift: max sole-point displacement on its plate while in contact, per foot [m].
+        tilt: max |foot pitch change| while in contact, per foot [rad].
+        max_deflection: max |deflection| per compliant element [rad | m].
+        law_residual: max |elastic load - law(true deflection)| over all elements [N m | N].
+        damper_share: max |damper load| / peak |total load| per element [-].
+        settle_time: settling duration [s].
+        wall_time: wall-clock time of the simulation [s].
+        sim_time: simulated time [s].
+    """
+
+    weight: float
+    fz_sum_mean: float
+    fz_sum_max: float
+    fz_sum_dyn_max: float
+    plate_vs_contact: dict[str, float]
+    drift: dict[str, float]
+    tilt: dict[str, float]
+    max_deflection: dict[str, float]
+    law_residual: float
+    damper_share: dict[str, float]
+    settle_time: float
+    wall_time: float
+    sim_time: float
+    notes: list[str] = field(default_factory=list)
+
+    def __str__(self) -> str:
+        rows = [
+            ("weight [N]", f"{self.weight:.2f}"),
+            ("double stance: mean |sum Fz - W| [N]", f"{self.fz_sum_mean:.3g}"),
+            ("double stance: max |sum Fz - W| [N]", f"{self.fz_sum_max:.3g}"),
+            ("max |sum Fz - W - m a_com,z| [N]", f"{self.fz_sum_dyn_max:.3g}"),
+        ]
+        rows += [(f"max |plate - contacts| {k}", f"{v:.2e}") for k, v in self.plate_vs_contact.items()]
+        rows += [(f"foot drift {k} [mm]", f"{v * 1e3:.4f}") for k, v in self.drift.items()]
+        rows += [(f"foot tilt {k} [mrad]", f"{v * 1e3:.4f}") for k, v in self.tilt.items()]
+        for k, v in self.max_deflection.items():
+            unit, s = ("deg", math.degrees(1.0)) if "pelvis" not in k else ("mm", 1e3)
+            rows.append((f"max deflection {k} [{unit}]", f"{v * s:.3f}"))
+        rows.append(("max |spring load - law(defl)|", f"{self.law_residual:.2e}"))
+        rows += [(f"damper share {k} [%]", f"{100 * v:.2f}") for k, v in self.damper_share.items()]
+        rows.append(("simulated / wall time [s]", f"{self.sim_time:.1f} / {self.wall_time:.1f}"))
+        w = max(len(r[0]) for r in rows)
+        out = [f"{a:<{w}}  {b:>12}" for a, b in rows]
+        return "\n".join(out + [f"note: {n}" for n in self.notes])
+
+
+@dataclass
+class BenchRun:
+    """One simulated run.
+
+    Attributes:
+        log: the log (``docs/log-format.md``: sensor, ``meas.*``, ``true.*``, ``phase`` columns).
+        sanity: physical checks.
+        scenario: the scenario.
+        sensors: the sensor model.
+        settings: MuJoCo settings.
+        mjcf: the MJCF text simulated.
+        plates: force plates per contact.
+    """
+
+    log: pd.DataFrame
+    sanity: SanityReport
+    scenario: Scenario
+    sensors: SensorModel
+    settings: ContactSettings
+    mjcf: str
+    plates: dict[str, PlateSpec]
+
+
+def contact_wrenches(
+    mujoco: Any, m: Any, d: Any, geom_body: dict[int, str], points: dict[str, np.ndarray], buf: np.ndarray | None = None
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Sum of the contact forces ON each named geom, world axes, moment about ``points[name]``.
+
+    ``mj_contactForce`` returns the force geom1 exerts on geom2 in the contact frame, whose rows
+    (``contact.frame``) are the normal (from geom1 to geom2) and two tangents: the force on
+    geom2 in the world is ``frame^T f[:3]``, on geom1 its opposite.
+
+    Returns ``{name: (force_in_world [N], moment_about_point_in_world [N m])}``.
+    """
+    buf = np.zeros(6) if buf is None else buf
+    out = {n: (np.zeros(3), np.zeros(3)) for n in points}
+    for ic in range(d.ncon):
+        con = d.contact[ic]
+        g1, g2 = int(con.geom1), int(con.geom2)
+        if g1 in geom_body:
+            name, sgn = geom_body[g1], -1.0
+        elif g2 in geom_body:
+            name, sgn = geom_body[g2], 1.0
+        else:
+            continue
+        mujoco.mj_contactForce(m, d, ic, buf)
+        force_in_world = sgn * (con.frame.reshape(3, 3).T @ buf[:3])
+        F, M = out[name]
+        F += force_in_world
+        M += np.cross(con.pos - points[name], force_in_world)
+    return out
+
+
+def plate_wrench(
+    force_in_site: np.ndarray,
+    torque_in_site: np.ndarray,
+    site_rotation: np.ndarray,
+    site_position: np.ndarray,
+    plate_mass: float,
+    gravity_vector: np.ndarray,
+    point: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Wrench of the ground ON the foot from a plate's force/torque sensor.
+
+    MuJoCo's ``force``/``torque`` sensors give the wrench the parent (the world) exerts on the
+    plate body, in the site frame, torque about the site (see ``tests/test_bench.py``). The
+    plate is static: world-on-plate + weight + foot-on-plate = 0, so ground-on-foot =
+    ``R F_s + m_plate g_vec``; with the site at the plate's centre of mass the weight has no
+    moment about it, and ``M_p = R T_s + (s - p) x F``.
+
+    Returns ``(force_in_world [N], moment_about_point_in_world [N m])``.
+    """
+    F = site_rotation @ np.asarray(force_in_site) + plate_mass * np.asarray(gravity_vector)
+    M = site_rotation @ np.asarray(torque_in_site) + np.cross(np.asarray(site_position) - np.asarray(point), F)
+    return F, M
+
+
+def _planar(F: np.ndarray, M: np.ndarray) -> tuple[float, float, float]:
+    return float(F[0]), float(F[2]), float(M[1])
+
+
+def simulate(
+    model: RobotModel,
+    scenario: str | Scenario,
+    *,
+    duration: float | None = None,
+    rate: float = 1000.0,
+    sensors: SensorModel | None = None,
+    seed: int = 0,
+    settings: ContactSettings | None = None,
+    gains: PostureGains | None = None,
+    damping: float = 0.03,
+    settle_damping: float = 0.5,
+    servo_bandwidth: float = 0.0,
+    max_drift: float = 1e-3,
+    max_tilt: float = 5e-3,
+    contact_force: float = 0.5,
+    progress: Callable[[float], None] | None = None,
+) -> BenchRun:
+    """Simulate ``scenario`` on ``model`` (exo2d) and return the log and its sanity report.
+
+    Args:
+        model: the estimator's model; the MJCF is generated from it.
+        scenario: a name in ``SCENARIOS`` or a :class:`Scenario`.
+        duration: motion duration after settling [s] (default: the scenario's).
+        rate: control and log rate [Hz]; a multiple of the physics rate is required.
+        sensors: sensor model (default ``SensorModel()``).
+        seed: seed of the sensor noise.
+        settings: MuJoCo contact/solver settings.
+        gains: posture loop gains.
+        damping: structural damping ratio ``zeta`` of every compliant element [-].
+        settle_damping: damping ratio of a settling brake on every compliant joint
+            (``-b qd``), ramped out over the second half of the settle.
+        servo_bandwidth: motor servo bandwidth [Hz]: the motor angle follows the command as a
+            critically damped second-order system; ``0`` (default) makes it an ideal position
+            source (the command is held over each control period).
+        max_drift, max_tilt: a foot that moves more than this on its plate while in contact
+            [m] / tilts more [rad] raises :class:`BenchError` (the run is attached as ``.run``).
+        contact_force: ``true.contact.<c>`` is 1 when the contact forces on that foot have
+            ``Fz`` above this [N].
+        progress: called with the fraction done (0..1) about every simulated second.
+
+    Raises:
+        MissingExtraError: MuJoCo is not installed.
+        BenchError: the robot fell, a foot slid, a foot missed its touchdown.
+    """
+    mujoco = import_mujoco()
+    sc = get_scenario(scenario)
+    if duration is not None:
+        sc = Scenario(**{**sc.__dict__, "duration": float(duration)})
+    sensors = sensors or SensorModel()
+    settings = settings or ContactSettings()
+    gains = gains or PostureGains()
+    if "exo2d" not in model.spec:
+        raise BenchError("the bench scenarios need the exo2d builder (an [exo2d] table)", scenario=sc.name)
+    n_sub = round(1.0 / (rate * settings.timestep))
+    if n_sub < 1 or abs(n_sub * settings.timestep * rate - 1.0) > 1e-9:
+        raise InputError(f"rate {rate} Hz must divide the physics rate {1 / settings.timestep:g} Hz", parameter="rate")
+    g = exo2d.geometry(model.spec["exo2d"])
+    contacts = model.contact_names
+    seas = [e.joint for e in model.elements if e.encoder]
+    ctrl = Controller(g, sc, seas, 1.0 / rate, gains)
+    # initial state: link = motor = undeflected IK pose, feet flat on the plates
+    qm0 = ctrl.initial_motor_pose()
+    q0 = model.configuration(base=sc.nominal, joints=dict(zip(seas, qm0)))
+    plates = plates_under_feet(model, q0)
+    xml = build_mjcf(model, plates, settings=settings)
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    # index maps (MuJoCo qpos == Pinocchio q for this tree; checked)
+    for j, name in enumerate(model.pin.names[2:], start=2):
+        jm = model.pin.joints[j]
+        mj = m.joint(name)
+        if int(mj.qposadr[0]) != jm.idx_q or int(mj.dofadr[0]) != jm.idx_v:
+            raise BenchError(f"MuJoCo and Pinocchio order joint {name!r} differently")
+    els = model.elements
+    qadr = np.array([model.pin.joints[model.pin.getJointId(e.joint)].idx_q for e in els], dtype=np.int64)
+    vadr = np.array([model.pin.joints[model.pin.getJointId(e.joint)].idx_v for e in els], dtype=np.int64)
+    sea_el = np.array([i for i, e in enumerate(els) if e.encoder], dtype=np.int64)
+    sea_order = [els[i].joint for i in sea_el]
+    if sea_order != seas:
+        raise BenchError("internal: SEA order mismatch")
+    lt = model.laws
+    k_tan = np.array([float(e.law.stiffness(e.law.unloaded_deflection)) for e in els])
+    pdata = model.pin.createData()
+    Mq = pin.crba(model.pin, pdata, q0)
+    inert = np.array([Mq[v, v] for v in vadr])
+    c_struct = 2.0 * damping * np.sqrt(k_tan * inert)
+    c_settle = 2.0 * settle_damping * np.sqrt(k_tan * inert)
+    # MuJoCo handles
+    foot_geom = {c: m.geom(f"{c}_foot").id for c in contacts}
+    geom_foot = {v: k for k, v in foot_geom.items()}
+    sole_site = {c.name: m.site(c.frame).id for c in model.contacts}
+    plate_site = {c: m.site(f"{c}_plate_ft").id for c in contacts}
+    f_adr = {c: int(m.sensor(f"{c}_plate_force").adr[0]) for c in contacts}
+    t_adr = {c: int(m.sensor(f"{c}_plate_torque").adr[0]) for c in contacts}
+    plate_mass = {c: plates[c].mass for c in contacts}
+    gvec = np.array([0.0, 0.0, -model.gravity])
+    total_mass = model.total_mass
+    # state
+    d.qpos[:] = q0
+    d.qvel[:] = 0.0
+    mujoco.mj_forward(m, d)
+    T_total = sc.settle + sc.duration
+    N = round(T_total * rate) + 1
+    reader = SensorReader(sensors, seed)
+    ne = len(els)
+    qm_full = np.zeros(ne)
+    qmd_full = np.zeros(ne)
+    qm_full[sea_el] = qm0
+    cmd_full = qm_full.copy()
+    w_servo = 2 * math.pi * servo_bandwidth
+    dt = settings.timestep
+    defl = np.zeros(ne)
+    elastic = np.zeros(ne)
+    damper = np.zeros(ne)
+    damp = c_struct
+    brake = c_settle.copy()
+    X, Cc, Y, NK, AS = lt.X, lt.C, lt.Y, lt.NK, lt.AS
+    # logs
+    L: dict[str, np.ndarray] = {}
+
+    def col(name: str) -> np.ndarray:
+        return L.setdefault(name, np.full(N, np.nan))
+
+    phases: list[str] = []
+    t_q = np.zeros((N, model.nq))
+    t_v = np.zeros((N, model.nv))
+    a_com_z = np.zeros(N)
+    true_w = np.zeros((N, len(contacts), 3))
+    plate_w = np.zeros((N, len(contacts), 3))
+    meas_w = np.zeros((N, len(contacts), 3))
+    sole_xz = np.zeros((N, len(contacts), 2))
+    foot_pitch = np.zeros((N, len(contacts)))
+    true_contact = np.zeros((N, len(contacts)), dtype=bool)
+    flags = np.zeros((N, len(contacts)), dtype=bool)
+    enc_link = np.zeros((N, len(seas)))
+    enc_motor = np.zeros((N, len(seas)))
+    imu = np.zeros(N)
+    base_pos_meas = np.zeros((N, 2))
+    D_defl = np.zeros((N, ne))
+    D_el = np.zeros((N, ne))
+    D_damp = np.zeros((N, ne))
+    plate_fz_meas = {c: 0.0 for c in contacts}
+    f6 = np.zeros(6)
+    link_q = np.zeros(len(seas))
+    sea_qadr = qadr[sea_el]
+    z_nominal = sc.nominal[1]
+    wall0 = _time.perf_counter()
+    next_report = 0.0
+    for k in range(N):
+        t = k / rate
+        mujoco.mj_step1(m, d)
+        t_q[k] = d.qpos
+        t_v[k] = d.qvel
+        # sensors (before the control update)
+        link_q[:] = d.qpos[sea_qadr]
+        enc_link[k] = reader.link(link_q)
+        imu[k] = reader.pitch(float(d.qpos[2]))
+        if sensors.base_position:
+            base_pos_meas[k] = reader.base_position(np.array([d.qpos[0], d.qpos[1]]))
+        out = ctrl.update(t, enc_link[k], imu[k], plate_fz_meas)
+        if t >= sc.settle * 0.5:  # the settling brake ramps out over the second half of the settle
+            r = min(1.0, (t - 0.5 * sc.settle) / max(0.5 * sc.settle, 1e-9))
+            brake = (1.0 - r) * c_settle
+        cmd_full[sea_el] = out.q_motor
+        if servo_bandwidth <= 0:  # ideal position source
+            qm_full[sea_el] = out.q_motor
+        enc_motor[k] = reader.motor(qm_full[sea_el])
+        phases.append(out.phase)
+        for i, c in enumerate(contacts):
+            flags[k, i] = out.contacts[c]
+        _spring_forces(
+            d.qpos,
+            d.qvel,
+            qm_full,
+            qmd_full,
+            qadr,
+            vadr,
+            damp,
+            brake,
+            X,
+            Cc,
+            Y,
+            NK,
+            AS,
+            d.qfrc_applied,
+            defl,
+            elastic,
+            damper,
+        )
+        D_defl[k] = defl
+        D_el[k] = elastic
+        D_damp[k] = damper
+        mujoco.mj_step2(m, d)  # forces below belong to the state t_q[k]
+        if servo_bandwidth > 0:
+            _servo(qm_full, qmd_full, cmd_full, sea_el, w_servo, dt)
+        # contact-force wrenches at the sole points
+        P = {c: d.site_xpos[sole_site[c]].copy() for c in contacts}
+        cw = contact_wrenches(mujoco, m, d, geom_foot, P, f6)
+        for i, c in enumerate(contacts):
+            F, Mo = cw[c]
+            true_w[k, i] = _planar(F, Mo)
+            true_contact[k, i] = F[2] > contact_force
+            Fp, Mp = plate_wrench(
+                d.sensordata[f_adr[c] : f_adr[c] + 3],
+                d.sensordata[t_adr[c] : t_adr[c] + 3],
+                d.site_xmat[plate_site[c]].reshape(3, 3),
+                d.site_xpos[plate_site[c]],
+                plate_mass[c],
+                gvec,
+                P[c],
+            )
+            plate_w[k, i] = _planar(Fp, Mp)
+            meas_w[k, i] = reader.plate(plate_w[k, i])
+            plate_fz_meas[c] = float(meas_w[k, i, 1])
+            sole_xz[k, i] = (P[c][0], P[c][2])
+            Rf = d.site_xmat[sole_site[c]].reshape(3, 3)
+            foot_pitch[k, i] = math.atan2(Rf[0, 2], Rf[2, 2])
+        a_com_z[k] = 0.0
+        for _ in range(n_sub - 1):
+            _spring_forces(
+                d.qpos,
+                d.qvel,
+                qm_full,
+                qmd_full,
+                qadr,
+                vadr,
+                damp,
+                brake,
+                X,
+                Cc,
+                Y,
+                NK,
+                AS,
+                d.qfrc_applied,
+                defl,
+                elastic,
+                damper,
+            )
+            mujoco.mj_step(m, d)
+            if servo_bandwidth > 0:
+                _servo(qm_full, qmd_full, cmd_full, sea_el, w_servo, dt)
+        # falls
+        if not np.all(np.isfinite(d.qpos)) or abs(d.qpos[1] - z_nominal) > 0.25 or abs(d.qpos[2]) > 0.6:
+            raise BenchError(
+                f"the robot fell: base z = {d.qpos[1]:.3f} m, pitch = {d.qpos[2]:.3f} rad", scenario=sc.name, time=t
+            )
+        if progress is not None and t >= next_report:
+            progress(t / T_total)
+            next_report += 1.0
+    wall = _time.perf_counter() - wall0
+    if progress is not None:
+        progress(1.0)
+    time_s = np.arange(N) / rate
+    phase_arr = np.array(phases, dtype=object)
+    # ---- log ----------------------------------------------------------------------------
+    cols: dict[str, Any] = {"time": time_s}
+    for i, j in enumerate(seas):
+        cols[f"q.{j}"] = enc_link[:, i]
+    for i, j in enumerate(seas):
+        cols[f"motor.{j}"] = enc_motor[:, i]
+    cols["base.pitch"] = imu
+    if sensors.base_position:
+        cols["base.x"] = base_pos_meas[:, 0]
+        cols["base.z"] = base_pos_meas[:, 1]
+    for i, c in enumerate(contacts):
+        cols[f"contact.{c}"] = flags[:, i].astype(np.int8)
+    for i, c in enumerate(contacts):
+        for n, comp in enumerate(("Fx", "Fz", "My")):
+            cols[f"meas.{c}.{comp}"] = meas_w[:, i, n]
+    el_index = {e.joint: n for n, e in enumerate(els)}
+    for i, j in enumerate(seas):
+        law = els[el_index[j]].law
+        cols[f"meas.tau.{j}"] = law.load(enc_motor[:, i] - enc_link[:, i])
+    for j, name in enumerate(model.pin.names[2:], start=2):
+        cols[f"true.q.{name}"] = t_q[:, model.pin.joints[j].idx_q]
+    cols["true.base.x"] = t_q[:, 0]
+    cols["true.base.z"] = t_q[:, 1]
+    cols["true.base.pitch"] = t_q[:, 2]
+    for i, c in enumerate(contacts):
+        for n, comp in enumerate(("Fx", "Fz", "My")):
+            cols[f"true.{c}.{comp}"] = true_w[:, i, n]
+    for n, e in enumerate(els):
+        cols[f"true.tau.{e.joint}"] = D_el[:, n] + D_damp[:, n]
+    for n, e in enumerate(els):
+        cols[f"true.defl.{e.joint}"] = D_defl[:, n]
+    for n, e in enumerate(els):
+        cols[f"true.damp.{e.joint}"] = D_damp[:, n]
+    for i, c in enumerate(contacts):
+        cols[f"true.contact.{c}"] = true_contact[:, i].astype(np.int8)
+    cols["phase"] = phase_arr
+    log = pd.DataFrame(cols)
+    # ---- sanity ---------------------------------------------------------------------------
+    settled = phase_arr != "settle"
+    weight = model.weight
+    dbl = settled & (phase_arr == "double")
+    fz_sum = plate_w[:, :, 1].sum(axis=1)
+    dev = np.abs(fz_sum - weight)
+    # total vertical momentum rate from Pinocchio on the true kinematics: m a_com,z
+    V = np.gradient(t_v, time_s, axis=0)
+    a_com = np.array([_com_acc(model, pdata, t_q[i], t_v[i], V[i]) for i in range(0, N, 10)])
+    dyn = np.abs(fz_sum[::10] - weight - total_mass * a_com)[settled[::10] & true_contact[::10].any(axis=1)]
+    pvc = {comp: float(np.max(np.abs(plate_w[:, :, n] - true_w[:, :, n]))) for n, comp in enumerate(("Fx", "Fz", "My"))}
+    drift, tilt = {}, {}
+    for i, c in enumerate(contacts):
+        dmax, tmax = 0.0, 0.0
+        on = true_contact[:, i]
+        start = None
+        for kk in range(N):
+            if on[kk] and start is None:
+                start = kk
+            if not on[kk]:
+                start = None
+                continue
+            if start is not None and settled[kk]:
+                # reference: first settled sample of this contact period
+                ref = max(start, int(np.argmax(settled)))
+                dmax = max(dmax, float(np.hypot(*(sole_xz[kk, i] - sole_xz[ref, i]))))
+                tmax = max(tmax, abs(float(foot_pitch[kk, i] - foot_pitch[ref, i])))
+        drift[c], tilt[c] = dmax, tmax
+    maxdef = {e.joint: float(np.max(np.abs(D_defl[settled, n]))) for n, e in enumerate(els)}
+    law_res = 0.0
+    for n, e in enumerate(els):
+        law_res = max(law_res, float(np.max(np.abs(D_el[:, n] - e.law.load(D_defl[:, n])))))
+    share = {}
+    for n, e in enumerate(els):
+        tot = np.abs(D_el[settled, n] + D_damp[settled, n])
+        share[e.joint] = float(np.max(np.abs(D_damp[settled, n])) / max(float(tot.max()), 1e-12))
+    sanity = SanityReport(
+        weight=weight,
+        fz_sum_mean=float(dev[dbl].mean()) if dbl.any() else math.nan,
+        fz_sum_max=float(dev[dbl].max()) if dbl.any() else math.nan,
+        fz_sum_dyn_max=float(dyn.max()) if dyn.size else math.nan,
+        plate_vs_contact=pvc,
+        drift=drift,
+        tilt=tilt,
+        max_deflection=maxdef,
+        law_residual=law_res,
+        damper_share=share,
+        settle_time=sc.settle,
+        wall_time=wall,
+        sim_time=T_total,
+    )
+    run = BenchRun(log, sanity, sc, sensors, settings, xml, plates)
+    for c in contacts:
+        if drift[c] > max_drift or tilt[c] > max_tilt:
+            err = BenchError(
+                f"the {c} foot moved on its plate: drift {drift[c] * 1e3:.2f} mm, tilt {tilt[c] * 1e3:.2f} mrad "
+                f"(limits {max_drift * 1e3:g} mm, {max_tilt * 1e3:g} mrad): it slid or tipped over an edge",
+                scenario=sc.name,
+            )
+            err.run = run  # type: ignore[attr-defined]
+            raise err
+    return run
+
+
+def _com_acc(model: RobotModel, data: pin.Data, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> float:
+    pin.centerOfMass(model.pin, data, q, v, a)
+    return float(data.acom[0][2])

@@ -1,0 +1,225 @@
+"""The MuJoCo ground-truth bench (castigliano.bench): model agreement, sensor conventions,
+physics sanity, log schema, determinism, the optional-extra error."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import castigliano as cg
+from castigliano import bench, exo2d
+from tolerances import EXACT, rel_err
+
+mujoco = pytest.importorskip("mujoco")
+
+# Tolerances of this file (beyond tests/tolerances.py):
+#: MJCF numbers are printed with 17 significant digits and MuJoCo re-diagonalizes the inertia:
+#: masses, COMs and kinematics agree to round-off of the ~1 m / ~30 kg magnitudes involved.
+MODEL_AGREEMENT = 1e-9
+#: the posture loop leaves a residual sway of a few mm/s^2 at rest: m * a ~ 49 kg * 0.01 m/s^2.
+WEIGHT_AT_REST = 2e-3  # relative to the weight
+#: requirement 5 of the bench: drift < 0.1 mm and tilt < 1 mrad over a run.
+MAX_DRIFT = 1e-4  # [m]
+MAX_TILT = 1e-3  # [rad]
+
+
+@pytest.fixture(scope="module")
+def still() -> bench.Scenario:
+    """A short standing scenario: 2 s settling then 1 s at rest (config1 feet)."""
+    return bench.Scenario("still", "test: standing still", {"left": 0.0, "right": 0.0}, (0.03, 0.87, 0.05),
+                          duration=1.0, settle=2.0)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def still_run(model: cg.RobotModel, still: bench.Scenario) -> bench.BenchRun:
+    return bench.simulate(model, still, seed=3)
+
+
+def _stance(model: cg.RobotModel, pelvis=(0.03, 0.87, 0.05), lx=0.0, rx=0.0) -> np.ndarray:
+    g = exo2d.geometry(model.spec["exo2d"])
+    return model.configuration(base=pelvis, joints=exo2d.stance_joint_angles(g, *pelvis, lx, rx))
+
+
+# -- MJCF from the model ---------------------------------------------------------------------
+def test_mjcf_masses_and_coms_match_pinocchio(model: cg.RobotModel) -> None:
+    xml = bench.build_mjcf(model, q0=_stance(model))
+    m = mujoco.MjModel.from_xml_string(xml)
+    robot_mass = 0.0
+    for j in range(1, model.pin.njoints):
+        body = m.body(m.jnt_bodyid[m.joint(model.pin.names[j] if j > 1 else "root_x").id])
+        I = model.pin.inertias[j]
+        assert abs(body.mass[0] - I.mass) < MODEL_AGREEMENT
+        assert np.abs(body.ipos - I.lever).max() < MODEL_AGREEMENT
+        # rotational inertia about the COM: MuJoCo stores it diagonalized (body_iquat)
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, body.iquat)
+        R = R.reshape(3, 3)
+        assert np.abs(R @ np.diag(body.inertia) @ R.T - I.inertia).max() < MODEL_AGREEMENT
+        robot_mass += body.mass[0]
+    assert abs(robot_mass - model.total_mass) < MODEL_AGREEMENT
+    plates = sum(m.body(f"{c}_plate").mass[0] for c in model.contact_names)
+    assert abs(m.body_mass.sum() - plates - model.total_mass) < MODEL_AGREEMENT
+
+
+def test_mjcf_kinematics_match_pinocchio(model: cg.RobotModel) -> None:
+    m = mujoco.MjModel.from_xml_string(bench.build_mjcf(model, q0=_stance(model)))
+    d = mujoco.MjData(m)
+    pdata = model.pin.createData()
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = model.neutral()
+        q[:3] = rng.uniform([-0.2, 0.6, -0.5], [0.2, 1.0, 0.5])
+        q[3:] = rng.uniform(-1.0, 1.0, model.nq - 3)
+        d.qpos[:] = q  # MuJoCo's qpos order is Pinocchio's (checked by simulate())
+        mujoco.mj_kinematics(m, d)
+        pin.framesForwardKinematics(model.pin, pdata, q)
+        for c in model.contacts:
+            site = m.site(c.frame).id
+            Mp = pdata.oMf[c.frame_id]
+            assert np.abs(d.site_xpos[site] - Mp.translation).max() < MODEL_AGREEMENT
+            assert np.abs(d.site_xmat[site].reshape(3, 3) - Mp.rotation).max() < MODEL_AGREEMENT
+        pin.centerOfMass(model.pin, pdata, q)
+        com = sum(d.xipos[b] * m.body_mass[b] for b in range(m.nbody) if not m.body(b).name.endswith("_plate"))
+        assert np.abs(com / model.total_mass - pdata.com[0]).max() < MODEL_AGREEMENT
+
+
+# -- sensor conventions ------------------------------------------------------------------------
+def test_plate_sensor_sign_convention() -> None:
+    """A 2 kg box pushed by +5 N along x rests on a 10 kg plate: MuJoCo's force sensor at the
+    plate reads the world's force on the plate; plate_wrench() turns it into the ground's wrench
+    on the box, and contact_wrenches() (mj_contactForce, geom1 -> geom2) agrees."""
+    xml = """
+    <mujoco><option timestep="0.001" cone="elliptic" impratio="100" noslip_iterations="20"/>
+    <compiler inertiafromgeom="false"/>
+    <worldbody>
+     <body name="plate" pos="0.1 0 0"><inertial pos="0 0 -0.025" mass="10" diaginertia="1 1 1"/>
+      <geom type="box" size="0.3 0.2 0.025" pos="0 0 -0.025"/><site name="ft" pos="0 0 -0.025"/></body>
+     <body name="box" pos="0.2 0 0.05"><freejoint/><inertial pos="0 0 0" mass="2" diaginertia="0.01 0.01 0.01"/>
+      <geom name="box" type="box" size="0.1 0.05 0.05"/><site name="p" pos="0 0 -0.05"/></body>
+    </worldbody>
+    <sensor><force site="ft"/><torque site="ft"/></sensor></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    for _ in range(1500):
+        d.xfrc_applied[m.body("box").id, 0] = 5.0
+        mujoco.mj_step(m, d)
+    g = np.array([0.0, 0.0, -9.81])
+    # raw sensor: world on plate = -(box weight) - plate weight + friction reaction
+    assert np.allclose(d.sensordata[:3], [-5.0, 0.0, (10 + 2) * 9.81], atol=1e-6)
+    p = d.site_xpos[m.site("p").id].copy()
+    F, M = bench.plate_wrench(
+        d.sensordata[:3], d.sensordata[3:], d.site_xmat[m.site("ft").id].reshape(3, 3),
+        d.site_xpos[m.site("ft").id], 10.0, g, p,
+    )  # fmt: skip
+    assert np.allclose(F, [-5.0, 0.0, 2 * 9.81], atol=1e-6)  # ground on the box: friction back, weight up
+    # moment about the sole point: the push at the COM height 0.05 m is balanced by a CoP shift
+    # (1e-3 N m: the soft box contact lets the box sink/tilt ~1e-4 m, which moves the lever)
+    assert abs(M[1] - (-5.0 * 0.05)) < 1e-3
+    cw = bench.contact_wrenches(mujoco, m, d, {m.geom("box").id: "box"}, {"box": p})
+    Fc, Mc = cw["box"]
+    assert np.abs(Fc - F).max() < 1e-9 and np.abs(Mc - M).max() < 1e-9
+
+
+# -- physics sanity ----------------------------------------------------------------------------
+def test_plates_sum_to_weight_at_rest(still_run: bench.BenchRun, model: cg.RobotModel) -> None:
+    log = still_run.log
+    rest = log[log.phase == "double"]
+    fz = rest["meas.left.Fz"] + rest["meas.right.Fz"]
+    assert abs(fz.mean() - model.weight) < WEIGHT_AT_REST * model.weight
+    # plate and contact forces are two readings of one constraint solution
+    for k, v in still_run.sanity.plate_vs_contact.items():
+        assert v < 1e-9, k
+
+
+def test_springs_follow_their_law(still_run: bench.BenchRun, model: cg.RobotModel) -> None:
+    log = still_run.log
+    for e in model.elements:
+        elastic = log[f"true.tau.{e.joint}"] - log[f"true.damp.{e.joint}"]
+        assert rel_err(elastic, e.law.load(log[f"true.defl.{e.joint}"].to_numpy())) < 1e3 * EXACT
+    assert still_run.sanity.law_residual < 1e-9
+    # SEA deflection = motor - link; passive slides: a = -q
+    for e in model.elements:
+        if not e.encoder:
+            assert np.allclose(log[f"true.defl.{e.joint}"], -log[f"true.q.{e.joint}"], atol=1e-15)
+
+
+def test_feet_do_not_drift_or_tilt(still_run: bench.BenchRun) -> None:
+    for c in ("left", "right"):
+        assert still_run.sanity.drift[c] < MAX_DRIFT
+        assert still_run.sanity.tilt[c] < MAX_TILT
+
+
+def test_sanity_report_prints(still_run: bench.BenchRun) -> None:
+    text = str(still_run.sanity)
+    assert "foot drift left" in text and "weight" in text
+
+
+# -- log ----------------------------------------------------------------------------------------
+def test_log_columns_match_schema(still_run: bench.BenchRun, model: cg.RobotModel) -> None:
+    seas = [e.joint for e in model.elements if e.encoder]
+    expected = {"time", "base.pitch", "phase"}
+    expected |= {f"q.{j}" for j in seas} | {f"motor.{j}" for j in seas} | {f"meas.tau.{j}" for j in seas}
+    expected |= {f"contact.{c}" for c in model.contact_names} | {f"true.contact.{c}" for c in model.contact_names}
+    expected |= {f"{g}.{c}.{k}" for g in ("meas", "true") for c in model.contact_names for k in ("Fx", "Fz", "My")}
+    expected |= {f"true.q.{j}" for j in model.joint_names} | {f"true.base.{k}" for k in ("x", "z", "pitch")}
+    expected |= {f"true.{g}.{e}" for g in ("tau", "defl", "damp") for e in model.element_names}
+    assert set(still_run.log.columns) == expected
+    assert not any(c.startswith("q.") and "pelvis" in c for c in still_run.log.columns)  # no encoder there
+    t = still_run.log["time"].to_numpy()
+    assert np.allclose(np.diff(t), 1e-3)
+    assert set(still_run.log.phase) == {"settle", "double"}
+    assert still_run.log.notna().all().all()
+
+
+def test_base_position_column_is_optional(model: cg.RobotModel, still: bench.Scenario) -> None:
+    run = bench.simulate(model, still, duration=0.05, sensors=bench.SensorModel(base_position=True))
+    assert {"base.x", "base.z"} <= set(run.log.columns)
+
+
+def test_deterministic_with_a_seed(model: cg.RobotModel, still: bench.Scenario) -> None:
+    a = bench.simulate(model, still, duration=0.1, seed=7).log
+    b = bench.simulate(model, still, duration=0.1, seed=7).log
+    c = bench.simulate(model, still, duration=0.1, seed=8).log
+    assert a.equals(b)
+    assert not np.allclose(a["q.left_knee"], c["q.left_knee"])
+
+
+def test_encoders_are_quantized(still_run: bench.BenchRun) -> None:
+    step = bench.SensorModel().link_step
+    q = still_run.log["q.left_knee"].to_numpy()
+    assert np.allclose(q / step, np.round(q / step), atol=1e-6)
+
+
+def test_unknown_scenario(model: cg.RobotModel) -> None:
+    with pytest.raises(cg.BenchError, match="unknown scenario"):
+        bench.simulate(model, "no-such-scenario")
+
+
+# -- the optional extra ------------------------------------------------------------------------
+def test_missing_mujoco_raises_missing_extra(monkeypatch: pytest.MonkeyPatch, model: cg.RobotModel) -> None:
+    monkeypatch.setitem(sys.modules, "mujoco", None)  # makes `import mujoco` raise ImportError
+    with pytest.raises(cg.MissingExtraError, match=r"castigliano\[sim\]") as exc:
+        bench.simulate(model, "config1")
+    assert exc.value.package == "mujoco" and exc.value.extra == "sim"
+
+
+def test_import_castigliano_does_not_import_mujoco() -> None:
+    code = "import sys, castigliano, castigliano.bench; assert 'mujoco' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# -- the real check (long) ---------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario, fz_limit", [("config1", 0.01), ("config2", 0.01), ("dynamic", 0.02)])
+def test_energy_beats_pinv_on_true_kinematics(model: cg.RobotModel, scenario: str, fz_limit: float) -> None:
+    run = bench.simulate(model, scenario)
+    chk = bench.truth_check(model, run.log, scenario=scenario)
+    assert chk.fz_rel("energy") <= fz_limit
+    if scenario != "config1":  # feet side by side: the symmetric split is the pinv split too
+        for c in ("left", "right"):
+            assert chk.wrench_rmse["pinv"][f"{c}.Fx"] >= 10 * chk.wrench_rmse["energy"][f"{c}.Fx"]
+        assert chk.fz_rel("pinv") >= 10 * chk.fz_rel("energy")
