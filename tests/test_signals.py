@@ -28,6 +28,9 @@ from tolerances import EXACT, rel_err
 
 LEGS = [f"{s}_{j}" for s in ("left", "right") for j in ("hip", "knee", "ankle")]
 
+#: the analytic-oracle tests use signals up to ~10 Hz: a 20 Hz cutoff keeps them intact
+F20 = SignalOptions(cutoff_hz=20.0)
+
 
 # -- synthetic motions ----------------------------------------------------------------------------
 
@@ -327,7 +330,7 @@ def analytic_log(model: cg.RobotModel, rate: float = 500.0, T: float = 2.0):
 
 def test_prepare_differentiates_to_the_analytic_states(model):
     df, (Q, QD, QDD) = analytic_log(model)
-    sig = prepare(df, model)
+    sig = prepare(df, model, F20)
     assert sig.sources == {
         "velocities": "differentiated",
         "accelerations": "differentiated",
@@ -362,7 +365,7 @@ def test_prepare_uses_measured_velocities_and_accelerations_as_given(model):
         iv = model.pin.joints[model.pin.getJointId(j)].idx_v
         df[f"qd.{j}"] = QD[:, iv] + noise[:, k]
         df[f"qdd.{j}"] = QDD[:, iv]
-    sig = prepare(df, model)
+    sig = prepare(df, model, F20)
     assert sig.sources["velocities"] == "measured" and sig.sources["accelerations"] == "measured"
     for j in LEGS:
         iv = model.pin.joints[model.pin.getJointId(j)].idx_v
@@ -374,7 +377,7 @@ def test_prepare_uses_measured_velocities_and_accelerations_as_given(model):
     assert np.abs(filt.QD[inner, iv] - QD[inner, iv]).std() < 0.5 * noise[:, 0].std()
     # velocities without accelerations: qdd is the derivative of the (low-passed) velocities
     df = df.drop(columns=[f"qdd.{j}" for j in LEGS])
-    sig = prepare(df, model)
+    sig = prepare(df, model, F20)
     assert sig.sources["accelerations"] == "differentiated"
     assert rel_err(sig.QDD[inner, 3:], QDD[inner, 3:]) < 2e-2
 
@@ -400,7 +403,7 @@ def test_prepare_bridges_short_gaps_and_keeps_every_row(model):
     df.loc[[100, 101], "q.left_knee"] = np.nan
     df.loc[500, "contact.right"] = np.nan
     df.loc[700, "base.x"] = np.nan
-    sig = prepare(df, model)
+    sig = prepare(df, model, F20)
     assert sig.Q.shape[0] == len(df) and np.isfinite(sig.Q).all() and np.isfinite(sig.QDD).all()
     assert np.flatnonzero(~sig.valid).tolist() == [100, 101, 500, 700]
     assert (sig.flags[[100, 101, 500, 700]] & RowFlag.FILLED).all()
@@ -459,7 +462,7 @@ def test_signal_options_are_checked(kw, param):
 
 
 def test_prepare_low_rate_disables_the_filter_with_a_note(model):
-    df, (Q, _, _) = analytic_log(model, rate=30.0, T=4.0)
+    df, (Q, _, _) = analytic_log(model, rate=10.0, T=4.0)
     sig = prepare(df, model)
     assert any("Nyquist" in n for n in sig.notes)
     assert np.array_equal(sig.Q, Q)

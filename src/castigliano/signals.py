@@ -34,8 +34,9 @@ class SignalOptions:
 
     Attributes:
         cutoff_hz: low-pass cutoff [Hz] of the zero-lag Butterworth filter applied to every
-            measured position (and to what is differentiated); ``None`` disables it. 20 Hz keeps
-            the gait content (a few Hz, harmonics to ~10-15 Hz) and removes encoder and IMU noise.
+            measured position (and to what is differentiated); ``None`` disables it. 6 Hz: the
+            gait-analysis standard for kinematics (Winter); accelerations amplify noise by
+            ``(2 pi f)^2``, and on the bench 20 Hz made the wrench error 6x larger (docs/signals.md).
         filter_order: order of the Butterworth filter before doubling by the forward-backward
             pass (2: a 4th-order zero-phase response, -6 dB at the cutoff).
         sg_window_s: Savitzky–Golay window [s]; rounded to an odd number of samples, at least
@@ -52,7 +53,7 @@ class SignalOptions:
         contact_min_duration_s: contact or swing phases shorter than this [s] are removed.
     """
 
-    cutoff_hz: float | None = 20.0
+    cutoff_hz: float | None = 6.0
     filter_order: int = 2
     sg_window_s: float = 0.04
     sg_polyorder: int = 4
