@@ -74,4 +74,4 @@ def test_errors_are_zero_for_the_true_model_and_grow_with_the_perturbation(model
 
 def test_default_study_covers_the_seeds_perturbations(model: cg.RobotModel) -> None:
     names = {p.name for p in default_perturbations(model)}
-    assert {"leg segment masses", "leg COMs along x", "all SEA stiffness", "pelvis stiffness", "encoder noise"} <= names
+    assert {"leg segment masses", "leg COMs along x", "all SEA stiffness", "pelvis stiffness", "encoder noise [mrad]"} <= names

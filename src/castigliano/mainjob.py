@@ -68,63 +68,76 @@ def simulate_scenario(
 
 def _headline_table(rows: list[dict[str, Any]]) -> Table:
     tab = Table(
-        title="headline figures (energy vs pinv, reference: force plates and SEA encoders)", title_justify="left"
+        title="headline figures (energy vs pinv; reference: force plates and SEA torques from the encoders)",
+        title_justify="left",
     )
-    for c in (
+    heads = (
         "scenario",
-        "Fz RMSE energy [% BW]",
-        "Fz RMSE pinv [% BW]",
-        "pinv / energy RMSE (split)",
-        "torque RMSE energy [% peak]",
-        "rows ok",
-    ):
-        tab.add_column(c, justify="right" if c != "scenario" else "left")
+        "Fz RMSE energy\n[% BW]",
+        "Fz RMSE pinv\n[% BW]",
+        "pinv/energy\nRMSE (split)",
+        "knee+ankle torque\nRMSE [% peak]",
+        "hip torque\nRMSE [% peak]",
+        "rows ok\n[%]",
+    )
+    for c in heads:
+        tab.add_column(c, justify="left" if c == "scenario" else "right")
     for r in rows:
         tab.add_row(
             r["scenario"],
             f"{r['fz_energy']:.2f}",
             f"{r['fz_pinv']:.2f}",
             f"{r['ratio']:.1f}x",
-            f"{r['tau_energy']:.2f}",
-            r["ok"],
+            f"{r['tau_knee_ankle']:.2f}",
+            f"{r['tau_hip']:.2f}",
+            f"{r['ok']:.2f}",
         )
     return tab
 
 
 def headline(table: pd.DataFrame) -> dict[str, float]:
-    """Worst-contact Fz RMSE [% BW] per method, the median pinv/energy RMSE ratio over the
-    per-contact wrench components (the ones the split decides), worst SEA torque RMSE [% peak]."""
-    t = table
-    if "phase" in t.columns:
-        t = t[t["phase"].isna() | (t["phase"] == "all")] if "phase" in t.columns else t
+    """Headline figures of a validation table (all rows, energy vs pinv).
 
-    def worst(method: str, prefix_end: str, col: str, start: bool = False) -> float:
-        sel = t[
-            (t["method"] == method)
-            & (t["quantity"].str.startswith(prefix_end) if start else t["quantity"].str.endswith(prefix_end))
-        ]
+    Worst-contact Fz RMSE [% BW] per method; the median pinv/energy RMSE ratio over the
+    per-contact wrench components (all of which the split decides in double stance); the worst
+    SEA torque RMSE [% of that joint's peak] of the knees and ankles and of the hips (the hips
+    carry only a few N m in stance, so a fixed error is a large share of their peak).
+    """
+    t = table[table["phase"] == "all"] if "phase" in table.columns else table
+    q = t["quantity"]
+
+    def worst(method: str, mask: pd.Series, col: str) -> float:
+        sel = t[(t["method"] == method) & mask]
         return float(sel[col].max()) if len(sel) else float("nan")
 
-    wrench = t[t["quantity"].str.match(r"^[^.]+\.(F|M)[xyz]$") & ~t["quantity"].str.startswith("total")]
-    e = wrench[wrench["method"] == "energy"].set_index("quantity")["rmse"]
-    p = wrench[wrench["method"] == "pinv"].set_index("quantity")["rmse"]
+    wrench = q.str.match(r"^[^.]+\.[FM][xyz]$") & ~q.str.startswith("total.")
+    e = t[wrench & (t["method"] == "energy")].set_index("quantity")["rmse"]
+    p = t[wrench & (t["method"] == "pinv")].set_index("quantity")["rmse"]
     common = e.index.intersection(p.index)
     ratio = float(np.median(p[common] / e[common])) if len(common) else float("nan")
+    fz = q.str.endswith(".Fz") & ~q.str.startswith("total.")
     return {
-        "fz_energy": worst("energy", ".Fz", "rmse_pct_bw"),
-        "fz_pinv": worst("pinv", ".Fz", "rmse_pct_bw"),
+        "fz_energy": worst("energy", fz, "rmse_pct_bw"),
+        "fz_pinv": worst("pinv", fz, "rmse_pct_bw"),
         "ratio": ratio,
-        "tau_energy": worst("energy", "tau.", "rmse_pct_peak", start=True),
+        "tau_knee_ankle": worst("energy", q.str.match(r"^tau\..*(knee|ankle)$"), "rmse_pct_peak"),
+        "tau_hip": worst("energy", q.str.match(r"^tau\..*hip$"), "rmse_pct_peak"),
     }
 
 
 def sensitivity_outputs(res: Any, out: Path) -> str:
-    """Write the sensitivity table (CSV) and its plot; return the headline as text."""
+    """Write the sensitivity table (CSV) and its plot (energy method; each perturbation's panel
+    starts at the unperturbed baseline, size 0); return the headline as text."""
     from castigliano.report import plot_sensitivity
 
     out.mkdir(parents=True, exist_ok=True)
     res.table.to_csv(out / "sensitivity.csv", index=False)
-    plot_sensitivity(res.table, out / "sensitivity.png")
+    t = res.table[res.table["method"] == "energy"]
+    base = res.baseline[res.baseline["method"] == "energy"]
+    frames = [base.assign(perturbation=name, value=0.0) for name in dict.fromkeys(t["perturbation"])]
+    plot = pd.concat([*frames, t], ignore_index=True).sort_values(["perturbation", "value"], kind="stable")
+    plot = plot.assign(size=plot["value"].astype(float))
+    plot_sensitivity(plot, out / "sensitivity.png", title="energy method: error growth with a wrong model (0 = true)")
     head = res.headline()
     return head.to_string(index=False) + f"\nwrote {out / 'sensitivity.csv'} and {out / 'sensitivity.png'}"
 
@@ -174,8 +187,8 @@ def run_main_job(
         t.insert(0, "scenario", sc)
         metrics.append(t)
         h = headline(v.table)
-        ok = est.table["energy.ok"].to_numpy()
-        rows.append({"scenario": sc, **h, "ok": f"{int(ok.sum())}/{ok.size}"})
+        ok = est.table["energy.ok"].to_numpy()[scored]
+        rows.append({"scenario": sc, **h, "ok": 100.0 * float(ok.mean())})
         con.print(str(v))
     pd.concat(metrics, ignore_index=True).to_csv(out / "metrics.csv", index=False)
     if sensitivity and "config2" in logs:

@@ -32,7 +32,7 @@ class Perturbation:
     Attributes:
         name: what is wrong (``"SEA stiffness"``).
         size: how wrong, as shown in tables (``"x0.8"``).
-        value: the same as a number for plots (relative change, or noise [rad]).
+        value: the same as a number for plots (relative change, COM shift [m], or noise [mrad]).
         edit_spec: in-place edit of a copy of the model file (a model perturbation), or
         edit_log: a function returning a perturbed copy of the log (a sensor perturbation).
     """
@@ -150,7 +150,7 @@ def default_perturbations(model: RobotModel) -> list[Perturbation]:
                 Perturbation("pelvis stiffness", f"x{f:g}", f - 1, edit_spec=scale_laws(f, passive.__contains__))
             )
     for s in (0.5e-3, 1e-3, 2e-3):
-        out.append(Perturbation("encoder noise", f"{s * 1e3:g} mrad", s, edit_log=encoder_noise(s)))
+        out.append(Perturbation("encoder noise [mrad]", f"{s * 1e3:g} mrad", s * 1e3, edit_log=encoder_noise(s)))
     return out
 
 
