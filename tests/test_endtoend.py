@@ -1,0 +1,49 @@
+"""The main job end to end on a short simulated log: simulate → estimate → validate → report."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import castigliano as cg
+from castigliano.cli import app
+from castigliano.io import read_log
+from castigliano.mainjob import _scored_rows
+from castigliano.validation import validate
+
+pytest.importorskip("mujoco")
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):  # type: ignore[no-untyped-def]
+    d = tmp_path_factory.mktemp("e2e")
+    res = runner.invoke(app, ["simulate", "config2", "-o", str(d / "log.parquet"), "--duration", "2"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["estimate", str(d / "log.parquet"), "-m", "exo2d", "-o", str(d / "est.parquet")])
+    assert res.exit_code == 0, res.output
+    return d
+
+
+def test_estimate_keeps_every_row_and_beats_pinv(workdir) -> None:  # type: ignore[no-untyped-def]
+    log, est = read_log(workdir / "log.parquet"), read_log(workdir / "est.parquet")
+    assert len(est) == len(log) and np.array_equal(est["time"], log["time"])
+    weight = cg.load_model("exo2d").weight
+    v = validate(est, reference="meas", weight=weight, rows=_scored_rows(est))
+    e_fz = max(v.metric(f"{c}.Fz", "energy", "rmse_pct_bw") for c in ("left", "right"))
+    p_fz = max(v.metric(f"{c}.Fz", "pinv", "rmse_pct_bw") for c in ("left", "right"))
+    assert e_fz < 2.0  # % of body weight, against the simulated force plates
+    assert p_fz > 5 * e_fz  # the step stance: the minimum-norm split is wrong
+    assert v.ratio("left.Fx") > 10
+
+
+def test_validate_and_report_commands(workdir) -> None:  # type: ignore[no-untyped-def]
+    res = runner.invoke(app, ["validate", str(workdir / "est.parquet"), "-o", str(workdir / "m.csv")])
+    assert res.exit_code == 0, res.output
+    assert "energy" in res.output and "left.Fz" in res.output and (workdir / "m.csv").exists()
+    res = runner.invoke(app, ["report", str(workdir / "est.parquet"), "-o", str(workdir / "report")])
+    assert res.exit_code == 0, res.output
+    index = workdir / "report" / "index.html"
+    assert index.exists() and "left.Fz" in index.read_text()
+    assert list((workdir / "report").glob("*.png"))
