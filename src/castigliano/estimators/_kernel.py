@@ -75,14 +75,15 @@ def _loads_state(l0, B, z, X, C, Y, UK, NK, AS, l, a, c):  # pragma: no cover - 
 
 
 @njit(cache=True, inline="always")
-def _compat_residual(B, a, g):  # pragma: no cover - compiled
-    """g = B^T a; returns max|g_j| / max_j sum_e |B_ej a_e| (0 when nothing is loaded)."""
+def _compat_residual(B, a, g, gap):  # pragma: no cover - compiled
+    """g = B^T a - gap; returns max|g_j| / max_j (sum_e |B_ej a_e| + |gap_j|) (0 when nothing is
+    loaded). ``gap`` is the closure gap of exact geometry (zeros: linearized compatibility)."""
     m, n = B.shape
     gmax = 0.0
     smax = 0.0
     for j in range(n):
-        s = 0.0
-        sa = 0.0
+        s = -gap[j]
+        sa = abs(gap[j])
         for e in range(m):
             t = B[e, j] * a[e]
             s += t
@@ -194,7 +195,7 @@ def _householder_nullspace(Ah, b, rank_tol, wp):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _primal_dual_newton(l0, B, z, a, X, C, Y, NK, AS, tol, max_iter):  # pragma: no cover - compiled
+def _primal_dual_newton(l0, B, z, a, X, C, Y, NK, AS, tol, max_iter, gap):  # pragma: no cover - compiled
     """Newton on (z, a); returns (converged, iterations). ``z``, ``a`` updated in place."""
     m, n = B.shape
     r1 = np.empty(m)
@@ -217,7 +218,7 @@ def _primal_dual_newton(l0, B, z, a, X, C, Y, NK, AS, tol, max_iter):  # pragma:
             cinv[e] = 1.0 / fp
             lmag = max(lmag, abs(le) + abs(fp * a[e]))
             rmax = max(rmax, abs(r1[e]))
-        res = _compat_residual(B, a, g)
+        res = _compat_residual(B, a, g, gap)
         cres = rmax / lmag if lmag > 0.0 else 0.0
         if res <= tol and cres <= 1e-13:
             return True, it
@@ -250,9 +251,9 @@ def _primal_dual_newton(l0, B, z, a, X, C, Y, NK, AS, tol, max_iter):  # pragma:
 
 
 @njit(cache=True)
-def _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter):  # pragma: no cover - compiled
-    """Safeguarded Newton on z with exact inverses and an Armijo line search on Psi.
-    Returns (status flags, iterations, residual)."""
+def _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter, gap):  # pragma: no cover - compiled
+    """Safeguarded Newton on z with exact inverses and an Armijo line search on
+    ``Psi(z) + z . gap`` (stationary where ``B^T a = gap``). Returns (status, iterations, residual)."""
     m, n_z = B.shape
     status = 0
     g = np.empty(n_z)
@@ -267,7 +268,9 @@ def _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter):  # pragma
     H = np.empty((n_z, n_z))
     iters = 0
     psi, mag = _loads_state(l0, B, z, X, C, Y, UK, NK, AS, l, a, c)
-    residual = _compat_residual(B, a, g)
+    for k in range(n_z):
+        psi += z[k] * gap[k]
+    residual = _compat_residual(B, a, g, gap)
     while residual > tol and iters < max_iter:
         _hessian(B, c, H)
         if not _cholesky_solve(H, g, dz):  # dz = H^-1 B^T a: the Newton step
@@ -282,6 +285,8 @@ def _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter):  # pragma
             for k in range(n_z):
                 zt[k] = z[k] + t * dz[k]
             psi_t, mag_t = _loads_state(l0, B, zt, X, C, Y, UK, NK, AS, lt, at, ct)
+            for k in range(n_z):
+                psi_t += zt[k] * gap[k]
             if psi_t <= psi + 1e-4 * t * slope + 1e-13 * (mag + mag_t):
                 accepted = True
                 break
@@ -296,18 +301,20 @@ def _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter):  # pragma
         c[:] = ct
         psi = psi_t
         mag = mag_t
-        residual = _compat_residual(B, a, g)
+        residual = _compat_residual(B, a, g, gap)
     return status, iters, residual
 
 
 @njit(cache=True)
 def solve_sample(
     J, tau, nb, pidx, cols, wscale, eidx, X, C, Y, UK, NK, AS, rlo, rhi,
-    method, tol, max_iter, rank_tol, w_start, a_start, use_start,
+    method, tol, max_iter, rank_tol, w_start, a_start, use_start, gapc,
     w_out, tau_out, l_out, a_out, psi_out,
 ):  # pragma: no cover - compiled
     """Solve one sample from its contact Jacobian ``J (m_w, nv)`` and dynamic torque
     ``tau (nv,)``; known rows = the ``nb`` base rows and the passive joints ``pidx``.
+    ``gapc (m_w,)``: contact closure gap ``c`` of exact geometry (compatibility ``J u = c``
+    instead of ``J u = 0``, docs/design.md); an empty array means no gap.
     Returns (status, iterations, residual, eq_residual, n_null, n_unresolved)."""
     n_p = pidx.shape[0]
     n_r = nb + n_p
@@ -377,6 +384,7 @@ def solve_sample(
     n_unres = 0
     have_a = False
     a = np.empty(m)
+    gap = np.zeros(n_z)
     if n_z == 0:
         status |= DETERMINATE
     elif method == METHOD_ENERGY:
@@ -413,6 +421,13 @@ def solve_sample(
                 B = np.ascontiguousarray(B @ Vr)
                 n_z = keep
                 z = np.zeros(n_z)
+                gap = np.zeros(n_z)
+        if gapc.shape[0] > 0:  # closure gap in null-space coordinates: N^T (wscale * c)
+            for k in range(n_z):
+                s_ = 0.0
+                for j in range(p):
+                    s_ += N[j, k] * wscale[cols[j]] * gapc[cols[j]]
+                gap[k] = s_
         # -- 3. start point: the previous sample's wrench and deflections, or exact inverses -
         if use_start:
             for k in range(n_z):
@@ -429,12 +444,12 @@ def solve_sample(
                     le -= B[e, k] * z[k]
                 a[e] = law_deflection(X, C, Y, NK, AS, e, le)
         z_start = z.copy()
-        converged, iters = _primal_dual_newton(l0, B, z, a, X, C, Y, NK, AS, tol, min(max_iter, 12))
+        converged, iters = _primal_dual_newton(l0, B, z, a, X, C, Y, NK, AS, tol, min(max_iter, 12), gap)
         if converged:
             have_a = True
         else:  # safeguarded path from the start point
             z[:] = z_start
-            st, it2, residual = _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter)
+            st, it2, residual = _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter, gap)
             status |= st
             iters += it2
             if residual > tol and not st & LINE_SEARCH_FAILED:
@@ -467,7 +482,7 @@ def solve_sample(
             status |= OUT_OF_RANGE
     if method == METHOD_ENERGY and n_z > 0:
         g = np.empty(n_z)
-        residual = _compat_residual(B, a_out, g)
+        residual = _compat_residual(B, a_out, g, gap)
         if residual <= tol:
             status |= CONVERGED
         elif not status & (MAX_ITER | LINE_SEARCH_FAILED):
@@ -498,7 +513,7 @@ FP_TOL, FP_RANK_TOL, FP_MIN_FZ = range(3)
 
 @njit(cache=True)
 def solve_batch(
-    J, TAU_DYN, pidx, active, wscale, eidx, X, C, Y, UK, NK, AS, RNG, IP, FP, START,
+    J, TAU_DYN, pidx, active, wscale, eidx, X, C, Y, UK, NK, AS, RNG, IP, FP, START, GAP,
     pos, rot, soles, nsole, OF, OI, COP, INSIDE,
 ):  # pragma: no cover - compiled
     """Loop :func:`solve_sample` and :func:`_contact_sample` over samples.
@@ -506,7 +521,8 @@ def solve_batch(
     Arguments are packed to keep the call overhead low (numba types every argument):
     ``IP`` int parameters (IP_* indices), ``FP`` float parameters (FP_*), ``RNG (m, 2)`` the
     laws' declared deflection ranges, ``START = [w_start, a_start]`` the start point of the
-    first sample. Outputs: ``OF (S, m_w + n_j + 3 m + 2) = [W, TAU, L, AD, PSI, RES, EQ]``,
+    first sample; ``GAP (S, m_w)`` closure gaps per sample (exact geometry) or ``(0, m_w)`` for
+    none. Outputs: ``OF (S, m_w + n_j + 3 m + 2) = [W, TAU, L, AD, PSI, RES, EQ]``,
     ``OI (S, 4) = [status, iterations, n_null, n_unresolved]``, ``COP``, ``INSIDE``. Later
     samples warm-start from the previous one when the active contact set is unchanged and
     ``IP[IP_WARM]``; ``START`` is overwritten with the last sample's solution. A sample whose
@@ -528,6 +544,8 @@ def solve_batch(
     rhi = np.ascontiguousarray(RNG[:, 1])
     prev_w = START[:mw].copy()
     prev_a = START[mw : mw + m].copy()
+    has_gap = GAP.shape[0] > 0
+    nogap = np.empty(0)
     for i in range(S):
         cols = active_columns(active[i], dim)
         if i == 0:
@@ -557,7 +575,7 @@ def solve_batch(
         st, it, res, eq, nz, nu = solve_sample(
             J[i], TAU_DYN[i], nb, pidx, cols, wscale, eidx, X, C, Y, UK, NK, AS, rlo, rhi,
             IP[IP_METHOD], FP[FP_TOL], IP[IP_MAX_ITER], FP[FP_RANK_TOL], prev_w, prev_a, start,
-            row[:mw], row[o_tau:o_l], row[o_l:o_a], row[o_a:o_psi], row[o_psi:o_res],
+            GAP[i] if has_gap else nogap, row[:mw], row[o_tau:o_l], row[o_l:o_a], row[o_a:o_psi], row[o_psi:o_res],
         )
         OI[i, 0] = st | _contact_sample(
             row[:mw], pos[i], rot[i], active[i], dim, IP[IP_FZ], IP[IP_MY], IP[IP_MX], soles, nsole, FP[FP_MIN_FZ],

@@ -12,9 +12,10 @@ assembly); they differ in how they pick the split of the total contact wrench:
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
+import pinocchio as pin
 
 from castigliano.dynamics import Dynamics, DynamicsTerms, check_state
 from castigliano.errors import InputError, UnknownNameError
@@ -79,6 +80,7 @@ class Estimator:
         self._stream: Stream | None = None
         mw, m = k * self._dim, self._eidx.size
         self._start = np.zeros(mw + m)  # [w, a] of the previous streaming sample
+        self._nogap = np.empty((0, mw))  # K.solve_batch's GAP when compatibility is linearized
         self._of_offsets = np.cumsum([0, mw, model.n_joints, m, m, m, 1, 1]).tolist()  # layout of K.solve_batch's OF
         self._of_size = self._of_offsets[-1]
         comps = model.wrench_components
@@ -217,7 +219,9 @@ class Estimator:
             b = np.concatenate([b, t.tau_joints[..., self._pidx]], axis=-1)
         return np.ascontiguousarray(A), np.ascontiguousarray(b)
 
-    def _solve(self, t: DynamicsTerms, active: np.ndarray, single: bool) -> dict[str, np.ndarray]:
+    def _solve(
+        self, t: DynamicsTerms, active: np.ndarray, single: bool, gap: np.ndarray | None = None
+    ) -> dict[str, np.ndarray]:
         S, k = active.shape
         OF = np.empty((S, self._of_size))
         OI = np.empty((S, 4), dtype=np.int64)
@@ -229,7 +233,7 @@ class Estimator:
         ip[K.IP_USE_START] = single and self.warm_start and prev is not None and bool((prev == active[0]).all())
         K.solve_batch(
             t.jacobian, t.tau, self._pidx, active, self._wscale, self._eidx, *self._laws, ip, self._fp,
-            self._start if single else self._start.copy(),
+            self._start if single else self._start.copy(), self._nogap if gap is None else gap,
             t.contact_position, t.contact_rotation, self._soles, self._nsole, OF, OI, COP, INSIDE,
         )  # fmt: skip
         if single:  # one-sample views, no leading axis
@@ -278,7 +282,7 @@ class Stream:
         self._prev_active = np.ones(k, dtype=bool)
         self._eval = e.dynamics._eval_into
         self._args = (
-            e._pidx, self._active, e._wscale, e._eidx, *e._laws, self._ip, e._fp, self._start,
+            e._pidx, self._active, e._wscale, e._eidx, *e._laws, self._ip, e._fp, self._start, e._nogap,
             self._pos, self._rot, e._soles, e._nsole, self._OF, self._OI, self._COP, self._INSIDE,
         )  # fmt: skip
         self._ip[K.IP_NB] = m.n_base
@@ -342,10 +346,142 @@ class EnergyEstimator(Estimator):
 
     ``z* = argmin sum_e Psi_e(l_e(z))`` over the feasible wrenches ``w = w_p + N z``; the
     stationarity conditions ``B^T a(l) = 0`` are the compatibility equations.
+
+    Args:
+        geometry: ``"linear"`` (default): compatibility linearized at the measured pose — the
+            deflections move the feet by ``J u = 0`` to first order; exact to ``O(a^2)``.
+            ``"exact"``: the motor-side configuration ``q_m = q (+) u`` (SEA joints at
+            ``q + a``, passive springs at rest, base and passive joints free) places every
+            active contact frame exactly where it is at ``q``; solved by fixed-point iterations
+            on the closure gap ``c = J u - r(u)`` (one kernel solve and one forward-kinematics
+            pass per iteration, docs/design.md §2). Batches and single samples; no ``stream()``.
+        geometry_tol: [m, rad] stop when the closure gap changes by less than this (1 nm). The
+            iterations converge linearly with a rate of about the largest deflection [rad]
+            (~0.1 on exo2d: 5-9 iterations).
+        geometry_max_iter: cap of the fixed-point iterations (samples still moving get MAX_ITER).
+        **options: see :class:`Estimator`.
     """
 
     method = "energy"
     _code = K.METHOD_ENERGY
+
+    def __init__(
+        self,
+        model: RobotModel,
+        *,
+        geometry: str = "linear",
+        geometry_tol: float = 1e-9,
+        geometry_max_iter: int = 25,
+        **options: Any,
+    ):
+        if geometry not in ("linear", "exact"):
+            raise InputError(f"must be 'linear' or 'exact', got {geometry!r}", parameter="geometry")
+        if not (np.isfinite(geometry_tol) and geometry_tol > 0):
+            raise InputError(f"must be > 0, got {geometry_tol}", parameter="geometry_tol")
+        if int(geometry_max_iter) < 1:
+            raise InputError(f"must be >= 1, got {geometry_max_iter}", parameter="geometry_max_iter")
+        super().__init__(model, **options)
+        self.geometry = geometry
+        self.geometry_tol = float(geometry_tol)
+        self.geometry_max_iter = int(geometry_max_iter)
+        self.geometry_iterations = 0  # fixed-point iterations of the last exact-geometry call
+        if geometry == "exact":
+            self.method = "energy_exact"
+            self._gdata = model.pin.createData()
+
+    def estimate(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, contacts: ContactSpec = None) -> Estimate:
+        if self.geometry == "linear":
+            return super().estimate(q, qd, qdd, contacts)
+        q, qd, qdd = check_state(self.model, q, qd, qdd)
+        if q.ndim != 1:
+            raise InputError("estimate() takes one sample; use estimate_batch() for arrays", parameter="q")
+        act = None if contacts is None else self._active(contacts, None)[None, :]
+        return self.estimate_batch(q[None], qd[None], qdd[None], act)[0]
+
+    def stream(self) -> Stream:
+        if self.geometry == "exact":
+            raise InputError(
+                "geometry='exact' needs forward kinematics per iteration: use estimate()/estimate_batch()",
+                parameter="geometry",
+            )
+        return super().stream()
+
+    def estimate_batch(
+        self,
+        Q: np.ndarray,
+        QD: np.ndarray,
+        QDD: np.ndarray,
+        contacts: ContactSpec = None,
+        *,
+        progress: Callable[[int], None] | None = None,
+    ) -> Estimate:
+        if self.geometry == "linear":
+            return super().estimate_batch(Q, QD, QDD, contacts, progress=progress)
+        Q, QD, QDD = check_state(self.model, Q, QD, QDD)
+        if Q.ndim != 2:
+            raise InputError("estimate_batch() takes arrays of samples (S, n)", parameter="q")
+        active = self._active(contacts, Q.shape[0])
+        terms = self.dynamics.batch(Q, QD, QDD, check=False, progress=progress)
+        gap = np.zeros((Q.shape[0], self._k * self._dim))
+        moving = np.ones(Q.shape[0], dtype=bool)
+        for it in range(1, self.geometry_max_iter + 1):
+            out = self._solve(terms, active, False, gap)
+            new = self._closure_gap(Q, terms, active, out, gap, moving)
+            change = np.abs(new - gap).max(axis=1)
+            gap = new
+            moving &= change > self.geometry_tol  # settled samples keep their gap
+            self.geometry_iterations = it
+            if not moving.any():
+                break
+        if moving.any():  # one more solve with the last gap; flag what still moved
+            out = self._solve(terms, active, False, gap)
+            out["ST"][moving] |= K.MAX_ITER
+        return self._assemble(terms, active, out)
+
+    def _closure_gap(
+        self,
+        Q: np.ndarray,
+        terms: DynamicsTerms,
+        active: np.ndarray,
+        out: dict[str, np.ndarray],
+        gap_used: np.ndarray,
+        rows_mask: np.ndarray,
+    ) -> np.ndarray:
+        """The next closure gap ``c' = J u - r(u) = c - r(u)`` per sample, ``r(u)`` the displacement
+        of the contact frames at ``q_m = q (+) u``. The solve with gap ``c`` makes ``c - J_c a``
+        lie in the range of the free columns (base, passive joints), so ``J u = c`` exactly with
+        their least-squares displacement; the fixed point ``c' = c`` is the exact closure ``r = 0``."""
+        m = self.model
+        pm, data = m.pin, self._gdata
+        nb, dim, k = m.n_base, self._dim, self._k
+        rows = np.asarray(m.wrench_rows)
+        ei = nb + self._eidx
+        free = np.concatenate([np.arange(nb), nb + self._pidx]).astype(int)
+        fids = [c.frame_id for c in m.contacts]
+        gap = gap_used.copy()
+        A, NZ = out["AD"], out["NZ"]
+        for i in np.flatnonzero(rows_mask):
+            if NZ[i] == 0 or not np.isfinite(A[i]).all():  # determinate: nothing to close
+                continue
+            cols = np.flatnonzero(np.repeat(active[i], dim))
+            J = terms.jacobian[i][cols]
+            u = np.zeros(m.nv)
+            u[ei] = A[i]
+            rhs = gap_used[i, cols] - J[:, ei] @ A[i]
+            u[free] = np.linalg.lstsq(J[:, free], rhs, rcond=None)[0]
+            pin.framesForwardKinematics(pm, data, pin.integrate(pm, Q[i], u))
+            r = np.empty(k * dim)
+            for c, fid in enumerate(fids):
+                if not active[i, c]:
+                    continue
+                M = data.oMf[fid]
+                d6 = np.concatenate(
+                    [M.translation - terms.contact_position[i, c],
+                     pin.log3(M.rotation @ terms.contact_rotation[i, c].T)]
+                )  # fmt: skip
+                r[c * dim : (c + 1) * dim] = d6[rows]
+            gap[i, cols] = J @ u - r[cols]
+        return gap
 
 
 ESTIMATORS: dict[str, type[Estimator]] = {"pinv": PinvEstimator, "energy": EnergyEstimator}

@@ -1,0 +1,121 @@
+"""Exact (geometrically nonlinear) compatibility: EnergyEstimator(geometry="exact").
+
+The defining property: at the solution, the motor-side configuration ``q_m = q (+) u`` (SEA
+joints at ``q + a``, passive springs at rest, base and passive joints free) puts every active
+contact frame exactly where it is at ``q``. Checked directly, against an independent
+least-squares oracle, and by its limits (determinate case, small deflections).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from scipy.optimize import least_squares
+
+import castigliano as cg
+from biped import stance_configuration, write_biped
+from castigliano.sensitivity import perturbed_model, scale_laws
+from conftest import random_stances, stance_q
+from tolerances import SOLVER, rel_err
+
+
+def closure_error(model: cg.RobotModel, q: np.ndarray, est: cg.Estimate) -> float:
+    """max over contacts of the best rigid-base closure error [m, rad] of the motor-side pose."""
+    nb = model.n_base
+    data = model.pin.createData()
+
+    def frames(qq: np.ndarray) -> list[pin.SE3]:
+        pin.framesForwardKinematics(model.pin, data, qq)
+        return [data.oMf[c.frame_id].copy() for c in model.contacts]
+
+    ref = frames(q)
+    u = np.zeros(model.nv)
+    u[nb + model.element_indices] = est.deflection
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        u[:nb] = x
+        return np.concatenate(
+            [pin.log6(r.actInv(f)).vector for r, f in zip(ref, frames(pin.integrate(model.pin, q, u)))]
+        )
+
+    sol = least_squares(residual, np.zeros(nb), xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    return float(np.abs(sol.fun).max())
+
+
+def test_exact_geometry_closes_the_chain(model: cg.RobotModel) -> None:
+    Q, QD, QDD = random_stances(model, 20, seed=3)
+    lin = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
+    ex = cg.EnergyEstimator(model, geometry="exact").estimate_batch(Q, QD, QDD)
+    assert ex.method == "energy_exact"
+    assert np.array_equal(ex.ok, lin.ok)  # converged wherever the linearized solve did (the rest: tensile contacts)
+    for i in range(len(Q)):
+        assert closure_error(model, Q[i], ex[i]) < 1e-9  # [m]: exact closure
+        assert closure_error(model, Q[i], lin[i]) > 1e-5  # linearized: O(a^2) ~ 0.1 mm left open
+    # same equilibrium: the total wrench and the base rows are untouched
+    tot = lambda e: e.wrench.sum(axis=1)  # noqa: E731
+    assert rel_err(tot(ex)[:, [0, 1]], tot(lin)[:, [0, 1]]) < SOLVER
+
+
+def test_exact_geometry_matches_an_independent_least_squares_oracle(model: cg.RobotModel) -> None:
+    """Unknowns (w, base displacement): base rows of the equations of motion + exact closure."""
+    Q, QD, QDD = random_stances(model, 3, seed=5)
+    ex = cg.EnergyEstimator(model, geometry="exact").estimate_batch(Q, QD, QDD)
+    dyn = cg.Dynamics(model)
+    data = model.pin.createData()
+    fids = [c.frame_id for c in model.contacts]
+    ei = model.n_base + model.element_indices
+    for i in range(len(Q)):
+        T = dyn(Q[i], QD[i], QDD[i])
+        pin.framesForwardKinematics(model.pin, data, Q[i])
+        ref = [data.oMf[f].copy() for f in fids]
+
+        def residual(x: np.ndarray, T=T, q=Q[i], ref=ref) -> np.ndarray:  # type: ignore[no-untyped-def]
+            w, db = x[:6], x[6:]
+            loads = T.tau[ei] - (T.jacobian.T @ w)[ei]
+            u = np.zeros(model.nv)
+            u[:3] = db
+            u[ei] = [e.law.deflection(l) for e, l in zip(model.elements, loads)]
+            pin.framesForwardKinematics(model.pin, data, pin.integrate(model.pin, q, u))
+            close = [pin.log6(r.actInv(data.oMf[f])).vector[[0, 2, 4]] for r, f in zip(ref, fids)]
+            return np.concatenate([(T.jacobian[:, :3].T @ w - T.tau[:3]) / 100.0, 1e3 * np.concatenate(close)])
+
+        x0 = np.concatenate([ex.wrench[i].ravel() * 1.01, np.zeros(3)])
+        sol = least_squares(residual, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        assert rel_err(ex.wrench[i].ravel(), sol.x[:6]) < 1e-7
+
+
+def test_exact_equals_linear_in_single_stance(model: cg.RobotModel) -> None:
+    Q, QD, QDD = random_stances(model, 5, seed=1)
+    C = np.tile([True, False], (5, 1))
+    lin = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD, contacts=C)
+    ex = cg.EnergyEstimator(model, geometry="exact").estimate_batch(Q, QD, QDD, contacts=C)
+    assert np.array_equal(ex.wrench, lin.wrench)
+
+
+def test_the_correction_is_second_order_in_the_deflections(model: cg.RobotModel) -> None:
+    """Ten times stiffer springs: deflections /10, closure gap /100, split correction ~/10."""
+    q = stance_q(model, (0.03, 0.88, 0.05), -0.15, 0.15)
+    z = np.zeros(model.nv)
+    diffs = []
+    for f in (1.0, 10.0):
+        m = perturbed_model(model, scale_laws(f, lambda j: True))
+        lin = cg.EnergyEstimator(m).estimate(q, z, z)
+        ex = cg.EnergyEstimator(m, geometry="exact").estimate(q, z, z)
+        diffs.append(np.abs(ex.wrench - lin.wrench).max())
+    assert 5.0 < diffs[0] / diffs[1] < 20.0
+
+
+def test_exact_geometry_on_the_spatial_biped(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    model = cg.load_model(write_biped(tmp_path))
+    q = stance_configuration(model, knee=0.8, step=0.12, lean=0.05)
+    z = np.zeros(model.nv)
+    ex = cg.EnergyEstimator(model, geometry="exact").estimate(q, z, z)
+    assert ex.ok and closure_error(model, q, ex) < 1e-9
+
+
+def test_exact_geometry_options_are_checked(model: cg.RobotModel) -> None:
+    with pytest.raises(cg.InputError, match="geometry"):
+        cg.EnergyEstimator(model, geometry="nonlinear")
+    with pytest.raises(cg.InputError, match="forward kinematics"):
+        cg.EnergyEstimator(model, geometry="exact").stream()
