@@ -110,7 +110,9 @@ def estimate(
     log: Path = typer.Argument(..., help="log file (.parquet, .csv or .csv.gz), schema in docs/log-format.md"),
     model: str = typer.Option("exo2d", "--model", "-m", help=MODEL_HELP),
     output: Path = typer.Option(..., "--output", "-o", help="estimate table (.parquet, .csv or .csv.gz)"),
-    method: str = typer.Option("all", help="energy | pinv | nlp | all (= energy,pinv), or a comma-separated list"),
+    method: str = typer.Option(
+        "all", help="energy | energy_exact (exact geometry, slower) | pinv | nlp | all (= energy,pinv), or a list a,b"
+    ),
     cutoff: float | None = typer.Option(None, help="low-pass cutoff of the encoder signals [Hz] (default: see docs)"),
 ) -> None:
     """Estimate contact wrenches and spring loads for every row of a log.

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import html
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -66,63 +67,66 @@ def simulate_scenario(
         )
 
 
+METHODS = ("energy", "energy_exact", "pinv")
+
+
 def _headline_table(rows: list[dict[str, Any]]) -> Table:
     tab = Table(
-        title="headline figures (energy vs pinv; reference: force plates and SEA torques from the encoders)",
+        title="headline figures (reference: force plates and SEA torques from the encoders; "
+        "energy = linearized compatibility, exact = exact geometry)",
         title_justify="left",
     )
     heads = (
         "scenario",
-        "Fz RMSE energy\n[% BW]",
-        "Fz RMSE pinv\n[% BW]",
-        "pinv/energy\nRMSE (split)",
-        "knee+ankle torque\nRMSE [% peak]",
-        "hip torque\nRMSE [% peak]",
-        "rows ok\n[%]",
+        "Fz RMSE [% BW]\nenergy / exact / pinv",
+        "pinv / energy\nRMSE (split)",
+        "knee+ankle RMSE [% peak]\nenergy / exact",
+        "hip RMSE [% peak]\nenergy / exact",
+        "rows ok [%]",
     )
     for c in heads:
         tab.add_column(c, justify="left" if c == "scenario" else "right")
     for r in rows:
+        e, x, p = r["energy"], r.get("energy_exact", {}), r["pinv"]
         tab.add_row(
             r["scenario"],
-            f"{r['fz_energy']:.2f}",
-            f"{r['fz_pinv']:.2f}",
+            f"{e['fz']:.2f} / {x.get('fz', float('nan')):.2f} / {p['fz']:.2f}",
             f"{r['ratio']:.1f}x",
-            f"{r['tau_knee_ankle']:.2f}",
-            f"{r['tau_hip']:.2f}",
+            f"{e['tau_knee_ankle']:.2f} / {x.get('tau_knee_ankle', float('nan')):.2f}",
+            f"{e['tau_hip']:.2f} / {x.get('tau_hip', float('nan')):.2f}",
             f"{r['ok']:.2f}",
         )
     return tab
 
 
-def headline(table: pd.DataFrame) -> dict[str, float]:
-    """Headline figures of a validation table (all rows, energy vs pinv).
-
-    Worst-contact Fz RMSE [% BW] per method; the median pinv/energy RMSE ratio over the
-    per-contact wrench components (all of which the split decides in double stance); the worst
-    SEA torque RMSE [% of that joint's peak] of the knees and ankles and of the hips (the hips
-    carry only a few N m in stance, so a fixed error is a large share of their peak).
-    """
+def method_headline(table: pd.DataFrame, method: str) -> dict[str, float]:
+    """Worst-contact Fz RMSE [% BW] and the worst SEA torque RMSE [% of that joint's peak] of the
+    knees and ankles and of the hips (the hips carry only a few N m in stance, so a fixed error
+    is a large share of their peak) for one method of a validation table."""
     t = table[table["phase"] == "all"] if "phase" in table.columns else table
+    t = t[t["method"] == method]
     q = t["quantity"]
 
-    def worst(method: str, mask: pd.Series, col: str) -> float:
-        sel = t[(t["method"] == method) & mask]
-        return float(sel[col].max()) if len(sel) else float("nan")
+    def worst(mask: pd.Series, col: str) -> float:
+        return float(t.loc[mask, col].max()) if mask.any() else float("nan")
 
-    wrench = q.str.match(r"^[^.]+\.[FM][xyz]$") & ~q.str.startswith("total.")
-    e = t[wrench & (t["method"] == "energy")].set_index("quantity")["rmse"]
-    p = t[wrench & (t["method"] == "pinv")].set_index("quantity")["rmse"]
-    common = e.index.intersection(p.index)
-    ratio = float(np.median(p[common] / e[common])) if len(common) else float("nan")
-    fz = q.str.endswith(".Fz") & ~q.str.startswith("total.")
     return {
-        "fz_energy": worst("energy", fz, "rmse_pct_bw"),
-        "fz_pinv": worst("pinv", fz, "rmse_pct_bw"),
-        "ratio": ratio,
-        "tau_knee_ankle": worst("energy", q.str.match(r"^tau\..*(knee|ankle)$"), "rmse_pct_peak"),
-        "tau_hip": worst("energy", q.str.match(r"^tau\..*hip$"), "rmse_pct_peak"),
+        "fz": worst(q.str.endswith(".Fz") & ~q.str.startswith("total."), "rmse_pct_bw"),
+        "tau_knee_ankle": worst(q.str.match(r"^tau\..*(knee|ankle)$"), "rmse_pct_peak"),
+        "tau_hip": worst(q.str.match(r"^tau\..*hip$"), "rmse_pct_peak"),
     }
+
+
+def split_ratio(table: pd.DataFrame, a: str = "pinv", b: str = "energy") -> float:
+    """Median RMSE ratio ``a / b`` over the per-contact wrench components (all decided by the
+    split in double stance)."""
+    t = table[table["phase"] == "all"] if "phase" in table.columns else table
+    q = t["quantity"]
+    wrench = q.str.match(r"^[^.]+\.[FM][xyz]$") & ~q.str.startswith("total.")
+    ea = t[wrench & (t["method"] == a)].set_index("quantity")["rmse"]
+    eb = t[wrench & (t["method"] == b)].set_index("quantity")["rmse"]
+    common = ea.index.intersection(eb.index)
+    return float(np.median(ea[common] / eb[common])) if len(common) else float("nan")
 
 
 def sensitivity_outputs(res: Any, out: Path) -> str:
@@ -159,7 +163,7 @@ def run_main_job(
     from castigliano.sensitivity import default_perturbations, run_sensitivity
     from castigliano.validation import validate
 
-    con = console or Console()
+    con = console or Console(width=None if sys.stdout.isatty() else 120)
     m = load_model(model) if isinstance(model, str) else model
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -178,7 +182,7 @@ def run_main_job(
         con.print(f"\n[bold]{sc}[/bold]: {len(run.log)} rows simulated")
         con.print(str(run.sanity))
         sections.append((f"bench sanity: {sc}", f"<pre>{html.escape(str(run.sanity))}</pre>"))
-        est = estimate_log(run.log, m, ("energy", "pinv"))
+        est = estimate_log(run.log, m, METHODS)
         write_table(est.table, out / f"{sc}-estimates.parquet")
         scored = _scored_rows(est.table)
         v = validate(est.table, reference="meas", weight=m.weight, rows=scored)
@@ -186,9 +190,10 @@ def run_main_job(
         t = v.table.copy()
         t.insert(0, "scenario", sc)
         metrics.append(t)
-        h = headline(v.table)
         ok = est.table["energy.ok"].to_numpy()[scored]
-        rows.append({"scenario": sc, **h, "ok": 100.0 * float(ok.mean())})
+        row: dict[str, Any] = {"scenario": sc, "ratio": split_ratio(v.table), "ok": 100.0 * float(ok.mean())}
+        row.update({meth: method_headline(v.table, meth) for meth in METHODS})
+        rows.append(row)
         con.print(str(v))
     pd.concat(metrics, ignore_index=True).to_csv(out / "metrics.csv", index=False)
     if sensitivity and "config2" in logs:

@@ -47,13 +47,16 @@ class EstimateRun:
 
 
 def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:
-    """``"energy"``, ``"pinv"``, ``"all"`` or a comma-separated list / sequence of those."""
+    """``"energy"``, ``"energy_exact"``, ``"pinv"``, ``"nlp"``, ``"all"`` (= energy, pinv) or a
+    comma-separated list / sequence of those."""
     items = [m.strip() for m in methods.split(",")] if isinstance(methods, str) else [str(m) for m in methods]
     out: list[str] = []
     for m in items:
         for name in METHODS if m == "all" else (m,):
-            if name not in (*METHODS, "nlp"):
-                raise InputError(f"unknown method {name!r}; use energy, pinv, nlp or all", parameter="method")
+            if name not in (*METHODS, "energy_exact", "nlp"):
+                raise InputError(
+                    f"unknown method {name!r}; use energy, energy_exact, pinv, nlp or all", parameter="method"
+                )
             if name not in out:
                 out.append(name)
     if not out:

@@ -31,10 +31,16 @@ _REF_STYLE = dict(color="black", lw=1.3, ls="-", zorder=3)
 _METHOD_STYLES: dict[str, dict[str, Any]] = {
     "pinv": dict(color="tab:orange", lw=1.1, ls="--", zorder=4),
     "energy": dict(color="tab:blue", lw=1.1, ls="-", zorder=5),
+    "energy_exact": dict(color="tab:green", lw=1.0, ls="-", zorder=6),
     "nlp": dict(color="tab:green", lw=1.0, ls=":", zorder=6),
 }
 _OTHER_COLORS = ("tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
-_METHOD_LABELS = {"pinv": "pseudo-inverse", "energy": "estimated (energy)", "nlp": "estimated (NLP)"}
+_METHOD_LABELS = {
+    "pinv": "pseudo-inverse",
+    "energy": "estimated (energy)",
+    "energy_exact": "estimated (energy, exact geometry)",
+    "nlp": "estimated (NLP)",
+}
 _REF_LABELS = {"meas": "measured", "true": "true (simulation)"}
 _PHASE_COLORS = ("#e8eef7", "#f7efe3", "#e9f4e6", "#f4e6ef", "#efefef", "#f7f5dc", "#e3f3f4", "#f1e8f8")
 

@@ -488,11 +488,16 @@ ESTIMATORS: dict[str, type[Estimator]] = {"pinv": PinvEstimator, "energy": Energ
 
 
 def make_estimator(method: str, model: RobotModel, **options: object) -> Estimator:
-    """An estimator by name: ``"energy"``, ``"pinv"`` or ``"nlp"`` (needs the ``nlp`` extra)."""
+    """An estimator by name: ``"energy"``, ``"energy_exact"`` (exact geometry), ``"pinv"`` or
+    ``"nlp"`` (needs the ``nlp`` extra)."""
     if method == "nlp":
         from castigliano.estimators.nlp import NlpEstimator
 
         return NlpEstimator(model, **options)  # type: ignore[arg-type]
+    if method == "energy_exact":
+        return EnergyEstimator(model, geometry="exact", **options)  # type: ignore[arg-type]
     if method not in ESTIMATORS:
-        raise InputError(f"unknown method {method!r}; use 'energy', 'pinv' or 'nlp'", parameter="method")
+        raise InputError(
+            f"unknown method {method!r}; use 'energy', 'energy_exact', 'pinv' or 'nlp'", parameter="method"
+        )
     return ESTIMATORS[method](model, **options)  # type: ignore[arg-type]
