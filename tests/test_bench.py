@@ -223,3 +223,34 @@ def test_energy_beats_pinv_on_true_kinematics(model: cg.RobotModel, scenario: st
         for c in ("left", "right"):
             assert chk.wrench_rmse["pinv"][f"{c}.Fx"] >= 10 * chk.wrench_rmse["energy"][f"{c}.Fx"]
         assert chk.fz_rel("pinv") >= 10 * chk.fz_rel("energy")
+
+
+# -- the step scenario (short) --------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def step_run(model: cg.RobotModel) -> bench.BenchRun:
+    """One short step of the right foot: 2 s settle, unload, lift 3 cm, hold, land, reload."""
+    cyc = bench.StepCycle("right", 0.3, unload=1.0, lift=0.6, hold=0.3, lower=0.6, load=1.0, height=0.03)
+    sc = bench.Scenario("step-test", "test: one short step", {"left": 0.0, "right": 0.0}, (0.04, 0.87, 0.05),
+                        steps=(cyc,), duration=cyc.end + 0.3, settle=2.0)  # fmt: skip
+    return bench.simulate(model, sc, seed=5)
+
+
+def test_step_lifts_and_lands(step_run: bench.BenchRun, model: cg.RobotModel) -> None:
+    log = step_run.log
+    assert {"settle", "double", "unloading_right", "single_left", "loading_right"} <= set(log.phase)
+    flag = log["contact.right"].to_numpy()
+    assert flag[0] == 1 and flag[-1] == 1 and (flag == 0).any()  # a lift-off and a touchdown
+    assert np.count_nonzero(np.diff(flag.astype(int)) != 0) == 2
+    groups = bench.phase_groups(log, model.contact_names)
+    fz = (log["meas.left.Fz"] + log["meas.right.Fz"]).to_numpy()
+    for g in ("double (settled)", "single stance"):
+        sel = groups[g]
+        assert sel.sum() > 200, g
+        assert abs(fz[sel].mean() - model.weight) < 5e-3 * model.weight, g
+    air = groups["single stance"]
+    assert np.abs(log["meas.right.Fz"].to_numpy()[air]).max() < 0.5  # the swing plate reads ~0
+    assert (log["true.contact.right"].to_numpy()[air] == 0).all()
+    assert step_run.sanity.drift["left"] < MAX_DRIFT and step_run.sanity.tilt["left"] < MAX_TILT
+    # the landed foot rolls flat and settles within ~0.2 mm (this short cycle lands harder than
+    # the `step` scenario, whose feet stay within 0.01 mm / 0.2 mrad); the slip limit is 1 mm
+    assert step_run.sanity.drift["right"] < 5 * MAX_DRIFT and step_run.sanity.tilt["right"] < MAX_TILT

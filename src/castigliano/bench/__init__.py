@@ -12,7 +12,7 @@ truth); MuJoCo is imported lazily, only when a simulation is built, so that this
 See ``docs/bench.md``.
 """
 
-from castigliano.bench.check import TruthCheck, true_state, truth_check
+from castigliano.bench.check import GROUPS, TruthCheck, phase_groups, true_state, truth_check
 from castigliano.bench.controller import Controller, PostureGains
 from castigliano.bench.mjcf import ContactSettings, FootBox, PlateSpec, build_mjcf, foot_boxes, plates_under_feet
 from castigliano.bench.scenarios import SCENARIOS, Scenario, StepCycle, Wave, get_scenario
@@ -20,6 +20,7 @@ from castigliano.bench.sensors import SensorModel
 from castigliano.bench.simulate import BenchRun, SanityReport, contact_wrenches, import_mujoco, plate_wrench, simulate
 
 __all__ = [
+    "GROUPS",
     "SCENARIOS",
     "BenchRun",
     "ContactSettings",
@@ -38,6 +39,7 @@ __all__ = [
     "foot_boxes",
     "get_scenario",
     "import_mujoco",
+    "phase_groups",
     "plate_wrench",
     "plates_under_feet",
     "simulate",

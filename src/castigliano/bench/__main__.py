@@ -1,6 +1,6 @@
 """``python -m castigliano.bench [scenario ...]``: simulate, print the sanity report and the
-true-kinematics estimator check (the table of ``docs/bench.md``). Default: config1, config2,
-dynamic (``step`` is not reliable yet, see ``docs/bench.md``)."""
+true-kinematics estimator check (the tables of ``docs/bench.md``). Default: config1, config2,
+dynamic (``step`` on request: its table is per phase group, see ``docs/bench.md``)."""
 
 from __future__ import annotations
 

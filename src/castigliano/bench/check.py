@@ -9,6 +9,7 @@ Nothing of the bench is tuned to the estimator: this only reads the log.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,7 +46,10 @@ class TruthCheck:
         wrench_rmse: ``{method: {"left.Fz": rmse, ...}}`` [N | N m].
         torque_rel: ``{method: max over SEA joints of rmse(tau) / peak |true tau|}`` [-].
         torque_rmse: ``{method: {joint: rmse}}`` [N m | N].
-        per_phase: ``{phase: {"energy": rmse Fz / W, "pinv": ...}}`` (all contacts pooled).
+        per_phase: ``{phase: {"energy": rmse Fz / W, "pinv": ..., "n": samples}}`` (worst contact).
+        per_group: ``{group: {"n": samples, "<method>.Fz/W": worst-contact RMSE(Fz) / W [-],
+            "<method>.Fx": worst-contact RMSE(Fx) [N], "<method>.tau": worst-joint RMSE of the SEA
+            torques [N m]}}`` over the groups of :data:`GROUPS` (see :func:`phase_groups`).
     """
 
     scenario: str
@@ -55,6 +59,7 @@ class TruthCheck:
     torque_rel: dict[str, float]
     torque_rmse: dict[str, dict[str, float]]
     per_phase: dict[str, dict[str, float]] = field(default_factory=dict)
+    per_group: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def fz_rel(self, method: str) -> float:
         """max over contacts of RMSE(Fz) / weight [-]."""
@@ -74,7 +79,51 @@ class TruthCheck:
                 f"  phase {ph:<18} Fz RMSE/W: energy {100 * v['energy']:.3f} %, "
                 f"pinv {100 * v['pinv']:.3f} %  (n={int(v['n'])})"
             )
+        if self.per_group:
+            lines.append(
+                f"  {'group':<24}{'n':>7}  {'Fz/W % energy':>14}{'pinv':>8}  {'Fx N energy':>12}{'pinv':>8}"
+                f"  {'tau N m energy':>15}{'pinv':>8}"
+            )
+            for g, v in self.per_group.items():
+                if not v["n"]:
+                    continue
+                lines.append(
+                    f"  {g:<24}{int(v['n']):>7}  {100 * v['energy.Fz/W']:>14.3f}{100 * v['pinv.Fz/W']:>8.3f}"
+                    f"  {v['energy.Fx']:>12.3f}{v['pinv.Fx']:>8.3f}  {v['energy.tau']:>15.3f}{v['pinv.tau']:>8.3f}"
+                )
         return "\n".join(lines)
+
+
+#: the groups of :func:`phase_groups`, in print order.
+GROUPS = ("double (settled)", "unloading/loading", "single stance", "contact change +/-50 ms")
+
+
+def phase_groups(log: pd.DataFrame, contacts: tuple[str, ...], window: float = 0.05) -> dict[str, np.ndarray]:
+    """Boolean masks over the log rows: samples within ``window`` [s] of a change of any
+    ``true.contact.<c>`` (after the settle) form ``"contact change +/-50 ms"``; the other groups
+    are the ``phase`` labels without those samples: ``double``, ``unloading_*``/``loading_*``
+    and ``single_*``."""
+    t = log["time"].to_numpy()
+    ph = log["phase"].to_numpy().astype(str)
+    settled = ph != "settle"
+    near = np.zeros(t.size, dtype=bool)
+    for c in contacts:
+        flag = log[f"true.contact.{c}"].to_numpy().astype(int)
+        for k in np.flatnonzero(np.diff(flag) != 0) + 1:
+            if settled[k]:
+                near |= np.abs(t - t[k]) <= window + 1e-9
+    near &= settled
+    trans = np.char.startswith(ph, "unloading_") | np.char.startswith(ph, "loading_")
+    return {
+        GROUPS[0]: (ph == "double") & ~near,
+        GROUPS[1]: trans & ~near,
+        GROUPS[2]: np.char.startswith(ph, "single_") & ~near,
+        GROUPS[3]: near,
+    }
+
+
+def _rmse(estimate: object, truth: pd.Series, sel: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((np.asarray(estimate)[sel] - truth.to_numpy()[sel]) ** 2)))
 
 
 def truth_check(model: RobotModel, log: pd.DataFrame, *, scenario: str = "", skip_settle: bool = True) -> TruthCheck:
@@ -123,4 +172,22 @@ def truth_check(model: RobotModel, log: pd.DataFrame, *, scenario: str = "", ski
                 ]
                 row[m] = max(float(np.sqrt(np.mean(x**2))) for x in errs) / W
             per_phase[str(p)] = row
-    return TruthCheck(scenario, int(idx.size), model.weight, wr, trel, tq, per_phase)
+    per_group: dict[str, dict[str, float]] = {}
+    if "phase" in log:
+        masks = phase_groups(log, model.contact_names)
+        for gname, mask in masks.items():
+            sel = mask[idx]
+            row = {"n": float(sel.sum())}
+            for m, e in est.items():
+                if not sel.any():
+                    row.update({f"{m}.Fz/W": math.nan, f"{m}.Fx": math.nan, f"{m}.tau": math.nan})
+                    continue
+
+                row[f"{m}.Fz/W"] = (
+                    max(_rmse(e.component(c, "Fz"), sub[f"true.{c}.Fz"], sel) for c in model.contact_names)
+                    / model.weight
+                )
+                row[f"{m}.Fx"] = max(_rmse(e.component(c, "Fx"), sub[f"true.{c}.Fx"], sel) for c in model.contact_names)
+                row[f"{m}.tau"] = max(_rmse(e.torque(j), sub[f"true.tau.{j}"], sel) for j in seas)
+            per_group[gname] = row
+    return TruthCheck(scenario, int(idx.size), model.weight, wr, trel, tq, per_phase, per_group)

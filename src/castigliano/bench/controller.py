@@ -14,21 +14,25 @@ deflect only under load (no pre-stress). ``base_meas``: pitch from the IMU, ``x,
 stance-foot kinematics of the link encoders (``base = sole - FK_leg(pitch, hip, knee, ankle)``,
 averaged over the feet the controller believes in contact, slides taken at zero).
 
-Steps (:class:`~castigliano.bench.scenarios.StepCycle`): to unload a foot the controller blends
-that leg's base reference from ``base_cmd`` to ``base_des`` (``s: 0 -> 1``): at ``s = 1`` its
-motor pose equals its link pose, its springs carry only the leg itself and the other leg takes
-the body. Then the foot target rises ``height``, holds, comes down; on touchdown (plate ``Fz`` above
-a threshold) the controller re-measures where the foot landed (kinematics from the stance foot)
-and uses that as the foot target; finally ``s: 1 -> 0`` reloads the leg. During the blends the
-motor pose of the two legs is not one closed chain: the controller deliberately sets an
-internal force (that is how a weight shift between two feet at the same x is made), which no
-estimator working from link kinematics alone can observe.
+Steps (:class:`~castigliano.bench.scenarios.StepCycle`, event-driven): during ``unload``
+(``s: 0 -> 1``) a weight-transfer feed-forward (``transfer``, built from the model by
+``bench.simulate``) offsets the motors by ``law^-1(tau(beta(s))) - law^-1(tau(1/2))``, so that the
+stance leg's springs take the body and the swing leg's springs end up holding only the leg
+(``law^-1(g_leg)``) while the link pose stays put. Then the foot target rises ``height``, holds,
+comes down to ``clearance`` and descends slowly until the plate reports the touchdown. In the air
+the swing leg's IK uses the measured (low-passed) base instead of ``base_cmd``, so the foot is
+placed in the world. On touchdown the controller re-measures where the foot landed (kinematics
+from the stance foot), ramps the IK target there over ``retarget_time`` (never a step: the
+damping injection differentiates the reference), and ``load`` (``s: 1 -> 0``) reloads the leg.
+During the blends the motor pose of the two legs is not one closed chain: the controller
+deliberately sets an internal force (that is how a weight shift between two feet at the same x
+is made), which no estimator working from link kinematics alone can observe.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,6 +62,13 @@ class PostureGains:
         limit: clamp of the correction ``|base_cmd - base_des|`` [m, m, rad].
         liftoff_force: the controller flags a foot off the plate below this measured ``Fz`` [N].
         touchdown_force: and on the plate again above this one [N].
+        retarget_time: after a touchdown the swing foot's IK target moves from the scheduled
+            target to the re-measured landing point along a C2 ramp of this duration [s] (a jump
+            would be differentiated by the damping injection's ``qd_ref``: ``Kv / dt`` = 50 x).
+        base_cutoff: low-pass cut-off of the measured base pose that the swing leg's IK uses while
+            the foot is in the air (foot placement in the world) [Hz].
+        feedforward: use the controller's weight-transfer feed-forward (``Controller.transfer``)
+            when one is given.
     """
 
     kp: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -68,6 +79,9 @@ class PostureGains:
     limit: tuple[float, float, float] = (0.06, 0.10, 0.25)
     liftoff_force: float = 5.0
     touchdown_force: float = 15.0
+    retarget_time: float = 0.1
+    base_cutoff: float = 2.0
+    feedforward: bool = True
 
 
 def sole_offset(
@@ -91,6 +105,20 @@ def sole_offset(
 class _FootState:
     target_x: float  # [m] where the controller believes the sole point is (or goes)
     contact: bool = True  # the controller's contact flag
+    # re-target ramp after a touchdown: from (x, z) at time t0 to (target_x, 0) over `ramp` s
+    ramp_from: tuple[float, float] | None = None
+    ramp_t0: float = 0.0
+
+    def target(self, t: float, ramp: float, dz: float) -> tuple[float, float]:
+        """IK target of the sole point ``(x, z)`` at time ``t`` [s]; ``dz``: scheduled height [m]."""
+        if self.ramp_from is None:
+            return self.target_x, dz
+        r = smoothstep((t - self.ramp_t0) / ramp) if ramp > 0 else 1.0
+        if r >= 1.0:
+            self.ramp_from = None
+            return self.target_x, dz
+        x0, z0 = self.ramp_from
+        return x0 + r * (self.target_x - x0), z0 + r * (dz - z0)
 
 
 @dataclass
@@ -114,6 +142,11 @@ class Controller:
         sea_joints: SEA joint names in the order of ``q_motor``.
         dt: control period [s].
         gains: posture loop gains.
+        transfer: weight-transfer feed-forward ``(q_sea, pitch, swing, s, air) -> motor offsets`` [rad]
+            (SEA order) that move the static load from the swing foot to the stance foot at blend
+            ``s`` (zero at ``s = 0``; at ``s = 1`` the swing leg's springs hold the leg itself:
+            ``law^-1(g_leg)``); see ``castigliano.bench.simulate._transfer_deflections``.
+            ``None``: the older scheme (the swing leg's base reference blended to ``base_des``).
     """
 
     geometry: exo2d.Exo2dGeometry
@@ -121,6 +154,7 @@ class Controller:
     sea_joints: Sequence[str]
     dt: float
     gains: PostureGains = field(default_factory=PostureGains)
+    transfer: Callable[[np.ndarray, float, str, float, float], np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         self.feet = {c: _FootState(float(x)) for c, x in self.scenario.sole_x.items()}
@@ -138,6 +172,9 @@ class Controller:
         self._des_prev: np.ndarray | None = None
         wc = 2 * math.pi * self.gains.velocity_cutoff * self.dt
         self._alpha = wc / (1.0 + wc)
+        wb = 2 * math.pi * self.gains.base_cutoff * self.dt
+        self._alpha_base = wb / (1.0 + wb)
+        self._base_f: np.ndarray | None = None
         self._lim = np.asarray(self.gains.limit, dtype=float)
         self._index = {j: i for i, j in enumerate(self.sea_joints)}
         for side in self.sides:
@@ -146,6 +183,9 @@ class Controller:
                     raise BenchError(f"controller: no SEA joint {side}_{j}", scenario=self.scenario.name)
         self.base_cmd = np.asarray(self.scenario.nominal, dtype=float)
         self._touched: set[int] = set()
+        self._touchdown: dict[int, float] = {}  # cycle -> motion time of the touchdown
+        self._lifted: set[int] = set()
+        self.events: list[tuple[float, str, str]] = []  # (t, "liftoff" | "touchdown", foot)
 
     # -- kinematics ----------------------------------------------------------------------
     def motor_pose(self, base_ref: Mapping[str, np.ndarray], sole: Mapping[str, tuple[float, float]]) -> np.ndarray:
@@ -196,19 +236,39 @@ class Controller:
         return meas, np.array(ps).mean(axis=0)
 
     # -- schedule ------------------------------------------------------------------------
-    def _cycle(self, tau: float) -> tuple[int, StepCycle, str, float, float] | None:
-        """Active step cycle at motion time ``tau``: (index, cycle, segment, blend s, lift dz)."""
+    def _cycle(self, tau: float) -> tuple[int, StepCycle, str, float, float, float] | None:
+        """Active step cycle at motion time ``tau``: (index, cycle, segment, blend s, lift dz,
+        air weight w: 0 -> 1 over ``lift``, 1 until the touchdown, 1 -> 0 over the re-target ramp).
+
+        Segments ``unload``, ``lift``, ``hold``, ``lower`` are timed from the cycle's start; then
+        ``approach`` (the target descends at ``approach_speed``) lasts until the touchdown, and
+        ``load`` is timed from the touchdown."""
         for k, c in enumerate(self.scenario.steps):
-            if c.start <= tau < c.end:
-                u = tau - c.start
-                for seg, dur in (("unload", c.unload), ("lift", c.lift), ("hold", c.hold), ("lower", c.lower)):
-                    if u < dur:
-                        r = u / dur
-                        s = smoothstep(r) if seg == "unload" else 1.0
-                        dz = {"unload": 0.0, "lift": smoothstep(r), "hold": 1.0, "lower": 1.0 - smoothstep(r)}[seg]
-                        return k, c, seg, s, dz * c.height
-                    u -= dur
-                return k, c, "load", 1.0 - smoothstep(u / c.load), 0.0
+            if tau < c.start:
+                continue
+            td = self._touchdown.get(k)
+            if td is not None:
+                u = tau - td
+                if u >= c.load:
+                    continue  # done
+                w = 1.0 - smoothstep(u / self.gains.retarget_time) if self.gains.retarget_time > 0 else 0.0
+                return k, c, "load", 1.0 - smoothstep(u / c.load), 0.0, w
+            u = tau - c.start
+            if u < c.unload:
+                return k, c, "unload", smoothstep(u / c.unload), 0.0, 0.0
+            u -= c.unload
+            if u < c.lift:
+                r = smoothstep(u / c.lift)
+                return k, c, "lift", 1.0, c.height * r, r
+            u -= c.lift
+            if u < c.hold:
+                return k, c, "hold", 1.0, c.height, 1.0
+            u -= c.hold
+            if u < c.lower:
+                dz = c.clearance + (c.height - c.clearance) * (1.0 - smoothstep(u / c.lower))
+                return k, c, "lower", 1.0, dz, 1.0
+            u -= c.lower
+            return k, c, "approach", 1.0, c.clearance - c.approach_speed * u, 1.0
         return None
 
     # -- one tick ------------------------------------------------------------------------
@@ -221,20 +281,35 @@ class Controller:
         cyc = self._cycle(tau) if tau >= 0 else None
         # contact events of the swinging foot
         if cyc is not None:
-            k, c, seg, s, dz = cyc
+            k, c, seg, s, dz, _ = cyc
             foot = self.feet[c.swing]
             if seg in ("lift", "hold") and foot.contact and plate_fz[c.swing] < self.gains.liftoff_force:
                 foot.contact = False
-            elif seg in ("lower", "load") and not foot.contact and plate_fz[c.swing] > self.gains.touchdown_force:
+                self._lifted.add(k)
+                self.events.append((t, "liftoff", c.swing))
+            elif seg in ("lower", "approach") and not foot.contact and plate_fz[c.swing] > self.gains.touchdown_force:
                 # touchdown: re-measure where the foot landed, from the stance foot's kinematics
+                # (x; z is the plate's, a flat floor), and ramp the IK target there
+                x_old, _ = foot.target(t, self.gains.retarget_time, dz)
                 base = self.measure_base(q_link, pitch)
                 dx, _, _ = self._leg_offset(c.swing, pitch, q_link)
+                foot.ramp_from = (x_old, dz)
+                foot.ramp_t0 = t
                 foot.target_x = float(base[0] + dx)
                 foot.contact = True
                 self._touched.add(k)
-            if seg == "load" and not foot.contact and s < 0.5:
+                self._touchdown[k] = tau
+                self.events.append((t, "touchdown", c.swing))
+                cyc = self._cycle(tau)
+                assert cyc is not None
+            if seg in ("lower", "approach") and k not in self._lifted:
+                raise BenchError(f"the {c.swing} foot did not lift off", scenario=sc.name, time=t)
+            if seg == "approach" and not foot.contact and dz < -c.overshoot:
                 raise BenchError(f"the {c.swing} foot did not touch down", scenario=sc.name, time=t)
         base, kin = self._measure(q_link, pitch)
+        if self._base_f is None:
+            self._base_f = base.copy()
+        self._base_f += self._alpha_base * (base - self._base_f)
         key = tuple(f.contact for f in self.feet.values())
         if self._kin_prev is None or key != self._key:
             self._kin_prev = kin  # the kinematic estimate jumps when the stance set changes
@@ -252,12 +327,17 @@ class Controller:
         corr = np.clip(self._kp * e + self._ki * self._integ + self._kd * (v_des - self._vel), -self._lim, self._lim)
         self.base_cmd = des + corr
         refs = {side: self.base_cmd for side in self.sides}
-        soles = {side: (f.target_x, 0.0) for side, f in self.feet.items()}
+        soles = {side: f.target(t, self.gains.retarget_time, 0.0) for side, f in self.feet.items()}
         phase = "settle" if tau < 0 else "double"
+        ff_side, ff_weight, ff_air = None, 0.0, 0.0
         if cyc is not None:
-            k, c, seg, s, dz = cyc
-            refs[c.swing] = (1.0 - s) * self.base_cmd + s * des
-            soles[c.swing] = (self.feet[c.swing].target_x, dz)
+            k, c, seg, s, dz, air = cyc
+            use_ff = self.transfer is not None and self.gains.feedforward
+            if not use_ff:  # no model: unload by dropping the swing leg's share of the correction
+                refs[c.swing] = (1.0 - s) * self.base_cmd + s * des
+            else:  # foot placement in the world: follow the measured posture error in the air
+                refs[c.swing] = (1.0 - air) * self.base_cmd + air * self._base_f
+            soles[c.swing] = self.feet[c.swing].target(t, self.gains.retarget_time, dz)
             other = next(side for side in self.sides if side != c.swing)
             if not self.feet[c.swing].contact:
                 phase = f"single_{other}"
@@ -265,6 +345,7 @@ class Controller:
                 phase = f"unloading_{c.swing}"
             else:
                 phase = f"loading_{c.swing}"
+            ff_side, ff_weight, ff_air = c.swing, s, air
         q_ref = self.motor_pose(refs, soles)
         if self._q_prev is None:
             self._q_prev, self._ref_prev = q_link.copy(), q_ref
@@ -272,4 +353,7 @@ class Controller:
         qd_ref = (q_ref - self._ref_prev) / self.dt
         self._q_prev, self._ref_prev = q_link.copy(), q_ref
         q_motor = q_ref - self.gains.joint_damping * (self._qd - qd_ref)
+        if ff_side is not None and ff_weight > 0.0 and self.transfer is not None and self.gains.feedforward:
+            # the static load moves from the swing leg to the stance leg through the springs
+            q_motor = q_motor + self.transfer(q_link, pitch, ff_side, ff_weight, ff_air)
         return ControlOutput(q_motor, phase, {s: f.contact for s, f in self.feet.items()}, base, self.base_cmd.copy())

@@ -45,27 +45,45 @@ class Wave:
 
 @dataclass(frozen=True)
 class StepCycle:
-    """Unload one foot, lift it, hold, lower it, load it again.
+    """Unload one foot, lift it, hold, lower it, touch down softly, load it again.
+
+    The schedule is event-driven (see :mod:`castigliano.bench.controller`): ``unload``, ``lift``,
+    ``hold`` and ``lower`` are timed from ``start``; ``lower`` brings the foot target down to
+    ``clearance`` above the plate, then it descends at ``approach_speed`` until the plate reports
+    the touchdown; ``load`` is timed from the touchdown.
 
     Attributes:
         swing: contact name of the foot that lifts.
         start: motion time at which unloading starts [s].
         unload, lift, hold, lower, load: durations of the sub-phases [s].
         height: lift of the foot target above the plate [m].
+        clearance: foot target height at the end of ``lower`` [m].
+        approach_speed: final descent speed of the foot target [m/s].
+        overshoot: the foot target may go this far below the plate before the touchdown counts
+            as missed [m].
     """
 
     swing: str
     start: float
     unload: float = 1.5
-    lift: float = 0.8
-    hold: float = 0.6
-    lower: float = 0.8
+    lift: float = 0.6
+    hold: float = 0.8
+    lower: float = 0.6
     load: float = 1.5
     height: float = 0.04
+    clearance: float = 0.004
+    approach_speed: float = 0.01
+    overshoot: float = 0.01
+
+    @property
+    def approach(self) -> float:
+        """Nominal duration of the final descent, clearance / approach speed [s]."""
+        return self.clearance / self.approach_speed
 
     @property
     def end(self) -> float:
-        return self.start + self.unload + self.lift + self.hold + self.lower + self.load
+        """Nominal end (touchdown at the plate height, after the nominal approach) [s]."""
+        return self.start + self.unload + self.lift + self.hold + self.lower + self.approach + self.load
 
 
 def smoothstep(u: float) -> float:
@@ -150,16 +168,17 @@ SCENARIOS: Mapping[str, Scenario] = MappingProxyType(
             ),
             Scenario(
                 "step",
-                "feet side by side; weight onto one foot, the other lifts 4 cm and lands again; both feet, twice",
+                "feet side by side; one foot unloads, lifts 4 cm, holds, lands softly and reloads; "
+                "right, left, right, left",
                 _CONFIG1,
                 (0.04, 0.87, 0.05),
                 steps=(
                     StepCycle("right", 1.0),
-                    StepCycle("left", 7.5),
-                    StepCycle("right", 14.0),
-                    StepCycle("left", 20.5),
+                    StepCycle("left", 7.0),
+                    StepCycle("right", 13.0),
+                    StepCycle("left", 19.0),
                 ),
-                duration=27.0,
+                duration=25.0,
             ),
         )
     }

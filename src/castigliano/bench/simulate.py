@@ -38,7 +38,7 @@ import pinocchio as pin
 from numba import njit
 
 from castigliano import exo2d
-from castigliano._piecewise import law_load
+from castigliano._piecewise import deflection_piece, law_load
 from castigliano.bench.controller import Controller, PostureGains
 from castigliano.bench.mjcf import ContactSettings, PlateSpec, build_mjcf, plates_under_feet
 from castigliano.bench.scenarios import Scenario, get_scenario
@@ -91,8 +91,10 @@ class SanityReport:
         fz_sum_dyn_max: max |sum Fz - weight - m a_com,z| over contact samples [N].
         plate_vs_contact: max |plate - contact-force wrench| per component over all samples
             ``{"Fx", "Fz", "My"}`` [N, N, N m] (noise-free plate).
-        drift: max sole-point displacement on its plate while in contact, per foot [m].
-        tilt: max |foot pitch change| while in contact, per foot [rad].
+        drift: max sole-point displacement on its plate while in contact, per foot [m]; for a
+            foot that touched down, from ``landing_time`` after the touchdown.
+        tilt: max |foot pitch change| while in contact, per foot [rad] (same reference).
+        landing_tilt: max |foot pitch| at a touchdown (the first contact sample), per foot [rad].
         max_deflection: max |deflection| per compliant element [rad | m].
         law_residual: max |elastic load - law(true deflection)| over all elements [N m | N].
         damper_share: max |damper load| / peak |total load| per element [-].
@@ -108,6 +110,7 @@ class SanityReport:
     plate_vs_contact: dict[str, float]
     drift: dict[str, float]
     tilt: dict[str, float]
+    landing_tilt: dict[str, float]
     max_deflection: dict[str, float]
     law_residual: float
     damper_share: dict[str, float]
@@ -126,6 +129,7 @@ class SanityReport:
         rows += [(f"max |plate - contacts| {k}", f"{v:.2e}") for k, v in self.plate_vs_contact.items()]
         rows += [(f"foot drift {k} [mm]", f"{v * 1e3:.4f}") for k, v in self.drift.items()]
         rows += [(f"foot tilt {k} [mrad]", f"{v * 1e3:.4f}") for k, v in self.tilt.items()]
+        rows += [(f"foot pitch at touchdown {k} [mrad]", f"{v * 1e3:.4f}") for k, v in self.landing_tilt.items() if v]
         for k, v in self.max_deflection.items():
             unit, s = ("deg", math.degrees(1.0)) if "pelvis" not in k else ("mm", 1e3)
             rows.append((f"max deflection {k} [{unit}]", f"{v * s:.3f}"))
@@ -234,6 +238,7 @@ def simulate(
     max_drift: float = 1e-3,
     max_tilt: float = 5e-3,
     contact_force: float = 0.5,
+    landing_time: float = 0.1,
     progress: Callable[[float], None] | None = None,
 ) -> BenchRun:
     """Simulate ``scenario`` on ``model`` (exo2d) and return the log and its sanity report.
@@ -257,6 +262,8 @@ def simulate(
             [m] / tilts more [rad] raises :class:`BenchError` (the run is attached as ``.run``).
         contact_force: ``true.contact.<c>`` is 1 when the contact forces on that foot have
             ``Fz`` above this [N].
+        landing_time: after a touchdown, drift and tilt are measured from this long after the
+            first contact [s] (the foot meets the plate heel or toe first and rolls flat).
         progress: called with the fraction done (0..1) about every simulated second.
 
     Raises:
@@ -278,7 +285,7 @@ def simulate(
     g = exo2d.geometry(model.spec["exo2d"])
     contacts = model.contact_names
     seas = [e.joint for e in model.elements if e.encoder]
-    ctrl = Controller(g, sc, seas, 1.0 / rate, gains)
+    ctrl = Controller(g, sc, seas, 1.0 / rate, gains, transfer=_transfer_deflections(model, seas))
     # initial state: link = motor = undeflected IK pose, feet flat on the plates
     qm0 = ctrl.initial_motor_pose()
     q0 = model.configuration(base=sc.nominal, joints=dict(zip(seas, qm0)))
@@ -521,23 +528,28 @@ def simulate(
     a_com = np.array([_com_acc(model, pdata, t_q[i], t_v[i], V[i]) for i in range(0, N, 10)])
     dyn = np.abs(fz_sum[::10] - weight - total_mass * a_com)[settled[::10] & true_contact[::10].any(axis=1)]
     pvc = {comp: float(np.max(np.abs(plate_w[:, :, n] - true_w[:, :, n]))) for n, comp in enumerate(("Fx", "Fz", "My"))}
-    drift, tilt = {}, {}
+    drift, tilt, landing = {}, {}, {}
+    first_settled = int(np.argmax(settled))
+    n_land = round(landing_time * rate)
     for i, c in enumerate(contacts):
-        dmax, tmax = 0.0, 0.0
+        dmax, tmax, lmax = 0.0, 0.0, 0.0
         on = true_contact[:, i]
         start = None
         for kk in range(N):
             if on[kk] and start is None:
                 start = kk
+                if kk > first_settled:  # a touchdown: the foot pitch when it meets the plate
+                    lmax = max(lmax, abs(float(foot_pitch[kk, i])))
             if not on[kk]:
                 start = None
                 continue
-            if start is not None and settled[kk]:
-                # reference: first settled sample of this contact period
-                ref = max(start, int(np.argmax(settled)))
+            # reference: first settled sample of this contact period; after a touchdown, the
+            # sample landing_time later (the foot has rolled flat onto the plate by then)
+            ref = first_settled if start <= first_settled else start + n_land
+            if settled[kk] and kk >= ref:
                 dmax = max(dmax, float(np.hypot(*(sole_xz[kk, i] - sole_xz[ref, i]))))
                 tmax = max(tmax, abs(float(foot_pitch[kk, i] - foot_pitch[ref, i])))
-        drift[c], tilt[c] = dmax, tmax
+        drift[c], tilt[c], landing[c] = dmax, tmax, lmax
     maxdef = {e.joint: float(np.max(np.abs(D_defl[settled, n]))) for n, e in enumerate(els)}
     law_res = 0.0
     for n, e in enumerate(els):
@@ -554,6 +566,7 @@ def simulate(
         plate_vs_contact=pvc,
         drift=drift,
         tilt=tilt,
+        landing_tilt=landing,
         max_deflection=maxdef,
         law_residual=law_res,
         damper_share=share,
@@ -572,6 +585,64 @@ def simulate(
             err.run = run  # type: ignore[attr-defined]
             raise err
     return run
+
+
+def _transfer_deflections(
+    model: RobotModel, seas: list[str]
+) -> Callable[[np.ndarray, float, str, float, float], np.ndarray]:
+    """The controller's weight-transfer feed-forward: ``(q_sea, pitch, swing, s, air) -> offsets``.
+
+    Static torques of each leg, from the model at the link angles ``q_sea`` and the base pitch
+    (pelvis slides at zero): with a single support on foot ``A`` the planar wrench on it is
+    ``F_A = (S_b J_A^T)^-1 S_b g`` (the three base rows of ``g = J_A^T F_A``) and the leg's
+    joints carry ``tau = g - J_A^T F_A``. A leg carrying a fraction ``beta`` of that support
+    carries ``tau(beta) = g_leg - beta (J_A^T F_A)_leg``; ``beta = 0`` is the leg hanging from
+    the hip (``g`` of a tree: the gravity torque of everything distal to the joint). With both
+    soles at the same x (``step`` stands with its feet side by side) ``beta = 1/2`` on each foot
+    is the double-stance equilibrium. At blend ``s`` the stance leg carries ``(1 + s)/2`` and
+    the swing leg ``(1 - s)/2``; the motor offsets are
+    ``law^-1(tau(beta(s))) - law^-1(tau(1/2))`` (zero in double stance), so the link pose is
+    unchanged when the weight moves: the swing foot unloads and the stance leg takes the body
+    without the posture loop having to react. While the foot is in the air (weight ``air``)
+    the swing leg's IK uses the measured base instead of ``base_cmd``: its offset becomes
+    ``law^-1(g_leg) - (1 - air) law^-1(tau(1/2))``, so that at ``air = 1`` the link pose is the
+    IK pose from the measured base (foot placed in the world)."""
+    data = model.pin.createData()
+    lt = model.laws
+    el_index = {e.joint: n for n, e in enumerate(model.elements)}
+    q = model.neutral()
+    iq = np.array([model.pin.joints[model.pin.getJointId(j)].idx_q for j in seas])
+    leg = {c: [seas.index(f"{c}_{j}") for j in ("hip", "knee", "ankle")] for c in model.contact_names}
+    leg_v = {c: np.array([model.pin.joints[model.pin.getJointId(seas[i])].idx_v for i in leg[c]]) for c in leg}
+    leg_e = {c: [el_index[seas[i]] for i in leg[c]] for c in leg}
+    frame = {c.name: c.frame_id for c in model.contacts}
+    rows = [0, 2, 4]  # planar wrench (Fx, Fz, My) at the sole point, world axes
+    out = np.zeros(len(seas))
+
+    def law_inv(c: str, tau: np.ndarray) -> np.ndarray:
+        return np.array(
+            [deflection_piece(lt.X, lt.C, lt.Y, lt.NK, lt.AS, e, float(x))[0] for e, x in zip(leg_e[c], tau)]
+        )
+
+    def fn(q_sea: np.ndarray, pitch: float, swing: str, s: float, air: float) -> np.ndarray:
+        q[:] = 0.0
+        q[2] = pitch
+        q[iq] = q_sea
+        g = pin.computeGeneralizedGravity(model.pin, data, q).copy()
+        pin.computeJointJacobians(model.pin, data, q)
+        pin.updateFramePlacements(model.pin, data)
+        out[:] = 0.0
+        for c in leg:
+            J = pin.getFrameJacobian(model.pin, data, frame[c], pin.LOCAL_WORLD_ALIGNED)[rows]
+            F = np.linalg.solve(J[:, :3].T, g[:3])  # single support on foot c
+            support = (J.T @ F)[leg_v[c]]
+            beta = 0.5 * (1.0 - s) if c == swing else 0.5 * (1.0 + s)
+            g_leg = g[leg_v[c]]
+            ref = (1.0 - air) if c == swing else 1.0
+            out[leg[c]] = law_inv(c, g_leg - beta * support) - ref * law_inv(c, g_leg - 0.5 * support)
+        return out
+
+    return fn
 
 
 def _com_acc(model: RobotModel, data: pin.Data, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> float:
