@@ -129,6 +129,43 @@ def split_ratio(table: pd.DataFrame, a: str = "pinv", b: str = "energy") -> floa
     return float(np.median(ea[common] / eb[common])) if len(common) else float("nan")
 
 
+def phase_group_table(estimates: pd.DataFrame, log: pd.DataFrame, model: RobotModel) -> pd.DataFrame | None:
+    """Errors per phase group of a run with contact changes (``step``): settled double stance,
+    unloading/loading, single stance, ±50 ms around contact changes; ``None`` for a run that
+    stays in double stance. Reference: the plates and the encoder-measured SEA torques."""
+    from castigliano.bench import phase_groups
+    from castigliano.validation import validate
+
+    groups = phase_groups(log, model.contact_names)
+    if not (groups["single stance"].any() or groups["contact change +/-50 ms"].any()):
+        return None
+    label = np.full(len(log), "", dtype=object)
+    for g, mask in groups.items():
+        label[mask] = g
+    t = estimates.assign(phase=label)
+    v = validate(t, reference="meas", weight=model.weight, by_phase=True, rows=label != "")
+    tab = v.table
+    rows = []
+    for g in groups:
+        for meth in dict.fromkeys(tab["method"]):
+            sub = tab[(tab["phase"] == g) & (tab["method"] == meth)]
+            if sub.empty:
+                continue
+            q = sub["quantity"]
+            per_foot = ~q.str.startswith("total.")
+            rows.append(
+                {
+                    "group": g,
+                    "method": meth,
+                    "samples": int(groups[g].sum()),
+                    "Fz RMSE worst [% BW]": float(sub.loc[q.str.endswith(".Fz") & per_foot, "rmse_pct_bw"].max()),
+                    "Fx RMSE worst [N]": float(sub.loc[q.str.endswith(".Fx") & per_foot, "rmse"].max()),
+                    "torque RMSE worst [N m]": float(sub.loc[q.str.startswith("tau."), "rmse"].max()),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
 def sensitivity_outputs(res: Any, out: Path) -> str:
     """Write the sensitivity table (CSV) and its plot (energy method; each perturbation's panel
     starts at the unperturbed baseline, size 0); return the headline as text."""
@@ -195,6 +232,13 @@ def run_main_job(
         row.update({meth: method_headline(v.table, meth) for meth in METHODS})
         rows.append(row)
         con.print(str(v))
+        groups = phase_group_table(est.table, run.log, m)
+        if groups is not None:
+            text = groups.to_string(index=False, float_format=lambda x: f"{x:.2f}")
+            con.print(f"\n[bold]{sc}: errors per phase group[/bold] (reference: plates, SEA encoders)\n{text}")
+            sections.append((f"{sc}: errors per phase group", f"<pre>{html.escape(text)}</pre>"))
+            groups.insert(0, "scenario", sc)
+            groups.to_csv(out / f"{sc}-phases.csv", index=False)
     pd.concat(metrics, ignore_index=True).to_csv(out / "metrics.csv", index=False)
     if sensitivity and "config2" in logs:
         con.print("\n[bold]sensitivity[/bold] (config2, a deliberately wrong model)")
