@@ -57,11 +57,10 @@ def simulate_scenario(
     console: Console | None = None,
 ) -> Any:
     """One bench run with a progress bar; returns the bench's ``BenchRun``."""
-    from castigliano.bench import SCENARIOS, simulate
+    from castigliano.bench import simulate
     from castigliano.cli import _progress
 
-    total = duration if duration is not None else getattr(SCENARIOS.get(scenario), "duration", None)
-    with _progress(f"simulating {scenario}", total) as update:
+    with _progress(f"simulating {scenario}", 1.0) as update:  # simulate() reports the fraction done
         return simulate(
             model, scenario, duration=duration, rate=rate, sensors=sensor_model(noise), seed=seed, progress=update
         )
