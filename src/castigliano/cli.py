@@ -15,13 +15,12 @@ Examples:
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import typer
 
+from castigliano._progress import progress_bar as _progress
 from castigliano.errors import CastiglianoError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__, rich_markup_mode=None)
@@ -32,27 +31,6 @@ MODEL_HELP = "built-in model name (exo2d) or path of a model file (TOML)"
 @app.callback()
 def _root() -> None:
     """castigliano command-line interface."""
-
-
-@contextmanager
-def _progress(description: str, total: float | None, *, enabled: bool = True) -> Iterator[Any]:
-    """A rich progress bar on stderr; yields ``update(completed)``."""
-    if not enabled:
-        yield lambda *_: None
-        return
-    from rich.console import Console
-    from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
-
-    with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        TaskProgressColumn(),
-        TimeElapsedColumn(),
-        console=Console(stderr=True),
-        transient=True,
-    ) as bar:
-        task = bar.add_task(description, total=total)
-        yield lambda completed: bar.update(task, completed=completed)
 
 
 @app.command()

@@ -58,9 +58,9 @@ def simulate_scenario(
 ) -> Any:
     """One bench run with a progress bar; returns the bench's ``BenchRun``."""
     from castigliano.bench import simulate
-    from castigliano.cli import _progress
+    from castigliano._progress import progress_bar
 
-    with _progress(f"simulating {scenario}", 1.0) as update:  # simulate() reports the fraction done
+    with progress_bar(f"simulating {scenario}", 1.0) as update:  # simulate() reports the fraction done
         return simulate(
             model, scenario, duration=duration, rate=rate, sensors=sensor_model(noise), seed=seed, progress=update
         )
