@@ -57,8 +57,8 @@ def simulate_scenario(
     console: Console | None = None,
 ) -> Any:
     """One bench run with a progress bar; returns the bench's ``BenchRun``."""
-    from castigliano.bench import simulate
     from castigliano._progress import progress_bar
+    from castigliano.bench import simulate
 
     with progress_bar(f"simulating {scenario}", 1.0) as update:  # simulate() reports the fraction done
         return simulate(
