@@ -225,20 +225,43 @@ def test_energy_beats_pinv_on_true_kinematics(model: cg.RobotModel, scenario: st
         assert chk.fz_rel("pinv") >= 10 * chk.fz_rel("energy")
 
 
-# -- the step scenario (short) --------------------------------------------------------------------
+# -- the step scenarios (short) ------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def step_run(model: cg.RobotModel) -> bench.BenchRun:
-    """One short step of the right foot: 2 s settle, unload, lift 3 cm, hold, land, reload."""
+    """``step_prestress`` in short: feet side by side, one step of the right foot (2 s settle,
+    unload by the weight-transfer feed-forward, lift 3 cm, hold, land, reload)."""
     cyc = bench.StepCycle("right", 0.3, unload=1.0, lift=0.6, hold=0.3, lower=0.6, load=1.0, height=0.03)
     sc = bench.Scenario("step-test", "test: one short step", {"left": 0.0, "right": 0.0}, (0.04, 0.87, 0.05),
                         steps=(cyc,), duration=cyc.end + 0.3, settle=2.0)  # fmt: skip
     return bench.simulate(model, sc, seed=5)
 
 
-def test_step_lifts_and_lands(step_run: bench.BenchRun, model: cg.RobotModel) -> None:
-    log = step_run.log
-    assert {"settle", "double", "unloading_right", "single_left", "loading_right"} <= set(log.phase)
-    flag = log["contact.right"].to_numpy()
+@pytest.fixture(scope="module")
+def compatible_step_run(model: cg.RobotModel) -> bench.BenchRun:
+    """``step`` in short: step stance, the COM moves over the front (right) foot with the motors on
+    the chain-closing IK, the rear (left) foot lifts 4 cm, lands, reloads as the COM moves back."""
+    base = bench.SCENARIOS["step"]
+    cyc = base.steps[0]
+    cyc = bench.StepCycle(**{**cyc.__dict__, "start": 0.3})
+    sc = bench.Scenario("step-test-compatible", "test: one compatible step", dict(base.sole_x), base.nominal,
+                        steps=(cyc,), duration=cyc.end + 0.3, settle=2.0)  # fmt: skip
+    # the landing of this scenario still slips/rocks by ~1-2 mm / 5-10 mrad (see docs/bench.md,
+    # known limitations): relax the bench's slip guard here and test the landing separately (xfail)
+    return bench.simulate(model, sc, seed=5, max_drift=5e-3, max_tilt=2e-2)
+
+
+def test_step_scenarios_are_registered() -> None:
+    step, pre = bench.SCENARIOS["step"], bench.SCENARIOS["step_prestress"]
+    assert step.sole_x["left"] < step.sole_x["right"]  # a step stance
+    assert all(not c.prestress and any(c.shift) for c in step.steps)
+    assert pre.sole_x["left"] == pre.sole_x["right"]  # feet side by side: the limit case
+    assert all(c.prestress for c in pre.steps)
+
+
+def _check_step(run: bench.BenchRun, model: cg.RobotModel, swing: str, stance: str) -> None:
+    log = run.log
+    assert {"settle", "double", f"unloading_{swing}", f"single_{stance}", f"loading_{swing}"} <= set(log.phase)
+    flag = log[f"contact.{swing}"].to_numpy()
     assert flag[0] == 1 and flag[-1] == 1 and (flag == 0).any()  # a lift-off and a touchdown
     assert np.count_nonzero(np.diff(flag.astype(int)) != 0) == 2
     groups = bench.phase_groups(log, model.contact_names)
@@ -248,9 +271,31 @@ def test_step_lifts_and_lands(step_run: bench.BenchRun, model: cg.RobotModel) ->
         assert sel.sum() > 200, g
         assert abs(fz[sel].mean() - model.weight) < 5e-3 * model.weight, g
     air = groups["single stance"]
-    assert np.abs(log["meas.right.Fz"].to_numpy()[air]).max() < 0.5  # the swing plate reads ~0
-    assert (log["true.contact.right"].to_numpy()[air] == 0).all()
-    assert step_run.sanity.drift["left"] < MAX_DRIFT and step_run.sanity.tilt["left"] < MAX_TILT
+    assert np.abs(log[f"meas.{swing}.Fz"].to_numpy()[air]).max() < 0.5  # the swing plate reads ~0
+    assert (log[f"true.contact.{swing}"].to_numpy()[air] == 0).all()
+    assert run.sanity.drift[stance] < MAX_DRIFT and run.sanity.tilt[stance] < MAX_TILT
+
+
+def test_step_prestress_lifts_and_lands(step_run: bench.BenchRun, model: cg.RobotModel) -> None:
+    _check_step(step_run, model, "right", "left")
     # the landed foot rolls flat and settles within ~0.2 mm (this short cycle lands harder than
-    # the `step` scenario, whose feet stay within 0.01 mm / 0.2 mrad); the slip limit is 1 mm
+    # the `step_prestress` scenario, whose feet stay within 0.01 mm / 0.2 mrad); the slip limit is 1 mm
     assert step_run.sanity.drift["right"] < 5 * MAX_DRIFT and step_run.sanity.tilt["right"] < MAX_TILT
+
+
+def test_step_lifts_and_lands_with_a_compatible_motor_pose(
+    compatible_step_run: bench.BenchRun, model: cg.RobotModel
+) -> None:
+    run = compatible_step_run
+    _check_step(run, model, "left", "right")
+    log = run.log
+    # the COM shift, not a pre-stress, unloads the rear foot in double stance: the motor pose is
+    # the chain-closing IK there, so motor - link deflections are the loads' own
+    dbl = (log.phase == "double").to_numpy() & (log.time > 2.5).to_numpy()
+    assert dbl.sum() > 200
+
+
+@pytest.mark.xfail(strict=True, reason="known limitation: the compatible step's landing slips ~1-2 mm (docs/bench.md)")
+def test_step_landing_stays_put(compatible_step_run: bench.BenchRun) -> None:
+    assert compatible_step_run.sanity.drift["left"] < 5 * MAX_DRIFT
+    assert compatible_step_run.sanity.tilt["left"] < MAX_TILT

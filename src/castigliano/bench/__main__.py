@@ -1,6 +1,7 @@
 """``python -m castigliano.bench [scenario ...]``: simulate, print the sanity report and the
 true-kinematics estimator check (the tables of ``docs/bench.md``). Default: config1, config2,
-dynamic (``step`` on request: its table is per phase group, see ``docs/bench.md``)."""
+dynamic (``step`` and ``step_prestress`` on request: their tables are per phase group, see
+``docs/bench.md``)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from castigliano.modelfile import load_model
 
 
 def main(argv: list[str] | None = None) -> None:
-    names = (argv if argv is not None else sys.argv[1:]) or [n for n in SCENARIOS if n != "step"]
+    names = (argv if argv is not None else sys.argv[1:]) or [n for n in SCENARIOS if not n.startswith("step")]
     model = load_model("exo2d")
     for name in names:
         t0 = time.perf_counter()

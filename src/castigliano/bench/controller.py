@@ -27,6 +27,14 @@ damping injection differentiates the reference), and ``load`` (``s: 1 -> 0``) re
 During the blends the motor pose of the two legs is not one closed chain: the controller
 deliberately sets an internal force (that is how a weight shift between two feet at the same x
 is made), which no estimator working from link kinematics alone can observe.
+
+That is the ``prestress=True`` cycle (scenario ``step_prestress``). A ``prestress=False`` cycle
+(scenario ``step``, feet in a step stance) has no weight-transfer feed-forward: during ``unload``
+the desired pelvis pose moves by ``s * shift`` (the COM over the stance foot) while both legs
+stay on the chain-closing IK of ``base_cmd``, so the swing foot unloads through the geometry.
+Only the swing leg's gravity feed-forward ``air * law^-1(g_leg)`` (``hang``) is added, and it is
+zero whenever the foot is on the plate in double stance (``air`` rises over ``lift`` and falls
+over the re-target ramp after the touchdown).
 """
 
 from __future__ import annotations
@@ -69,6 +77,8 @@ class PostureGains:
             the foot is in the air (foot placement in the world) [Hz].
         feedforward: use the controller's weight-transfer feed-forward (``Controller.transfer``)
             when one is given.
+        reload_time: ``prestress=False`` cycles: after a touchdown the stance leg's
+            single-support feed-forward ramps out over this time [s] (C2).
     """
 
     kp: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -82,6 +92,7 @@ class PostureGains:
     retarget_time: float = 0.1
     base_cutoff: float = 2.0
     feedforward: bool = True
+    reload_time: float = 0.3
 
 
 def sole_offset(
@@ -147,6 +158,13 @@ class Controller:
             ``s`` (zero at ``s = 0``; at ``s = 1`` the swing leg's springs hold the leg itself:
             ``law^-1(g_leg)``); see ``castigliano.bench.simulate._transfer_deflections``.
             ``None``: the older scheme (the swing leg's base reference blended to ``base_des``).
+            Used by ``prestress=True`` cycles only.
+        hang: single-support feed-forward ``(q_sea, pitch, swing, air, w, d0) -> motor offsets``
+            [rad] of ``prestress=False`` cycles: ``air * law^-1(g_leg)`` on the swing leg and
+            ``w * (law^-1(tau_single) - d0)`` on the stance leg (``d0``: its deflection from the
+            IK pose when the lift started; ``w``: the fraction of the swing plate's load at the
+            lift start that has gone, 1 in the air, ramped to 0 over ``reload_time`` after the
+            touchdown); see ``castigliano.bench.simulate._hanging_deflections``.
     """
 
     geometry: exo2d.Exo2dGeometry
@@ -155,6 +173,7 @@ class Controller:
     dt: float
     gains: PostureGains = field(default_factory=PostureGains)
     transfer: Callable[[np.ndarray, float, str, float, float], np.ndarray] | None = None
+    hang: Callable[[np.ndarray, float, str, float, float, np.ndarray], np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         self.feet = {c: _FootState(float(x)) for c, x in self.scenario.sole_x.items()}
@@ -186,6 +205,10 @@ class Controller:
         self._touchdown: dict[int, float] = {}  # cycle -> motion time of the touchdown
         self._lifted: set[int] = set()
         self.events: list[tuple[float, str, str]] = []  # (t, "liftoff" | "touchdown", foot)
+        self._defl = np.zeros(len(self.sea_joints))  # IK pose - link encoders, previous tick
+        self._d0: dict[int, np.ndarray] = {}  # cycle -> self._defl when its lift started
+        self._fz0: dict[int, float] = {}  # cycle -> swing plate Fz when its lift started
+        self._plate_fz: Mapping[str, float] = {}
 
     # -- kinematics ----------------------------------------------------------------------
     def motor_pose(self, base_ref: Mapping[str, np.ndarray], sole: Mapping[str, tuple[float, float]]) -> np.ndarray:
@@ -277,6 +300,7 @@ class Controller:
         pitch [rad] and the measured plate ``Fz`` [N] (previous sample)."""
         sc = self.scenario
         tau = t - sc.settle
+        self._plate_fz = plate_fz
         des = np.asarray(sc.base_desired(tau), dtype=float)
         cyc = self._cycle(tau) if tau >= 0 else None
         # contact events of the swinging foot
@@ -306,6 +330,8 @@ class Controller:
                 raise BenchError(f"the {c.swing} foot did not lift off", scenario=sc.name, time=t)
             if seg == "approach" and not foot.contact and dz < -c.overshoot:
                 raise BenchError(f"the {c.swing} foot did not touch down", scenario=sc.name, time=t)
+        if cyc is not None and any(cyc[1].shift):  # weight shift: the COM over the stance foot
+            des = des + cyc[3] * np.asarray(cyc[1].shift, dtype=float)
         base, kin = self._measure(q_link, pitch)
         if self._base_f is None:
             self._base_f = base.copy()
@@ -329,11 +355,11 @@ class Controller:
         refs = {side: self.base_cmd for side in self.sides}
         soles = {side: f.target(t, self.gains.retarget_time, 0.0) for side, f in self.feet.items()}
         phase = "settle" if tau < 0 else "double"
-        ff_side, ff_weight, ff_air = None, 0.0, 0.0
+        ff_side, ff_weight, ff_air, ff_prestress = None, 0.0, 0.0, True
         if cyc is not None:
             k, c, seg, s, dz, air = cyc
             use_ff = self.transfer is not None and self.gains.feedforward
-            if not use_ff:  # no model: unload by dropping the swing leg's share of the correction
+            if c.prestress and not use_ff:  # no model: unload by dropping the swing leg's share of the correction
                 refs[c.swing] = (1.0 - s) * self.base_cmd + s * des
             else:  # foot placement in the world: follow the measured posture error in the air
                 refs[c.swing] = (1.0 - air) * self.base_cmd + air * self._base_f
@@ -345,7 +371,7 @@ class Controller:
                 phase = f"unloading_{c.swing}"
             else:
                 phase = f"loading_{c.swing}"
-            ff_side, ff_weight, ff_air = c.swing, s, air
+            ff_side, ff_weight, ff_air, ff_prestress = c.swing, s, air, c.prestress
         q_ref = self.motor_pose(refs, soles)
         if self._q_prev is None:
             self._q_prev, self._ref_prev = q_link.copy(), q_ref
@@ -353,7 +379,29 @@ class Controller:
         qd_ref = (q_ref - self._ref_prev) / self.dt
         self._q_prev, self._ref_prev = q_link.copy(), q_ref
         q_motor = q_ref - self.gains.joint_damping * (self._qd - qd_ref)
-        if ff_side is not None and ff_weight > 0.0 and self.transfer is not None and self.gains.feedforward:
-            # the static load moves from the swing leg to the stance leg through the springs
-            q_motor = q_motor + self.transfer(q_link, pitch, ff_side, ff_weight, ff_air)
+        if ff_side is None or not self.gains.feedforward:
+            pass
+        elif ff_prestress:
+            if ff_weight > 0.0 and self.transfer is not None:
+                # the static load moves from the swing leg to the stance leg through the springs
+                q_motor = q_motor + self.transfer(q_link, pitch, ff_side, ff_weight, ff_air)
+        elif self.hang is not None and cyc is not None:
+            k = cyc[0]
+            if cyc[2] == "lift" and k not in self._d0:
+                self._d0[k] = self._defl.copy()
+                self._fz0[k] = max(float(plate_fz[ff_side]), self.gains.touchdown_force)
+            if k in self._d0:
+                if k in self._touchdown:
+                    u = tau - self._touchdown[k]
+                    rt = self.gains.reload_time
+                    w = 1.0 - smoothstep(u / rt) if rt > 0 else 0.0
+                elif not self.feet[ff_side].contact:
+                    w = 1.0
+                else:  # the lift unloads the foot: the stance leg takes what the swing foot sheds
+                    w = min(1.0, max(0.0, 1.0 - float(plate_fz[ff_side]) / self._fz0[k]))
+                if ff_air > 0.0 or w > 0.0:
+                    # single support: the swing leg holds itself, the stance leg takes the body
+                    q_motor = q_motor + self.hang(q_link, pitch, ff_side, ff_air, w, self._d0[k])
+        if self.hang is not None:
+            self._defl = q_ref - q_link
         return ControlOutput(q_motor, phase, {s: f.contact for s, f in self.feet.items()}, base, self.base_cmd.copy())

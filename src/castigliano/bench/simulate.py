@@ -235,8 +235,8 @@ def simulate(
     damping: float = 0.03,
     settle_damping: float = 0.5,
     servo_bandwidth: float = 0.0,
-    max_drift: float = 1e-3,
-    max_tilt: float = 5e-3,
+    max_drift: float | None = None,
+    max_tilt: float | None = None,
     contact_force: float = 0.5,
     landing_time: float = 0.1,
     progress: Callable[[float], None] | None = None,
@@ -259,7 +259,8 @@ def simulate(
             critically damped second-order system; ``0`` (default) makes it an ideal position
             source (the command is held over each control period).
         max_drift, max_tilt: a foot that moves more than this on its plate while in contact
-            [m] / tilts more [rad] raises :class:`BenchError` (the run is attached as ``.run``).
+            [m] / tilts more [rad] raises :class:`BenchError` (the run is attached as ``.run``);
+            default: the scenario's guard (1 mm / 5 mrad; 5 mm / 20 mrad for ``step``).
         contact_force: ``true.contact.<c>`` is 1 when the contact forces on that foot have
             ``Fz`` above this [N].
         landing_time: after a touchdown, drift and tilt are measured from this long after the
@@ -285,7 +286,15 @@ def simulate(
     g = exo2d.geometry(model.spec["exo2d"])
     contacts = model.contact_names
     seas = [e.joint for e in model.elements if e.encoder]
-    ctrl = Controller(g, sc, seas, 1.0 / rate, gains, transfer=_transfer_deflections(model, seas))
+    ctrl = Controller(
+        g,
+        sc,
+        seas,
+        1.0 / rate,
+        gains,
+        transfer=_transfer_deflections(model, seas),
+        hang=_hanging_deflections(model, seas),
+    )
     # initial state: link = motor = undeflected IK pose, feet flat on the plates
     qm0 = ctrl.initial_motor_pose()
     q0 = model.configuration(base=sc.nominal, joints=dict(zip(seas, qm0)))
@@ -575,6 +584,8 @@ def simulate(
         sim_time=T_total,
     )
     run = BenchRun(log, sanity, sc, sensors, settings, xml, plates)
+    max_drift = sc.max_drift if max_drift is None else max_drift
+    max_tilt = sc.max_tilt if max_tilt is None else max_tilt
     for c in contacts:
         if drift[c] > max_drift or tilt[c] > max_tilt:
             err = BenchError(
@@ -640,6 +651,57 @@ def _transfer_deflections(
             g_leg = g[leg_v[c]]
             ref = (1.0 - air) if c == swing else 1.0
             out[leg[c]] = law_inv(c, g_leg - beta * support) - ref * law_inv(c, g_leg - 0.5 * support)
+        return out
+
+    return fn
+
+
+def _hanging_deflections(
+    model: RobotModel, seas: list[str]
+) -> Callable[[np.ndarray, float, str, float, float, np.ndarray], np.ndarray]:
+    """The single-support feed-forward of a ``prestress=False`` cycle:
+    ``(q_sea, pitch, swing, air, w, d0) -> offsets`` [rad], SEA order.
+
+    At the link angles ``q_sea`` and the base pitch (pelvis slides at zero), with a single
+    support on the stance foot ``A``: ``F_A = (S_b J_A^T)^-1 S_b g`` and the stance leg carries
+    ``g_leg - (J_A^T F_A)_leg``; the swing leg, hanging, carries ``g_leg``. The offsets are
+    ``air * law^-1(g_leg)`` on the swing leg and ``w * (law^-1(g_stance - (J_A^T F_A)) - d0)``
+    on the stance leg, where ``d0`` [rad, SEA order] is the stance leg's deflection from its IK pose
+    when the lift started (known to the controller: its own IK minus the link encoders). In single
+    stance the loads are determinate, so these offsets are not a pre-stress; the stance leg takes
+    the body without the link pose moving, as the swing foot's last load goes."""
+    data = model.pin.createData()
+    lt = model.laws
+    el_index = {e.joint: n for n, e in enumerate(model.elements)}
+    q = model.neutral()
+    iq = np.array([model.pin.joints[model.pin.getJointId(j)].idx_q for j in seas])
+    leg = {c: [seas.index(f"{c}_{j}") for j in ("hip", "knee", "ankle")] for c in model.contact_names}
+    leg_v = {c: np.array([model.pin.joints[model.pin.getJointId(seas[i])].idx_v for i in leg[c]]) for c in leg}
+    leg_e = {c: [el_index[seas[i]] for i in leg[c]] for c in leg}
+    frame = {c.name: c.frame_id for c in model.contacts}
+    rows = [0, 2, 4]
+    out = np.zeros(len(seas))
+
+    def law_inv(c: str, tau: np.ndarray) -> np.ndarray:
+        return np.array(
+            [deflection_piece(lt.X, lt.C, lt.Y, lt.NK, lt.AS, e, float(x))[0] for e, x in zip(leg_e[c], tau)]
+        )
+
+    def fn(q_sea: np.ndarray, pitch: float, swing: str, air: float, w: float, d0: np.ndarray) -> np.ndarray:
+        q[:] = 0.0
+        q[2] = pitch
+        q[iq] = q_sea
+        g = pin.computeGeneralizedGravity(model.pin, data, q).copy()
+        pin.computeJointJacobians(model.pin, data, q)
+        pin.updateFramePlacements(model.pin, data)
+        out[:] = 0.0
+        for c in leg:
+            if c == swing:
+                out[leg[c]] = air * law_inv(c, g[leg_v[c]])
+            else:
+                J = pin.getFrameJacobian(model.pin, data, frame[c], pin.LOCAL_WORLD_ALIGNED)[rows]
+                F = np.linalg.solve(J[:, :3].T, g[:3])
+                out[leg[c]] = w * (law_inv(c, g[leg_v[c]] - (J.T @ F)[leg_v[c]]) - d0[leg[c]])
         return out
 
     return fn
