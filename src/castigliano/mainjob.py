@@ -184,7 +184,7 @@ def sensitivity_outputs(res: Any, out: Path) -> str:
 
 def run_main_job(
     out: Path,
-    scenarios: Sequence[str] = ("config1", "config2", "dynamic"),
+    scenarios: Sequence[str] = ("config1", "config2", "dynamic", "step"),
     *,
     model: str | RobotModel = "exo2d",
     duration: float | None = None,
