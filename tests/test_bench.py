@@ -299,3 +299,12 @@ def test_step_lifts_and_lands_with_a_compatible_motor_pose(
 def test_step_landing_stays_put(compatible_step_run: bench.BenchRun) -> None:
     assert compatible_step_run.sanity.drift["left"] < 5 * MAX_DRIFT
     assert compatible_step_run.sanity.tilt["left"] < MAX_TILT
+
+
+@pytest.mark.parametrize(
+    ("kw", "param"), [({"rate": 0.0}, "rate"), ({"rate": -5.0}, "rate"), ({"duration": -1.0}, "duration")]
+)
+def test_simulate_checks_its_arguments(model: cg.RobotModel, kw: dict, param: str) -> None:
+    with pytest.raises(cg.InputError) as exc:
+        bench.simulate(model, "config1", **kw)
+    assert exc.value.parameter == param

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 import castigliano as cg
 from castigliano.cli import app
 from castigliano.io import read_log
-from castigliano.mainjob import _scored_rows
+from castigliano.pipeline import scored_rows
 from castigliano.validation import validate
 
 pytest.importorskip("mujoco")
@@ -30,7 +30,7 @@ def test_estimate_keeps_every_row_and_beats_pinv(workdir) -> None:  # type: igno
     log, est = read_log(workdir / "log.parquet"), read_log(workdir / "est.parquet")
     assert len(est) == len(log) and np.array_equal(est["time"], log["time"])
     weight = cg.load_model("exo2d").weight
-    v = validate(est, reference="meas", weight=weight, rows=_scored_rows(est))
+    v = validate(est, reference="meas", weight=weight, rows=scored_rows(est))
     e_fz = max(v.metric(f"{c}.Fz", "energy", "rmse_pct_bw") for c in ("left", "right"))
     p_fz = max(v.metric(f"{c}.Fz", "pinv", "rmse_pct_bw") for c in ("left", "right"))
     assert e_fz < 2.0  # % of body weight, against the simulated force plates

@@ -116,3 +116,19 @@ def test_cli_estimate_reports_a_bad_log_cleanly(model: cg.RobotModel, tmp_path) 
     )
     assert proc.returncode == 2, proc.stderr
     assert "q.left_knee" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_schema_errors_name_the_file(model: cg.RobotModel, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    log = tmp_path / "mylog.csv"
+    handwritten_csv(model, log)
+    log.write_text(log.read_text().replace("q.left_knee", "q.left_kne"))
+    res = CliRunner().invoke(app, ["estimate", str(log), "-o", str(tmp_path / "e.csv")])
+    assert isinstance(res.exception, cg.LogError)
+    assert res.exception.path == str(log) and "mylog.csv" in str(res.exception)
+
+
+def test_time_in_milliseconds_is_refused(model: cg.RobotModel, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    log = tmp_path / "ms.csv"
+    handwritten_csv(model, log, rate=0.1)  # time steps of 10 "s": a log written in milliseconds
+    with pytest.raises(cg.LogError, match="milliseconds"):
+        estimate_log(read_log(log), model)

@@ -69,9 +69,15 @@ def test_errors_are_zero_for_the_true_model_and_grow_with_the_perturbation(model
     assert 0 < t["x1.1"] < t["x1.5"]  # a stiffer right leg: error grows with the mismatch
     assert t["1 mrad"] > 0
     head = res.headline()
-    assert list(head["perturbation"]) == [p.name for p in perts]
+    assert list(head["perturbation"]) == ["none (true model)", *(p.name for p in perts)]
 
 
 def test_default_study_covers_the_seeds_perturbations(model: cg.RobotModel) -> None:
     names = {p.name for p in default_perturbations(model)}
-    assert {"leg segment masses", "leg COMs along x", "all SEA stiffness", "pelvis stiffness", "encoder noise [mrad]"} <= names
+    assert {
+        "leg segment masses",
+        "leg COMs along x",
+        "all SEA stiffness",
+        "pelvis stiffness",
+        "encoder noise [mrad]",
+    } <= names

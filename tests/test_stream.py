@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from tolerances import SOLVER, rel_err
 
 import castigliano as cg
 from castigliano.demo import weight_shift
+from tolerances import SOLVER, rel_err
 
 
 def test_stream_matches_batch_and_reuses_its_result(model: cg.RobotModel) -> None:

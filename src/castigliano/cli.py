@@ -2,6 +2,7 @@
 
 Examples:
 
+\b
   castigliano demo                                   # the main job: simulate, estimate, validate, report to ./out
   castigliano simulate config2 -o log.parquet        # a force-plate bench run of the exo2d model (MuJoCo)
   castigliano estimate log.parquet --model exo2d -o est.parquet --method all
@@ -20,7 +21,7 @@ from pathlib import Path
 import typer
 
 from castigliano._progress import progress_bar as _progress
-from castigliano.errors import CastiglianoError
+from castigliano.errors import CastiglianoError, LogError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__, rich_markup_mode=None)
 
@@ -34,7 +35,7 @@ def _root() -> None:
 
 @app.command()
 def demo(
-    out: Path = typer.Option(Path("out"), "--out", "-o", help="output directory of logs, estimates and report"),
+    out: Path = typer.Option(Path("out"), "--output", "-o", help="output directory of logs, estimates and report"),
     scenarios: str = typer.Option("config1,config2,dynamic,step", help="comma-separated bench scenarios"),
     duration: float | None = typer.Option(None, help="override each scenario's duration [s]"),
     seed: int = typer.Option(0, help="seed of the sensor noise"),
@@ -59,12 +60,18 @@ def tour() -> None:
 
 @app.command()
 def simulate(
-    scenario: str = typer.Argument(..., help="config1 | config2 | dynamic | step"),
+    scenario: str = typer.Argument(..., help="config1 | config2 | dynamic | step | step_prestress"),
     output: Path = typer.Option(..., "--output", "-o", help="log file (.parquet, .csv or .csv.gz)"),
     model: str = typer.Option("exo2d", help=MODEL_HELP),
-    duration: float | None = typer.Option(None, help="simulated time [s] (default: the scenario's)"),
-    rate: float = typer.Option(1000.0, help="log rate [Hz]"),
-    noise: float = typer.Option(1.0, help="sensor noise scale (0: ideal sensors, 1: the default sensor model)"),
+    duration: float | None = typer.Option(
+        None, help="motion time after the 5 s settling [s] (default: the scenario's, 20-25 s)"
+    ),
+    rate: float = typer.Option(
+        1000.0, help="control and log rate [Hz]; must divide 4000 Hz; the controller needs >= ~200 Hz"
+    ),
+    noise: float = typer.Option(
+        1.0, min=0.0, help="sensor noise scale (0: ideal sensors, 1: the default sensor model)"
+    ),
     seed: int = typer.Option(0, help="seed of the sensor noise"),
 ) -> None:
     """Simulate a force-plate bench run (MuJoCo) and write its log: sensors + ground truth.
@@ -88,7 +95,9 @@ def estimate(
     model: str = typer.Option("exo2d", "--model", "-m", help=MODEL_HELP),
     output: Path = typer.Option(..., "--output", "-o", help="estimate table (.parquet, .csv or .csv.gz)"),
     method: str = typer.Option(
-        "all", help="energy | energy_exact (exact geometry, slower) | pinv | nlp | all (= energy,pinv), or a list a,b"
+        "all",
+        help="energy | energy_exact (exact geometry, ~300 us/sample) | pinv | nlp | all (= energy,pinv), "
+        "or a comma-separated list, e.g. energy,energy_exact,pinv",
     ),
     cutoff: float | None = typer.Option(None, help="low-pass cutoff of the encoder signals [Hz] (default: see docs)"),
 ) -> None:
@@ -112,7 +121,12 @@ def estimate(
             done[name] = n
             update(sum(done.values()))
 
-        run = estimate_log(df, m, meths, options=opts, progress=progress)
+        try:
+            run = estimate_log(df, m, meths, options=opts, progress=progress)
+        except LogError as exc:  # name the file in schema errors found after reading it
+            if exc.path is not None:
+                raise
+            raise LogError(exc.detail, column=exc.column, row=exc.row, path=str(log)) from exc
     path = write_table(run.table, output)
     typer.echo(run.summary())
     typer.echo(f"wrote {len(run.table)} rows to {path}")
@@ -124,6 +138,9 @@ def validate(
     reference: str = typer.Option("meas", help="reference columns: meas (plates, SEA encoders) or true (simulator)"),
     model: str | None = typer.Option(None, help="model whose weight scales '% BW' (default: from the table)"),
     by_phase: bool = typer.Option(False, "--by-phase", help="metrics per phase label"),
+    all_rows: bool = typer.Option(
+        False, "--all-rows", help="score every row (default: skip the bench's settle phase and the filter edge rows)"
+    ),
     output: Path | None = typer.Option(None, "--output", "-o", help="also write the metrics as CSV"),
 ) -> None:
     """Metrics of each method against the measured columns: RMSE, % body weight, max error, correlation.
@@ -132,11 +149,13 @@ def validate(
     """
     from castigliano.io import read_log
     from castigliano.modelfile import load_model
+    from castigliano.pipeline import scored_rows
     from castigliano.validation import validate as _validate
 
     df = read_log(estimates)
     weight = load_model(model).weight if model else None
-    v = _validate(df, reference=reference, weight=weight, by_phase=by_phase)
+    rows = None if all_rows else scored_rows(df)
+    v = _validate(df, reference=reference, weight=weight, by_phase=by_phase, rows=rows)
     typer.echo(str(v))
     if output is not None:
         v.to_csv(output)
@@ -149,6 +168,9 @@ def report(
     output: Path = typer.Option(Path("report"), "--output", "-o", help="output directory"),
     reference: str = typer.Option("meas", help="reference columns: meas or true"),
     model: str | None = typer.Option(None, help="model whose weight scales '% BW' (default: from the tables)"),
+    all_rows: bool = typer.Option(
+        False, "--all-rows", help="score every row (default: skip the bench's settle phase and the filter edge rows)"
+    ),
 ) -> None:
     """Write an HTML report with the seeds' figures: measured vs pseudo-inverse vs estimated.
 
@@ -156,11 +178,17 @@ def report(
     """
     from castigliano.io import read_log
     from castigliano.modelfile import load_model
+    from castigliano.pipeline import scored_rows
     from castigliano.report import write_report
+    from castigliano.validation import validate as _validate
 
     runs = {p.name.split(".")[0]: read_log(p) for p in estimates}
     weight = load_model(model).weight if model else None
-    index = write_report(runs, output, reference=reference, weight=weight)
+    vals = {
+        name: _validate(df, reference=reference, weight=weight, rows=None if all_rows else scored_rows(df))
+        for name, df in runs.items()
+    }
+    index = write_report(runs, output, validation=vals, reference=reference, weight=weight)
     typer.echo(f"wrote {index}")
 
 

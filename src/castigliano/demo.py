@@ -99,7 +99,7 @@ def _torque_table(model: RobotModel, pinv: Estimate, energy: Estimate) -> Table:
 def run_demo(console: Console | None = None) -> None:
     console = console or Console()
     model = load_model("exo2d")
-    console.print(f"[bold]castigliano demo[/bold] — {model.describe().splitlines()[0]}")
+    console.print(f"[bold]castigliano tour[/bold] — {model.describe().splitlines()[0]}")
     pinv = PinvEstimator(model)
     energy = EnergyEstimator(model)
     zero = np.zeros(model.nv)

@@ -125,6 +125,7 @@ class LogError(InputError):
         self.column = column
         self.row = row
         self.path = path
+        self.detail = message  # the message without the location prefix
         where = []
         if path:
             where.append(str(path))

@@ -38,6 +38,7 @@ DEFAULT_MAX_NAN_GAP = 3
 _TWO_PI = 2.0 * math.pi
 _DEGREE_LIMIT = _TWO_PI * 1.1  # |angle| above this looks like degrees
 _IRREGULAR = 0.10  # relative deviation of a time step from the median that counts as irregular
+MIN_RATE = 5.0  # [Hz] below this the log's time is almost surely not in seconds (gait logs: 50-2000 Hz)
 _PANDAS_MAJOR = int(pd.__version__.split(".")[0])
 
 
@@ -533,12 +534,19 @@ def validate_log(df: pd.DataFrame, model: RobotModel, *, max_nan_gap: int = DEFA
         r = int(bad[0]) + 1
         what = "repeated" if dt[bad[0]] == 0 else "decreasing"
         raise LogError(
-            f"time must be strictly increasing: {what} time {t[r]!r} s after {t[r - 1]!r} s at row {r - 1}",
+            f"time must be strictly increasing: {what} time {float(t[r])!r} s after {float(t[r - 1])!r} s "
+            f"at row {r - 1}",
             column="time",
             row=r,
         )
     step = float(np.median(dt))
     rate = 1.0 / step
+    if rate < MIN_RATE:
+        raise LogError(
+            f"the median time step is {step:.6g} s ({rate:.3g} Hz): time must be in seconds "
+            f"(is it in milliseconds?); castigliano needs at least {MIN_RATE:g} Hz",
+            column="time",
+        )
     dev = np.abs(dt - step) > _IRREGULAR * step
     irregular = bool(dev.any())
     if irregular:
@@ -607,7 +615,7 @@ def validate_log(df: pd.DataFrame, model: RobotModel, *, max_nan_gap: int = DEFA
         x = values[c]
         bad = np.flatnonzero(np.isfinite(x) & (x != 0.0) & (x != 1.0))
         if bad.size:
-            raise LogError(f"contact flags must be 0 or 1, got {x[bad[0]]!r}", column=c, row=int(bad[0]))
+            raise LogError(f"contact flags must be 0 or 1, got {float(x[bad[0]])!r}", column=c, row=int(bad[0]))
 
     # spatial base quaternion
     if schema.base == "spatial":

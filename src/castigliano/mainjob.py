@@ -6,7 +6,8 @@ the SEA torques measured from the encoders, then write one HTML report with the 
 bench's sanity checks and a sensitivity study (a deliberately wrong model).
 
 Outputs in ``out/``: ``<scenario>-log.parquet``, ``<scenario>-estimates.parquet``,
-``metrics.csv``, ``sensitivity.csv`` and ``report/index.html`` with its PNG figures.
+``metrics.csv``, ``<scenario>-phases.csv`` (runs with contact changes) and ``report/`` with
+``index.html``, its PNG figures, ``sensitivity.csv`` and ``sensitivity.png``.
 """
 
 from __future__ import annotations
@@ -194,7 +195,7 @@ def run_main_job(
 ) -> dict[str, Any]:
     """Simulate, estimate, validate and report; prints the metrics; returns the figures."""
     from castigliano.io import write_table
-    from castigliano.pipeline import estimate_log
+    from castigliano.pipeline import estimate_log, scored_rows
     from castigliano.report import write_report
     from castigliano.sensitivity import default_perturbations, run_sensitivity
     from castigliano.validation import validate
@@ -216,11 +217,11 @@ def run_main_job(
         logs[sc] = run.log
         write_table(run.log, out / f"{sc}-log.parquet")
         con.print(f"\n[bold]{sc}[/bold]: {len(run.log)} rows simulated")
-        con.print(str(run.sanity))
+        con.print(str(run.sanity), markup=False, highlight=False)
         sections.append((f"bench sanity: {sc}", f"<pre>{html.escape(str(run.sanity))}</pre>"))
         est = estimate_log(run.log, m, METHODS)
         write_table(est.table, out / f"{sc}-estimates.parquet")
-        scored = _scored_rows(est.table)
+        scored = scored_rows(est.table)
         v = validate(est.table, reference="meas", weight=m.weight, rows=scored)
         estimates[sc], validations[sc] = est.table, v
         t = v.table.copy()
@@ -230,11 +231,12 @@ def run_main_job(
         row: dict[str, Any] = {"scenario": sc, "ratio": split_ratio(v.table), "ok": 100.0 * float(ok.mean())}
         row.update({meth: method_headline(v.table, meth) for meth in METHODS})
         rows.append(row)
-        con.print(str(v))
+        con.print(str(v), markup=False, highlight=False)
         groups = phase_group_table(est.table, run.log, m)
         if groups is not None:
             text = groups.to_string(index=False, float_format=lambda x: f"{x:.2f}")
-            con.print(f"\n[bold]{sc}: errors per phase group[/bold] (reference: plates, SEA encoders)\n{text}")
+            con.print(f"\n[bold]{sc}: errors per phase group[/bold] (reference: plates, SEA encoders)")
+            con.print(text, markup=False, highlight=False)
             sections.append((f"{sc}: errors per phase group", f"<pre>{html.escape(text)}</pre>"))
             groups.insert(0, "scenario", sc)
             groups.to_csv(out / f"{sc}-phases.csv", index=False)
@@ -242,12 +244,9 @@ def run_main_job(
     if sensitivity and "config2" in logs:
         con.print("\n[bold]sensitivity[/bold] (config2, a deliberately wrong model)")
         perts = default_perturbations(m)
-        res = run_sensitivity(
-            logs["config2"], m, perts, reference="meas", rows=_scored_rows(estimates["config2"]), seed=seed
-        )
+        res = run_sensitivity(logs["config2"], m, perts, reference="meas", seed=seed)
         text = sensitivity_outputs(res, out / "report")
-        res.table.to_csv(out / "sensitivity.csv", index=False)
-        con.print(text)
+        con.print(text, markup=False, highlight=False)
         sections.append(
             (
                 "sensitivity study (config2)",
@@ -269,16 +268,3 @@ def run_main_job(
     con.print(_headline_table(rows))
     con.print(f"report: {index}  (total {time.perf_counter() - t0:.0f} s)")
     return {"rows": rows, "report": index}
-
-
-def _scored_rows(table: pd.DataFrame) -> np.ndarray:
-    """Rows scored by the validation: after the bench's settling period, and away from the log's
-    ends (``EDGE``: the zero-lag filters' edge effects on the accelerations)."""
-    from castigliano.signals import RowFlag
-
-    keep = np.ones(len(table), dtype=bool)
-    if "phase" in table.columns:
-        keep &= (table["phase"].astype(str) != "settle").to_numpy()
-    if "signal_flags" in table.columns:
-        keep &= (table["signal_flags"].to_numpy().astype(np.int64) & int(RowFlag.EDGE)) == 0
-    return keep

@@ -104,6 +104,20 @@ def estimable_rows(signals: Signals) -> np.ndarray:
     return finite & ~filled
 
 
+def scored_rows(table: pd.DataFrame) -> np.ndarray:
+    """Rows an honest score uses (``castigliano validate``/``report``/``sensitivity`` and the main
+    job): not the bench's ``settle`` phase, and not the ``EDGE`` rows within the zero-lag filters'
+    edge zone at the ends of the log (their accelerations are unreliable)."""
+    from castigliano.signals import RowFlag
+
+    keep = np.ones(len(table), dtype=bool)
+    if "phase" in table.columns:
+        keep &= (table["phase"].astype(str) != "settle").to_numpy()
+    if "signal_flags" in table.columns:
+        keep &= (table["signal_flags"].to_numpy().astype(np.int64) & int(RowFlag.EDGE)) == 0
+    return keep
+
+
 def _method_columns(model: RobotModel, m: str, res: Estimate | None, idx: np.ndarray, S: int) -> dict[str, Any]:
     def full(values: np.ndarray | None) -> np.ndarray:
         out = np.full(S, np.nan)

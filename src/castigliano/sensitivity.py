@@ -163,11 +163,15 @@ class SensitivityResult:
     notes: list[str] = field(default_factory=list)
 
     def headline(self, quantities: Sequence[str] | None = None) -> pd.DataFrame:
-        """One row per perturbation: the energy method's worst Fz error [% BW] and worst SEA
-        torque error [% of peak], next to the baseline's."""
-        t = self.table[self.table["method"] == "energy"]
-        fz = t[t["quantity"].str.endswith(".Fz")]
-        tau = t[t["quantity"].str.startswith("tau.")]
+        """One row per perturbation, after the unperturbed baseline (``none (true model)``): the
+        energy method's worst per-foot Fz error [% BW] (``total.Fz`` left out: the split cannot
+        change it) and its worst SEA torque error [% of that joint's peak]."""
+        base = self.baseline.assign(perturbation="none (true model)", size="")
+        t = pd.concat([base, self.table], ignore_index=True)
+        t = t[t["method"] == "energy"]
+        q = t["quantity"]
+        fz = t[q.str.endswith(".Fz") & ~q.str.startswith("total.")]
+        tau = t[q.str.startswith("tau.")]
         g = ["perturbation", "size"]
         out = fz.groupby(g, sort=False)["rmse_pct_bw"].max().rename("Fz RMSE max [% BW]").to_frame()
         out["torque RMSE max [% peak]"] = tau.groupby(g, sort=False)["rmse_pct_peak"].max()
@@ -187,9 +191,10 @@ def run_sensitivity(
 ) -> SensitivityResult:
     """Estimate ``log`` with each perturbation and validate against ``reference`` columns.
 
-    ``rows``: optional boolean mask of the rows scored (e.g. settled double stance).
+    ``rows``: optional boolean mask of the rows scored; default :func:`~castigliano.pipeline.scored_rows`
+    of each run (no settling, no filter edge zone).
     """
-    from castigliano.pipeline import estimate_log
+    from castigliano.pipeline import estimate_log, scored_rows
     from castigliano.validation import validate
 
     perts = list(perturbations) if perturbations is not None else default_perturbations(model)
@@ -198,7 +203,8 @@ def run_sensitivity(
 
     def score(m: RobotModel, lg: pd.DataFrame) -> pd.DataFrame:
         run = estimate_log(lg, m, methods)
-        return validate(run.table, reference=reference, weight=weight, rows=rows).table
+        keep = scored_rows(run.table) if rows is None else rows
+        return validate(run.table, reference=reference, weight=weight, rows=keep).table
 
     base = score(model, log)
     frames = []

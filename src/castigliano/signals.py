@@ -65,7 +65,9 @@ class SignalOptions:
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> InputError:
-            return InputError(f"{why}, got {getattr(self, name)!r}", parameter=f"options.{name}")
+            v = getattr(self, name)
+            shown = float(v) if isinstance(v, np.floating | np.integer) else v
+            return InputError(f"{why}, got {shown!r}", parameter=f"options.{name}")
 
         def is_int(v: object) -> bool:
             return isinstance(v, int) and not isinstance(v, bool)

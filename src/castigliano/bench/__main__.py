@@ -15,7 +15,16 @@ from castigliano.modelfile import load_model
 
 
 def main(argv: list[str] | None = None) -> None:
-    names = (argv if argv is not None else sys.argv[1:]) or [n for n in SCENARIOS if not n.startswith("step")]
+    args = argv if argv is not None else sys.argv[1:]
+    if any(a in ("-h", "--help") for a in args):
+        print(__doc__)
+        print("scenarios: " + ", ".join(f"{n} ({s.description})" for n, s in SCENARIOS.items()))
+        return
+    unknown = [a for a in args if a not in SCENARIOS]
+    if unknown:
+        print(f"error: unknown scenario(s) {', '.join(unknown)}; known: {', '.join(SCENARIOS)}", file=sys.stderr)
+        sys.exit(2)
+    names = args or [n for n in SCENARIOS if not n.startswith("step")]
     model = load_model("exo2d")
     for name in names:
         t0 = time.perf_counter()

@@ -247,7 +247,9 @@ def simulate(
         model: the estimator's model; the MJCF is generated from it.
         scenario: a name in ``SCENARIOS`` or a :class:`Scenario`.
         duration: motion duration after settling [s] (default: the scenario's).
-        rate: control and log rate [Hz]; a multiple of the physics rate is required.
+        rate: control and log rate [Hz]; must divide the physics rate (4000 Hz by default);
+            the posture loop and the damping injection are tuned for ~1 kHz (below ~200 Hz the
+            controller goes unstable and the robot falls).
         sensors: sensor model (default ``SensorModel()``).
         seed: seed of the sensor noise.
         settings: MuJoCo contact/solver settings.
@@ -273,6 +275,8 @@ def simulate(
     """
     mujoco = import_mujoco()
     sc = get_scenario(scenario)
+    if duration is not None and not (np.isfinite(duration) and duration >= 0):
+        raise InputError(f"must be >= 0 s (the motion time after settling), got {duration}", parameter="duration")
     if duration is not None:
         sc = Scenario(**{**sc.__dict__, "duration": float(duration)})
     sensors = sensors or SensorModel()
@@ -280,6 +284,8 @@ def simulate(
     gains = gains or PostureGains()
     if "exo2d" not in model.spec:
         raise BenchError("the bench scenarios need the exo2d builder (an [exo2d] table)", scenario=sc.name)
+    if not (np.isfinite(rate) and rate > 0):
+        raise InputError(f"must be a positive rate [Hz], got {rate}", parameter="rate")
     n_sub = round(1.0 / (rate * settings.timestep))
     if n_sub < 1 or abs(n_sub * settings.timestep * rate - 1.0) > 1e-9:
         raise InputError(f"rate {rate} Hz must divide the physics rate {1 / settings.timestep:g} Hz", parameter="rate")
