@@ -308,13 +308,14 @@ def _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter, gap):  # p
 @njit(cache=True)
 def solve_sample(
     J, tau, nb, pidx, cols, wscale, eidx, X, C, Y, UK, NK, AS, rlo, rhi,
-    method, tol, max_iter, rank_tol, w_start, a_start, use_start, gapc,
+    method, tol, max_iter, rank_tol, w_start, a_start, use_start, gapc, gapbuf,
     w_out, tau_out, l_out, a_out, psi_out,
 ):  # pragma: no cover - compiled
     """Solve one sample from its contact Jacobian ``J (m_w, nv)`` and dynamic torque
     ``tau (nv,)``; known rows = the ``nb`` base rows and the passive joints ``pidx``.
     ``gapc (m_w,)``: contact closure gap ``c`` of exact geometry (compatibility ``J u = c``
-    instead of ``J u = 0``, docs/design.md); an empty array means no gap.
+    instead of ``J u = 0``, docs/design.md); an empty array means no gap. ``gapbuf (>= m_w,)``
+    is work space for the gap in null-space coordinates.
     Returns (status, iterations, residual, eq_residual, n_null, n_unresolved)."""
     n_p = pidx.shape[0]
     n_r = nb + n_p
@@ -384,7 +385,8 @@ def solve_sample(
     n_unres = 0
     have_a = False
     a = np.empty(m)
-    gap = np.zeros(n_z)
+    gap = gapbuf[:n_z]
+    gap[:] = 0.0
     if n_z == 0:
         status |= DETERMINATE
     elif method == METHOD_ENERGY:
@@ -421,7 +423,7 @@ def solve_sample(
                 B = np.ascontiguousarray(B @ Vr)
                 n_z = keep
                 z = np.zeros(n_z)
-                gap = np.zeros(n_z)
+                gap = gapbuf[:n_z]
         if gapc.shape[0] > 0:  # closure gap in null-space coordinates: N^T (wscale * c)
             for k in range(n_z):
                 s_ = 0.0
@@ -546,6 +548,7 @@ def solve_batch(
     prev_a = START[mw : mw + m].copy()
     has_gap = GAP.shape[0] > 0
     nogap = np.empty(0)
+    gapbuf = np.zeros(mw)
     for i in range(S):
         cols = active_columns(active[i], dim)
         if i == 0:
@@ -575,7 +578,7 @@ def solve_batch(
         st, it, res, eq, nz, nu = solve_sample(
             J[i], TAU_DYN[i], nb, pidx, cols, wscale, eidx, X, C, Y, UK, NK, AS, rlo, rhi,
             IP[IP_METHOD], FP[FP_TOL], IP[IP_MAX_ITER], FP[FP_RANK_TOL], prev_w, prev_a, start,
-            GAP[i] if has_gap else nogap, row[:mw], row[o_tau:o_l], row[o_l:o_a], row[o_a:o_psi], row[o_psi:o_res],
+            GAP[i] if has_gap else nogap, gapbuf, row[:mw], row[o_tau:o_l], row[o_l:o_a], row[o_a:o_psi], row[o_psi:o_res],
         )
         OI[i, 0] = st | _contact_sample(
             row[:mw], pos[i], rot[i], active[i], dim, IP[IP_FZ], IP[IP_MY], IP[IP_MX], soles, nsole, FP[FP_MIN_FZ],
