@@ -601,6 +601,21 @@ def main(argv: list[str] | None = None) -> int:
             f"IPOPT converged on {nlp_res['ok']:.0%}, mean {nlp_res['iters']:.1f} iterations"
         )
 
+    # -- exact geometry (offline option) ------------------------------------------------------------
+    n_x = min(S, 2000)
+    exact = cg.EnergyEstimator(model, geometry="exact")
+    exact.estimate_batch(Q[:20], QD[:20], QDD[:20])  # warm up
+    t0 = clock()
+    est_x = exact.estimate_batch(Q[:n_x], QD[:n_x], QDD[:n_x])
+    t_x = (clock() - t0) / n_x * US
+    d_x = float(np.abs(est_x.wrench - est_e2e.wrench[:n_x]).max())
+    banner(f"exact geometry: EnergyEstimator(geometry='exact').estimate_batch on {n_x:,} samples (offline option)")
+    print(
+        f"   {t_x:,.1f} µs/sample incl. dynamics ({t_x / us['energy_e2e']:.1f}x the linearized estimate_batch), "
+        f"{exact.geometry_iterations} fixed-point iterations; max |w_exact - w_linear| = {d_x:.3g} N / N m "
+        f"(the second-order correction on this workload); all ok: {bool(np.all(est_x.ok))}"
+    )
+
     # -- streaming stage breakdown -----------------------------------------------------------------
     if args.profile:
         try:
