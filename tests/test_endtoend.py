@@ -47,3 +47,13 @@ def test_validate_and_report_commands(workdir) -> None:  # type: ignore[no-untyp
     index = workdir / "report" / "index.html"
     assert index.exists() and "left.Fz" in index.read_text()
     assert list((workdir / "report").glob("*.png"))
+
+
+def test_scenarios_simulate_in_parallel_processes_like_in_this_one() -> None:
+    from castigliano.mainjob import simulate_all
+
+    model = cg.load_model("exo2d")
+    par = simulate_all(model, ["config1", "config2"], duration=0.2, workers=2)
+    one = simulate_all(model, ["config2"], duration=0.2, workers=1)
+    assert set(par) == {"config1", "config2"}
+    assert par["config2"].log.equals(one["config2"].log)  # deterministic: the same log either way

@@ -70,6 +70,47 @@ def simulate_scenario(
 METHODS = ("energy", "energy_exact", "pinv")
 
 
+def _simulate_job(args: tuple[str, str, float | None, int]) -> Any:
+    """One scenario in a worker process (the model is rebuilt there from its file)."""
+    source, scenario, duration, seed = args
+    from castigliano.bench import simulate
+
+    return simulate(load_model(source), scenario, duration=duration, sensors=sensor_model(1.0), seed=seed)
+
+
+def simulate_all(
+    model: RobotModel,
+    scenarios: Sequence[str],
+    *,
+    duration: float | None = None,
+    seed: int = 0,
+    workers: int | None = None,
+    console: Console | None = None,
+) -> dict[str, Any]:
+    """Bench runs of several scenarios, in parallel worker processes when there are cores."""
+    import os
+
+    n = workers if workers is not None else min(2, os.cpu_count() or 1, len(scenarios))
+    source = str(model.source) if model.source is not None else None
+    if n <= 1 or source is None:
+        return {sc: simulate_scenario(model, sc, duration=duration, seed=seed) for sc in scenarios}
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from castigliano._progress import progress_bar
+
+    out: dict[str, Any] = {}
+    with (
+        ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as pool,
+        progress_bar(f"simulating {', '.join(scenarios)} ({n} processes)", len(scenarios)) as update,
+    ):
+        futures = {sc: pool.submit(_simulate_job, (source, sc, duration, seed)) for sc in scenarios}
+        for sc, fut in futures.items():
+            out[sc] = fut.result()
+            update(len(out))
+    return out
+
+
 def _headline_table(rows: list[dict[str, Any]]) -> Table:
     tab = Table(
         title="headline figures (reference: force plates and SEA torques from the encoders; "
@@ -191,9 +232,13 @@ def run_main_job(
     duration: float | None = None,
     seed: int = 0,
     sensitivity: bool = True,
+    workers: int | None = None,
     console: Console | None = None,
 ) -> dict[str, Any]:
-    """Simulate, estimate, validate and report; prints the metrics; returns the figures."""
+    """Simulate, estimate, validate and report; prints the metrics; returns the figures.
+
+    ``workers``: processes that simulate the scenarios in parallel (default: up to the CPU
+    count, at most 2; 1 simulates in this process with a progress bar)."""
     from castigliano.io import write_table
     from castigliano.pipeline import estimate_log, scored_rows
     from castigliano.report import write_report
@@ -212,8 +257,9 @@ def run_main_job(
     rows: list[dict[str, Any]] = []
     metrics = []
     logs: dict[str, pd.DataFrame] = {}
+    runs = simulate_all(m, scenarios, duration=duration, seed=seed, workers=workers, console=con)
     for sc in scenarios:
-        run = simulate_scenario(m, sc, duration=duration, seed=seed, console=con)
+        run = runs[sc]
         logs[sc] = run.log
         write_table(run.log, out / f"{sc}-log.parquet")
         con.print(f"\n[bold]{sc}[/bold]: {len(run.log)} rows simulated")
