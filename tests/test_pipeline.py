@@ -132,3 +132,15 @@ def test_time_in_milliseconds_is_refused(model: cg.RobotModel, tmp_path) -> None
     handwritten_csv(model, log, rate=0.1)  # time steps of 10 "s": a log written in milliseconds
     with pytest.raises(cg.LogError, match="milliseconds"):
         estimate_log(read_log(log), model)
+
+
+def test_reference_cops_follow_the_estimate_convention(model: cg.RobotModel) -> None:
+    """Feed the energy estimate back as the 'measured' wrench: its CoP must equal the estimate's."""
+    log = weight_shift_log(model).drop(columns=["meas.left.Fz"])
+    first = estimate_log(log, model, "energy").table
+    for c in model.contact_names:
+        for comp in model.wrench_components:
+            log[f"meas.{c}.{comp}"] = first[f"energy.{c}.{comp}"]
+    t = estimate_log(log, model, "energy").table
+    for c in model.contact_names:
+        assert rel_err(t[f"meas.{c}.cop_x"].to_numpy(), t[f"energy.{c}.cop_x"].to_numpy()) < SOLVER

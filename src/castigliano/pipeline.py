@@ -81,6 +81,7 @@ def estimate_table(
             if c in COPIED_COLUMNS[1:] or c.startswith(COPIED_PREFIXES):
                 cols[c] = source[c].to_numpy()
     idx = np.flatnonzero(estimable_rows(signals))
+    point: np.ndarray | None = None  # contact points in the world [m], from the kinematics
     for m in methods:
         est = make_estimator(m, model, **dict(estimator_options or {}))
         res: Estimate | None = None
@@ -90,7 +91,36 @@ def estimate_table(
                 signals.Q[idx], signals.QD[idx], signals.QDD[idx], contacts=signals.contacts[idx], progress=cb
             )
         cols.update(_method_columns(model, m, res, idx, S))
+        if res is not None and point is None:
+            point = np.full((S, len(model.contacts), 3), np.nan)
+            point[idx] = res.contact_point
+    if source is not None and point is not None:
+        cols.update(reference_cops(model, source, point))
     return pd.DataFrame(cols)
+
+
+def reference_cops(
+    model: RobotModel, source: pd.DataFrame, point: np.ndarray, min_normal_force: float = 1.0
+) -> dict[str, np.ndarray]:
+    """Centres of pressure of the reference wrenches (``meas.*``, ``true.*``) on the horizontal
+    plane through each contact point: ``x = x_p - My/Fz`` (``y = y_p + Mx/Fz`` spatial), NaN
+    below ``min_normal_force`` [N]. ``point (S, k, 3)``: contact points from the kinematics."""
+    out: dict[str, np.ndarray] = {}
+    for ref in ("meas", "true"):
+        for k, c in enumerate(model.contact_names):
+            fz_col, my_col = f"{ref}.{c}.Fz", f"{ref}.{c}.My"
+            if fz_col not in source.columns or my_col not in source.columns:
+                continue
+            fz = source[fz_col].to_numpy(dtype=float)
+            loaded = np.isfinite(fz) & (fz > min_normal_force)
+            safe = np.where(loaded, fz, 1.0)
+            out[f"{ref}.{c}.cop_x"] = np.where(loaded, point[:, k, 0] - source[my_col].to_numpy(float) / safe, np.nan)
+            mx_col = f"{ref}.{c}.Mx"
+            if model.base == "spatial" and mx_col in source.columns:
+                out[f"{ref}.{c}.cop_y"] = np.where(
+                    loaded, point[:, k, 1] + source[mx_col].to_numpy(float) / safe, np.nan
+                )
+    return out
 
 
 def estimable_rows(signals: Signals) -> np.ndarray:
