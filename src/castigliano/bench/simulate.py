@@ -389,6 +389,14 @@ def simulate(
     z_nominal = sc.nominal[1]
     wall0 = _time.perf_counter()
     next_report = 0.0
+    qpos, qvel, qfrc = d.qpos, d.qvel, d.qfrc_applied  # views on MuJoCo's state (stable memory)
+
+    def apply_springs(brake: np.ndarray) -> None:
+        """The laws (and damping) as joint forces in ``qfrc_applied``; fills defl/elastic/damper."""
+        _spring_forces(
+            qpos, qvel, qm_full, qmd_full, qadr, vadr, damp, brake, X, Cc, Y, NK, AS, qfrc, defl, elastic, damper
+        )
+
     for k in range(N):
         t = k / rate
         mujoco.mj_step1(m, d)
@@ -411,25 +419,7 @@ def simulate(
         phases.append(out.phase)
         for i, c in enumerate(contacts):
             flags[k, i] = out.contacts[c]
-        _spring_forces(
-            d.qpos,
-            d.qvel,
-            qm_full,
-            qmd_full,
-            qadr,
-            vadr,
-            damp,
-            brake,
-            X,
-            Cc,
-            Y,
-            NK,
-            AS,
-            d.qfrc_applied,
-            defl,
-            elastic,
-            damper,
-        )
+        apply_springs(brake)
         D_defl[k] = defl
         D_el[k] = elastic
         D_damp[k] = damper
@@ -460,25 +450,7 @@ def simulate(
             foot_pitch[k, i] = math.atan2(Rf[0, 2], Rf[2, 2])
         a_com_z[k] = 0.0
         for _ in range(n_sub - 1):
-            _spring_forces(
-                d.qpos,
-                d.qvel,
-                qm_full,
-                qmd_full,
-                qadr,
-                vadr,
-                damp,
-                brake,
-                X,
-                Cc,
-                Y,
-                NK,
-                AS,
-                d.qfrc_applied,
-                defl,
-                elastic,
-                damper,
-            )
+            apply_springs(brake)
             mujoco.mj_step(m, d)
             if servo_bandwidth > 0:
                 _servo(qm_full, qmd_full, cmd_full, sea_el, w_servo, dt)
