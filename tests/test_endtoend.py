@@ -57,3 +57,14 @@ def test_scenarios_simulate_in_parallel_processes_like_in_this_one() -> None:
     one = simulate_all(model, ["config2"], duration=0.2, workers=1)
     assert set(par) == {"config1", "config2"}
     assert par["config2"].log.equals(one["config2"].log)  # deterministic: the same log either way
+
+
+def test_worker_processes_simulate_the_callers_model() -> None:
+    from castigliano.mainjob import simulate_all
+    from castigliano.sensitivity import perturbed_model, scale_masses
+
+    heavy = perturbed_model(cg.load_model("exo2d"), scale_masses(1.5, ("payload",)))  # +10 kg, same file
+    runs = simulate_all(heavy, ["config1", "config2"], duration=0.5, workers=2)
+    log = runs["config2"].log
+    fz = (log["true.left.Fz"] + log["true.right.Fz"]).to_numpy()[-200:].mean()
+    assert abs(fz - heavy.weight) < 0.02 * heavy.weight  # the plates weigh the edited model

@@ -119,3 +119,14 @@ def test_exact_geometry_options_are_checked(model: cg.RobotModel) -> None:
         cg.EnergyEstimator(model, geometry="nonlinear")
     with pytest.raises(cg.InputError, match="forward kinematics"):
         cg.EnergyEstimator(model, geometry="exact").stream()
+
+
+def test_exact_geometry_refuses_terms_only_and_flags_honestly(model: cg.RobotModel) -> None:
+    Q, QD, QDD = random_stances(model, 4, seed=2)
+    ex = cg.EnergyEstimator(model, geometry="exact", geometry_max_iter=1)
+    with pytest.raises(cg.InputError, match="configurations"):
+        ex.solve(ex.dynamics.batch(Q, QD, QDD))
+    st = ex.estimate_batch(Q, QD, QDD).status  # one iteration cannot settle the closure gap
+    assert np.all(st & cg.Status.MAX_ITER) and not np.any(st & cg.Status.CONVERGED)
+    with pytest.raises(cg.InputError, match="geometry"):
+        cg.make_estimator("energy_exact", model, geometry="linear")

@@ -78,10 +78,11 @@ def simulate(
 
     Example: castigliano simulate config2 -o log.parquet --duration 10
     """
-    from castigliano.io import write_table
+    from castigliano.io import check_table_path, write_table
     from castigliano.mainjob import simulate_scenario
     from castigliano.modelfile import load_model
 
+    check_table_path(output)
     m = load_model(model)
     run = simulate_scenario(m, scenario, duration=duration, rate=rate, noise=noise, seed=seed)
     path = write_table(run.log, output)
@@ -105,11 +106,12 @@ def estimate(
 
     Example: castigliano estimate log.parquet --model exo2d -o est.parquet --method all
     """
-    from castigliano.io import read_log, write_table
+    from castigliano.io import check_table_path, read_log, write_table
     from castigliano.modelfile import load_model
     from castigliano.pipeline import estimate_log, parse_methods
     from castigliano.signals import SignalOptions
 
+    check_table_path(output)
     m = load_model(model)
     df = read_log(log)
     meths = parse_methods(method)
@@ -182,7 +184,7 @@ def report(
     from castigliano.report import write_report
     from castigliano.validation import validate as _validate
 
-    runs = {p.name.split(".")[0]: read_log(p) for p in estimates}
+    runs = {label: read_log(p) for label, p in _run_labels(estimates).items()}
     weight = load_model(model).weight if model else None
     vals = {
         name: _validate(df, reference=reference, weight=weight, rows=None if all_rows else scored_rows(df))
@@ -221,6 +223,15 @@ def sensitivity(
 
         res = run_sensitivity(df, m, perts, reference=reference, seed=seed, progress=progress)
     typer.echo(sensitivity_outputs(res, output))
+
+
+def _run_labels(paths: list[Path]) -> dict[str, Path]:
+    """Report section names: the file stems, prefixed by the parent directory where stems repeat."""
+    stems = [p.name.split(".")[0] for p in paths]
+    labels = [f"{p.parent.name}/{s}" if stems.count(s) > 1 else s for p, s in zip(paths, stems)]
+    if len(set(labels)) < len(labels):  # still ambiguous: number them
+        labels = [f"{i + 1}:{lab}" for i, lab in enumerate(labels)]
+    return dict(zip(labels, paths))
 
 
 @app.command("model")

@@ -51,6 +51,13 @@ def is_numeric_column(name: str) -> bool:
 # -- file formats ----------------------------------------------------------------------------
 
 
+def check_table_path(path: str | Path) -> Path:
+    """Refuse an unsupported file name before any long work is done (``LogError`` names it)."""
+    p = Path(path)
+    _format(p)
+    return p
+
+
 def _format(path: Path) -> str:
     name = path.name.lower()
     if name.endswith(".csv.gz"):

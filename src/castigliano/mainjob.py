@@ -70,12 +70,16 @@ def simulate_scenario(
 METHODS = ("energy", "energy_exact", "pinv")
 
 
-def _simulate_job(args: tuple[str, str, float | None, int]) -> Any:
-    """One scenario in a worker process (the model is rebuilt there from its file)."""
-    source, scenario, duration, seed = args
+def _simulate_job(args: tuple[dict[str, Any], str | None, str, float | None, int]) -> Any:
+    """One scenario in a worker process; the model is rebuilt there from its (possibly edited)
+    model-file spec, so the worker simulates exactly the caller's model."""
     from castigliano.bench import simulate
+    from castigliano.modelfile import model_from_spec
 
-    return simulate(load_model(source), scenario, duration=duration, sensors=sensor_model(1.0), seed=seed)
+    spec, source, scenario, duration, seed = args
+    src = Path(source) if source else None
+    model = model_from_spec(spec, base_dir=src.parent if src else None, source=src)
+    return simulate(model, scenario, duration=duration, sensors=sensor_model(1.0), seed=seed)
 
 
 def simulate_all(
@@ -92,7 +96,7 @@ def simulate_all(
 
     n = workers if workers is not None else min(2, os.cpu_count() or 1, len(scenarios))
     source = str(model.source) if model.source is not None else None
-    if n <= 1 or source is None:
+    if n <= 1 or not model.spec:
         return {sc: simulate_scenario(model, sc, duration=duration, seed=seed) for sc in scenarios}
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -104,7 +108,8 @@ def simulate_all(
         ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as pool,
         progress_bar(f"simulating {', '.join(scenarios)} ({n} processes)", len(scenarios)) as update,
     ):
-        futures = {sc: pool.submit(_simulate_job, (source, sc, duration, seed)) for sc in scenarios}
+        spec = dict(model.spec)
+        futures = {sc: pool.submit(_simulate_job, (spec, source, sc, duration, seed)) for sc in scenarios}
         for sc, fut in futures.items():
             out[sc] = fut.result()
             update(len(out))
@@ -120,10 +125,10 @@ def _headline_table(rows: list[dict[str, Any]]) -> Table:
     heads = (
         "scenario",
         "Fz RMSE [% BW]\nenergy / exact / pinv",
-        "pinv / energy\nRMSE (split)",
+        "pinv / energy RMSE\n(double-stance rows)",
         "knee+ankle RMSE [% peak]\nenergy / exact",
         "hip RMSE [% peak]\nenergy / exact",
-        "rows ok [%]",
+        "energy rows\nok [%]",
     )
     for c in heads:
         tab.add_column(c, justify="left" if c == "scenario" else "right")
@@ -239,6 +244,7 @@ def run_main_job(
 
     ``workers``: processes that simulate the scenarios in parallel (default: up to the CPU
     count, at most 2; 1 simulates in this process with a progress bar)."""
+    from castigliano.bench import get_scenario
     from castigliano.io import write_table
     from castigliano.pipeline import estimate_log, scored_rows
     from castigliano.report import write_report
@@ -246,6 +252,8 @@ def run_main_job(
     from castigliano.validation import validate
 
     con = console or Console(width=None if sys.stdout.isatty() else 120)
+    for sc in scenarios:
+        get_scenario(sc)  # unknown names fail before any work
     m = load_model(model) if isinstance(model, str) else model
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -274,7 +282,8 @@ def run_main_job(
         t.insert(0, "scenario", sc)
         metrics.append(t)
         ok = est.table["energy.ok"].to_numpy()[scored]
-        row: dict[str, Any] = {"scenario": sc, "ratio": split_ratio(v.table), "ok": 100.0 * float(ok.mean())}
+        split = v.split_table if v.split_table is not None and v.split_rows > 0 else v.table
+        row: dict[str, Any] = {"scenario": sc, "ratio": split_ratio(split), "ok": 100.0 * float(ok.mean())}
         row.update({meth: method_headline(v.table, meth) for meth in METHODS})
         rows.append(row)
         con.print(str(v), markup=False, highlight=False)
@@ -300,6 +309,8 @@ def run_main_job(
                 f"<pre>{html.escape(res.headline().to_string(index=False))}</pre>",
             )
         )
+    elif sensitivity:
+        con.print("\nsensitivity study skipped: it runs on config2, which is not among the scenarios")
     index = write_report(
         estimates,
         out / "report",

@@ -68,7 +68,7 @@ class Estimate:
     Array fields have a leading sample axis ``(S, ...)`` for a batch.
 
     Attributes:
-        method: ``"energy"``, ``"pinv"`` or ``"nlp"``.
+        method: ``"energy"``, ``"energy_exact"`` (exact geometry), ``"pinv"`` or ``"nlp"``.
         wrench: ``(..., k, d)`` contact wrenches [N, N m], world axes, at each contact point;
             components named by ``wrench_components`` (``Fx, Fz, My`` planar).
         contact_point: ``(..., k, 3)`` contact points in the world [m].

@@ -359,6 +359,12 @@ class EnergyEstimator(Estimator):
             iterations converge linearly with a rate of about the largest deflection [rad]
             (~0.1 on exo2d: 5-9 iterations).
         geometry_max_iter: cap of the fixed-point iterations (samples still moving get MAX_ITER).
+
+    With ``geometry="exact"`` the result's ``compatibility_residual`` is the residual of the
+    gapped equations ``B^T a = N^T S c`` of the last solve and ``iterations`` its Newton
+    iterations; :attr:`geometry_iterations` counts the fixed-point iterations of the last call.
+    In ``RANK_DEFICIENT`` samples the unresolved directions keep the minimum-norm rule, so the
+    closure stays open along them (micrometres on exo2d).
         **options: see :class:`Estimator`.
     """
 
@@ -398,6 +404,14 @@ class EnergyEstimator(Estimator):
         act = None if contacts is None else self._active(contacts, None)[None, :]
         return self.estimate_batch(q[None], qd[None], qdd[None], act)[0]
 
+    def solve(self, terms: DynamicsTerms, active: np.ndarray | None = None) -> Estimate:
+        if self.geometry == "exact":  # the closure needs the configurations, not only the terms
+            raise InputError(
+                "geometry='exact' needs the configurations for its forward kinematics: use estimate_batch(Q, QD, QDD)",
+                parameter="geometry",
+            )
+        return super().solve(terms, active)
+
     def stream(self) -> Stream:
         if self.geometry == "exact":
             raise InputError(
@@ -435,7 +449,7 @@ class EnergyEstimator(Estimator):
                 break
         if moving.any():  # one more solve with the last gap; flag what still moved
             out = self._solve(terms, active, False, gap)
-            out["ST"][moving] |= K.MAX_ITER
+            out["ST"][moving] = (out["ST"][moving] & ~K.CONVERGED) | K.MAX_ITER
         return self._assemble(terms, active, out)
 
     def _closure_gap(
@@ -495,6 +509,8 @@ def make_estimator(method: str, model: RobotModel, **options: object) -> Estimat
 
         return NlpEstimator(model, **options)  # type: ignore[arg-type]
     if method == "energy_exact":
+        if "geometry" in options:
+            raise InputError("'energy_exact' sets geometry='exact'; do not pass geometry", parameter="geometry")
         return EnergyEstimator(model, geometry="exact", **options)  # type: ignore[arg-type]
     if method not in ESTIMATORS:
         raise InputError(
