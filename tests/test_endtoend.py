@@ -63,8 +63,8 @@ def test_worker_processes_simulate_the_callers_model() -> None:
     from castigliano.mainjob import simulate_all
     from castigliano.sensitivity import perturbed_model, scale_masses
 
-    heavy = perturbed_model(cg.load_model("exo2d"), scale_masses(1.5, ("payload",)))  # +10 kg, same file
+    heavy = perturbed_model(cg.load_model("exo2d"), scale_masses(1.1, ("payload",)))  # +2 kg, same file
     runs = simulate_all(heavy, ["config1", "config2"], duration=0.5, workers=2)
     log = runs["config2"].log
     fz = (log["true.left.Fz"] + log["true.right.Fz"]).to_numpy()[-200:].mean()
-    assert abs(fz - heavy.weight) < 0.02 * heavy.weight  # the plates weigh the edited model
+    assert abs(fz - heavy.weight) < 0.01 * heavy.weight  # the plates weigh the edited model (+19.6 N)
