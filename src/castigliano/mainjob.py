@@ -70,16 +70,65 @@ def simulate_scenario(
 METHODS = ("energy", "energy_exact", "pinv")
 
 
-def _simulate_job(args: tuple[dict[str, Any], str | None, str, float | None, int]) -> Any:
-    """One scenario in a worker process; the model is rebuilt there from its (possibly edited)
-    model-file spec, so the worker simulates exactly the caller's model."""
+def _scenario_job(args: tuple[dict[str, Any], str | None, str, float | None, int, tuple[str, ...]]) -> Any:
+    """One scenario in a worker process: simulate, then estimate with ``methods`` (none: only
+    simulate). The model is rebuilt there from its (possibly edited) model-file spec, so the
+    worker uses exactly the caller's model. Returns ``(BenchRun, EstimateRun | None)``."""
     from castigliano.bench import simulate
     from castigliano.modelfile import model_from_spec
+    from castigliano.pipeline import estimate_log
 
-    spec, source, scenario, duration, seed = args
+    spec, source, scenario, duration, seed, methods = args
     src = Path(source) if source else None
     model = model_from_spec(spec, base_dir=src.parent if src else None, source=src)
-    return simulate(model, scenario, duration=duration, sensors=sensor_model(1.0), seed=seed)
+    run = simulate(model, scenario, duration=duration, sensors=sensor_model(1.0), seed=seed)
+    return run, (estimate_log(run.log, model, methods) if methods else None)
+
+
+def run_scenarios(
+    model: RobotModel,
+    scenarios: Sequence[str],
+    methods: Sequence[str] = (),
+    *,
+    duration: float | None = None,
+    seed: int = 0,
+    workers: int | None = None,
+) -> dict[str, tuple[Any, Any]]:
+    """``{scenario: (BenchRun, EstimateRun | None)}``: bench runs of several scenarios, estimated
+    with ``methods``, in parallel worker processes when there are cores (default: up to 2)."""
+    import os
+
+    from castigliano.pipeline import estimate_log
+
+    n = workers if workers is not None else min(2, os.cpu_count() or 1, len(scenarios))
+    meths = tuple(methods)
+    if n <= 1 or not model.spec:
+        out = {}
+        for sc in scenarios:
+            run = simulate_scenario(model, sc, duration=duration, seed=seed)
+            out[sc] = (run, estimate_log(run.log, model, meths) if meths else None)
+        return out
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from castigliano._progress import progress_bar
+
+    source = str(model.source) if model.source is not None else None
+    done: dict[str, tuple[Any, Any]] = {}
+    what = "simulating and estimating" if meths else "simulating"
+    with (
+        ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as pool,
+        progress_bar(f"{what} {', '.join(scenarios)} ({n} processes)", len(scenarios)) as update,
+    ):
+        spec = dict(model.spec)
+        from castigliano.bench import get_scenario
+
+        longest_first = sorted(scenarios, key=lambda sc: -get_scenario(sc).duration)
+        futures = {sc: pool.submit(_scenario_job, (spec, source, sc, duration, seed, meths)) for sc in longest_first}
+        for sc, fut in futures.items():
+            done[sc] = fut.result()
+            update(len(done))
+    return {sc: done[sc] for sc in scenarios}
 
 
 def simulate_all(
@@ -89,31 +138,10 @@ def simulate_all(
     duration: float | None = None,
     seed: int = 0,
     workers: int | None = None,
-    console: Console | None = None,
 ) -> dict[str, Any]:
-    """Bench runs of several scenarios, in parallel worker processes when there are cores."""
-    import os
-
-    n = workers if workers is not None else min(2, os.cpu_count() or 1, len(scenarios))
-    source = str(model.source) if model.source is not None else None
-    if n <= 1 or not model.spec:
-        return {sc: simulate_scenario(model, sc, duration=duration, seed=seed) for sc in scenarios}
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    from castigliano._progress import progress_bar
-
-    out: dict[str, Any] = {}
-    with (
-        ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as pool,
-        progress_bar(f"simulating {', '.join(scenarios)} ({n} processes)", len(scenarios)) as update,
-    ):
-        spec = dict(model.spec)
-        futures = {sc: pool.submit(_simulate_job, (spec, source, sc, duration, seed)) for sc in scenarios}
-        for sc, fut in futures.items():
-            out[sc] = fut.result()
-            update(len(out))
-    return out
+    """``{scenario: BenchRun}`` (see :func:`run_scenarios`)."""
+    runs = run_scenarios(model, scenarios, (), duration=duration, seed=seed, workers=workers)
+    return {sc: run for sc, (run, _) in runs.items()}
 
 
 def _headline_table(rows: list[dict[str, Any]]) -> Table:
@@ -246,7 +274,7 @@ def run_main_job(
     count, at most 2; 1 simulates in this process with a progress bar)."""
     from castigliano.bench import get_scenario
     from castigliano.io import write_table
-    from castigliano.pipeline import estimate_log, scored_rows
+    from castigliano.pipeline import scored_rows
     from castigliano.report import write_report
     from castigliano.sensitivity import default_perturbations, run_sensitivity
     from castigliano.validation import validate
@@ -265,15 +293,14 @@ def run_main_job(
     rows: list[dict[str, Any]] = []
     metrics = []
     logs: dict[str, pd.DataFrame] = {}
-    runs = simulate_all(m, scenarios, duration=duration, seed=seed, workers=workers, console=con)
+    runs = run_scenarios(m, scenarios, METHODS, duration=duration, seed=seed, workers=workers)
     for sc in scenarios:
-        run = runs[sc]
+        run, est = runs[sc]
         logs[sc] = run.log
         write_table(run.log, out / f"{sc}-log.parquet")
         con.print(f"\n[bold]{sc}[/bold]: {len(run.log)} rows simulated")
         con.print(str(run.sanity), markup=False, highlight=False)
         sections.append((f"bench sanity: {sc}", f"<pre>{html.escape(str(run.sanity))}</pre>"))
-        est = estimate_log(run.log, m, METHODS)
         write_table(est.table, out / f"{sc}-estimates.parquet")
         scored = scored_rows(est.table)
         v = validate(est.table, reference="meas", weight=m.weight, rows=scored)
