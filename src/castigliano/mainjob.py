@@ -38,7 +38,7 @@ NOISE_FIELDS = (
 )
 
 
-def sensor_model(noise: float = 1.0, seed: int = 0) -> Any:
+def sensor_model(noise: float = 1.0) -> Any:
     """The bench's default sensor model with every noise level scaled by ``noise`` (0: ideal)."""
     from castigliano.bench import SensorModel
 
@@ -55,7 +55,6 @@ def simulate_scenario(
     rate: float = 1000.0,
     noise: float = 1.0,
     seed: int = 0,
-    console: Console | None = None,
 ) -> Any:
     """One bench run with a progress bar; returns the bench's ``BenchRun``."""
     from castigliano._progress import progress_bar

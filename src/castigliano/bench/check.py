@@ -67,13 +67,19 @@ class TruthCheck:
 
     def __str__(self) -> str:
         keys = list(self.wrench_rmse["energy"])
+        ex = "energy_exact" in self.wrench_rmse  # exact-geometry column, when computed
         lines = [f"{self.scenario}: {self.samples} samples, weight {self.weight:.1f} N"]
-        lines.append(f"{'RMSE':<12}{'energy':>12}{'pinv':>12}{'pinv/energy':>14}")
+        lines.append(f"{'RMSE':<12}{'energy':>12}{'pinv':>12}{'pinv/energy':>14}" + (f"{'exact':>12}" if ex else ""))
         for k in keys:
             e, p = self.wrench_rmse["energy"][k], self.wrench_rmse["pinv"][k]
-            lines.append(f"{k:<12}{e:12.3f}{p:12.3f}{p / max(e, 1e-12):14.1f}")
-        lines.append(f"{'Fz/W [%]':<12}{100 * self.fz_rel('energy'):12.3f}{100 * self.fz_rel('pinv'):12.3f}")
-        lines.append(f"{'tau/peak[%]':<12}{100 * self.torque_rel['energy']:12.3f}{100 * self.torque_rel['pinv']:12.3f}")
+            x = f"{self.wrench_rmse['energy_exact'][k]:12.3f}" if ex else ""
+            lines.append(f"{k:<12}{e:12.3f}{p:12.3f}{p / max(e, 1e-12):14.1f}{x}")
+        x = f"{'':14}{100 * self.fz_rel('energy_exact'):12.3f}" if ex else ""
+        lines.append(f"{'Fz/W [%]':<12}{100 * self.fz_rel('energy'):12.3f}{100 * self.fz_rel('pinv'):12.3f}{x}")
+        x = f"{'':14}{100 * self.torque_rel['energy_exact']:12.3f}" if ex else ""
+        lines.append(
+            f"{'tau/peak[%]':<12}{100 * self.torque_rel['energy']:12.3f}{100 * self.torque_rel['pinv']:12.3f}{x}"
+        )
         for ph, v in self.per_phase.items():
             lines.append(
                 f"  phase {ph:<18} Fz RMSE/W: energy {100 * v['energy']:.3f} %, "
@@ -126,8 +132,11 @@ def _rmse(estimate: object, truth: pd.Series, sel: np.ndarray) -> float:
     return float(np.sqrt(np.mean((np.asarray(estimate)[sel] - truth.to_numpy()[sel]) ** 2)))
 
 
-def truth_check(model: RobotModel, log: pd.DataFrame, *, scenario: str = "", skip_settle: bool = True) -> TruthCheck:
-    """Estimate from the true kinematics of a bench log and compare with the true wrenches."""
+def truth_check(
+    model: RobotModel, log: pd.DataFrame, *, scenario: str = "", skip_settle: bool = True, exact: bool = False
+) -> TruthCheck:
+    """Estimate from the true kinematics of a bench log and compare with the true wrenches
+    (``exact``: also with ``EnergyEstimator(geometry="exact")``, method ``energy_exact``)."""
     Q, QD, QDD, C = true_state(model, log)
     keep = np.ones(len(log), dtype=bool)
     if skip_settle and "phase" in log:
@@ -139,6 +148,9 @@ def truth_check(model: RobotModel, log: pd.DataFrame, *, scenario: str = "", ski
         "energy": EnergyEstimator(model).estimate_batch(Q[idx], QD[idx], QDD[idx], contacts=C[idx]),
         "pinv": PinvEstimator(model).estimate_batch(Q[idx], QD[idx], QDD[idx], contacts=C[idx]),
     }
+    if exact:
+        ee = EnergyEstimator(model, geometry="exact")
+        est["energy_exact"] = ee.estimate_batch(Q[idx], QD[idx], QDD[idx], contacts=C[idx])
     sub = log.iloc[idx]
     wr: dict[str, dict[str, float]] = {}
     tq: dict[str, dict[str, float]] = {}

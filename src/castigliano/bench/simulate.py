@@ -38,7 +38,7 @@ import pinocchio as pin
 from numba import njit
 
 from castigliano import exo2d
-from castigliano._piecewise import deflection_piece, law_load
+from castigliano._piecewise import law_load
 from castigliano.bench.controller import Controller, PostureGains
 from castigliano.bench.mjcf import ContactSettings, PlateSpec, build_mjcf, plates_under_feet
 from castigliano.bench.scenarios import Scenario, get_scenario
@@ -576,6 +576,47 @@ def simulate(
     return run
 
 
+class _LegStatics:
+    """Static loads of each leg of the exo2d model at given link angles and base pitch (pelvis
+    slides at zero), for the controller's feed-forwards.
+
+    ``loads(q_sea, pitch)`` returns per contact ``c`` the leg's gravity torques ``g_leg`` and the
+    part ``(J_c^T F_c)_leg`` taken by a single support on foot ``c``, where ``F_c = (S_b J_c^T)^-1
+    S_b g`` (the three base rows of ``g = J_c^T F_c``); ``law_inv(c, tau)`` inverts the leg's
+    spring laws [rad]. Legs are indexed in SEA order (``seas``)."""
+
+    def __init__(self, model: RobotModel, seas: list[str]):
+        self.model = model
+        self.rows = [0, 2, 4]  # planar wrench (Fx, Fz, My) at the sole point, world axes
+        self.data = model.pin.createData()
+        self.q = model.neutral()
+        jid = model.pin.getJointId
+        self.iq = np.array([model.pin.joints[jid(j)].idx_q for j in seas])
+        self.leg = {c: [seas.index(f"{c}_{j}") for j in ("hip", "knee", "ankle")] for c in model.contact_names}
+        self.leg_v = {c: np.array([model.pin.joints[jid(seas[i])].idx_v for i in v]) for c, v in self.leg.items()}
+        law = {e.joint: e.law for e in model.elements}
+        self.laws = {c: [law[seas[i]] for i in v] for c, v in self.leg.items()}
+        self.frame = {c.name: c.frame_id for c in model.contacts}
+
+    def law_inv(self, c: str, tau: np.ndarray) -> np.ndarray:
+        return np.array([float(lw.deflection(x)) for lw, x in zip(self.laws[c], tau)])
+
+    def loads(self, q_sea: np.ndarray, pitch: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        m, data, q = self.model.pin, self.data, self.q
+        q[:] = 0.0
+        q[2] = pitch
+        q[self.iq] = q_sea
+        g = pin.computeGeneralizedGravity(m, data, q).copy()
+        pin.computeJointJacobians(m, data, q)
+        pin.updateFramePlacements(m, data)
+        out = {}
+        for c, v in self.leg_v.items():
+            J = pin.getFrameJacobian(m, data, self.frame[c], pin.LOCAL_WORLD_ALIGNED)[self.rows]
+            F = np.linalg.solve(J[:, :3].T, g[:3])  # single support on foot c
+            out[c] = (g[v], (J.T @ F)[v])
+        return out
+
+
 def _transfer_deflections(
     model: RobotModel, seas: list[str]
 ) -> Callable[[np.ndarray, float, str, float, float], np.ndarray]:
@@ -596,39 +637,15 @@ def _transfer_deflections(
     the swing leg's IK uses the measured base instead of ``base_cmd``: its offset becomes
     ``law^-1(g_leg) - (1 - air) law^-1(tau(1/2))``, so that at ``air = 1`` the link pose is the
     IK pose from the measured base (foot placed in the world)."""
-    data = model.pin.createData()
-    lt = model.laws
-    el_index = {e.joint: n for n, e in enumerate(model.elements)}
-    q = model.neutral()
-    iq = np.array([model.pin.joints[model.pin.getJointId(j)].idx_q for j in seas])
-    leg = {c: [seas.index(f"{c}_{j}") for j in ("hip", "knee", "ankle")] for c in model.contact_names}
-    leg_v = {c: np.array([model.pin.joints[model.pin.getJointId(seas[i])].idx_v for i in leg[c]]) for c in leg}
-    leg_e = {c: [el_index[seas[i]] for i in leg[c]] for c in leg}
-    frame = {c.name: c.frame_id for c in model.contacts}
-    rows = [0, 2, 4]  # planar wrench (Fx, Fz, My) at the sole point, world axes
+    st = _LegStatics(model, seas)
     out = np.zeros(len(seas))
 
-    def law_inv(c: str, tau: np.ndarray) -> np.ndarray:
-        return np.array(
-            [deflection_piece(lt.X, lt.C, lt.Y, lt.NK, lt.AS, e, float(x))[0] for e, x in zip(leg_e[c], tau)]
-        )
-
     def fn(q_sea: np.ndarray, pitch: float, swing: str, s: float, air: float) -> np.ndarray:
-        q[:] = 0.0
-        q[2] = pitch
-        q[iq] = q_sea
-        g = pin.computeGeneralizedGravity(model.pin, data, q).copy()
-        pin.computeJointJacobians(model.pin, data, q)
-        pin.updateFramePlacements(model.pin, data)
         out[:] = 0.0
-        for c in leg:
-            J = pin.getFrameJacobian(model.pin, data, frame[c], pin.LOCAL_WORLD_ALIGNED)[rows]
-            F = np.linalg.solve(J[:, :3].T, g[:3])  # single support on foot c
-            support = (J.T @ F)[leg_v[c]]
+        for c, (g_leg, support) in st.loads(q_sea, pitch).items():
             beta = 0.5 * (1.0 - s) if c == swing else 0.5 * (1.0 + s)
-            g_leg = g[leg_v[c]]
             ref = (1.0 - air) if c == swing else 1.0
-            out[leg[c]] = law_inv(c, g_leg - beta * support) - ref * law_inv(c, g_leg - 0.5 * support)
+            out[st.leg[c]] = st.law_inv(c, g_leg - beta * support) - ref * st.law_inv(c, g_leg - 0.5 * support)
         return out
 
     return fn
@@ -648,38 +665,16 @@ def _hanging_deflections(
     when the lift started (known to the controller: its own IK minus the link encoders). In single
     stance the loads are determinate, so these offsets are not a pre-stress; the stance leg takes
     the body without the link pose moving, as the swing foot's last load goes."""
-    data = model.pin.createData()
-    lt = model.laws
-    el_index = {e.joint: n for n, e in enumerate(model.elements)}
-    q = model.neutral()
-    iq = np.array([model.pin.joints[model.pin.getJointId(j)].idx_q for j in seas])
-    leg = {c: [seas.index(f"{c}_{j}") for j in ("hip", "knee", "ankle")] for c in model.contact_names}
-    leg_v = {c: np.array([model.pin.joints[model.pin.getJointId(seas[i])].idx_v for i in leg[c]]) for c in leg}
-    leg_e = {c: [el_index[seas[i]] for i in leg[c]] for c in leg}
-    frame = {c.name: c.frame_id for c in model.contacts}
-    rows = [0, 2, 4]
+    st = _LegStatics(model, seas)
     out = np.zeros(len(seas))
 
-    def law_inv(c: str, tau: np.ndarray) -> np.ndarray:
-        return np.array(
-            [deflection_piece(lt.X, lt.C, lt.Y, lt.NK, lt.AS, e, float(x))[0] for e, x in zip(leg_e[c], tau)]
-        )
-
     def fn(q_sea: np.ndarray, pitch: float, swing: str, air: float, w: float, d0: np.ndarray) -> np.ndarray:
-        q[:] = 0.0
-        q[2] = pitch
-        q[iq] = q_sea
-        g = pin.computeGeneralizedGravity(model.pin, data, q).copy()
-        pin.computeJointJacobians(model.pin, data, q)
-        pin.updateFramePlacements(model.pin, data)
         out[:] = 0.0
-        for c in leg:
+        for c, (g_leg, support) in st.loads(q_sea, pitch).items():
             if c == swing:
-                out[leg[c]] = air * law_inv(c, g[leg_v[c]])
+                out[st.leg[c]] = air * st.law_inv(c, g_leg)
             else:
-                J = pin.getFrameJacobian(model.pin, data, frame[c], pin.LOCAL_WORLD_ALIGNED)[rows]
-                F = np.linalg.solve(J[:, :3].T, g[:3])
-                out[leg[c]] = w * (law_inv(c, g[leg_v[c]] - (J.T @ F)[leg_v[c]]) - d0[leg[c]])
+                out[st.leg[c]] = w * (st.law_inv(c, g_leg - support) - d0[st.leg[c]])
         return out
 
     return fn

@@ -151,6 +151,10 @@ class Estimator:
             raise InputError("estimate_batch() takes arrays of samples (S, n)", parameter="q")
         active = self._active(contacts, Q.shape[0])
         terms = self.dynamics.batch(Q, QD, QDD, check=False, progress=progress)
+        return self._solve_states(Q, terms, active)
+
+    def _solve_states(self, Q: np.ndarray, terms: DynamicsTerms, active: np.ndarray) -> Estimate:
+        """Solve a batch whose configurations ``Q`` are known (hook for methods that need them)."""
         return self.solve(terms, active)
 
     def solve(self, terms: DynamicsTerms, active: np.ndarray | None = None) -> Estimate:
@@ -420,22 +424,9 @@ class EnergyEstimator(Estimator):
             )
         return super().stream()
 
-    def estimate_batch(
-        self,
-        Q: np.ndarray,
-        QD: np.ndarray,
-        QDD: np.ndarray,
-        contacts: ContactSpec = None,
-        *,
-        progress: Callable[[int], None] | None = None,
-    ) -> Estimate:
+    def _solve_states(self, Q: np.ndarray, terms: DynamicsTerms, active: np.ndarray) -> Estimate:
         if self.geometry == "linear":
-            return super().estimate_batch(Q, QD, QDD, contacts, progress=progress)
-        Q, QD, QDD = check_state(self.model, Q, QD, QDD)
-        if Q.ndim != 2:
-            raise InputError("estimate_batch() takes arrays of samples (S, n)", parameter="q")
-        active = self._active(contacts, Q.shape[0])
-        terms = self.dynamics.batch(Q, QD, QDD, check=False, progress=progress)
+            return super()._solve_states(Q, terms, active)
         gap = np.zeros((Q.shape[0], self._k * self._dim))
         moving = np.ones(Q.shape[0], dtype=bool)
         for it in range(1, self.geometry_max_iter + 1):
