@@ -24,6 +24,7 @@ from scipy.signal import butter, savgol_filter, sosfiltfilt
 from castigliano.errors import InputError, LogError
 from castigliano.io import SPATIAL_POSE, LogInfo, column, validate_log
 from castigliano.model import RobotModel
+from castigliano.odometry import base_from_stance
 
 FloatArray = np.ndarray
 
@@ -51,6 +52,9 @@ class SignalOptions:
             lowest sole (contact detection without flags).
         contact_hysteresis_m: it stays in contact until it is this much [m] higher still.
         contact_min_duration_s: contact or swing phases shorter than this [s] are removed.
+        pitch_crossover_hz: when the base is rebuilt from the stance feet, fuse the IMU pitch
+            (below this frequency [Hz]) with the pitch of the stance-foot kinematics (above it),
+            ``castigliano.odometry`` (O3); ``None``: the IMU pitch alone.
     """
 
     cutoff_hz: float | None = 6.0
@@ -62,6 +66,7 @@ class SignalOptions:
     contact_threshold_m: float = 0.01
     contact_hysteresis_m: float = 0.005
     contact_min_duration_s: float = 0.03
+    pitch_crossover_hz: float | None = None
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> InputError:
@@ -85,6 +90,8 @@ class SignalOptions:
             raise bad("sg_polyorder", "must be an integer in 2..6 (accelerations need >= 2)")
         if not is_int(self.max_nan_gap) or self.max_nan_gap < 0:
             raise bad("max_nan_gap", "must be an integer >= 0")
+        if self.pitch_crossover_hz is not None and not positive(self.pitch_crossover_hz):
+            raise bad("pitch_crossover_hz", "must be a positive frequency [Hz] or None")
         for name in ("contact_threshold_m", "contact_hysteresis_m", "contact_min_duration_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
@@ -290,108 +297,6 @@ def _check_contacts(model: RobotModel, contacts: object, n: int) -> np.ndarray:
     return arr.astype(bool)
 
 
-def _lowest(cands: np.ndarray, heights: np.ndarray, tol: float) -> int:
-    """The lowest candidate; ties within ``tol`` go to the first in model order."""
-    h = heights[cands]
-    return int(cands[np.flatnonzero(h <= h.min() + tol)[0]])
-
-
-def base_from_stance(
-    model: RobotModel,
-    joints: FloatArray,
-    pitch: FloatArray,
-    contacts: np.ndarray,
-    *,
-    origin: Sequence[float] = (0.0, 0.0),
-    handover_m: float = 1e-3,
-) -> FloatArray:
-    """Planar base trajectory ``(S, 3)`` = ``(x, z, pitch)`` from the stance-foot kinematics.
-
-    One foot in contact is the *anchor*: its contact frame is held fixed in the world and the
-    base follows from the kinematics, ``base = sole_world - R(pitch) sole_in_base``. The first
-    anchor is the lowest foot in contact in the first row with a contact (ties within
-    ``handover_m``: the first in model order); its sole is put at ``origin`` (world ``(x, z)``,
-    default on the ground at ``x = 0``). The anchor passes to another foot in contact
-
-    * when the anchor leaves contact (to the lowest foot in contact in this row and the
-      previous one, else to the lowest in contact now), or
-    * when another foot in contact is lower than the anchor by more than ``handover_m``
-      (the anchor is lifting off before its contact flag drops, e.g. with detected contacts).
-
-    A handover takes the new anchor's world position from the previous row's kinematics if it
-    was in contact there, else (it touches down in the row where the anchor lifts) from this
-    row's kinematics with the old anchor held one more row; either way the base stays
-    continuous, and it is exact whenever the flags are true and some foot is in contact in
-    both rows of every handover. With no contact (flight, or rows before the first contact) the
-    current (first) anchor is kept: the base follows that foot's kinematics.
-
-    Args:
-        joints: ``(S, n_joints)`` joint positions in ``model.joint_names`` order (joints
-            without encoder, e.g. the exo2d pelvis slides, normally at 0).
-        pitch: ``(S,)`` base pitch [rad].
-        contacts: ``(S, k)`` bool contact flags in the model's contact order.
-        origin: world ``(x, z)`` [m] of the first anchor sole.
-        handover_m: height difference [m] that makes a lower foot in contact the anchor.
-
-    Raises:
-        LogError: a spatial model (its log must carry the base pose), or no contact at all.
-    """
-    if model.base != "planar":
-        raise LogError(
-            "a spatial model's log needs the base pose columns " + ", ".join(SPATIAL_POSE) + "; "
-            "reconstruction of the base from the stance kinematics is implemented for planar bases only",
-            column="base.x",
-        )
-    pitch = _as_float(pitch, "pitch")
-    if pitch.ndim != 1:
-        raise InputError(f"must have shape (samples,), got {pitch.shape}", parameter="pitch")
-    S = pitch.size
-    J = _check_joints(model, joints, S)
-    C = _check_contacts(model, contacts, S)
-    o = np.asarray(origin, dtype=float)
-    if o.shape != (2,) or not np.all(np.isfinite(o)):
-        raise InputError(f"must be a finite (x, z) pair, got {origin!r}", parameter="origin")
-    if not (isinstance(handover_m, int | float) and math.isfinite(handover_m) and handover_m >= 0):
-        raise InputError(f"must be a finite number >= 0, got {handover_m!r}", parameter="handover_m")
-    any_contact = C.any(axis=1)
-    if not any_contact.any():
-        raise LogError(
-            "no contact in any row: the base position cannot be reconstructed from the stance kinematics; "
-            "add base.x and base.z or contact flags to the log",
-            column="contact." + model.contact_names[0],
-        )
-    base0 = np.zeros((S, 3))
-    base0[:, 2] = pitch
-    r = sole_positions(model, configurations(model, base0, J))[:, :, [0, 2]]  # base -> sole, world axes
-    hz = r[:, :, 1]
-    t0 = int(np.flatnonzero(any_contact)[0])
-    a = _lowest(np.flatnonzero(C[t0]), hz[t0], handover_m)
-    P = o.copy()
-    b = np.empty((S, 2))
-    b[: t0 + 1] = P - r[: t0 + 1, a]
-    for t in range(t0 + 1, S):
-        n = a
-        if C[t].any():
-            stay = np.flatnonzero(C[t] & C[t - 1])
-            if not C[t, a]:
-                n = _lowest(stay if stay.size else np.flatnonzero(C[t]), hz[t], handover_m)
-            elif stay.size > 1:
-                low = _lowest(stay, hz[t], 0.0)
-                if hz[t, low] < hz[t, a] - handover_m:
-                    n = low
-        if n != a:
-            if C[t - 1, n]:  # n was standing: its position of the previous row
-                P = b[t - 1] + r[t - 1, n]
-            else:  # n touches down as the anchor lifts: hold the old anchor one more row
-                P = (P - r[t, a]) + r[t, n]
-            a = n
-        b[t] = P - r[t, a]
-    out = np.empty((S, 3))
-    out[:, :2] = b
-    out[:, 2] = pitch
-    return out
-
-
 def _drop_short_runs(x: np.ndarray, n_min: int) -> np.ndarray:
     """Flip interior runs (of either value) shorter than ``n_min`` samples to their neighbours'."""
     x = x.copy()
@@ -533,6 +438,8 @@ def prepare(
     model: RobotModel,
     options: SignalOptions | None = None,
     info: LogInfo | None = None,
+    *,
+    unencoded_positions: FloatArray | None = None,
 ) -> Signals:
     """States, contacts and row validity for every row of a log (``docs/signals.md``).
 
@@ -542,6 +449,10 @@ def prepare(
         options: processing options (default :class:`SignalOptions`).
         info: the result of :func:`castigliano.io.validate_log` if already computed (it must
             come from the same table; its ``max_nan_gap`` then rules).
+        unencoded_positions: ``(S, n_u)`` positions [m | rad] of the compliant joints without
+            encoder (:func:`castigliano.odometry.unencoded_joints` order), e.g. from the estimated
+            deflections (:func:`castigliano.odometry.deflection_consistent_signals`); filtered and
+            differentiated like measured joints. Default: the log's ``q.<joint>`` if present, else 0.
 
     Raises:
         LogError: the log does not follow the schema (from :func:`validate_log`), is too short
@@ -588,6 +499,17 @@ def prepare(
             if model.pin.joints[i + 2].nq == 2:
                 x = np.unwrap(x)
             Jraw[:, i] = x
+    if unencoded_positions is not None:
+        qu = _as_float(unencoded_positions, "unencoded_positions")
+        if qu.shape != (S, len(schema.unmeasured_joints)):
+            raise InputError(
+                f"must have shape ({S}, {len(schema.unmeasured_joints)}) for {', '.join(schema.unmeasured_joints)}, "
+                f"got {qu.shape}",
+                parameter="unencoded_positions",
+            )
+        for k, j in enumerate(schema.unmeasured_joints):
+            Jraw[:, schema.joints.index(j)] = qu[:, k]
+        measured = [j for j in schema.joints if j in logged or j in schema.unmeasured_joints]
     cols = [i for i, j in enumerate(schema.joints) if j in measured]
     J = Jraw.copy()
     J[:, cols] = _smooth(Jraw[:, cols], rate, opts)
@@ -648,7 +570,12 @@ def prepare(
             base_pose[:, :2] = _smooth(xz, rate, opts)
         else:
             sources["base"] = "stance"
-            base_pose = base_from_stance(model, J, pitch, C)
+            fuse = opts.pitch_crossover_hz if opts.pitch_crossover_hz is None or opts.pitch_crossover_hz < rate / 2 else None
+            base_pose = base_from_stance(
+                model, J, pitch, C, rate=rate, pitch_crossover_hz=fuse, filter_order=opts.filter_order
+            )
+            if fuse is not None:
+                sources["pitch"] = f"imu below {fuse:g} Hz, stance kinematics above"
         base_v = differentiate(base_pose, order=1, **diff)
         base_a = differentiate(base_pose, order=2, **diff)
 

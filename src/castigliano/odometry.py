@@ -1,0 +1,507 @@
+"""Odometry: the planar base pose from the stance feet (``docs/signals.md`` §4).
+
+A foot in contact is the *anchor*: its contact frame is held fixed in the world, and the base
+pose follows from the kinematics of the leg:
+
+    theta_base(t) = Theta_a - phi_a(q(t))                                           (O1)
+    p_base(t)     = P_a - R_y(theta_base(t)) r_a(q(t))                              (O2)
+
+with ``r_a``, ``phi_a`` the anchor's contact point ``(x, z)`` and pitch in the base frame (forward
+kinematics with the base at the origin), ``P_a``, ``Theta_a`` its world position and pitch,
+constant while it anchors, carried over at every handover so that the base stays continuous.
+
+**Pitch.** (O1) gives the base pitch from the link encoders, ~10x less noisy than an IMU (17-bit
+encoders: ~1.4e-5 rad per joint; the bench's IMU: 2e-4 rad), but it drifts at handovers and where
+the foot rolls. The IMU has no drift. They are fused by a complementary split at
+``pitch_crossover_hz``: below it the IMU, above it the kinematics,
+
+    theta = theta_kin + lowpass(theta_imu - theta_kin, f_c)                         (O3)
+
+(zero-lag Butterworth, so a constant offset of ``theta_kin`` passes to the IMU exactly). The
+accelerations, differentiated twice, see only the kinematic noise above ``f_c``.
+
+**Deflections.** Compliant joints without an encoder (the exo2d pelvis slides) sit in the chain
+from the base to the feet; the kinematics took them at zero. Their position follows from the
+estimated load: ``q_e = q_rest,e - a_e`` (``a = -q`` for a passive spring, ``q_rest = 0``), so the
+base, its derivatives and the estimate form a fixed point
+
+    q_e^(k) -> signals (base, derivatives) -> estimate -> a^(k) -> q_e^(k+1) = -a^(k)     (O4)
+
+:func:`deflection_consistent_signals` iterates (O4) from ``q_e = 0`` until the largest change of
+``q_e`` is below ``tol``; it is a contraction (the deflections change the loads only through the
+small geometric and inertial terms they move): 2-4 passes on exo2d. :class:`StanceOdometry` is the
+causal, one-sample-at-a-time form for a real-time loop, fed with the previous sample's deflections.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pinocchio as pin
+
+from castigliano.errors import InputError, LogError
+from castigliano.model import RobotModel
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from castigliano.estimators import Estimator
+    from castigliano.io import LogInfo
+    from castigliano.results import Estimate
+    from castigliano.signals import SignalOptions, Signals
+
+FloatArray = np.ndarray
+
+
+# -- kinematics of the feet in the base frame --------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FeetInBase:
+    """Contact frames relative to the base (base at the origin, zero pitch), per sample.
+
+    Attributes:
+        position: ``(S, k, 2)`` contact points ``(x, z)`` in the base frame [m].
+        pitch: ``(S, k)`` contact frame pitch relative to the base [rad].
+    """
+
+    position: FloatArray
+    pitch: FloatArray
+
+    def in_world_axes(self, base_pitch: FloatArray) -> FloatArray:
+        """``(S, k, 2)`` base-to-contact vectors in world axes, ``R_y(theta) r`` (rotation about +y:
+        ``x' = cos x + sin z``, ``z' = -sin x + cos z``)."""
+        c = np.cos(base_pitch)[:, None]
+        s = np.sin(base_pitch)[:, None]
+        x, z = self.position[..., 0], self.position[..., 1]
+        return np.stack([c * x + s * z, -s * x + c * z], axis=-1)
+
+
+def feet_in_base(model: RobotModel, joints: FloatArray) -> FeetInBase:
+    """Forward kinematics of the contact frames with the base at the origin (planar model)."""
+    from castigliano.signals import configurations
+
+    S = joints.shape[0]
+    Q = configurations(model, np.zeros((S, 3)), joints)
+    m, d = model.pin, model.pin.createData()
+    fids = [c.frame_id for c in model.contacts]
+    pos = np.empty((S, len(fids), 2))
+    pitch = np.empty((S, len(fids)))
+    for i in range(S):
+        pin.forwardKinematics(m, d, Q[i])
+        for c, fid in enumerate(fids):
+            M = pin.updateFramePlacement(m, d, fid)
+            t, R = M.translation, M.rotation
+            pos[i, c, 0] = t[0]
+            pos[i, c, 1] = t[2]
+            pitch[i, c] = math.atan2(R[0, 2], R[0, 0])
+    return FeetInBase(pos, pitch)
+
+
+# -- anchors -------------------------------------------------------------------------------------------
+
+
+def _lowest(cands: np.ndarray, heights: np.ndarray, tol: float) -> int:
+    """The lowest candidate; ties within ``tol`` go to the first in model order."""
+    h = heights[cands]
+    return int(cands[np.flatnonzero(h <= h.min() + tol)[0]])
+
+
+@dataclass(frozen=True)
+class Anchors:
+    """Which foot anchors the base in each row, and where it changes.
+
+    Attributes:
+        anchor: ``(S,)`` anchor contact index per row.
+        handover_rows: ``(H,)`` rows ``t`` where the anchor changes from ``anchor[t-1]``.
+        reference_rows: ``(H,)`` the row whose kinematics carry the pose over: ``t-1`` if the new
+            anchor stood there, else ``t`` (it touches down as the old one lifts).
+    """
+
+    anchor: np.ndarray
+    handover_rows: np.ndarray
+    reference_rows: np.ndarray
+
+    def segment_sum(self, delta: FloatArray) -> FloatArray:
+        """``(S, ...)`` running sum over the handovers up to each row of ``delta (H, ...)``."""
+        acc = np.concatenate([np.zeros((1, *delta.shape[1:])), np.cumsum(delta, axis=0)])
+        seg = np.searchsorted(self.handover_rows, np.arange(self.anchor.size), side="right")
+        return acc[seg]
+
+
+def choose_anchors(contacts: np.ndarray, heights: FloatArray, handover_m: float) -> Anchors:
+    """The anchor rule of :func:`base_from_stance` (contacts ``(S, k)`` bool, contact heights
+    ``(S, k)`` relative to the base [m]). See there."""
+    S = contacts.shape[0]
+    any_contact = contacts.any(axis=1)
+    t0 = int(np.flatnonzero(any_contact)[0])
+    a = _lowest(np.flatnonzero(contacts[t0]), heights[t0], handover_m)
+    anchor = np.empty(S, dtype=np.int64)
+    anchor[: t0 + 1] = a
+    rows: list[int] = []
+    refs: list[int] = []
+    for t in range(t0 + 1, S):
+        n = a
+        if any_contact[t]:
+            stay = np.flatnonzero(contacts[t] & contacts[t - 1])
+            if not contacts[t, a]:
+                n = _lowest(stay if stay.size else np.flatnonzero(contacts[t]), heights[t], handover_m)
+            elif stay.size > 1:
+                low = _lowest(stay, heights[t], 0.0)
+                if heights[t, low] < heights[t, a] - handover_m:
+                    n = low
+        if n != a:
+            rows.append(t)
+            refs.append(t - 1 if contacts[t - 1, n] else t)
+            a = n
+        anchor[t] = a
+    return Anchors(anchor, np.asarray(rows, dtype=np.int64), np.asarray(refs, dtype=np.int64))
+
+
+# -- the base pose -------------------------------------------------------------------------------------
+
+
+def base_from_stance(
+    model: RobotModel,
+    joints: FloatArray,
+    pitch: FloatArray,
+    contacts: np.ndarray,
+    *,
+    origin: Sequence[float] = (0.0, 0.0),
+    handover_m: float = 1e-3,
+    rate: float | None = None,
+    pitch_crossover_hz: float | None = None,
+    filter_order: int = 2,
+) -> FloatArray:
+    """Planar base trajectory ``(S, 3)`` = ``(x, z, pitch)`` from the stance-foot kinematics (O1-O3).
+
+    One foot in contact is the *anchor*: its contact frame is held fixed in the world and the
+    base follows from the kinematics, ``base = sole_world - R(pitch) sole_in_base``. The first
+    anchor is the lowest foot in contact in the first row with a contact (ties within
+    ``handover_m``: the first in model order); its sole is put at ``origin`` (world ``(x, z)``,
+    default on the ground at ``x = 0``). The anchor passes to another foot in contact
+
+    * when the anchor leaves contact (to the lowest foot in contact in this row and the
+      previous one, else to the lowest in contact now), or
+    * when another foot in contact is lower than the anchor by more than ``handover_m``
+      (the anchor is lifting off before its contact flag drops, e.g. with detected contacts).
+
+    A handover takes the new anchor's world pose from the previous row's kinematics if it
+    was in contact there, else (it touches down in the row where the anchor lifts) from this
+    row's kinematics with the old anchor held one more row; either way the base stays
+    continuous, and it is exact whenever the flags are true and some foot is in contact in
+    both rows of every handover. With no contact (flight, or rows before the first contact) the
+    current (first) anchor is kept: the base follows that foot's kinematics.
+
+    Args:
+        joints: ``(S, n_joints)`` joint positions in ``model.joint_names`` order (joints
+            without encoder at their estimated positions, see :func:`unencoded_positions`, or 0).
+        pitch: ``(S,)`` base pitch from the IMU [rad].
+        contacts: ``(S, k)`` bool contact flags in the model's contact order.
+        origin: world ``(x, z)`` [m] of the first anchor sole.
+        handover_m: height difference [m] that makes a lower foot in contact the anchor.
+        rate: sample rate [Hz] (needed with ``pitch_crossover_hz``).
+        pitch_crossover_hz: fuse the IMU pitch (below) with the stance-kinematics pitch (above)
+            at this frequency [Hz] (O3); ``None``: the IMU pitch as given.
+        filter_order: order of the zero-lag Butterworth of the fusion.
+
+    Raises:
+        LogError: a spatial model (its log must carry the base pose), or no contact at all.
+    """
+    from castigliano.signals import _as_float, _check_contacts, _check_joints, lowpass
+
+    if model.base != "planar":
+        from castigliano.io import SPATIAL_POSE
+
+        raise LogError(
+            "a spatial model's log needs the base pose columns " + ", ".join(SPATIAL_POSE) + "; "
+            "reconstruction of the base from the stance kinematics is implemented for planar bases only",
+            column="base.x",
+        )
+    pitch = _as_float(pitch, "pitch")
+    if pitch.ndim != 1:
+        raise InputError(f"must have shape (samples,), got {pitch.shape}", parameter="pitch")
+    S = pitch.size
+    J = _check_joints(model, joints, S)
+    C = _check_contacts(model, contacts, S)
+    o = np.asarray(origin, dtype=float)
+    if o.shape != (2,) or not np.all(np.isfinite(o)):
+        raise InputError(f"must be a finite (x, z) pair, got {origin!r}", parameter="origin")
+    if not (isinstance(handover_m, int | float) and math.isfinite(handover_m) and handover_m >= 0):
+        raise InputError(f"must be a finite number >= 0, got {handover_m!r}", parameter="handover_m")
+    if pitch_crossover_hz is not None and rate is None:
+        raise InputError("pitch_crossover_hz needs the sample rate", parameter="rate")
+    if not C.any():
+        raise LogError(
+            "no contact in any row: the base position cannot be reconstructed from the stance kinematics; "
+            "add base.x and base.z or contact flags to the log",
+            column="contact." + model.contact_names[0],
+        )
+    feet = feet_in_base(model, J)
+    r_imu = feet.in_world_axes(pitch)
+    anchors = choose_anchors(C, r_imu[..., 1], handover_m)
+    rows = np.arange(S)
+    a, h, ref = anchors.anchor, anchors.handover_rows, anchors.reference_rows
+    old = a[h - 1] if h.size else h
+    if pitch_crossover_hz is not None:  # (O1), then (O3)
+        phi = feet.pitch
+        theta0 = pitch[0] + phi[0, a[0]]  # the first anchor's world pitch, from the IMU
+        theta_foot = theta0 + anchors.segment_sum(phi[ref, a[h]] - phi[ref, old])
+        kin = theta_foot - phi[rows, a]
+        pitch = kin + lowpass(pitch - kin, rate, pitch_crossover_hz, filter_order)  # type: ignore[arg-type]
+        r = feet.in_world_axes(pitch)
+    else:
+        r = r_imu
+    P = o + anchors.segment_sum(r[ref, a[h]] - r[ref, old])  # (O2): the anchor's world position
+    out = np.empty((S, 3))
+    out[:, :2] = P - r[rows, a]
+    out[:, 2] = pitch
+    return out
+
+
+# -- deflection-consistent odometry ----------------------------------------------------------------------
+
+
+def unencoded_joints(model: RobotModel) -> tuple[str, ...]:
+    """Compliant joints without an encoder, in element order (their positions come from (O4))."""
+    return tuple(e.joint for e in model.elements if not e.encoder)
+
+
+def unencoded_positions(model: RobotModel, deflection: FloatArray, rest: FloatArray | None = None) -> FloatArray:
+    """``(..., n_u)`` positions ``q_e = q_rest,e - a_e`` of the compliant joints without encoder
+    from the deflections ``(..., m)`` of every element (``rest``: their rest positions, default 0:
+    passive springs, ``a = -q``; docs/conventions.md)."""
+    idx = [i for i, e in enumerate(model.elements) if not e.encoder]
+    q = -np.asarray(deflection)[..., idx]
+    return q if rest is None else q + rest
+
+
+@dataclass(frozen=True)
+class OdometryReport:
+    """How :func:`deflection_consistent_signals` converged.
+
+    Attributes:
+        passes: estimates made (1: no unencoded compliance, nothing to iterate).
+        change: largest change of the unencoded joint positions per pass [m | rad].
+        converged: the last change is below the tolerance.
+        method: the estimator whose deflections drive the fixed point.
+    """
+
+    passes: int
+    change: tuple[float, ...]
+    converged: bool
+    method: str
+
+    def __str__(self) -> str:
+        steps = ", ".join(f"{c:.2e}" for c in self.change)
+        state = "converged" if self.converged else "NOT converged"
+        return f"odometry fixed point ({self.method}): {state} in {self.passes} passes (max change per pass: {steps})"
+
+
+def deflection_consistent_signals(
+    log: pd.DataFrame,
+    model: RobotModel,
+    estimator: Estimator,
+    options: SignalOptions | None = None,
+    info: LogInfo | None = None,
+    *,
+    tol: float = 1e-7,
+    max_passes: int = 6,
+    progress: Callable[[int, int], Any] | None = None,
+) -> tuple[Signals, OdometryReport, Estimate | None]:
+    """Signals whose base and unencoded joints agree with the estimated deflections (O4).
+
+    Iterates: signals with the unencoded joints at ``q_e`` -> ``estimator.estimate_batch`` on
+    the estimable rows -> ``q_e = -a_e`` (rows not estimated: interpolated in time) until the
+    largest change of ``q_e`` is below ``tol`` [m | rad] or after ``max_passes`` estimates.
+    Without unencoded compliances, or when the log measures the base position (``base.x``,
+    ``base.z``) or the unencoded joints (``q.<joint>``), one pass (nothing to iterate).
+
+    Returns the final signals, the report, and the last estimate (on ``estimable_rows``) or
+    ``None`` when no row was estimable.
+    """
+    from castigliano.io import validate_log
+    from castigliano.pipeline import estimable_rows
+    from castigliano.signals import SignalOptions, prepare
+
+    opts = options if options is not None else SignalOptions()
+    if info is None:
+        info = validate_log(log, model, max_nan_gap=opts.max_nan_gap)
+    if isinstance(max_passes, bool) or not isinstance(max_passes, int) or max_passes < 1:
+        raise InputError(f"must be an integer >= 1, got {max_passes!r}", parameter="max_passes")
+    names = unencoded_joints(model)
+    iterate = (
+        model.base == "planar"
+        and bool(names)
+        and not info.has_base_position
+        and "unmeasured_positions" not in info.used
+    )
+    sig = prepare(log, model, opts, info=info)
+    changes: list[float] = []
+    est: Estimate | None = None
+    q_u = np.zeros((sig.n_samples, len(names)))
+    for k in range(max_passes if iterate else 1):
+        idx = np.flatnonzero(estimable_rows(sig))
+        est = None
+        if idx.size:
+            est = estimator.estimate_batch(sig.Q[idx], sig.QD[idx], sig.QDD[idx], contacts=sig.contacts[idx])
+        if progress is not None:
+            progress(k + 1, max_passes if iterate else 1)
+        if not iterate or est is None:
+            break
+        new = unencoded_positions(model, est.deflection)
+        good = np.isfinite(new).all(axis=1)
+        if not good.any():
+            break
+        q_new = np.stack([np.interp(sig.time, sig.time[idx[good]], new[good, j]) for j in range(len(names))], axis=1)
+        changes.append(float(np.abs(q_new - q_u).max()))
+        q_u = q_new
+        if changes[-1] <= tol:
+            break
+        sig = prepare(log, model, opts, info=info, unencoded_positions=q_u)
+    converged = not iterate or (bool(changes) and changes[-1] <= tol)
+    report = OdometryReport(len(changes) if iterate else 1, tuple(changes), converged, estimator.method)
+    return sig, report, est
+
+
+# -- streaming ----------------------------------------------------------------------------------------------
+
+
+class StanceOdometry:
+    """The causal, one-sample form of :func:`base_from_stance` for a real-time loop.
+
+    >>> odo = StanceOdometry(model, rate=1000.0)
+    >>> for joints, imu_pitch, contacts in samples:            # joints incl. unencoded ones:
+    ...     base = odo.update(joints, imu_pitch, contacts)     # at -a of the previous estimate
+    ...     est = stream.step(model.configuration(base, ...), qd, qdd, contacts)
+    ...     joints[unencoded] = unencoded_positions(model, est.deflection)
+
+    The anchor rules are those of :func:`base_from_stance`. The pitch fusion (O3) runs causally:
+    a first-order low-pass of ``theta_imu - theta_kin`` at ``pitch_crossover_hz`` (``None``: the
+    IMU pitch as given). Without a low-pass on the inputs its output differs from the zero-lag
+    batch form by the filter's phase; with the same inputs and ``pitch_crossover_hz=None`` it
+    equals :func:`base_from_stance` to round-off (tested).
+    """
+
+    def __init__(
+        self,
+        model: RobotModel,
+        *,
+        rate: float = 1000.0,
+        pitch_crossover_hz: float | None = None,
+        origin: Sequence[float] = (0.0, 0.0),
+        handover_m: float = 1e-3,
+    ):
+        if model.base != "planar":
+            raise InputError("stance odometry is implemented for planar bases only", parameter="model")
+        if not (isinstance(rate, int | float) and math.isfinite(rate) and rate > 0):
+            raise InputError(f"must be a positive sample rate [Hz], got {rate!r}", parameter="rate")
+        if pitch_crossover_hz is not None and not (0 < pitch_crossover_hz < rate / 2):
+            raise InputError(f"must be in (0, {rate / 2:g}) Hz, got {pitch_crossover_hz!r}", parameter="pitch_crossover_hz")
+        self.model = model
+        self.origin = np.asarray(origin, dtype=float)
+        self.handover_m = float(handover_m)
+        self._alpha = None if pitch_crossover_hz is None else 1.0 - math.exp(-2.0 * math.pi * pitch_crossover_hz / rate)
+        self._data = model.pin.createData()
+        self._fids = [c.frame_id for c in model.contacts]
+        self._q = model.neutral()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the anchor and the filter state (the next contact row starts again at ``origin``)."""
+        self._anchor: int | None = None
+        self._P = self.origin.copy()
+        self._theta_foot = 0.0
+        self._offset: float | None = None
+        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
+
+    def _feet(self, joints: FloatArray) -> tuple[np.ndarray, np.ndarray]:
+        from castigliano.signals import configurations
+
+        q = configurations(self.model, np.zeros((1, 3)), np.asarray(joints, dtype=float)[None])[0]
+        m, d = self.model.pin, self._data
+        pin.forwardKinematics(m, d, q)
+        pos = np.empty((len(self._fids), 2))
+        phi = np.empty(len(self._fids))
+        for c, fid in enumerate(self._fids):
+            M = pin.updateFramePlacement(m, d, fid)
+            pos[c] = M.translation[[0, 2]]
+            phi[c] = math.atan2(M.rotation[0, 2], M.rotation[0, 0])
+        return pos, phi
+
+    @staticmethod
+    def _world(pos: np.ndarray, theta: float) -> np.ndarray:
+        c, s = math.cos(theta), math.sin(theta)
+        return np.stack([c * pos[:, 0] + s * pos[:, 1], -s * pos[:, 0] + c * pos[:, 1]], axis=-1)
+
+    def update(self, joints: FloatArray, pitch: float, contacts: Sequence[bool] | np.ndarray) -> np.ndarray:
+        """Base pose ``(x, z, pitch)`` of this sample from its joints (``model.joint_names``
+        order), IMU pitch [rad] and contact flags."""
+        C = np.asarray(contacts, dtype=bool)
+        if C.shape != (len(self._fids),):
+            raise InputError(f"must have shape ({len(self._fids)},), got {C.shape}", parameter="contacts")
+        pos, phi = self._feet(joints)
+        r_imu = self._world(pos, float(pitch))
+        hz = r_imu[:, 1]
+        a = self._anchor
+        if a is None:
+            if not C.any():  # before the first contact there is no anchor: the base stays at the origin
+                return np.array([*self.origin, float(pitch)])
+            a = _lowest(np.flatnonzero(C), hz, self.handover_m)
+            self._theta_foot = float(pitch) + phi[a]
+            self._P = self.origin + r_imu[a] - r_imu[a]
+            self._anchor = a
+        elif C.any() and self._prev is not None:
+            Cp, pos_p, phi_p, theta_p = self._prev
+            stay = np.flatnonzero(C & Cp)
+            n = a
+            if not C[a]:
+                n = _lowest(stay if stay.size else np.flatnonzero(C), hz, self.handover_m)
+            elif stay.size > 1:
+                low = _lowest(stay, hz, 0.0)
+                if hz[low] < hz[a] - self.handover_m:
+                    n = low
+            if n != a:
+                if Cp[n]:  # the new anchor stood in the previous sample: carry the pose from there
+                    rp = self._world(pos_p, theta_p)
+                    self._P = self._P - rp[a] + rp[n]
+                    self._theta_foot += phi_p[n] - phi_p[a]
+                else:  # it touches down as the anchor lifts: hold the old anchor one more sample
+                    self._P, self._theta_foot = self._handover_now(a, n, pos, phi, float(pitch))
+                a = self._anchor = n
+        theta = float(pitch)
+        if self._alpha is not None:
+            kin = self._theta_foot - phi[a]
+            d = theta - kin
+            self._offset = d if self._offset is None else self._offset + self._alpha * (d - self._offset)
+            theta = kin + self._offset
+        r = self._world(pos, theta)
+        self._prev = (C.copy(), pos, phi, theta)
+        return np.array([*(self._P - r[a]), theta])
+
+    def _handover_now(
+        self, a: int, n: int, pos: np.ndarray, phi: np.ndarray, pitch: float
+    ) -> tuple[np.ndarray, float]:
+        theta = pitch
+        if self._alpha is not None:
+            theta = self._theta_foot - phi[a] + (self._offset or 0.0)
+        r = self._world(pos, theta)
+        return self._P - r[a] + r[n], self._theta_foot - phi[a] + phi[n]
+
+
+__all__ = [
+    "Anchors",
+    "FeetInBase",
+    "OdometryReport",
+    "StanceOdometry",
+    "base_from_stance",
+    "choose_anchors",
+    "deflection_consistent_signals",
+    "feet_in_base",
+    "unencoded_joints",
+    "unencoded_positions",
+]
