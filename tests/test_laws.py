@@ -127,7 +127,7 @@ def test_pack_keeps_each_law() -> None:
     table = cg.laws.LawTable.pack(laws)
     a = np.linspace(-0.4, 0.4, 9)
     for e, law in enumerate(laws):
-        packed = pw.vec_load(table.X, table.C, table.Y, table.NK, table.AS, e, a)
+        packed = pw.vec_load(table.knots, table.coef, table.load_at_knots, table.n_pieces, table.anchor_offset, e, a)
         assert rel_err(packed, law.load(a)) < EXACT
 
 

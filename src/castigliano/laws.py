@@ -35,49 +35,67 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class LawTable:
-    """Packed piecewise-cubic tables of ``m`` laws (see :mod:`castigliano._piecewise`)."""
+    """Packed piecewise-cubic tables of ``m`` laws (the arrays of :mod:`castigliano._piecewise`)."""
 
-    X: FloatArray  # (m, Kmax+1) knots in deflection       [rad | m]
-    C: FloatArray  # (m, Kmax, 4) cubic coefficients about each piece's anchor knot
-    Y: FloatArray  # (m, Kmax+1) loads at the knots        [N m | N]
-    UK: FloatArray  # (m, Kmax+1) strain energy at knots   [J]
-    NK: NDArray[np.int64]  # (m,) number of pieces
-    AS: NDArray[np.int64]  # (m, Kmax) anchor of each piece: 0 left knot, 1 right knot
+    knots: FloatArray  # (m, Kmax+1) deflection at the knots [rad | m]
+    coef: FloatArray  # (m, Kmax, 4) cubic coefficients about each piece's anchor knot
+    load_at_knots: FloatArray  # (m, Kmax+1) [N m | N]
+    strain_energy_at_knots: FloatArray  # (m, Kmax+1) [J]
+    n_pieces: NDArray[np.int64]  # (m,)
+    anchor_offset: NDArray[np.int64]  # (m, Kmax) anchor knot of piece k: k + anchor_offset (0 left, 1 right)
     range_lo: FloatArray  # (m,) declared deflection range  [rad | m]
     range_hi: FloatArray
 
     @property
     def size(self) -> int:
-        return int(self.NK.shape[0])
+        return int(self.n_pieces.shape[0])
 
-    @property
-    def arrays(self) -> tuple[np.ndarray, ...]:
-        """``(X, C, Y, UK, NK, AS)``: the arguments of the compiled kernels."""
-        return self.X, self.C, self.Y, self.UK, self.NK, self.AS
+    def kernel_args(self) -> tuple[np.ndarray, ...]:
+        """``(knots, coef, load_at_knots, strain_energy_at_knots, n_pieces, anchor_offset)``: the
+        plain tuple the compiled estimator takes as its ``laws`` argument (a tuple costs numba far
+        less per call than a namedtuple)."""
+        return self.knots, self.coef, self.load_at_knots, self.strain_energy_at_knots, self.n_pieces, self.anchor_offset
+
+    # short names of the table, still read by bench/simulate.py
+    X = property(lambda self: self.knots)
+    C = property(lambda self: self.coef)
+    Y = property(lambda self: self.load_at_knots)
+    UK = property(lambda self: self.strain_energy_at_knots)
+    NK = property(lambda self: self.n_pieces)
+    AS = property(lambda self: self.anchor_offset)
 
     @staticmethod
     def pack(laws: Sequence[ComplianceLaw]) -> LawTable:
         """Stack the tables of several laws into one, padding to the longest."""
         m = len(laws)
-        kmax = max((int(law.table.NK[0]) for law in laws), default=1)
-        X = np.zeros((m, kmax + 1))
-        C = np.zeros((m, kmax, 4))
-        Y = np.zeros((m, kmax + 1))
-        UK = np.zeros((m, kmax + 1))
-        NK = np.zeros(m, dtype=np.int64)
-        AS = np.zeros((m, kmax), dtype=np.int64)
+        kmax = max((int(law.table.n_pieces[0]) for law in laws), default=1)
+        knots = np.zeros((m, kmax + 1))
+        coef = np.zeros((m, kmax, 4))
+        load_at_knots = np.zeros((m, kmax + 1))
+        energy_at_knots = np.zeros((m, kmax + 1))
+        n_pieces = np.zeros(m, dtype=np.int64)
+        anchor_offset = np.zeros((m, kmax), dtype=np.int64)
         for i, law in enumerate(laws):
             t = law.table
-            k = int(t.NK[0])
-            X[i, : k + 1] = t.X[0, : k + 1]
-            C[i, :k] = t.C[0, :k]
-            Y[i, : k + 1] = t.Y[0, : k + 1]
-            UK[i, : k + 1] = t.UK[0, : k + 1]
-            AS[i, :k] = t.AS[0, :k]
-            NK[i] = k
+            k = int(t.n_pieces[0])
+            knots[i, : k + 1] = t.knots[0, : k + 1]
+            coef[i, :k] = t.coef[0, :k]
+            load_at_knots[i, : k + 1] = t.load_at_knots[0, : k + 1]
+            energy_at_knots[i, : k + 1] = t.strain_energy_at_knots[0, : k + 1]
+            anchor_offset[i, :k] = t.anchor_offset[0, :k]
+            n_pieces[i] = k
         lo = np.array([law.deflection_range[0] for law in laws], dtype=float)
         hi = np.array([law.deflection_range[1] for law in laws], dtype=float)
-        return LawTable(X, C, Y, UK, NK, AS, lo, hi)
+        return LawTable(
+            knots=knots,
+            coef=coef,
+            load_at_knots=load_at_knots,
+            strain_energy_at_knots=energy_at_knots,
+            n_pieces=n_pieces,
+            anchor_offset=anchor_offset,
+            range_lo=lo,
+            range_hi=hi,
+        )
 
 
 def _shift(c: FloatArray, h: float) -> FloatArray:
@@ -151,14 +169,14 @@ def _table_from_pieces(knots: FloatArray, coef: FloatArray, rng: tuple[float, fl
     for i in np.flatnonzero(anchor):
         C2[i] = _shift(coef[i], h[i])
     return LawTable(
-        X,
-        C2.reshape(1, K, 4),
-        Y,
-        UK.reshape(1, K + 1),
-        NK,
-        anchor.reshape(1, K),
-        np.array([rng[0]]),
-        np.array([rng[1]]),
+        knots=X,
+        coef=C2.reshape(1, K, 4),
+        load_at_knots=Y,
+        strain_energy_at_knots=UK.reshape(1, K + 1),
+        n_pieces=NK,
+        anchor_offset=anchor.reshape(1, K),
+        range_lo=np.array([rng[0]]),
+        range_hi=np.array([rng[1]]),
     )
 
 
@@ -234,9 +252,9 @@ class ComplianceLaw:
         flat = np.ascontiguousarray(arr.ravel())
         t = self.table
         if energy:
-            out = fn(t.X, t.C, t.Y, t.UK, t.NK, t.AS, 0, flat)
+            out = fn(t.knots, t.coef, t.load_at_knots, t.strain_energy_at_knots, t.n_pieces, t.anchor_offset, 0, flat)
         else:
-            out = fn(t.X, t.C, t.Y, t.NK, t.AS, 0, flat)
+            out = fn(t.knots, t.coef, t.load_at_knots, t.n_pieces, t.anchor_offset, 0, flat)
         return out.reshape(arr.shape)
 
 

@@ -8,26 +8,30 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 from enum import IntFlag
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from castigliano.estimators import _kernel as K
+from castigliano import _flags as F
+
+if TYPE_CHECKING:
+    from castigliano.model import RobotModel
 
 
 class Status(IntFlag):
     """Per-sample status flags (combine with ``|``)."""
 
-    CONVERGED = K.CONVERGED  #: energy minimum found: compatibility residual <= tol
-    DETERMINATE = K.DETERMINATE  #: no null space (one contact, or none): solved directly
-    NO_CONTACT = K.NO_CONTACT  #: no active contact: all loads come from the dynamics
-    RANK_DEFICIENT = K.RANK_DEFICIENT  #: some split directions load no spring (min-norm there)
-    BASE_UNBALANCED = K.BASE_UNBALANCED  #: the contacts cannot balance the base rows
-    MAX_ITER = K.MAX_ITER  #: Newton stopped at the iteration cap before tol
-    LINE_SEARCH_FAILED = K.LINE_SEARCH_FAILED  #: no descent found (should not happen)
-    OUT_OF_RANGE = K.OUT_OF_RANGE  #: a deflection left its law's declared range
-    COP_OUTSIDE_SOLE = K.COP_OUTSIDE_SOLE  #: a centre of pressure lies outside its sole
-    TENSILE_CONTACT = K.TENSILE_CONTACT  #: an active contact pulls on the ground (Fz < 0)
-    BAD_INPUT = K.BAD_INPUT  #: the dynamics terms were not finite: no estimate (NaN)
+    CONVERGED = F.CONVERGED  #: energy minimum found: compatibility residual <= tol
+    DETERMINATE = F.DETERMINATE  #: no null space (one contact, or none): solved directly
+    NO_CONTACT = F.NO_CONTACT  #: no active contact: all loads come from the dynamics
+    RANK_DEFICIENT = F.RANK_DEFICIENT  #: some split directions load no spring (min-norm there)
+    BASE_UNBALANCED = F.BASE_UNBALANCED  #: the contacts cannot balance the base rows
+    MAX_ITER = F.MAX_ITER  #: Newton stopped at the iteration cap before tol
+    LINE_SEARCH_FAILED = F.LINE_SEARCH_FAILED  #: no descent found (should not happen)
+    OUT_OF_RANGE = F.OUT_OF_RANGE  #: a deflection left its law's declared range
+    COP_OUTSIDE_SOLE = F.COP_OUTSIDE_SOLE  #: a centre of pressure lies outside its sole
+    TENSILE_CONTACT = F.TENSILE_CONTACT  #: an active contact pulls on the ground (Fz < 0)
+    BAD_INPUT = F.BAD_INPUT  #: the dynamics terms were not finite: no estimate (NaN)
 
     @classmethod
     def failures(cls) -> Status:
@@ -61,14 +65,37 @@ class ContactWrench:
     cop_inside_sole: bool
 
 
-@dataclass(slots=True)
+@dataclass(frozen=True, slots=True)
+class EstimateLabels:
+    """The names of an estimator's results, shared by all its :class:`Estimate` objects."""
+
+    method: str  #: ``"energy"``, ``"energy_exact"`` (exact geometry), ``"pinv"`` or ``"nlp"``
+    contact_names: tuple[str, ...]
+    wrench_components: tuple[str, ...]  #: e.g. ``("Fx", "Fz", "My")`` planar
+    joint_names: tuple[str, ...]  #: joints after the base, model order
+    element_names: tuple[str, ...]  #: compliant elements, model order
+
+    @classmethod
+    def for_model(cls, model: RobotModel, method: str) -> EstimateLabels:
+        return cls(
+            method=method,
+            contact_names=tuple(model.contact_names),
+            wrench_components=tuple(model.wrench_components),
+            joint_names=tuple(model.joint_names),
+            element_names=tuple(model.element_names),
+        )
+
+
+@dataclass(kw_only=True, slots=True)
 class Estimate:
-    """Estimated contact wrenches, joint torques and spring states.
+    """Estimated contact wrenches, joint torques and spring states (constructed by keyword).
 
     Array fields have a leading sample axis ``(S, ...)`` for a batch.
 
     Attributes:
-        method: ``"energy"``, ``"energy_exact"`` (exact geometry), ``"pinv"`` or ``"nlp"``.
+        labels: the names below, shared by the estimator's results; also read as
+            ``method``, ``contact_names``, ``wrench_components``, ``joint_names``,
+            ``element_names`` (see :class:`EstimateLabels`).
         wrench: ``(..., k, d)`` contact wrenches [N, N m], world axes, at each contact point;
             components named by ``wrench_components`` (``Fx, Fz, My`` planar).
         contact_point: ``(..., k, 3)`` contact points in the world [m].
@@ -88,11 +115,7 @@ class Estimate:
         status: ``(...)`` :class:`Status` flags.
     """
 
-    method: str
-    contact_names: tuple[str, ...]
-    wrench_components: tuple[str, ...]
-    joint_names: tuple[str, ...]
-    element_names: tuple[str, ...]
+    labels: EstimateLabels
     wrench: np.ndarray
     contact_point: np.ndarray
     cop: np.ndarray
@@ -108,6 +131,27 @@ class Estimate:
     null_space_dim: np.ndarray
     unresolved_dim: np.ndarray
     status: np.ndarray
+
+    # -- labels ------------------------------------------------------------------------------
+    @property
+    def method(self) -> str:
+        return self.labels.method
+
+    @property
+    def contact_names(self) -> tuple[str, ...]:
+        return self.labels.contact_names
+
+    @property
+    def wrench_components(self) -> tuple[str, ...]:
+        return self.labels.wrench_components
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self.labels.joint_names
+
+    @property
+    def element_names(self) -> tuple[str, ...]:
+        return self.labels.element_names
 
     # -- shape -------------------------------------------------------------------------------
     @property
@@ -125,17 +169,12 @@ class Estimate:
     def __getitem__(self, i: int) -> Estimate:
         if not self.is_batch:
             raise TypeError("a single-sample Estimate cannot be indexed")
-        kw = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
-            kw[f.name] = v[i] if isinstance(v, np.ndarray) else v
-        return Estimate(**kw)
+        return Estimate(labels=self.labels, **{name: getattr(self, name)[i] for name in _ARRAY_FIELDS})
 
     def copy(self) -> Estimate:
-        """A deep copy (the arrays of a :class:`~castigliano.estimators.base.Stream` result are
-        overwritten by its next step)."""
-        kw = {f.name: getattr(self, f.name) for f in fields(self)}
-        return Estimate(**{k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in kw.items()})
+        """A deep copy of the arrays (those of a :class:`~castigliano.estimators.base.Stream`
+        result are overwritten by its next step); the labels are shared."""
+        return Estimate(labels=self.labels, **{name: getattr(self, name).copy() for name in _ARRAY_FIELDS})
 
     # -- derived -----------------------------------------------------------------------------
     @property
@@ -206,3 +245,6 @@ class Estimate:
         if self.is_batch:
             return [Status.describe(int(s)) for s in self.status]
         return Status.describe(int(self.status))
+
+
+_ARRAY_FIELDS = tuple(f.name for f in fields(Estimate) if f.name != "labels")

@@ -25,9 +25,24 @@ Per sample, with the active contact components ``cols`` and the wrench in scaled
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numba import njit
 
+from castigliano._flags import (
+    BAD_INPUT,
+    BASE_UNBALANCED,
+    CONVERGED,
+    COP_OUTSIDE_SOLE,
+    DETERMINATE,
+    LINE_SEARCH_FAILED,
+    MAX_ITER,
+    NO_CONTACT,
+    OUT_OF_RANGE,
+    RANK_DEFICIENT,
+    TENSILE_CONTACT,
+)
 from castigliano._piecewise import (
     deflection_piece,
     energy_piece,
@@ -38,25 +53,36 @@ from castigliano._piecewise import (
     piece_of_deflection,
 )
 
-CONVERGED = 1
-DETERMINATE = 2
-NO_CONTACT = 4
-RANK_DEFICIENT = 8
-BASE_UNBALANCED = 16
-MAX_ITER = 32
-LINE_SEARCH_FAILED = 64
-OUT_OF_RANGE = 128
-COP_OUTSIDE_SOLE = 256
-TENSILE_CONTACT = 512
-BAD_INPUT = 1024
-
 METHOD_PINV = 0
 METHOD_ENERGY = 1
 
+# -- numerical constants of the solve ----------------------------------------------------------
+#: primal-dual Newton converged when the relative constitutive residual max|f(a) - l| / max(|l| + |f' a|)
+#: is below this too (a few hundred ulp: the laws are met to round-off, not only compatibility)
+LAW_RESIDUAL_TOL = 1e-13
+#: iteration cap of the primal-dual fast path: it converges quadratically in 2-5 iterations from a
+#: good start, and the safeguarded path takes over when it does not
+PRIMAL_DUAL_MAX_ITER = 12
+#: leave the fast path after this many iterations without a lower merit (diverging or cycling)
+PRIMAL_DUAL_MAX_STALLS = 3
+#: Armijo sufficient-decrease fraction of the line search (the usual choice, Nocedal & Wright 3.1)
+ARMIJO_SLOPE = 1e-4
+#: accept an energy rise within this fraction of sum |l a| + |U| (round-off of Psi near the minimum)
+ARMIJO_ROUNDOFF = 1e-13
+#: step halvings before LINE_SEARCH_FAILED (2^-40 ~ 1e-12 of a Newton step: no descent left)
+LINE_SEARCH_MAX_HALVINGS = 40
+#: BASE_UNBALANCED when rank-deficient base rows leave a residual above rtol |b| + atol [N, N m]:
+#: above round-off of the QR/SVD of well-scaled rows, far below any real imbalance
+UNBALANCED_RTOL = 1e-9
+UNBALANCED_ATOL = 1e-12
+#: [m] a centre of pressure this close to a sole edge counts as inside (round-off of the test)
+SOLE_EDGE_TOL = 1e-12
+
 
 @njit(cache=True)
-def _loads_state(l0, B, z, X, C, Y, UK, NK, AS, l, a, c):  # pragma: no cover - compiled
+def _loads_state(l0, B, z, laws, l, a, c):  # pragma: no cover - compiled
     """Fill loads, deflections and compliances at ``z``; return (Psi, sum |l a| + |U|)."""
+    knots, coef, load_at_knots, strain_energy_at_knots, n_pieces, anchor_offset = laws
     m, n = B.shape
     psi = 0.0
     mag = 0.0
@@ -65,10 +91,10 @@ def _loads_state(l0, B, z, X, C, Y, UK, NK, AS, l, a, c):  # pragma: no cover - 
         for j in range(n):
             s -= B[e, j] * z[j]
         l[e] = s
-        ae = law_deflection(X, C, Y, NK, AS, e, s)
+        ae = law_deflection(knots, coef, load_at_knots, n_pieces, anchor_offset, e, s)
         a[e] = ae
-        c[e] = 1.0 / law_stiffness(X, C, Y, NK, AS, e, ae)
-        u = law_strain_energy(X, C, Y, UK, NK, AS, e, ae)
+        c[e] = 1.0 / law_stiffness(knots, coef, load_at_knots, n_pieces, anchor_offset, e, ae)
+        u = law_strain_energy(knots, coef, load_at_knots, strain_energy_at_knots, n_pieces, anchor_offset, e, ae)
         psi += s * ae - u
         mag += abs(s * ae) + abs(u)
     return psi, mag
@@ -195,8 +221,9 @@ def _householder_nullspace(Ah, b, rank_tol, wp):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _primal_dual_newton(l0, B, z, a, X, C, Y, NK, AS, tol, max_iter, gap):  # pragma: no cover - compiled
+def _primal_dual_newton(l0, B, z, a, laws, tol, max_iter, gap):  # pragma: no cover - compiled
     """Newton on (z, a); returns (converged, iterations). ``z``, ``a`` updated in place."""
+    knots, coef, load_at_knots, _, n_pieces, anchor_offset = laws
     m, n = B.shape
     r1 = np.empty(m)
     cinv = np.empty(m)
@@ -213,14 +240,15 @@ def _primal_dual_newton(l0, B, z, a, X, C, Y, NK, AS, tol, max_iter, gap):  # pr
             le = l0[e]
             for j in range(n):
                 le -= B[e, j] * z[j]
-            fa, fp = eval_piece(X, C, Y, NK, AS, e, piece_of_deflection(X, NK, e, a[e]), a[e])
+            k = piece_of_deflection(knots, n_pieces, e, a[e])
+            fa, fp = eval_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, k, a[e])
             r1[e] = fa - le
             cinv[e] = 1.0 / fp
             lmag = max(lmag, abs(le) + abs(fp * a[e]))
             rmax = max(rmax, abs(r1[e]))
         res = _compat_residual(B, a, g, gap)
         cres = rmax / lmag if lmag > 0.0 else 0.0
-        if res <= tol and cres <= 1e-13:
+        if res <= tol and cres <= LAW_RESIDUAL_TOL:
             return True, it
         if it == max_iter or not np.isfinite(res + cres):
             return False, it
@@ -230,7 +258,7 @@ def _primal_dual_newton(l0, B, z, a, X, C, Y, NK, AS, tol, max_iter, gap):  # pr
             worse = 0
         else:
             worse += 1
-            if worse >= 3:
+            if worse >= PRIMAL_DUAL_MAX_STALLS:
                 return False, it
         _hessian(B, cinv, H)
         for j in range(n):
@@ -251,7 +279,7 @@ def _primal_dual_newton(l0, B, z, a, X, C, Y, NK, AS, tol, max_iter, gap):  # pr
 
 
 @njit(cache=True)
-def _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter, gap):  # pragma: no cover - compiled
+def _line_search_newton(l0, B, z, laws, tol, max_iter, gap):  # pragma: no cover - compiled
     """Safeguarded Newton on z with exact inverses and an Armijo line search on
     ``Psi(z) + z . gap`` (stationary where ``B^T a = gap``). Returns (status, iterations, residual)."""
     m, n_z = B.shape
@@ -267,7 +295,7 @@ def _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter, gap):  # p
     ct = np.empty(m)
     H = np.empty((n_z, n_z))
     iters = 0
-    psi, mag = _loads_state(l0, B, z, X, C, Y, UK, NK, AS, l, a, c)
+    psi, mag = _loads_state(l0, B, z, laws, l, a, c)
     for k in range(n_z):
         psi += z[k] * gap[k]
     residual = _compat_residual(B, a, g, gap)
@@ -281,13 +309,13 @@ def _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter, gap):  # p
             slope -= g[k] * dz[k]  # directional derivative of Psi, < 0
         t = 1.0
         accepted = False
-        for _ in range(40):
+        for _ in range(LINE_SEARCH_MAX_HALVINGS):
             for k in range(n_z):
                 zt[k] = z[k] + t * dz[k]
-            psi_t, mag_t = _loads_state(l0, B, zt, X, C, Y, UK, NK, AS, lt, at, ct)
+            psi_t, mag_t = _loads_state(l0, B, zt, laws, lt, at, ct)
             for k in range(n_z):
                 psi_t += zt[k] * gap[k]
-            if psi_t <= psi + 1e-4 * t * slope + 1e-13 * (mag + mag_t):
+            if psi_t <= psi + ARMIJO_SLOPE * t * slope + ARMIJO_ROUNDOFF * (mag + mag_t):
                 accepted = True
                 break
             t *= 0.5
@@ -307,30 +335,70 @@ def _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter, gap):  # p
 
 @njit(cache=True)
 def solve_sample(
-    J, tau, nb, pidx, cols, wscale, eidx, X, C, Y, UK, NK, AS, rlo, rhi,
-    method, tol, max_iter, rank_tol, w_start, a_start, use_start, gapc, gapbuf,
-    w_out, tau_out, l_out, a_out, psi_out,
+    jacobian,
+    tau_dyn,
+    n_base,
+    passive_index,
+    cols,
+    wrench_scale,
+    element_index,
+    laws,
+    deflection_range,
+    method,
+    tol,
+    max_iter,
+    rank_tol,
+    wrench_start,
+    deflection_start,
+    use_start,
+    closure_gap,
+    gap_work,
+    wrench_out,
+    joint_torque_out,
+    spring_load_out,
+    deflection_out,
+    energy_out,
 ):  # pragma: no cover - compiled
-    """Solve one sample from its contact Jacobian ``J (m_w, nv)`` and dynamic torque
-    ``tau (nv,)``; known rows = the ``nb`` base rows and the passive joints ``pidx``.
-    ``gapc (m_w,)``: contact closure gap ``c`` of exact geometry (compatibility ``J u = c``
-    instead of ``J u = 0``, docs/design.md); an empty array means no gap. ``gapbuf (>= m_w,)``
-    is work space for the gap in null-space coordinates.
-    Returns (status, iterations, residual, eq_residual, n_null, n_unresolved)."""
-    n_p = pidx.shape[0]
-    n_r = nb + n_p
-    m = eidx.shape[0]
-    n_j = tau.shape[0] - nb
+    """Solve one sample (steps 1-4 of the module docstring).
+
+    Args:
+        jacobian: ``(m_w, nv)`` stacked contact Jacobians ``J`` (all contacts, active or not).
+        tau_dyn: ``(nv,)`` dynamic torque ``M qdd + h``; the first ``n_base`` rows are the base's.
+        n_base: number of base rows.
+        passive_index: ``(n_p,)`` joints (after the base) with zero torque: known rows too.
+        cols: ``(p,)`` rows of ``jacobian`` of the active contact components.
+        wrench_scale: ``(m_w,)`` unit of each wrench component in the solve (``w_hat = w / scale``).
+        element_index: ``(m,)`` joint (after the base) of each compliant element.
+        laws: the plain tuple of :meth:`castigliano.laws.LawTable.kernel_args` (law ``e`` of element ``e``).
+        deflection_range: ``(m, 2)`` declared deflection range of each law (OUT_OF_RANGE outside).
+        method: METHOD_PINV or METHOD_ENERGY.
+        tol: tolerance on the compatibility residual; max_iter: Newton iteration cap.
+        rank_tol: relative threshold of the rank decisions (base rows, energy Hessian).
+        wrench_start: ``(m_w,)`` [N, N m], deflection_start: ``(m,)``: start point when ``use_start``.
+        closure_gap: ``(m_w,)`` contact closure gap ``c`` of exact geometry (compatibility
+            ``J u = c`` instead of ``J u = 0``, docs/design.md); an empty array means no gap.
+        gap_work: ``(>= m_w,)`` work space for the gap in null-space coordinates.
+        wrench_out ``(m_w,)`` [N, N m], joint_torque_out ``(n_j,)``, spring_load_out ``(m,)``,
+            deflection_out ``(m,)``, energy_out ``(m,)`` [J]: outputs in SI units, overwritten.
+
+    Returns (status, iterations, compatibility residual, equilibrium residual, null-space dim,
+    unresolved dim).
+    """
+    knots, coef, load_at_knots, strain_energy_at_knots, n_pieces, anchor_offset = laws
+    n_p = passive_index.shape[0]
+    n_r = n_base + n_p
+    m = element_index.shape[0]
+    n_j = tau_dyn.shape[0] - n_base
     p = cols.shape[0]
     status = 0
     # -- 1. known rows: particular solution and null space -------------------------------
     Ah = np.empty((n_r, p))
     b = np.empty(n_r)
     for i in range(n_r):
-        row = i if i < nb else nb + pidx[i - nb]
-        b[i] = tau[row]
+        row = i if i < n_base else n_base + passive_index[i - n_base]
+        b[i] = tau_dyn[row]
         for j in range(p):
-            Ah[i, j] = J[cols[j], row] * wscale[cols[j]]
+            Ah[i, j] = jacobian[cols[j], row] * wrench_scale[cols[j]]
     wp = np.zeros(p)
     rank = n_r
     ok = False
@@ -350,12 +418,12 @@ def solve_sample(
                 if s[i] > rank_tol * smax and s[i] > 0.0:
                     rank += 1
             for i in range(rank):
-                coef = 0.0
+                proj = 0.0
                 for r in range(n_r):
-                    coef += U[r, i] * b[r]
-                coef /= s[i]
+                    proj += U[r, i] * b[r]
+                proj /= s[i]
                 for j in range(p):
-                    wp[j] += coef * Vt[i, j]
+                    wp[j] += proj * Vt[i, j]
             N = np.ascontiguousarray(Vt[rank:, :].T)
     n_z = N.shape[1]
     eq_res = 0.0
@@ -366,15 +434,15 @@ def solve_sample(
         eq_res += r_ * r_
     eq_res = np.sqrt(eq_res)
     bnorm = np.sqrt(np.sum(b * b))
-    if rank < n_r and eq_res > 1e-9 * bnorm + 1e-12:
+    if rank < n_r and eq_res > UNBALANCED_RTOL * bnorm + UNBALANCED_ATOL:
         status |= BASE_UNBALANCED
     # -- 2. spring loads as affine functions of z ---------------------------------------
     l0 = np.empty(m)
     B = np.zeros((m, n_z))
     for e in range(m):
-        s_ = tau[nb + eidx[e]]
+        s_ = tau_dyn[n_base + element_index[e]]
         for j in range(p):
-            gje = J[cols[j], nb + eidx[e]] * wscale[cols[j]]
+            gje = jacobian[cols[j], n_base + element_index[e]] * wrench_scale[cols[j]]
             s_ -= gje * wp[j]
             for k in range(n_z):
                 B[e, k] += gje * N[j, k]
@@ -385,7 +453,7 @@ def solve_sample(
     n_unres = 0
     have_a = False
     a = np.empty(m)
-    gap = gapbuf[:n_z]
+    gap = gap_work[:n_z]
     gap[:] = 0.0
     if n_z == 0:
         status |= DETERMINATE
@@ -393,9 +461,11 @@ def solve_sample(
         # -- rank of the energy in null-space directions (compliance at the start loads) --
         c0 = np.empty(m)
         for e in range(m):
-            c0[e] = 1.0 / law_stiffness(
-                X, C, Y, NK, AS, e, a_start[e] if use_start else law_deflection(X, C, Y, NK, AS, e, l0[e])
-            )
+            if use_start:
+                a_e = deflection_start[e]
+            else:
+                a_e = law_deflection(knots, coef, load_at_knots, n_pieces, anchor_offset, e, l0[e])
+            c0[e] = 1.0 / law_stiffness(knots, coef, load_at_knots, n_pieces, anchor_offset, e, a_e)
         H = np.empty((n_z, n_z))
         _hessian(B, c0, H)
         hmax = 0.0
@@ -423,68 +493,70 @@ def solve_sample(
                 B = np.ascontiguousarray(B @ Vr)
                 n_z = keep
                 z = np.zeros(n_z)
-                gap = gapbuf[:n_z]
-        if gapc.shape[0] > 0:  # closure gap in null-space coordinates: N^T (wscale * c)
+                gap = gap_work[:n_z]
+        if closure_gap.shape[0] > 0:  # closure gap in null-space coordinates: N^T (wrench_scale * c)
             for k in range(n_z):
                 s_ = 0.0
                 for j in range(p):
-                    s_ += N[j, k] * wscale[cols[j]] * gapc[cols[j]]
+                    s_ += N[j, k] * wrench_scale[cols[j]] * closure_gap[cols[j]]
                 gap[k] = s_
         # -- 3. start point: the previous sample's wrench and deflections, or exact inverses -
         if use_start:
             for k in range(n_z):
                 s_ = 0.0
                 for j in range(p):
-                    s_ += N[j, k] * (w_start[cols[j]] / wscale[cols[j]] - wp[j])
+                    s_ += N[j, k] * (wrench_start[cols[j]] / wrench_scale[cols[j]] - wp[j])
                 z[k] = s_
             for e in range(m):
-                a[e] = a_start[e]
+                a[e] = deflection_start[e]
         else:
             for e in range(m):
                 le = l0[e]
                 for k in range(n_z):
                     le -= B[e, k] * z[k]
-                a[e] = law_deflection(X, C, Y, NK, AS, e, le)
+                a[e] = law_deflection(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le)
         z_start = z.copy()
-        converged, iters = _primal_dual_newton(l0, B, z, a, X, C, Y, NK, AS, tol, min(max_iter, 12), gap)
+        converged, iters = _primal_dual_newton(l0, B, z, a, laws, tol, min(max_iter, PRIMAL_DUAL_MAX_ITER), gap)
         if converged:
             have_a = True
         else:  # safeguarded path from the start point
             z[:] = z_start
-            st, it2, residual = _line_search_newton(l0, B, z, X, C, Y, UK, NK, AS, tol, max_iter, gap)
+            st, it2, residual = _line_search_newton(l0, B, z, laws, tol, max_iter, gap)
             status |= st
             iters += it2
             if residual > tol and not st & LINE_SEARCH_FAILED:
                 status |= MAX_ITER
     # -- 4. outputs in SI units ---------------------------------------------------------
-    for i in range(w_out.shape[0]):
-        w_out[i] = 0.0
+    for i in range(wrench_out.shape[0]):
+        wrench_out[i] = 0.0
     for j in range(p):
         s_ = wp[j]
         for k in range(n_z):
             s_ += N[j, k] * z[k]
-        w_out[cols[j]] = s_ * wscale[cols[j]]
+        wrench_out[cols[j]] = s_ * wrench_scale[cols[j]]
     for i in range(n_j):
-        s_ = tau[nb + i]
+        s_ = tau_dyn[n_base + i]
         for j in range(p):
-            s_ -= J[cols[j], nb + i] * w_out[cols[j]]
-        tau_out[i] = s_
+            s_ -= jacobian[cols[j], n_base + i] * wrench_out[cols[j]]
+        joint_torque_out[i] = s_
     for e in range(m):
-        le = tau_out[eidx[e]]
+        le = joint_torque_out[element_index[e]]
         if have_a:  # one Newton correction of the converged deflection: exact to round-off
-            fa, fp = eval_piece(X, C, Y, NK, AS, e, piece_of_deflection(X, NK, e, a[e]), a[e])
+            k = piece_of_deflection(knots, n_pieces, e, a[e])
+            fa, fp = eval_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, k, a[e])
             ae = a[e] + (le - fa) / fp
-            k = piece_of_deflection(X, NK, e, ae)
+            k = piece_of_deflection(knots, n_pieces, e, ae)
         else:
-            ae, k = deflection_piece(X, C, Y, NK, AS, e, le)
-        l_out[e] = le
-        a_out[e] = ae
-        psi_out[e] = le * ae - energy_piece(X, C, Y, UK, NK, AS, e, k, ae)
-        if ae < rlo[e] or ae > rhi[e]:
+            ae, k = deflection_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le)
+        spring_load_out[e] = le
+        deflection_out[e] = ae
+        u = energy_piece(knots, coef, load_at_knots, strain_energy_at_knots, n_pieces, anchor_offset, e, k, ae)
+        energy_out[e] = le * ae - u
+        if ae < deflection_range[e, 0] or ae > deflection_range[e, 1]:
             status |= OUT_OF_RANGE
     if method == METHOD_ENERGY and n_z > 0:
         g = np.empty(n_z)
-        residual = _compat_residual(B, a_out, g, gap)
+        residual = _compat_residual(B, deflection_out, g, gap)
         if residual <= tol:
             status |= CONVERGED
         elif not status & (MAX_ITER | LINE_SEARCH_FAILED):
@@ -492,8 +564,142 @@ def solve_sample(
     return status, iters, residual, eq_res, n_z + n_unres, n_unres
 
 
+# -- parameters of solve_batch: two small arrays, built by kernel_parameters() -----------------
+IP_N_BASE = 0  #: base rows of the dynamics (3 planar, 6 spatial)
+IP_WRENCH_DIM = 1  #: components of one contact wrench
+IP_METHOD = 2  #: METHOD_PINV or METHOD_ENERGY
+IP_MAX_ITER = 3  #: Newton iteration cap
+IP_WARM_START = 4  #: 1: a sample starts from the previous one when the contact set is unchanged
+IP_USE_START = 5  #: 1: the first sample starts from ``start`` (streaming)
+IP_FZ = 6  #: index of Fz in a contact wrench
+IP_MY = 7  #: index of My
+IP_MX = 8  #: index of Mx, -1 if the wrench has none (planar)
+N_INT_PARAMS = 9
+FP_TOL = 0  #: tolerance on the compatibility residual
+FP_RANK_TOL = 1  #: relative threshold of the rank decisions
+FP_MIN_NORMAL_FORCE = 2  #: [N] below this Fz a contact has no centre of pressure
+N_FLOAT_PARAMS = 3
+
+
+def kernel_parameters(
+    *,
+    n_base: int,
+    wrench_dim: int,
+    method: int,
+    max_iter: int,
+    warm_start: bool,
+    use_start: bool,
+    i_fz: int,
+    i_my: int,
+    i_mx: int,
+    tol: float,
+    rank_tol: float,
+    min_normal_force: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(int_params, float_params)`` of :func:`solve_batch` (the ``IP_*`` and ``FP_*`` entries)."""
+    ints = np.zeros(N_INT_PARAMS, dtype=np.int64)
+    ints[IP_N_BASE] = n_base
+    ints[IP_WRENCH_DIM] = wrench_dim
+    ints[IP_METHOD] = method
+    ints[IP_MAX_ITER] = max_iter
+    ints[IP_WARM_START] = warm_start
+    ints[IP_USE_START] = use_start
+    ints[IP_FZ] = i_fz
+    ints[IP_MY] = i_my
+    ints[IP_MX] = i_mx
+    floats = np.zeros(N_FLOAT_PARAMS)
+    floats[FP_TOL] = tol
+    floats[FP_RANK_TOL] = rank_tol
+    floats[FP_MIN_NORMAL_FORCE] = min_normal_force
+    return ints, floats
+
+
+# -- outputs of solve_batch: a float row and an int row per sample -----------------------------
+OUT_STATUS = 0  #: int outputs: Status flags,
+OUT_ITERATIONS = 1  #: Newton iterations,
+OUT_NULL_DIM = 2  #: statically indeterminate directions,
+OUT_UNRESOLVED_DIM = 3  #: of those, the ones no spring resolves
+N_INT_OUTPUTS = 4
+
+
+@dataclass(frozen=True)
+class OutputLayout:
+    """Where :func:`solve_batch` writes the float outputs of a sample in its row of
+    ``values (S, n_values)`` (the int outputs are the ``OUT_*`` columns of ``counts``). Built once
+    per estimator; the kernel takes :attr:`offsets`, :meth:`views` names the results."""
+
+    n_wrench: int  #: contact wrench components, all contacts (m_w)
+    n_joints: int  #: joints after the base (n_j)
+    n_elements: int  #: compliant elements (m)
+
+    @property
+    def wrench(self) -> slice:  # [N, N m], (m_w,)
+        return slice(0, self.n_wrench)
+
+    @property
+    def joint_torque(self) -> slice:  # [N m | N], (n_j,)
+        return slice(self.wrench.stop, self.wrench.stop + self.n_joints)
+
+    @property
+    def spring_load(self) -> slice:  # [N m | N], (m,)
+        return slice(self.joint_torque.stop, self.joint_torque.stop + self.n_elements)
+
+    @property
+    def deflection(self) -> slice:  # [rad | m], (m,)
+        return slice(self.spring_load.stop, self.spring_load.stop + self.n_elements)
+
+    @property
+    def complementary_energy(self) -> slice:  # [J], (m,)
+        return slice(self.deflection.stop, self.deflection.stop + self.n_elements)
+
+    @property
+    def compatibility_residual(self) -> int:
+        return self.complementary_energy.stop
+
+    @property
+    def equilibrium_residual(self) -> int:  # [N, N m]
+        return self.compatibility_residual + 1
+
+    @property
+    def n_values(self) -> int:
+        return self.equilibrium_residual + 1
+
+    @property
+    def offsets(self) -> tuple[int, int, int, int, int, int, int]:
+        """Start columns of (wrench, joint_torque, spring_load, deflection, complementary_energy,
+        compatibility_residual, equilibrium_residual): the ``offsets`` argument of the kernel."""
+        return (
+            self.wrench.start,
+            self.joint_torque.start,
+            self.spring_load.start,
+            self.deflection.start,
+            self.complementary_energy.start,
+            self.compatibility_residual,
+            self.equilibrium_residual,
+        )
+
+    def views(self, values: np.ndarray, counts: np.ndarray) -> dict[str, np.ndarray]:
+        """Named views of the outputs, keyed by :class:`~castigliano.results.Estimate` field; for a
+        batch ``values (S, n_values)``, ``counts (S, N_INT_OUTPUTS)`` or one sample's rows (then the
+        scalars are 0-d views, overwritten by the next solve into the same rows)."""
+        return {
+            "wrench": values[..., self.wrench],
+            "joint_torque": values[..., self.joint_torque],
+            "spring_load": values[..., self.spring_load],
+            "deflection": values[..., self.deflection],
+            "complementary_energy": values[..., self.complementary_energy],
+            "compatibility_residual": values[..., self.compatibility_residual],
+            "equilibrium_residual": values[..., self.equilibrium_residual],
+            "status": counts[..., OUT_STATUS],
+            "iterations": counts[..., OUT_ITERATIONS],
+            "null_space_dim": counts[..., OUT_NULL_DIM],
+            "unresolved_dim": counts[..., OUT_UNRESOLVED_DIM],
+        }
+
+
 @njit(cache=True)
 def active_columns(active, dim):  # pragma: no cover - compiled
+    """Wrench components (rows of the stacked contact Jacobian) of the active contacts."""
     n = 0
     for c in range(active.shape[0]):
         if active[c]:
@@ -508,91 +714,150 @@ def active_columns(active, dim):  # pragma: no cover - compiled
     return cols
 
 
-# layout of the packed arguments of solve_batch
-IP_NB, IP_DIM, IP_METHOD, IP_MAX_ITER, IP_WARM, IP_USE_START, IP_FZ, IP_MY, IP_MX = range(9)
-FP_TOL, FP_RANK_TOL, FP_MIN_FZ = range(3)
-
-
 @njit(cache=True)
 def solve_batch(
-    J, TAU_DYN, pidx, active, wscale, eidx, X, C, Y, UK, NK, AS, RNG, IP, FP, START, GAP,
-    pos, rot, soles, nsole, OF, OI, COP, INSIDE,
+    jacobian,
+    tau_dyn,
+    passive_index,
+    active,
+    wrench_scale,
+    element_index,
+    laws,
+    deflection_range,
+    int_params,
+    float_params,
+    start,
+    closure_gap,
+    contact_position,
+    rotation_contact_to_world,
+    sole_vertices,
+    n_sole_vertices,
+    offsets,
+    values,
+    counts,
+    cop,
+    cop_inside_sole,
 ):  # pragma: no cover - compiled
-    """Loop :func:`solve_sample` and :func:`_contact_sample` over samples.
+    """Loop :func:`solve_sample` and :func:`_contact_sample` over ``S`` samples.
 
-    Arguments are packed to keep the call overhead low (numba types every argument):
-    ``IP`` int parameters (IP_* indices), ``FP`` float parameters (FP_*), ``RNG (m, 2)`` the
-    laws' declared deflection ranges, ``START = [w_start, a_start]`` the start point of the
-    first sample; ``GAP (S, m_w)`` closure gaps per sample (exact geometry) or ``(0, m_w)`` for
-    none. Outputs: ``OF (S, m_w + n_j + 3 m + 2) = [W, TAU, L, AD, PSI, RES, EQ]``,
-    ``OI (S, 4) = [status, iterations, n_null, n_unresolved]``, ``COP``, ``INSIDE``. Later
-    samples warm-start from the previous one when the active contact set is unchanged and
-    ``IP[IP_WARM]``; ``START`` is overwritten with the last sample's solution. A sample whose
-    dynamics terms are not finite gets BAD_INPUT and NaN outputs.
+    Args:
+        jacobian: ``(S, m_w, nv)`` stacked contact Jacobians (world axes, at the contact points).
+        tau_dyn: ``(S, nv)`` dynamic torques ``M qdd + h``.
+        passive_index: ``(n_p,)`` passive joints (known rows, zero torque), after the base.
+        active: ``(S, k)`` contacts in contact.
+        wrench_scale: ``(m_w,)`` unit of each wrench component in the solve.
+        element_index: ``(m,)`` joint of each compliant element, after the base.
+        laws: the plain tuple of :meth:`castigliano.laws.LawTable.kernel_args`.
+        deflection_range: ``(m, 2)`` declared deflection range of each law.
+        int_params, float_params: from :func:`kernel_parameters`.
+        start: ``(m_w + m,)`` ``[wrench, deflection]`` start point of the first sample (with
+            ``IP_USE_START``); overwritten with the last sample's solution (streaming).
+        closure_gap: ``(S, m_w)`` closure gaps of exact geometry, or ``(0, m_w)`` for none.
+        contact_position: ``(S, k, 3)`` [m]; rotation_contact_to_world: ``(S, k, 3, 3)``.
+        sole_vertices: ``(k, n_max, 2)`` [m] sole polygons in the contact frames, the first
+            ``n_sole_vertices (k,)`` of each (fewer than 3: no sole test).
+        offsets: :attr:`OutputLayout.offsets` of ``values``.
+        values: ``(S, n_values)`` float outputs, written as :class:`OutputLayout` says.
+        counts: ``(S, N_INT_OUTPUTS)`` int outputs (``OUT_*`` columns).
+        cop: ``(S, k, 3)`` [m] centres of pressure; cop_inside_sole: ``(S, k)``.
+
+    Later samples warm-start from the previous one when the active contact set is unchanged and
+    ``IP_WARM_START``. A sample whose dynamics terms are not finite gets BAD_INPUT and NaN outputs.
     """
-    S = J.shape[0]
-    nb = IP[IP_NB]
-    dim = IP[IP_DIM]
-    warm = IP[IP_WARM] != 0
-    mw = J.shape[1]
-    nj = TAU_DYN.shape[1] - nb
-    m = eidx.shape[0]
-    o_tau = mw
-    o_l = o_tau + nj
-    o_a = o_l + m
-    o_psi = o_a + m
-    o_res = o_psi + m
-    rlo = np.ascontiguousarray(RNG[:, 0])
-    rhi = np.ascontiguousarray(RNG[:, 1])
-    prev_w = START[:mw].copy()
-    prev_a = START[mw : mw + m].copy()
-    has_gap = GAP.shape[0] > 0
+    n_base = int_params[IP_N_BASE]
+    dim = int_params[IP_WRENCH_DIM]
+    method = int_params[IP_METHOD]
+    max_iter = int_params[IP_MAX_ITER]
+    warm = int_params[IP_WARM_START] != 0
+    tol = float_params[FP_TOL]
+    rank_tol = float_params[FP_RANK_TOL]
+    o_wrench, o_torque, o_load, o_deflection, o_energy, o_compat, o_equilibrium = offsets
+    S = jacobian.shape[0]
+    mw = jacobian.shape[1]
+    nj = tau_dyn.shape[1] - n_base
+    m = element_index.shape[0]
+    prev_w = start[:mw].copy()
+    prev_a = start[mw : mw + m].copy()
+    has_gap = closure_gap.shape[0] > 0
     nogap = np.empty(0)
-    gapbuf = np.zeros(mw)
+    gap_work = np.zeros(mw)
     for i in range(S):
         cols = active_columns(active[i], dim)
         if i == 0:
-            start = IP[IP_USE_START] != 0
+            use_start = int_params[IP_USE_START] != 0
         else:
-            start = warm
+            use_start = warm
             for c in range(active.shape[1]):
                 if active[i, c] != active[i - 1, c]:
-                    start = False
-        row = OF[i]
+                    use_start = False
+        row = values[i]
         finite = True
-        for r in range(TAU_DYN.shape[1]):
-            if not np.isfinite(TAU_DYN[i, r]):
+        for r in range(tau_dyn.shape[1]):
+            if not np.isfinite(tau_dyn[i, r]):
                 finite = False
             for c in range(mw):
-                if not np.isfinite(J[i, c, r]):
+                if not np.isfinite(jacobian[i, c, r]):
                     finite = False
         if not finite:  # NaN or inf in the dynamics terms: flag, never a silent number
             row[:] = np.nan
-            COP[i] = np.nan
-            INSIDE[i] = False
-            OI[i, 0] = BAD_INPUT
-            OI[i, 1] = 0
-            OI[i, 2] = 0
-            OI[i, 3] = 0
+            cop[i] = np.nan
+            cop_inside_sole[i] = False
+            counts[i, OUT_STATUS] = BAD_INPUT
+            counts[i, OUT_ITERATIONS] = 0
+            counts[i, OUT_NULL_DIM] = 0
+            counts[i, OUT_UNRESOLVED_DIM] = 0
             continue
-        st, it, res, eq, nz, nu = solve_sample(
-            J[i], TAU_DYN[i], nb, pidx, cols, wscale, eidx, X, C, Y, UK, NK, AS, rlo, rhi,
-            IP[IP_METHOD], FP[FP_TOL], IP[IP_MAX_ITER], FP[FP_RANK_TOL], prev_w, prev_a, start,
-            GAP[i] if has_gap else nogap, gapbuf, row[:mw], row[o_tau:o_l], row[o_l:o_a], row[o_a:o_psi], row[o_psi:o_res],
+        wrench = row[o_wrench : o_wrench + mw]
+        deflection = row[o_deflection : o_deflection + m]
+        status, iterations, compat_res, equilibrium_res, n_null, n_unresolved = solve_sample(
+            jacobian[i],
+            tau_dyn[i],
+            n_base,
+            passive_index,
+            cols,
+            wrench_scale,
+            element_index,
+            laws,
+            deflection_range,
+            method,
+            tol,
+            max_iter,
+            rank_tol,
+            prev_w,
+            prev_a,
+            use_start,
+            closure_gap[i] if has_gap else nogap,
+            gap_work,
+            wrench,
+            row[o_torque : o_torque + nj],
+            row[o_load : o_load + m],
+            deflection,
+            row[o_energy : o_energy + m],
         )
-        OI[i, 0] = st | _contact_sample(
-            row[:mw], pos[i], rot[i], active[i], dim, IP[IP_FZ], IP[IP_MY], IP[IP_MX], soles, nsole, FP[FP_MIN_FZ],
-            COP[i], INSIDE[i],
+        counts[i, OUT_STATUS] = status | _contact_sample(
+            wrench,
+            contact_position[i],
+            rotation_contact_to_world[i],
+            active[i],
+            dim,
+            int_params[IP_FZ],
+            int_params[IP_MY],
+            int_params[IP_MX],
+            sole_vertices,
+            n_sole_vertices,
+            float_params[FP_MIN_NORMAL_FORCE],
+            cop[i],
+            cop_inside_sole[i],
         )
-        OI[i, 1] = it
-        OI[i, 2] = nz
-        OI[i, 3] = nu
-        row[o_res] = res
-        row[o_res + 1] = eq
-        prev_w[:] = row[:mw]
-        prev_a[:] = row[o_a:o_psi]
-    START[:mw] = prev_w  # the start point of the next call (streaming)
-    START[mw : mw + m] = prev_a
+        counts[i, OUT_ITERATIONS] = iterations
+        counts[i, OUT_NULL_DIM] = n_null
+        counts[i, OUT_UNRESOLVED_DIM] = n_unresolved
+        row[o_compat] = compat_res
+        row[o_equilibrium] = equilibrium_res
+        prev_w[:] = wrench
+        prev_a[:] = deflection
+    start[:mw] = prev_w  # the start point of the next call (streaming)
+    start[mw : mw + m] = prev_a
 
 
 @njit(cache=True)
@@ -606,9 +871,9 @@ def _inside_polygon(x, y, poly, n):  # pragma: no cover - compiled
         y2 = poly[(i + 1) % n, 1]
         cross = (x2 - x1) * (y - y1) - (y2 - y1) * (x - x1)
         if (
-            min(x1, x2) - 1e-12 <= x <= max(x1, x2) + 1e-12
-            and min(y1, y2) - 1e-12 <= y <= max(y1, y2) + 1e-12
-            and abs(cross) <= 1e-12 * max(1.0, abs(x2 - x1) + abs(y2 - y1))
+            min(x1, x2) - SOLE_EDGE_TOL <= x <= max(x1, x2) + SOLE_EDGE_TOL
+            and min(y1, y2) - SOLE_EDGE_TOL <= y <= max(y1, y2) + SOLE_EDGE_TOL
+            and abs(cross) <= SOLE_EDGE_TOL * max(1.0, abs(x2 - x1) + abs(y2 - y1))
         ):
             return True
         if (y1 > y) != (y2 > y):
@@ -618,40 +883,82 @@ def _inside_polygon(x, y, poly, n):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _contact_sample(w, pos, rot, active, dim, i_fz, i_my, i_mx, soles, nsole, min_fz, cop, inside):  # pragma: no cover - compiled
+def _contact_sample(
+    wrench,
+    contact_position,
+    rotation_contact_to_world,
+    active,
+    dim,
+    i_fz,
+    i_my,
+    i_mx,
+    sole_vertices,
+    n_sole_vertices,
+    min_normal_force,
+    cop,
+    cop_inside_sole,
+):  # pragma: no cover - compiled
     """Centres of pressure of one sample on the horizontal plane through each contact point,
     ``p_x = c_x - M_y / F_z``, ``p_y = c_y + M_x / F_z``; sole test in the contact frame.
     Returns the COP_OUTSIDE_SOLE and TENSILE_CONTACT flags."""
     flags = 0
     for c in range(active.shape[0]):
-        fz = w[c * dim + i_fz]
-        inside[c] = True
-        if active[c] and fz < -min_fz:
+        fz = wrench[c * dim + i_fz]
+        cop_inside_sole[c] = True
+        if active[c] and fz < -min_normal_force:
             flags |= TENSILE_CONTACT
-        if not (active[c] and fz > min_fz):
+        if not (active[c] and fz > min_normal_force):
             cop[c, 0] = np.nan
             cop[c, 1] = np.nan
             cop[c, 2] = np.nan
             continue
-        my = w[c * dim + i_my]
-        mx = w[c * dim + i_mx] if i_mx >= 0 else 0.0
+        my = wrench[c * dim + i_my]
+        mx = wrench[c * dim + i_mx] if i_mx >= 0 else 0.0
         dx = -my / fz
         dy = mx / fz
-        cop[c, 0] = pos[c, 0] + dx
-        cop[c, 1] = pos[c, 1] + dy
-        cop[c, 2] = pos[c, 2]
-        if nsole[c] >= 3:
+        cop[c, 0] = contact_position[c, 0] + dx
+        cop[c, 1] = contact_position[c, 1] + dy
+        cop[c, 2] = contact_position[c, 2]
+        if n_sole_vertices[c] >= 3:
             # offset in the contact frame: R^T (p - c)
-            lx = rot[c, 0, 0] * dx + rot[c, 1, 0] * dy
-            ly = rot[c, 0, 1] * dx + rot[c, 1, 1] * dy
-            if not _inside_polygon(lx, ly, soles[c], nsole[c]):
-                inside[c] = False
+            lx = rotation_contact_to_world[c, 0, 0] * dx + rotation_contact_to_world[c, 1, 0] * dy
+            ly = rotation_contact_to_world[c, 0, 1] * dx + rotation_contact_to_world[c, 1, 1] * dy
+            if not _inside_polygon(lx, ly, sole_vertices[c], n_sole_vertices[c]):
+                cop_inside_sole[c] = False
                 flags |= COP_OUTSIDE_SOLE
     return flags
 
 
 @njit(cache=True)
-def contact_outputs(W, pos, rot, active, dim, i_fz, i_my, i_mx, soles, nsole, min_fz, COP, INSIDE, ST):  # pragma: no cover - compiled
-    """:func:`_contact_sample` over a batch (for estimators that solve elsewhere)."""
+def contact_outputs(
+    wrench,
+    contact_position,
+    rotation_contact_to_world,
+    active,
+    int_params,
+    float_params,
+    sole_vertices,
+    n_sole_vertices,
+    cop,
+    cop_inside_sole,
+    status,
+):  # pragma: no cover - compiled
+    """:func:`_contact_sample` over a batch (for estimators that solve elsewhere): fills ``cop``,
+    ``cop_inside_sole`` and adds the contact flags to ``status``; arguments as :func:`solve_batch`'s,
+    ``wrench (S, m_w)``."""
     for i in range(active.shape[0]):
-        ST[i] |= _contact_sample(W[i], pos[i], rot[i], active[i], dim, i_fz, i_my, i_mx, soles, nsole, min_fz, COP[i], INSIDE[i])
+        status[i] |= _contact_sample(
+            wrench[i],
+            contact_position[i],
+            rotation_contact_to_world[i],
+            active[i],
+            int_params[IP_WRENCH_DIM],
+            int_params[IP_FZ],
+            int_params[IP_MY],
+            int_params[IP_MX],
+            sole_vertices,
+            n_sole_vertices,
+            float_params[FP_MIN_NORMAL_FORCE],
+            cop[i],
+            cop_inside_sole[i],
+        )

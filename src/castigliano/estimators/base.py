@@ -17,11 +17,12 @@ from typing import Any, ClassVar
 import numpy as np
 import pinocchio as pin
 
+from castigliano._flags import BAD_INPUT, CONVERGED, MAX_ITER
 from castigliano.dynamics import Dynamics, DynamicsTerms, check_state
 from castigliano.errors import InputError, UnknownNameError
 from castigliano.estimators import _kernel as K
 from castigliano.model import RobotModel
-from castigliano.results import Estimate
+from castigliano.results import Estimate, EstimateLabels
 
 ContactSpec = Sequence[str] | Mapping[str, object] | np.ndarray | None
 
@@ -74,24 +75,31 @@ class Estimator:
         self._eidx = model.element_indices
         self._pidx = model.passive_indices
         lt = model.laws
-        self._laws = (*lt.arrays, np.ascontiguousarray(np.stack([lt.range_lo, lt.range_hi], axis=1)))
+        self._laws = lt.kernel_args()
+        self._deflection_range = np.ascontiguousarray(np.stack([lt.range_lo, lt.range_hi], axis=1))
         self._prev_active: np.ndarray | None = None
         self._all_active = np.ones(k, dtype=bool)
         self._stream: Stream | None = None
         mw, m = k * self._dim, self._eidx.size
         self._start = np.zeros(mw + m)  # [w, a] of the previous streaming sample
-        self._nogap = np.empty((0, mw))  # K.solve_batch's GAP when compatibility is linearized
-        self._of_offsets = np.cumsum([0, mw, model.n_joints, m, m, m, 1, 1]).tolist()  # layout of K.solve_batch's OF
-        self._of_size = self._of_offsets[-1]
+        self._nogap = np.empty((0, mw))  # K.solve_batch's closure_gap when compatibility is linearized
+        self._layout = K.OutputLayout(n_wrench=mw, n_joints=model.n_joints, n_elements=m)
+        self._labels = EstimateLabels.for_model(model, self.method)
         comps = model.wrench_components
-        self._i_fz = comps.index("Fz")
-        self._i_my = comps.index("My")
-        self._i_mx = comps.index("Mx") if "Mx" in comps else -1
-        self._ip = np.zeros(9, dtype=np.int64)  # packed int parameters of the kernel (K.IP_*)
-        self._ip[[K.IP_DIM, K.IP_METHOD, K.IP_MAX_ITER, K.IP_WARM, K.IP_FZ, K.IP_MY, K.IP_MX]] = (
-            self._dim, self._code, self.max_iter, int(self.warm_start), self._i_fz, self._i_my, self._i_mx,
-        )  # fmt: skip
-        self._fp = np.array([self.tol, self.rank_tol, self.min_normal_force])
+        self._int_params, self._float_params = K.kernel_parameters(
+            n_base=model.n_base,
+            wrench_dim=self._dim,
+            method=self._code,
+            max_iter=self.max_iter,
+            warm_start=self.warm_start,
+            use_start=False,  # set per call
+            i_fz=comps.index("Fz"),
+            i_my=comps.index("My"),
+            i_mx=comps.index("Mx") if "Mx" in comps else -1,
+            tol=self.tol,
+            rank_tol=self.rank_tol,
+            min_normal_force=self.min_normal_force,
+        )
         nmax = max([c.sole.shape[0] for c in model.contacts if c.sole is not None] + [1])
         self._soles = np.zeros((k, nmax, 2))
         self._nsole = np.zeros(k, dtype=np.int64)
@@ -170,13 +178,22 @@ class Estimator:
             active = np.asarray(active, dtype=bool).reshape(S, self._k)
         t = terms.as_batch()
         out = self._solve(t, active, single)
-        if "COP" not in out:  # estimators that solve elsewhere (nlp): centres of pressure here
-            out["COP"] = np.empty((S, self._k, 3))
-            out["INSIDE"] = np.empty((S, self._k), dtype=bool)
+        if "cop" not in out:  # estimators that solve elsewhere (nlp): centres of pressure here
+            out["cop"] = np.empty((S, self._k, 3))
+            out["cop_inside_sole"] = np.empty((S, self._k), dtype=bool)
             K.contact_outputs(
-                out["W"], t.contact_position, t.contact_rotation, active, self._dim, self._i_fz, self._i_my,
-                self._i_mx, self._soles, self._nsole, self.min_normal_force, out["COP"], out["INSIDE"], out["ST"],
-            )  # fmt: skip
+                out["wrench"],
+                t.contact_position,
+                t.contact_rotation,
+                active,
+                self._int_params,
+                self._float_params,
+                self._soles,
+                self._nsole,
+                out["cop"],
+                out["cop_inside_sole"],
+                out["status"],
+            )
             if single:
                 out = {key: v[0] for key, v in out.items()}
         if single:
@@ -226,36 +243,53 @@ class Estimator:
     def _solve(
         self, t: DynamicsTerms, active: np.ndarray, single: bool, gap: np.ndarray | None = None
     ) -> dict[str, np.ndarray]:
+        """The kernel's outputs, keyed by :class:`Estimate` field (all but ``contact_point``,
+        ``active``; ``wrench`` flat ``(..., m_w)``); one-sample views without the sample axis."""
         S, k = active.shape
-        OF = np.empty((S, self._of_size))
-        OI = np.empty((S, 4), dtype=np.int64)
-        COP = np.empty((S, k, 3))
-        INSIDE = np.empty((S, k), dtype=bool)
+        values = np.empty((S, self._layout.n_values))
+        counts = np.empty((S, K.N_INT_OUTPUTS), dtype=np.int64)
+        cop = np.empty((S, k, 3))
+        cop_inside_sole = np.empty((S, k), dtype=bool)
         prev = self._prev_active
-        ip = self._ip
-        ip[K.IP_NB] = t.n_base
-        ip[K.IP_USE_START] = single and self.warm_start and prev is not None and bool((prev == active[0]).all())
+        int_params = self._int_params
+        int_params[K.IP_N_BASE] = t.n_base
+        use_start = single and self.warm_start and prev is not None and bool((prev == active[0]).all())
+        int_params[K.IP_USE_START] = use_start
         K.solve_batch(
-            t.jacobian, t.tau, self._pidx, active, self._wscale, self._eidx, *self._laws, ip, self._fp,
-            self._start if single else self._start.copy(), self._nogap if gap is None else gap,
-            t.contact_position, t.contact_rotation, self._soles, self._nsole, OF, OI, COP, INSIDE,
-        )  # fmt: skip
+            t.jacobian,
+            t.tau,
+            self._pidx,
+            active,
+            self._wscale,
+            self._eidx,
+            self._laws,
+            self._deflection_range,
+            int_params,
+            self._float_params,
+            self._start if single else self._start.copy(),
+            self._nogap if gap is None else gap,
+            t.contact_position,
+            t.contact_rotation,
+            self._soles,
+            self._nsole,
+            self._layout.offsets,
+            values,
+            counts,
+            cop,
+            cop_inside_sole,
+        )
         if single:  # one-sample views, no leading axis
-            OF, OI, COP, INSIDE = OF[0], OI[0], COP[0], INSIDE[0]
-        o = self._of_offsets
-        out = {n: OF[..., o[i] : o[i + 1]] for i, n in enumerate(("W", "TAU", "L", "AD", "PSI"))}
-        out.update(RES=OF[..., o[5]], EQ=OF[..., o[6]], ST=OI[..., 0], IT=OI[..., 1], NZ=OI[..., 2], NU=OI[..., 3])
-        out.update(COP=COP, INSIDE=INSIDE)
-        return out
+            values, counts, cop, cop_inside_sole = values[0], counts[0], cop[0], cop_inside_sole[0]
+        return {**self._layout.views(values, counts), "cop": cop, "cop_inside_sole": cop_inside_sole}
 
     def _assemble(self, t: DynamicsTerms, active: np.ndarray, out: dict[str, np.ndarray]) -> Estimate:
-        m = self.model
-        wrench = out["W"].reshape((*active.shape, self._dim))
-        return Estimate(
-            self.method, m.contact_names, m.wrench_components, m.joint_names, m.element_names,
-            wrench, t.contact_position, out["COP"], out["INSIDE"], active, out["TAU"], out["L"], out["AD"],
-            out["PSI"], out["RES"], out["EQ"], out["IT"], out["NZ"], out["NU"], out["ST"],
-        )  # fmt: skip
+        return self._estimate(out, t.contact_position, active)
+
+    def _estimate(self, out: dict[str, np.ndarray], contact_point: np.ndarray, active: np.ndarray) -> Estimate:
+        """An :class:`Estimate` on the arrays of :meth:`_solve` (not copied)."""
+        fields = dict(out)
+        fields["wrench"] = out["wrench"].reshape((*active.shape, self._dim))
+        return Estimate(labels=self._labels, contact_point=contact_point, active=active, **fields)
 
 
 class Stream:
@@ -276,28 +310,40 @@ class Stream:
         self._pos = np.empty((1, k, 3))
         self._rot = np.empty((1, k, 3, 3))
         self._active = np.ones((1, k), dtype=bool)
-        self._OF = np.empty((1, e._of_size))
-        self._OI = np.zeros((1, 4), dtype=np.int64)
-        self._COP = np.empty((1, k, 3))
-        self._INSIDE = np.empty((1, k), dtype=bool)
+        self._values = np.empty((1, e._layout.n_values))
+        self._counts = np.zeros((1, K.N_INT_OUTPUTS), dtype=np.int64)
+        self._cop = np.empty((1, k, 3))
+        self._cop_inside_sole = np.empty((1, k), dtype=bool)
         self._start = np.zeros(e._start.size)
-        self._ip = e._ip.copy()
+        self._int_params = e._int_params.copy()
+        self._int_params[K.IP_N_BASE] = m.n_base
         self._have_prev = False
         self._prev_active = np.ones(k, dtype=bool)
         self._eval = e.dynamics._eval_into
-        self._args = (
-            e._pidx, self._active, e._wscale, e._eidx, *e._laws, self._ip, e._fp, self._start, e._nogap,
-            self._pos, self._rot, e._soles, e._nsole, self._OF, self._OI, self._COP, self._INSIDE,
-        )  # fmt: skip
-        self._ip[K.IP_NB] = m.n_base
-        o, row, oi = e._of_offsets, self._OF[0], self._OI[0]
-        self.result = Estimate(
-            e.method, m.contact_names, m.wrench_components, m.joint_names, m.element_names,
-            row[o[0] : o[1]].reshape(k, dim), self._pos[0], self._COP[0], self._INSIDE[0], self._active[0],
-            row[o[1] : o[2]], row[o[2] : o[3]], row[o[3] : o[4]], row[o[4] : o[5]],
-            row[o[5] : o[6]].reshape(()), row[o[6] : o[7]].reshape(()),
-            oi[1:2].reshape(()), oi[2:3].reshape(()), oi[3:4].reshape(()), oi[0:1].reshape(()),
-        )  # fmt: skip
+        self._args = (  # K.solve_batch's arguments after jacobian and tau_dyn, in its order
+            e._pidx,
+            self._active,
+            e._wscale,
+            e._eidx,
+            e._laws,
+            e._deflection_range,
+            self._int_params,
+            e._float_params,
+            self._start,
+            e._nogap,
+            self._pos,
+            self._rot,
+            e._soles,
+            e._nsole,
+            e._layout.offsets,
+            self._values,
+            self._counts,
+            self._cop,
+            self._cop_inside_sole,
+        )
+        out = e._layout.views(self._values[0], self._counts[0])
+        out.update(cop=self._cop[0], cop_inside_sole=self._cop_inside_sole[0])
+        self.result = e._estimate(out, self._pos[0], self._active[0])
 
     def reset(self) -> None:
         """Forget the warm start."""
@@ -324,9 +370,9 @@ class Stream:
         else:
             act[:] = e._active(contacts, None)
         self._eval(q, qd, qdd, self._tau[0], self._jac[0], self._pos[0], self._rot[0])
-        self._ip[K.IP_USE_START] = self._have_prev and e.warm_start and bool((act == self._prev_active).all())
+        self._int_params[K.IP_USE_START] = self._have_prev and e.warm_start and bool((act == self._prev_active).all())
         K.solve_batch(self._jac, self._tau, *self._args)
-        if self._OI[0, 0] & K.BAD_INPUT:
+        if self._counts[0, K.OUT_STATUS] & BAD_INPUT:
             self._have_prev = False
             check_state(m, q, qd, qdd)  # names the NaN or inf
             raise InputError("the dynamics terms are not finite at this state", parameter="q")
@@ -390,13 +436,14 @@ class EnergyEstimator(Estimator):
             raise InputError(f"must be > 0, got {geometry_tol}", parameter="geometry_tol")
         if int(geometry_max_iter) < 1:
             raise InputError(f"must be >= 1, got {geometry_max_iter}", parameter="geometry_max_iter")
+        if geometry == "exact":
+            self.method = "energy_exact"  # before the base class builds the result labels
         super().__init__(model, **options)
         self.geometry = geometry
         self.geometry_tol = float(geometry_tol)
         self.geometry_max_iter = int(geometry_max_iter)
         self.geometry_iterations = 0  # fixed-point iterations of the last exact-geometry call
         if geometry == "exact":
-            self.method = "energy_exact"
             self._gdata = model.pin.createData()
 
     def estimate(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, contacts: ContactSpec = None) -> Estimate:
@@ -440,7 +487,7 @@ class EnergyEstimator(Estimator):
                 break
         if moving.any():  # one more solve with the last gap; flag what still moved
             out = self._solve(terms, active, False, gap)
-            out["ST"][moving] = (out["ST"][moving] & ~K.CONVERGED) | K.MAX_ITER
+            out["status"][moving] = (out["status"][moving] & ~CONVERGED) | MAX_ITER
         return self._assemble(terms, active, out)
 
     def _closure_gap(
@@ -464,7 +511,7 @@ class EnergyEstimator(Estimator):
         free = np.concatenate([np.arange(nb), nb + self._pidx]).astype(int)
         fids = [c.frame_id for c in m.contacts]
         gap = gap_used.copy()
-        A, NZ = out["AD"], out["NZ"]
+        A, NZ = out["deflection"], out["null_space_dim"]
         for i in np.flatnonzero(rows_mask):
             if NZ[i] == 0 or not np.isfinite(A[i]).all():  # determinate: nothing to close
                 continue

@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from castigliano._flags import CONVERGED, MAX_ITER
 from castigliano.dynamics import DynamicsTerms
 from castigliano.errors import InputError, MissingExtraError, SolverError
-from castigliano.estimators import _kernel as K
 from castigliano.estimators.base import Estimator
 from castigliano.laws import CubicLaw, LinearLaw
 from castigliano.model import RobotModel
@@ -134,7 +134,7 @@ class NlpEstimator(Estimator):
             except RuntimeError as exc:  # CasADi raises RuntimeError for solver crashes
                 raise SolverError(f"IPOPT failed at sample {i}: {exc}") from exc
             stats = solver.stats()
-            ST[i] = K.CONVERGED if stats.get("success", False) else K.MAX_ITER
+            ST[i] = CONVERGED if stats.get("success", False) else MAX_ITER
             IT[i] = int(stats.get("iter_count", 0))
             W[i, cols] = np.asarray(sol["x"]).ravel()[: cols.size]
         TAU = t.tau_joints - np.einsum("sij,si->sj", t.jac_joints, W)
@@ -143,17 +143,17 @@ class NlpEstimator(Estimator):
         AD = np.stack([laws[e].deflection(L[:, e]) for e in range(m)], axis=1) if m else np.zeros((S, 0))
         PSI = np.stack([laws[e].complementary_energy(L[:, e]) for e in range(m)], axis=1) if m else np.zeros((S, 0))
         return {
-            "W": W,
-            "TAU": TAU,
-            "L": L,
-            "AD": AD,
-            "PSI": PSI,
-            "ST": ST,
-            "IT": IT,
-            "RES": np.full(S, np.nan),
-            "EQ": np.linalg.norm(np.einsum("sij,sj->si", A_all, W) - b_all, axis=1),
-            "NZ": active.sum(axis=1) * self._dim - n_r,
-            "NU": np.zeros(S, dtype=np.int64),
+            "wrench": W,
+            "joint_torque": TAU,
+            "spring_load": L,
+            "deflection": AD,
+            "complementary_energy": PSI,
+            "status": ST,
+            "iterations": IT,
+            "compatibility_residual": np.full(S, np.nan),
+            "equilibrium_residual": np.linalg.norm(np.einsum("sij,sj->si", A_all, W) - b_all, axis=1),
+            "null_space_dim": active.sum(axis=1) * self._dim - n_r,
+            "unresolved_dim": np.zeros(S, dtype=np.int64),
         }
 
 
