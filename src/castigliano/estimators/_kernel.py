@@ -1,7 +1,7 @@
 """Compiled core shared by the estimators (one sample, or a loop over samples).
 
 Per sample, with the active contact components ``cols`` and the wrench in scaled units
-``w_hat = w / wscale`` (forces in N, moments / length_scale):
+``w_hat = w / wrench_scale`` (forces in N, moments / length_scale):
 
 1. Known rows ``A w = b`` (base rows, and passive joints): Householder QR of ``A_hat^T``
    (SVD when it is rank-deficient); particular solution ``w_p`` of minimum ``|w_hat|`` and
@@ -21,6 +21,16 @@ Per sample, with the active contact components ``cols`` and the wrench in scaled
    since ``Psi`` is strictly convex. Directions that no spring resolves (Hessian eigenvalue
    <= rank_tol * largest) are left at ``z = 0``: among all energy minimizers, the one of
    minimum ``|w_hat|``. ``method == 0`` (pinv): ``z = 0``.
+4. Outputs in SI units: wrench, joint torques, spring loads, deflections, complementary
+   energies, residuals, then the centres of pressure (:func:`_contact_sample`).
+
+Interface: :func:`solve_batch` takes each array under its own documented name; the laws as the
+plain tuple :meth:`castigliano.laws.LawTable.kernel_args`; the int and float parameters as two
+arrays from :func:`kernel_parameters` (``IP_*``, ``FP_*`` indices); and writes a float row per
+sample laid out by :class:`OutputLayout` plus an int row (``OUT_*`` columns). Plain arrays and
+tuples, not namedtuples or jitclasses: numba pays for each argument on every call, and a
+namedtuple costs ~1 µs where a tuple of arrays costs ~0.1-0.3 µs (the streaming step makes one
+call per sample). The numerical constants below carry their reasons.
 """
 
 from __future__ import annotations
