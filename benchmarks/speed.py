@@ -2,10 +2,11 @@
 
 Run with ``make bench`` or ``.venv/bin/python benchmarks/speed.py [--samples N] [--quick]``.
 
-Workload: the demo's slow weight shift (configuration 2, 4 s at 200 Hz) tiled to ``--samples``
-samples, plus smooth random joint-space perturbations (a few random sinusoids per coordinate,
-0.2-2.5 Hz: ~3 mm / 0.01 rad on the base, ~0.015 rad on the hips/knees/ankles, ~0.2 mm on the
-pelvis springs); velocities and accelerations by central differences of the whole trajectory.
+Workload: the tour's slow weight shift (``exo2d.weight_shift``: configuration 2, 4 s at 200 Hz)
+tiled to ``--samples`` samples, plus smooth random joint-space perturbations (a few random
+sinusoids per coordinate, 0.2-2.5 Hz: ~3 mm / 0.01 rad on the base, ~0.015 rad on the
+hips/knees/ankles, ~0.2 mm on the pelvis springs); velocities and accelerations by central
+differences of the whole trajectory.
 
 Every figure below is measured by this script (time.perf_counter; numba compilation and other
 first-call costs are excluded by warm-up runs; batch figures are medians over ``--repeats``).
@@ -27,7 +28,7 @@ from typing import Any
 import numpy as np
 
 import castigliano as cg
-from castigliano.demo import weight_shift
+from castigliano.exo2d import weight_shift
 
 TARGET_RATIO = 0.50  # energy estimator cost alone / dynamics terms cost
 TARGET_STREAM_US = 50.0  # median EnergyEstimator.estimate() call, dynamics included

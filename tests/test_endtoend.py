@@ -50,7 +50,7 @@ def test_validate_and_report_commands(workdir) -> None:  # type: ignore[no-untyp
 
 
 def test_scenarios_simulate_in_parallel_processes_like_in_this_one() -> None:
-    from castigliano.mainjob import simulate_all
+    from castigliano.demo import simulate_all
 
     model = cg.load_model("exo2d")
     par = simulate_all(model, ["config1", "config2"], duration=0.2, workers=2)
@@ -60,7 +60,7 @@ def test_scenarios_simulate_in_parallel_processes_like_in_this_one() -> None:
 
 
 def test_worker_processes_simulate_the_callers_model() -> None:
-    from castigliano.mainjob import simulate_all
+    from castigliano.demo import simulate_all
     from castigliano.sensitivity import perturbed_model, scale_masses
 
     heavy = perturbed_model(cg.load_model("exo2d"), scale_masses(1.1, ("payload",)))  # +2 kg, same file

@@ -149,15 +149,17 @@ def test_static_pose_balances_weight_and_gravity_torques(model: cg.RobotModel) -
 
 
 def test_stiffer_leg_carries_more(model: cg.RobotModel) -> None:
-    from castigliano.demo import _scaled
+    from castigliano.exo2d import scaled_law
 
-    stiff = model.with_laws({f"right_{j}": _scaled(model, f"right_{j}", 2.0) for j in ("hip", "knee", "ankle")})
+    stiff = model.with_laws({f"right_{j}": scaled_law(model, f"right_{j}", 2.0) for j in ("hip", "knee", "ankle")})
     q = stance_q(model, (0.02, 0.9, 0.05), 0.0, 0.0)
     z = zeros(model)
     same = cg.EnergyEstimator(model).estimate(q, z, z)
     e = cg.EnergyEstimator(stiff).estimate(q, z, z)
     assert same.component("left", "Fz") == pytest.approx(same.component("right", "Fz"), rel=SOLVER)
     assert e.component("right", "Fz") > 1.2 * e.component("left", "Fz")
+    with pytest.raises(cg.InputError, match="left_pelvis_x"):
+        scaled_law(model, "left_pelvis_x", 2.0)  # a linear law: nothing to scale coefficient-wise
     # the pseudo-inverse knows nothing about stiffness
     p = cg.PinvEstimator(stiff).estimate(q, z, z)
     assert p.component("right", "Fz") == pytest.approx(p.component("left", "Fz"), rel=SOLVER)
@@ -308,7 +310,7 @@ def test_batch_matches_streaming_and_contact_changes(model: cg.RobotModel) -> No
 
 
 def test_warm_start_saves_iterations(model: cg.RobotModel) -> None:
-    from castigliano.demo import weight_shift
+    from castigliano.exo2d import weight_shift
 
     _, Q, QD, QDD = weight_shift(model, duration=1.0, rate=200.0)
     warm = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import castigliano as cg
-from castigliano.demo import weight_shift
+from castigliano.exo2d import weight_shift
 from tolerances import SOLVER, rel_err
 
 

@@ -45,7 +45,7 @@ def demo(
 
     Example: castigliano demo -o out/
     """
-    from castigliano.mainjob import run_main_job
+    from castigliano.demo import run_main_job
 
     run_main_job(out, [s.strip() for s in scenarios.split(",") if s.strip()], model=model, duration=duration, seed=seed)
 
@@ -53,9 +53,9 @@ def demo(
 @app.command()
 def tour() -> None:
     """Static double stances and a slow weight shift of exo2d, pinv vs energy, as tables."""
-    from castigliano.demo import run_demo
+    from castigliano.tour import run_tour
 
-    run_demo()
+    run_tour()
 
 
 @app.command()
@@ -78,8 +78,8 @@ def simulate(
 
     Example: castigliano simulate config2 -o log.parquet --duration 10
     """
+    from castigliano.demo import simulate_scenario
     from castigliano.io import check_table_path, write_table
-    from castigliano.mainjob import simulate_scenario
     from castigliano.modelfile import load_model
 
     check_table_path(output)
@@ -206,8 +206,8 @@ def sensitivity(
 
     Example: castigliano sensitivity out/config2-log.parquet -o out/sensitivity
     """
+    from castigliano.demo import sensitivity_outputs
     from castigliano.io import read_log
-    from castigliano.mainjob import sensitivity_outputs
     from castigliano.modelfile import load_model
     from castigliano.sensitivity import default_perturbations, run_sensitivity
 

@@ -1,180 +1,353 @@
-"""``castigliano demo``: the seeds' two stance configurations and a slow weight shift on exo2d,
-estimated by the pseudo-inverse and by minimum complementary energy, printed as tables."""
+"""The main job (``make demo`` / ``castigliano demo``): the seeds' validation, in simulation.
+
+For each bench scenario: simulate the exoskeleton on force plates (MuJoCo), write the log,
+estimate it with the pseudo-inverse and the energy method, validate both against the plates and
+the SEA torques measured from the encoders, then write one HTML report with the figures, the
+bench's sanity checks and a sensitivity study (a deliberately wrong model).
+
+Outputs in ``out/``: ``<scenario>-log.parquet``, ``<scenario>-estimates.parquet``,
+``metrics.csv``, ``<scenario>-phases.csv`` (runs with contact changes) and ``report/`` with
+``index.html``, its PNG figures, ``sensitivity.csv`` and ``sensitivity.png``.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+import html
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pandas as pd
 from rich.console import Console
 from rich.table import Table
 
-from castigliano import exo2d
-from castigliano.estimators import EnergyEstimator, PinvEstimator
 from castigliano.model import RobotModel
 from castigliano.modelfile import load_model
-from castigliano.results import Estimate
+
+NOISE_FIELDS = (
+    "link_noise",
+    "motor_noise",
+    "imu_noise",
+    "base_position_noise",
+    "plate_force_noise",
+    "plate_moment_noise",
+)
 
 
-@dataclass(frozen=True)
-class Stance:
-    """A static double stance of exo2d: pelvis pose and sole positions on the ground."""
+def sensor_model(noise: float = 1.0) -> Any:
+    """The bench's default sensor model with every noise level scaled by ``noise`` (0: ideal)."""
+    from castigliano.bench import SensorModel
 
-    title: str
-    pelvis_x: float  # [m]
-    pelvis_z: float  # [m]
-    pelvis_pitch: float  # [rad]
-    left_sole_x: float  # [m]
-    right_sole_x: float  # [m]
-
-    def configuration(self, model: RobotModel) -> np.ndarray:
-        g = exo2d.geometry(model.spec["exo2d"])
-        joints = exo2d.stance_joint_angles(
-            g, self.pelvis_x, self.pelvis_z, self.pelvis_pitch, self.left_sole_x, self.right_sole_x
-        )
-        return model.configuration(base=[self.pelvis_x, self.pelvis_z, self.pelvis_pitch], joints=joints)
+    base = SensorModel()
+    changes = {f: getattr(base, f) * noise for f in NOISE_FIELDS if hasattr(base, f)}
+    return dataclasses.replace(base, **changes)
 
 
-CONFIG1 = Stance("configuration 1: feet side by side", 0.02, 0.90, 0.05, 0.0, 0.0)
-CONFIG2 = Stance("configuration 2: right foot 0.3 m ahead", 0.03, 0.88, 0.05, -0.15, 0.15)
+def simulate_scenario(
+    model: RobotModel,
+    scenario: str,
+    *,
+    duration: float | None = None,
+    rate: float = 1000.0,
+    noise: float = 1.0,
+    seed: int = 0,
+) -> Any:
+    """One bench run with a progress bar; returns the bench's ``BenchRun``."""
+    from castigliano._progress import progress_bar
+    from castigliano.bench import simulate
 
-
-def weight_shift(model: RobotModel, duration: float = 4.0, rate: float = 200.0) -> tuple[np.ndarray, ...]:
-    """Pelvis moving from behind the back foot's CoP to over the front foot in configuration 2.
-
-    ``x(t) = x_c + A sin(2 pi t / T)`` with A = 0.08 m, T = duration: a slow shift (peak
-    acceleration ~0.2 m/s^2). Velocities and accelerations by central differences.
-    """
-    g = exo2d.geometry(model.spec["exo2d"])
-    t = np.arange(0.0, duration, 1.0 / rate)
-    px = CONFIG2.pelvis_x + 0.08 * np.sin(2 * np.pi * t / duration)
-    pz = np.full_like(t, CONFIG2.pelvis_z)
-    pitch = np.full_like(t, CONFIG2.pelvis_pitch)
-    ang = exo2d.stance_trajectory(g, t, px, pz, pitch, CONFIG2.left_sole_x, CONFIG2.right_sole_x)
-    Q = np.stack(
-        [
-            model.configuration(base=[px[i], pz[i], pitch[i]], joints={n: v[i] for n, v in ang.items()})
-            for i in range(t.size)
-        ]
-    )
-    QD = np.gradient(Q, t, axis=0)
-    QDD = np.gradient(QD, t, axis=0)
-    return t, Q, QD, QDD
-
-
-def _wrench_table(title: str, model: RobotModel, pinv: Estimate, energy: Estimate) -> Table:
-    tab = Table(title=title, title_justify="left")
-    tab.add_column("contact")
-    tab.add_column("quantity")
-    tab.add_column("pinv", justify="right")
-    tab.add_column("energy", justify="right")
-    units = {"Fx": "N", "Fy": "N", "Fz": "N", "Mx": "N m", "My": "N m", "Mz": "N m"}
-    for c in model.contact_names:
-        for comp in model.wrench_components:
-            tab.add_row(
-                c, f"{comp} [{units[comp]}]", f"{pinv.component(c, comp):9.2f}", f"{energy.component(c, comp):9.2f}"
-            )
-        i = model.contact_names.index(c)
-        tab.add_row(c, "CoP x [m]", f"{pinv.cop[i, 0]:9.3f}", f"{energy.cop[i, 0]:9.3f}", end_section=True)
-    return tab
-
-
-def _torque_table(model: RobotModel, pinv: Estimate, energy: Estimate) -> Table:
-    tab = Table(title="joint torques (SEA springs) and pelvis spring forces", title_justify="left")
-    tab.add_column("element")
-    tab.add_column("pinv", justify="right")
-    tab.add_column("energy", justify="right")
-    tab.add_column("deflection (energy)", justify="right")
-    for e, el in enumerate(model.elements):
-        unit, dunit, dscale = ("N m", "deg", np.degrees(1.0)) if el.kind == "rotational" else ("N", "mm", 1000.0)
-        tab.add_row(
-            f"{el.joint} [{unit}]",
-            f"{pinv.spring_load[e]:9.2f}",
-            f"{energy.spring_load[e]:9.2f}",
-            f"{energy.deflection[e] * dscale:8.3f} {dunit}",
-        )
-    return tab
-
-
-def run_demo(console: Console | None = None) -> None:
-    console = console or Console()
-    model = load_model("exo2d")
-    console.print(f"[bold]castigliano tour[/bold] — {model.describe().splitlines()[0]}")
-    pinv = PinvEstimator(model)
-    energy = EnergyEstimator(model)
-    zero = np.zeros(model.nv)
-    for stance in (CONFIG1, CONFIG2):
-        q = stance.configuration(model)
-        ep = pinv.estimate(q, zero, zero)
-        ee = energy.estimate(q, zero, zero)
-        console.print()
-        console.print(_wrench_table(stance.title, model, ep, ee))
-        console.print(_torque_table(model, ep, ee))
-        fz = sum(ee.component(c, "Fz") for c in model.contact_names)
-        console.print(
-            f"weight check: sum Fz = {fz:.3f} N, weight = {model.weight:.3f} N (difference {fz - model.weight:+.2e} N)"
-        )
-        console.print(
-            f"energy stored: {ee.energy:.4f} J (minimum) vs {ep.energy:.4f} J with the pinv split; "
-            f"Newton {int(ee.iterations)} iterations, compatibility residual {float(ee.compatibility_residual):.1e}, "
-            f"status {ee.status_text()}"
+    with progress_bar(f"simulating {scenario}", 1.0) as update:  # simulate() reports the fraction done
+        return simulate(
+            model, scenario, duration=duration, rate=rate, sensors=sensor_model(noise), seed=seed, progress=update
         )
 
-    # the stiffer leg carries more of the internal load
-    stiff = model.with_laws({f"right_{j}": _scaled(model, f"right_{j}", 2.0) for j in ("hip", "knee", "ankle")})
-    q = CONFIG1.configuration(model)
-    e_same = energy.estimate(q, zero, zero)
-    e_stiff = EnergyEstimator(stiff).estimate(q, zero, zero)
-    console.print()
-    tab = Table(title="configuration 1 with the right leg's SEAs 2x stiffer", title_justify="left")
-    for col in ("estimate", "Fz left [N]", "Fz right [N]", "Fx left [N]", "Fx right [N]"):
-        tab.add_column(col, justify="right")
-    for name, est in (("energy, equal legs", e_same), ("energy, right leg 2x stiffer", e_stiff)):
-        tab.add_row(name, *(f"{est.component(c, k):8.2f}" for k in ("Fz", "Fx") for c in ("left", "right")))
-    console.print(tab)
 
-    # slow weight shift
-    t, Q, QD, QDD = weight_shift(model)
-    bp = pinv.estimate_batch(Q, QD, QDD)
-    be = energy.estimate_batch(Q, QD, QDD)
-    console.print()
-    tab = Table(title="slow weight shift in configuration 2 (pelvis x +/- 8 cm over 4 s)", title_justify="left")
-    for col in (
-        "t [s]",
-        "pelvis x [m]",
-        "Fz left pinv",
-        "Fz left energy",
-        "Fz right pinv",
-        "Fz right energy",
-        "Fx left energy",
-        "energy [J]",
+METHODS = ("energy", "energy_exact", "pinv")
+
+
+def _scenario_job(args: tuple[dict[str, Any], str | None, str, float | None, int, tuple[str, ...]]) -> Any:
+    """One scenario in a worker process: simulate, then estimate with ``methods`` (none: only
+    simulate). The model is rebuilt there from its (possibly edited) model-file spec, so the
+    worker uses exactly the caller's model. Returns ``(BenchRun, EstimateRun | None)``."""
+    from castigliano.bench import simulate
+    from castigliano.modelfile import model_from_spec
+    from castigliano.pipeline import estimate_log
+
+    spec, source, scenario, duration, seed, methods = args
+    src = Path(source) if source else None
+    model = model_from_spec(spec, base_dir=src.parent if src else None, source=src)
+    run = simulate(model, scenario, duration=duration, sensors=sensor_model(1.0), seed=seed)
+    return run, (estimate_log(run.log, model, methods) if methods else None)
+
+
+def run_scenarios(
+    model: RobotModel,
+    scenarios: Sequence[str],
+    methods: Sequence[str] = (),
+    *,
+    duration: float | None = None,
+    seed: int = 0,
+    workers: int | None = None,
+) -> dict[str, tuple[Any, Any]]:
+    """``{scenario: (BenchRun, EstimateRun | None)}``: bench runs of several scenarios, estimated
+    with ``methods``, in parallel worker processes when there are cores (default: up to 2)."""
+    import os
+
+    from castigliano.pipeline import estimate_log
+
+    n = workers if workers is not None else min(2, os.cpu_count() or 1, len(scenarios))
+    meths = tuple(methods)
+    if n <= 1 or not model.spec:
+        out = {}
+        for sc in scenarios:
+            run = simulate_scenario(model, sc, duration=duration, seed=seed)
+            out[sc] = (run, estimate_log(run.log, model, meths) if meths else None)
+        return out
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from castigliano._progress import progress_bar
+
+    source = str(model.source) if model.source is not None else None
+    done: dict[str, tuple[Any, Any]] = {}
+    what = "simulating and estimating" if meths else "simulating"
+    with (
+        ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as pool,
+        progress_bar(f"{what} {', '.join(scenarios)} ({n} processes)", len(scenarios)) as update,
     ):
-        tab.add_column(col, justify="right")
-    for i in np.linspace(0, t.size - 1, 9).astype(int):
-        tab.add_row(
-            f"{t[i]:.2f}",
-            f"{Q[i, 0]:+.3f}",
-            f"{bp.wrench[i, 0, 1]:.1f}",
-            f"{be.wrench[i, 0, 1]:.1f}",
-            f"{bp.wrench[i, 1, 1]:.1f}",
-            f"{be.wrench[i, 1, 1]:.1f}",
-            f"{be.wrench[i, 0, 0]:+.1f}",
-            f"{be.complementary_energy[i].sum():.3f}",
-        )
-    console.print(tab)
-    ok = np.all(be.ok)
-    console.print(
-        f"{len(t)} samples: all converged: {ok}; max Newton iterations {int(be.iterations.max())}; "
-        f"max compatibility residual {be.compatibility_residual.max():.1e}; "
-        "max |total Fz (energy) - total Fz (pinv)| "
-        f"{np.abs(be.wrench[:, :, 1].sum(axis=1) - bp.wrench[:, :, 1].sum(axis=1)).max():.1e} N"
+        spec = dict(model.spec)
+        from castigliano.bench import get_scenario
+
+        longest_first = sorted(scenarios, key=lambda sc: -get_scenario(sc).duration)
+        futures = {sc: pool.submit(_scenario_job, (spec, source, sc, duration, seed, meths)) for sc in longest_first}
+        for sc, fut in futures.items():
+            done[sc] = fut.result()
+            update(len(done))
+    return {sc: done[sc] for sc in scenarios}
+
+
+def simulate_all(
+    model: RobotModel,
+    scenarios: Sequence[str],
+    *,
+    duration: float | None = None,
+    seed: int = 0,
+    workers: int | None = None,
+) -> dict[str, Any]:
+    """``{scenario: BenchRun}`` (see :func:`run_scenarios`)."""
+    runs = run_scenarios(model, scenarios, (), duration=duration, seed=seed, workers=workers)
+    return {sc: run for sc, (run, _) in runs.items()}
+
+
+def _headline_table(rows: list[dict[str, Any]]) -> Table:
+    tab = Table(
+        title="headline figures (reference: force plates and SEA torques from the encoders; "
+        "energy = linearized compatibility, exact = exact geometry)",
+        title_justify="left",
     )
+    heads = (
+        "scenario",
+        "Fz RMSE [% BW]\nenergy / exact / pinv",
+        "pinv / energy RMSE\n(double-stance rows)",
+        "knee+ankle RMSE [% peak]\nenergy / exact",
+        "hip RMSE [% peak]\nenergy / exact",
+        "energy rows\nok [%]",
+    )
+    for c in heads:
+        tab.add_column(c, justify="left" if c == "scenario" else "right")
+    for r in rows:
+        e, x, p = r["energy"], r.get("energy_exact", {}), r["pinv"]
+        tab.add_row(
+            r["scenario"],
+            f"{e['fz']:.2f} / {x.get('fz', float('nan')):.2f} / {p['fz']:.2f}",
+            f"{r['ratio']:.1f}x",
+            f"{e['tau_knee_ankle']:.2f} / {x.get('tau_knee_ankle', float('nan')):.2f}",
+            f"{e['tau_hip']:.2f} / {x.get('tau_hip', float('nan')):.2f}",
+            f"{r['ok']:.2f}",
+        )
+    return tab
 
 
-def _scaled(model: RobotModel, joint: str, factor: float):  # type: ignore[no-untyped-def]
-    """The element's cubic law with all stiffness coefficients scaled by ``factor``."""
-    from castigliano.laws import CubicLaw
+def method_headline(table: pd.DataFrame, method: str) -> dict[str, float]:
+    """Worst-contact Fz RMSE [% BW] and the worst SEA torque RMSE [% of that joint's peak] of the
+    knees and ankles and of the hips (the hips carry only a few N m in stance, so a fixed error
+    is a large share of their peak) for one method of a validation table."""
+    t = table[table["phase"] == "all"] if "phase" in table.columns else table
+    t = t[t["method"] == method]
+    q = t["quantity"]
 
-    law = next(e.law for e in model.elements if e.joint == joint)
-    assert isinstance(law, CubicLaw)
-    return CubicLaw(*(factor * k for k in law.k), deflection_range=law.deflection_range)
+    def worst(mask: pd.Series, col: str) -> float:
+        return float(t.loc[mask, col].max()) if mask.any() else float("nan")
+
+    return {
+        "fz": worst(q.str.endswith(".Fz") & ~q.str.startswith("total."), "rmse_pct_bw"),
+        "tau_knee_ankle": worst(q.str.match(r"^tau\..*(knee|ankle)$"), "rmse_pct_peak"),
+        "tau_hip": worst(q.str.match(r"^tau\..*hip$"), "rmse_pct_peak"),
+    }
+
+
+def split_ratio(table: pd.DataFrame, a: str = "pinv", b: str = "energy") -> float:
+    """Median RMSE ratio ``a / b`` over the per-contact wrench components (all decided by the
+    split in double stance)."""
+    t = table[table["phase"] == "all"] if "phase" in table.columns else table
+    q = t["quantity"]
+    wrench = q.str.match(r"^[^.]+\.[FM][xyz]$") & ~q.str.startswith("total.")
+    ea = t[wrench & (t["method"] == a)].set_index("quantity")["rmse"]
+    eb = t[wrench & (t["method"] == b)].set_index("quantity")["rmse"]
+    common = ea.index.intersection(eb.index)
+    return float(np.median(ea[common] / eb[common])) if len(common) else float("nan")
+
+
+def phase_group_table(estimates: pd.DataFrame, log: pd.DataFrame, model: RobotModel) -> pd.DataFrame | None:
+    """Errors per phase group of a run with contact changes (``step``): settled double stance,
+    unloading/loading, single stance, ±50 ms around contact changes; ``None`` for a run that
+    stays in double stance. Reference: the plates and the encoder-measured SEA torques."""
+    from castigliano.bench import phase_groups
+    from castigliano.validation import validate
+
+    groups = phase_groups(log, model.contact_names)
+    if not (groups["single stance"].any() or groups["contact change +/-50 ms"].any()):
+        return None
+    label = np.full(len(log), "", dtype=object)
+    for g, mask in groups.items():
+        label[mask] = g
+    t = estimates.assign(phase=label)
+    v = validate(t, reference="meas", weight=model.weight, by_phase=True, rows=label != "")
+    tab = v.table
+    rows = []
+    for g in groups:
+        for meth in dict.fromkeys(tab["method"]):
+            sub = tab[(tab["phase"] == g) & (tab["method"] == meth)]
+            if sub.empty:
+                continue
+            q = sub["quantity"]
+            per_foot = ~q.str.startswith("total.")
+            rows.append(
+                {
+                    "group": g,
+                    "method": meth,
+                    "samples": int(groups[g].sum()),
+                    "Fz RMSE worst [% BW]": float(sub.loc[q.str.endswith(".Fz") & per_foot, "rmse_pct_bw"].max()),
+                    "Fx RMSE worst [N]": float(sub.loc[q.str.endswith(".Fx") & per_foot, "rmse"].max()),
+                    "torque RMSE worst [N m]": float(sub.loc[q.str.startswith("tau."), "rmse"].max()),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def sensitivity_outputs(res: Any, out: Path) -> str:
+    """Write the sensitivity table (CSV) and its plot (energy method; each perturbation's panel
+    starts at the unperturbed baseline, size 0); return the headline as text."""
+    from castigliano.report import plot_sensitivity
+
+    out.mkdir(parents=True, exist_ok=True)
+    res.table.to_csv(out / "sensitivity.csv", index=False)
+    t = res.table[res.table["method"] == "energy"]
+    base = res.baseline[res.baseline["method"] == "energy"]
+    frames = [base.assign(perturbation=name, value=0.0) for name in dict.fromkeys(t["perturbation"])]
+    plot = pd.concat([*frames, t], ignore_index=True).sort_values(["perturbation", "value"], kind="stable")
+    plot = plot.assign(size=plot["value"].astype(float))
+    plot_sensitivity(plot, out / "sensitivity.png", title="energy method: error growth with a wrong model (0 = true)")
+    head = res.headline()
+    return head.to_string(index=False) + f"\nwrote {out / 'sensitivity.csv'} and {out / 'sensitivity.png'}"
+
+
+def run_main_job(
+    out: Path,
+    scenarios: Sequence[str] = ("config1", "config2", "dynamic", "step"),
+    *,
+    model: str | RobotModel = "exo2d",
+    duration: float | None = None,
+    seed: int = 0,
+    sensitivity: bool = True,
+    workers: int | None = None,
+    console: Console | None = None,
+) -> dict[str, Any]:
+    """Simulate, estimate, validate and report; prints the metrics; returns the figures.
+
+    ``workers``: processes that simulate the scenarios in parallel (default: up to the CPU
+    count, at most 2; 1 simulates in this process with a progress bar)."""
+    from castigliano.bench import get_scenario
+    from castigliano.io import write_table
+    from castigliano.pipeline import scored_rows
+    from castigliano.report import write_report
+    from castigliano.sensitivity import default_perturbations, run_sensitivity
+    from castigliano.validation import validate
+
+    con = console or Console(width=None if sys.stdout.isatty() else 120)
+    for sc in scenarios:
+        get_scenario(sc)  # unknown names fail before any work
+    m = load_model(model) if isinstance(model, str) else model
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    con.print(f"[bold]castigliano main job[/bold] — {m.describe().splitlines()[0]}")
+    estimates: dict[str, pd.DataFrame] = {}
+    validations: dict[str, Any] = {}
+    sections: list[tuple[str, str]] = []
+    rows: list[dict[str, Any]] = []
+    metrics = []
+    logs: dict[str, pd.DataFrame] = {}
+    runs = run_scenarios(m, scenarios, METHODS, duration=duration, seed=seed, workers=workers)
+    for sc in scenarios:
+        run, est = runs[sc]
+        logs[sc] = run.log
+        write_table(run.log, out / f"{sc}-log.parquet")
+        con.print(f"\n[bold]{sc}[/bold]: {len(run.log)} rows simulated")
+        con.print(str(run.sanity), markup=False, highlight=False)
+        sections.append((f"bench sanity: {sc}", f"<pre>{html.escape(str(run.sanity))}</pre>"))
+        write_table(est.table, out / f"{sc}-estimates.parquet")
+        scored = scored_rows(est.table)
+        v = validate(est.table, reference="meas", weight=m.weight, rows=scored)
+        estimates[sc], validations[sc] = est.table, v
+        t = v.table.copy()
+        t.insert(0, "scenario", sc)
+        metrics.append(t)
+        ok = est.table["energy.ok"].to_numpy()[scored]
+        split = v.split_table if v.split_table is not None and v.split_rows > 0 else v.table
+        row: dict[str, Any] = {"scenario": sc, "ratio": split_ratio(split), "ok": 100.0 * float(ok.mean())}
+        row.update({meth: method_headline(v.table, meth) for meth in METHODS})
+        rows.append(row)
+        con.print(str(v), markup=False, highlight=False)
+        groups = phase_group_table(est.table, run.log, m)
+        if groups is not None:
+            text = groups.to_string(index=False, float_format=lambda x: f"{x:.2f}")
+            con.print(f"\n[bold]{sc}: errors per phase group[/bold] (reference: plates, SEA encoders)")
+            con.print(text, markup=False, highlight=False)
+            sections.append((f"{sc}: errors per phase group", f"<pre>{html.escape(text)}</pre>"))
+            groups.insert(0, "scenario", sc)
+            groups.to_csv(out / f"{sc}-phases.csv", index=False)
+    pd.concat(metrics, ignore_index=True).to_csv(out / "metrics.csv", index=False)
+    if sensitivity and "config2" in logs:
+        con.print("\n[bold]sensitivity[/bold] (config2, a deliberately wrong model)")
+        perts = default_perturbations(m)
+        res = run_sensitivity(logs["config2"], m, perts, reference="meas", seed=seed)
+        text = sensitivity_outputs(res, out / "report")
+        con.print(text, markup=False, highlight=False)
+        sections.append(
+            (
+                "sensitivity study (config2)",
+                '<img src="sensitivity.png" alt="sensitivity" style="max-width:100%">'
+                f"<pre>{html.escape(res.headline().to_string(index=False))}</pre>",
+            )
+        )
+    elif sensitivity:
+        con.print("\nsensitivity study skipped: it runs on config2, which is not among the scenarios")
+    index = write_report(
+        estimates,
+        out / "report",
+        validation=validations,
+        reference="meas",
+        weight=m.weight,
+        title="castigliano — force-plate bench validation (exo2d, MuJoCo)",
+        model_description=m.describe(),
+        extra_sections=sections,
+    )
+    con.print()
+    con.print(_headline_table(rows))
+    con.print(f"report: {index}  (total {time.perf_counter() - t0:.0f} s)")
+    return {"rows": rows, "report": index}

@@ -18,12 +18,16 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from castigliano import _params as P
 from castigliano.errors import InputError
+from castigliano.laws import CubicLaw
+
+if TYPE_CHECKING:  # modelfile imports this module: no runtime import of the model
+    from castigliano.model import RobotModel
 
 SIDES = (("left", 1.0), ("right", -1.0))
 
@@ -204,3 +208,58 @@ def stance_trajectory(
         for n in names:
             out[n][i] = ang[n]
     return out
+
+
+@dataclass(frozen=True)
+class Stance:
+    """A static double stance of exo2d: pelvis pose and sole positions on the ground."""
+
+    title: str
+    pelvis_x: float  # [m]
+    pelvis_z: float  # [m]
+    pelvis_pitch: float  # [rad]
+    left_sole_x: float  # [m]
+    right_sole_x: float  # [m]
+
+    def configuration(self, model: RobotModel) -> np.ndarray:
+        g = geometry(model.spec["exo2d"])
+        joints = stance_joint_angles(
+            g, self.pelvis_x, self.pelvis_z, self.pelvis_pitch, self.left_sole_x, self.right_sole_x
+        )
+        return model.configuration(base=[self.pelvis_x, self.pelvis_z, self.pelvis_pitch], joints=joints)
+
+
+CONFIG1 = Stance("configuration 1: feet side by side", 0.02, 0.90, 0.05, 0.0, 0.0)
+CONFIG2 = Stance("configuration 2: right foot 0.3 m ahead", 0.03, 0.88, 0.05, -0.15, 0.15)
+
+
+def weight_shift(model: RobotModel, duration: float = 4.0, rate: float = 200.0) -> tuple[np.ndarray, ...]:
+    """Pelvis moving from behind the back foot's CoP to over the front foot in configuration 2.
+
+    ``x(t) = x_c + A sin(2 pi t / T)`` with A = 0.08 m, T = duration: a slow shift (peak
+    acceleration ~0.2 m/s^2). Returns ``(t, Q, QD, QDD)``; velocities and accelerations by
+    central differences.
+    """
+    g = geometry(model.spec["exo2d"])
+    t = np.arange(0.0, duration, 1.0 / rate)
+    px = CONFIG2.pelvis_x + 0.08 * np.sin(2 * np.pi * t / duration)
+    pz = np.full_like(t, CONFIG2.pelvis_z)
+    pitch = np.full_like(t, CONFIG2.pelvis_pitch)
+    ang = stance_trajectory(g, t, px, pz, pitch, CONFIG2.left_sole_x, CONFIG2.right_sole_x)
+    Q = np.stack(
+        [
+            model.configuration(base=[px[i], pz[i], pitch[i]], joints={n: v[i] for n, v in ang.items()})
+            for i in range(t.size)
+        ]
+    )
+    QD = np.gradient(Q, t, axis=0)
+    QDD = np.gradient(QD, t, axis=0)
+    return t, Q, QD, QDD
+
+
+def scaled_law(model: RobotModel, joint: str, factor: float) -> CubicLaw:
+    """The compliant ``joint``'s cubic law with all stiffness coefficients scaled by ``factor``."""
+    law = next((e.law for e in model.elements if e.joint == joint), None)
+    if not isinstance(law, CubicLaw):
+        raise InputError(f"{joint!r} is not a compliant joint with a cubic law", parameter="joint")
+    return CubicLaw(*(factor * k for k in law.k), deflection_range=law.deflection_range)
