@@ -7,7 +7,9 @@ import re
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -220,6 +222,71 @@ def test_report_of_20000_rows_is_fast(tmp_path: Path) -> None:
     assert elapsed < 10.0, elapsed  # ~2 s of CPU on a 2-core CI box; generous against load
     # metrics use every row, not the decimated plot data
     assert validate(df).table["n"].max() + validate(df).table["n_excluded"].max() == 20_000
+
+
+# ---- legends inside the figure -------------------------------------------------------------
+@pytest.fixture
+def saved_figures(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
+    """Every matplotlib Figure saved while the test runs, as drawn (after its savefig)."""
+    from matplotlib.figure import Figure
+
+    saved: list[Any] = []
+    original = Figure.savefig
+
+    def savefig(self: Any, *args: Any, **kwargs: Any) -> None:
+        original(self, *args, **kwargs)
+        saved.append(self)
+
+    monkeypatch.setattr(Figure, "savefig", savefig)
+    return saved
+
+
+def assert_legends_inside(figures: Sequence[Any]) -> None:
+    """Each legend's drawn extent lies within the figure and overlaps no axes' decorations
+    (tick labels, axis labels, titles)."""
+    assert figures
+    for fig in figures:
+        renderer = fig.canvas.get_renderer()
+        legends = [*fig.legends, *(ax.get_legend() for ax in fig.axes if ax.get_legend() is not None)]
+        assert legends, fig.get_suptitle()
+        for legend in legends:
+            box = legend.get_window_extent(renderer)
+            fb = fig.bbox
+            inside = box.x0 >= fb.x0 - 0.5 and box.x1 <= fb.x1 + 0.5 and box.y0 >= fb.y0 - 0.5 and box.y1 <= fb.y1 + 0.5
+            assert inside, f"{fig.get_suptitle()!r}: legend {box.bounds} outside the figure {fb.bounds}"
+            if legend in fig.legends:
+                for ax in fig.axes:
+                    if ax.get_visible():
+                        tight = ax.get_tightbbox(renderer)
+                        assert not box.overlaps(tight), f"{fig.get_suptitle()!r}: legend over an axes' labels"
+
+
+def crowded(n: int = 1500) -> pd.DataFrame:
+    """The synthetic table with a third method and the step scenario's five phases: 9 legend entries."""
+    df = synthetic(n)
+    for c in [c for c in df.columns if c.startswith("energy.")]:
+        df["energy_exact." + c[len("energy.") :]] = df[c]
+    names = np.array(["settle", "double", "unloading_left", "single_right", "loading_left"])
+    df["phase"] = names[np.minimum((5 * np.arange(n)) // n, 4)]
+    return df
+
+
+@pytest.mark.parametrize("contacts", [("left", "right"), ("left",)], ids=["two contacts", "one contact"])
+def test_report_legends_lie_inside_their_figures(tmp_path: Path, saved_figures: list[Any], contacts) -> None:
+    df = crowded()
+    drop = [c for c in df.columns if any(f".{o}." in c for o in ("left", "right") if o not in contacts)]
+    write_report(df.drop(columns=drop), tmp_path, figures="all")
+    assert len(saved_figures) == len(contacts) + 4  # wrench per contact, loads, load errors, wrench errors, CoP
+    assert_legends_inside(saved_figures)
+
+
+def test_sensitivity_legends_lie_inside_their_figures(tmp_path: Path, saved_figures: list[Any]) -> None:
+    t = sensitivity_table()
+    plot_sensitivity(t, tmp_path / "numeric.png")
+    plot_sensitivity(t[t["perturbation"] == "mass"], tmp_path / "one-panel.png")
+    labels = t[t["size"] == 0.1].drop(columns="size")
+    plot_sensitivity(labels.assign(perturbation=labels["perturbation"] + " +10 %"), tmp_path / "labels.png")
+    assert_legends_inside(saved_figures)
 
 
 # ---- sensitivity plot ----------------------------------------------------------------------

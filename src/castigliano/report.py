@@ -25,6 +25,8 @@ from castigliano.validation import Validation, _kind, format_value, table_cells,
 __all__ = ["plot_sensitivity", "write_report"]
 
 DPI = 110
+_LEGEND_SIDE = 0.05  # least margin left and right of a figure legend [in]
+_LEGEND_GAP = 0.12  # between the lowest axis label and the figure legend [in]
 #: at most this many points per plotted line (metrics always use every row)
 MAX_PLOT_POINTS = 1600
 _REF_STYLE = dict(color="black", lw=1.3, ls="-", zorder=3)
@@ -198,9 +200,6 @@ def plot_sensitivity(
     markers = {"pinv": "s", "energy": "o"}
     ncols = min(len(panels), 3)
     blocks = math.ceil(len(panels) / ncols)  # panel rows of at most three perturbations
-    width = 0.85 + ncols * 4.2 + (ncols - 1) * 0.9 + 0.25  # as in _axes_grid
-    legend_cols = max(1, min(4, int(width // 2.4)))
-    legend_rows = math.ceil(len(groups) * len(methods) / legend_cols)
     with new_figure.rc():
         fig, axes = _axes_grid(
             new_figure,
@@ -209,7 +208,7 @@ def plot_sensitivity(
             4.2,
             2.7,
             sharex="col" if blocks == 1 else False,
-            bottom=0.45 + 0.2 * legend_rows + 0.5 * (not numeric),
+            bottom=1.0,  # set by _bottom_legend
             hgap=0.5 if blocks == 1 else 0.8,
         )
         for k in range(len(panels), blocks * ncols):
@@ -257,17 +256,9 @@ def plot_sensitivity(
                 if c == 0:
                     ax.set_ylabel(ylabel)
                 ax.set_ylim(bottom=0)
-        if handles:
-            fig.legend(
-                list(handles.values()),
-                list(handles),
-                loc="lower center",
-                bbox_to_anchor=(0.5, 0.0),
-                ncols=min(len(handles), legend_cols),
-                fontsize=8,
-                frameon=False,
-            )
         _suptitle(fig, title)
+        if handles:
+            _bottom_legend(fig, list(handles.values()), list(handles), max_cols=4)
         path = Path(path)
         fig.savefig(path, dpi=DPI)
     return path
@@ -426,8 +417,7 @@ def _run_figures(
         h = h + _phase_handles(pcolors)
         lab = lab + [f"phase: {p}" for p in pcolors]
         if h:
-            ncol = min(len(h), 6)
-            fig.legend(h, lab, loc="lower center", bbox_to_anchor=(0.5, 0.0), ncols=ncol, fontsize=8, frameon=False)
+            _bottom_legend(fig, h, lab)
         fig.savefig(out / fname, dpi=DPI, pil_kwargs={"compress_level": 1})
         return fname, caption
 
@@ -563,6 +553,40 @@ def _axes_grid(
 
 def _suptitle(fig: Any, text: str) -> None:
     fig.suptitle(text, fontsize=11, y=1 - 0.12 / fig.get_figheight(), va="top")
+
+
+def _bottom_legend(fig: Any, handles: Sequence[Any], labels: Sequence[str], *, max_cols: int = 6) -> Any:
+    """One legend under the panels, inside the figure: as many columns (at most ``max_cols``) as
+    the figure's width holds, and a bottom margin just deep enough for the lowest tick and axis
+    labels plus the legend. The figure grows or shrinks in height; the panels keep their size in
+    inches and the title its place. Measured with the canvas renderer (text extents only, no draw)."""
+    renderer = fig.canvas.get_renderer()
+    dpi = fig.dpi
+    width, height = fig.get_size_inches()
+    ncols = min(len(handles), max_cols)
+    while True:
+        legend = fig.legend(
+            handles, labels, loc="lower center", bbox_to_anchor=(0.5, 0.0), ncols=ncols, fontsize=8, frameon=False
+        )
+        box = legend.get_window_extent(renderer)
+        if box.width <= (width - 2 * _LEGEND_SIDE) * dpi or ncols == 1:
+            break
+        legend.remove()
+        ncols -= 1
+    sp = fig.subplotpars
+    top_in, bottom_in = (1 - sp.top) * height, sp.bottom * height
+    shown = [ax for ax in fig.axes if ax.get_visible()]
+    floor = min(ax.get_position().y0 for ax in shown)
+    bottom_row = [ax for ax in shown if ax.get_position().y0 < floor + 1e-9]  # the rest sits above it
+    lowest = min(ax.xaxis.get_tightbbox(renderer).y0 for ax in bottom_row)  # tick labels and x label
+    depth = max(bottom_in - lowest / dpi, 0.0)  # tick and axis labels below the lowest panels [in]
+    needed = box.y1 / dpi + _LEGEND_GAP + depth  # the legend's anchor stays at the figure's bottom edge
+    new_height = height + needed - bottom_in
+    fig.set_size_inches(width, new_height)
+    fig.subplots_adjust(bottom=needed / new_height, top=1 - top_in / new_height)
+    if fig.get_suptitle():
+        _suptitle(fig, fig.get_suptitle())
+    return legend
 
 
 def _is_cop_col(name: Any, methods: Sequence[str]) -> bool:
