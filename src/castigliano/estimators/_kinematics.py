@@ -1,0 +1,332 @@
+"""Compiled forward kinematics of a kinematic tree (numba, allocation-free).
+
+The tree is a plain tuple of arrays (``castigliano.kinematics.KinematicTree.arrays``), in
+this order::
+
+    tree = (joint_index, joint_placement, joint_axis, frame_joint, frame_placement)
+
+    joint_index      (n, 4) int64    per elementary joint: parent (-1: world), type code, idx_q, idx_v
+    joint_placement  (n, 3, 4) f8    [R | p] of the joint frame in its parent joint's frame
+    joint_axis       (n, 3) f8       unit axis (revolute, prismatic) in the joint frame
+    frame_joint      (k,) int64      elementary joint carrying each frame
+    frame_placement  (k, 3, 4) f8    [R | p] of each frame in its joint's frame
+
+Elementary joints are in topological order (``parent < j``); a Pinocchio composite joint is
+flattened into its sub-joints. Joint motions ``M_j(q)``:
+
+    REVOLUTE            R = c I + s [a]x + (1 - c) a a^T,   c, s = cos q, sin q
+    REVOLUTE_UNBOUNDED  the same with (c, s) = (q_0, q_1)                (nq = 2, nv = 1)
+    PRISMATIC           p = q a
+    FREEFLYER           p = q[0:3], R = R(quaternion q[3:7] = (x, y, z, w))   (nq = 7, nv = 6)
+
+and ``oMi_j = oMi_parent P_j M_j(q)``, ``oMf = oMi_joint F`` (Pinocchio's ``oMi``, ``oMf``).
+
+Work buffers: ``oMi (n, 3, 4)``; :func:`contact_displacement` also takes ``q_work (nq,)``.
+Nothing here allocates; every function can be called from other compiled code.
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+REVOLUTE = 0
+REVOLUTE_UNBOUNDED = 1
+PRISMATIC = 2
+FREEFLYER = 3
+
+#: below these angles [rad] the series replace the closed forms (no cancellation)
+_SMALL_HALF_SINC = 1e-3
+_SMALL_V3 = 0.25
+_SMALL_LOG = 1e-4
+#: log3 takes the axis from the symmetric part of R when cos(theta) < this (theta > ~2.9 rad)
+_NEAR_PI_COS = -0.97
+
+
+@njit(cache=True)
+def forward_kinematics(tree, q, oMi):  # pragma: no cover - compiled
+    """Placements ``oMi[j] = [R | p]`` (world) of every elementary joint at configuration ``q``."""
+    jidx, jplace, jaxis = tree[0], tree[1], tree[2]
+    for j in range(jidx.shape[0]):
+        par = jidx[j, 0]
+        typ = jidx[j, 1]
+        iq = jidx[j, 2]
+        # oMi[j] = oMi[par] P_j
+        if par < 0:
+            for r in range(3):
+                for c in range(4):
+                    oMi[j, r, c] = jplace[j, r, c]
+        else:
+            for r in range(3):
+                a0 = oMi[par, r, 0]
+                a1 = oMi[par, r, 1]
+                a2 = oMi[par, r, 2]
+                for c in range(3):
+                    oMi[j, r, c] = a0 * jplace[j, 0, c] + a1 * jplace[j, 1, c] + a2 * jplace[j, 2, c]
+                oMi[j, r, 3] = oMi[par, r, 3] + a0 * jplace[j, 0, 3] + a1 * jplace[j, 1, 3] + a2 * jplace[j, 2, 3]
+        # oMi[j] = oMi[j] M_j(q)
+        if typ == PRISMATIC:
+            d = q[iq]
+            for r in range(3):
+                oMi[j, r, 3] += d * (oMi[j, r, 0] * jaxis[j, 0] + oMi[j, r, 1] * jaxis[j, 1] + oMi[j, r, 2] * jaxis[j, 2])
+            continue
+        if typ == FREEFLYER:
+            x, y, z, w = q[iq + 3], q[iq + 4], q[iq + 5], q[iq + 6]
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = _quat_matrix(x, y, z, w)
+            t0, t1, t2 = q[iq], q[iq + 1], q[iq + 2]
+        else:
+            if typ == REVOLUTE:
+                ca = math.cos(q[iq])
+                sa = math.sin(q[iq])
+            else:  # REVOLUTE_UNBOUNDED
+                ca = q[iq]
+                sa = q[iq + 1]
+            ax, ay, az = jaxis[j, 0], jaxis[j, 1], jaxis[j, 2]
+            k = 1.0 - ca
+            r00 = ca + k * ax * ax
+            r11 = ca + k * ay * ay
+            r22 = ca + k * az * az
+            r01 = k * ax * ay - sa * az
+            r10 = k * ax * ay + sa * az
+            r02 = k * ax * az + sa * ay
+            r20 = k * ax * az - sa * ay
+            r12 = k * ay * az - sa * ax
+            r21 = k * ay * az + sa * ax
+            t0 = t1 = t2 = 0.0
+        for r in range(3):
+            a0 = oMi[j, r, 0]
+            a1 = oMi[j, r, 1]
+            a2 = oMi[j, r, 2]
+            oMi[j, r, 0] = a0 * r00 + a1 * r10 + a2 * r20
+            oMi[j, r, 1] = a0 * r01 + a1 * r11 + a2 * r21
+            oMi[j, r, 2] = a0 * r02 + a1 * r12 + a2 * r22
+            oMi[j, r, 3] += a0 * t0 + a1 * t1 + a2 * t2
+
+
+@njit(cache=True, inline="always")
+def _quat_matrix(x, y, z, w):  # pragma: no cover - compiled
+    """Rotation matrix of a unit quaternion (Eigen's ``toRotationMatrix``, row-major)."""
+    tx, ty, tz = 2.0 * x, 2.0 * y, 2.0 * z
+    twx, twy, twz = tx * w, ty * w, tz * w
+    txx, txy, txz = tx * x, ty * x, tz * x
+    tyy, tyz, tzz = ty * y, tz * y, tz * z
+    return (
+        1.0 - (tyy + tzz), txy - twz, txz + twy,
+        txy + twz, 1.0 - (txx + tzz), tyz - twx,
+        txz - twy, tyz + twx, 1.0 - (txx + tyy),
+    )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _frame(tree, oMi, f, r):  # pragma: no cover - compiled
+    """Row ``r`` of ``oMf = oMi[frame_joint[f]] F_f``: (R_r0, R_r1, R_r2, p_r)."""
+    fj, fp = tree[3], tree[4]
+    j = fj[f]
+    a0 = oMi[j, r, 0]
+    a1 = oMi[j, r, 1]
+    a2 = oMi[j, r, 2]
+    return (
+        a0 * fp[f, 0, 0] + a1 * fp[f, 1, 0] + a2 * fp[f, 2, 0],
+        a0 * fp[f, 0, 1] + a1 * fp[f, 1, 1] + a2 * fp[f, 2, 1],
+        a0 * fp[f, 0, 2] + a1 * fp[f, 1, 2] + a2 * fp[f, 2, 2],
+        oMi[j, r, 3] + a0 * fp[f, 0, 3] + a1 * fp[f, 1, 3] + a2 * fp[f, 2, 3],
+    )
+
+
+@njit(cache=True)
+def frame_placements(tree, q, frames_idx, pos_out, rot_out, oMi):  # pragma: no cover - compiled
+    """World placements of the tree's frames ``frames_idx`` at ``q``: ``pos_out[i] (3,)`` [m],
+    ``rot_out[i] (3, 3)`` (Pinocchio's ``data.oMf``)."""
+    forward_kinematics(tree, q, oMi)
+    for i in range(frames_idx.shape[0]):
+        f = frames_idx[i]
+        for r in range(3):
+            c0, c1, c2, p = _frame(tree, oMi, f, r)
+            rot_out[i, r, 0] = c0
+            rot_out[i, r, 1] = c1
+            rot_out[i, r, 2] = c2
+            pos_out[i, r] = p
+
+
+@njit(cache=True, inline="always")
+def _half_sinc(t):  # pragma: no cover - compiled
+    """``sin(t/2) / t`` (-> 1/2 at t = 0)."""
+    if t < _SMALL_HALF_SINC:
+        t2 = t * t
+        return 0.5 - t2 / 48.0 + t2 * t2 / 3840.0
+    return math.sin(0.5 * t) / t
+
+
+@njit(cache=True)
+def integrate(tree, q, v, q_out):  # pragma: no cover - compiled
+    """``q_out = q (+) v`` exactly as ``pin.integrate`` (``q_out`` may be ``q``).
+
+    Per joint: vector joints (revolute, prismatic, the sub-joints of the planar composite root)
+    add; unbounded revolute rotates ``(c, s)`` by ``v`` then applies Pinocchio's first-order
+    renormalization ``x *= (3 - |x|^2) / 2``; the free flyer is ``M(q) exp6(v)`` with ``v =
+    (v_lin, w)`` in the LOCAL frame::
+
+        R' = R exp3(w),  p' = p + R V(w) v_lin,   V = I + (1 - cos t)/t^2 [w]x + (t - sin t)/t^3 [w]x^2
+
+    its quaternion ``q' = q (x) (cos t/2, sin(t/2) w/t)`` sign-flipped if ``q'.q < 0`` and
+    renormalized to first order (as Pinocchio does).
+    """
+    jidx = tree[0]
+    for i in range(q.shape[0]):
+        q_out[i] = q[i]
+    for j in range(jidx.shape[0]):
+        typ = jidx[j, 1]
+        iq = jidx[j, 2]
+        iv = jidx[j, 3]
+        if typ == REVOLUTE or typ == PRISMATIC:
+            q_out[iq] = q[iq] + v[iv]
+        elif typ == REVOLUTE_UNBOUNDED:
+            ca, sa = q[iq], q[iq + 1]
+            co, so = math.cos(v[iv]), math.sin(v[iv])
+            c1 = co * ca - so * sa
+            s1 = so * ca + co * sa
+            alpha = (3.0 - (c1 * c1 + s1 * s1)) / 2.0
+            q_out[iq] = alpha * c1
+            q_out[iq + 1] = alpha * s1
+        else:  # FREEFLYER
+            px, py, pz = q[iq], q[iq + 1], q[iq + 2]
+            x, y, z, w = q[iq + 3], q[iq + 4], q[iq + 5], q[iq + 6]
+            vx, vy, vz = v[iv], v[iv + 1], v[iv + 2]
+            wx, wy, wz = v[iv + 3], v[iv + 4], v[iv + 5]
+            t2 = wx * wx + wy * wy + wz * wz
+            t = math.sqrt(t2)
+            hs = _half_sinc(t)
+            b = 2.0 * hs * hs  # (1 - cos t) / t^2
+            if t < _SMALL_V3:  # (t - sin t) / t^3
+                c = 1.0 / 6.0 - t2 * (1.0 / 120.0 - t2 * (1.0 / 5040.0 - t2 * (1.0 / 362880.0 - t2 / 39916800.0)))
+            else:
+                c = (t - math.sin(t)) / (t2 * t)
+            # V v_lin = v + b w x v + c w x (w x v)
+            cx = wy * vz - wz * vy
+            cy = wz * vx - wx * vz
+            cz = wx * vy - wy * vx
+            dx = wy * cz - wz * cy
+            dy = wz * cx - wx * cz
+            dz = wx * cy - wy * cx
+            ux = vx + b * cx + c * dx
+            uy = vy + b * cy + c * dy
+            uz = vz + b * cz + c * dz
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = _quat_matrix(x, y, z, w)
+            q_out[iq] = px + r00 * ux + r01 * uy + r02 * uz
+            q_out[iq + 1] = py + r10 * ux + r11 * uy + r12 * uz
+            q_out[iq + 2] = pz + r20 * ux + r21 * uy + r22 * uz
+            # quaternion product (x, y, z, w) (x) (ex, ey, ez, ew)
+            ew = math.cos(0.5 * t)
+            ex, ey, ez = hs * wx, hs * wy, hs * wz
+            nw = w * ew - x * ex - y * ey - z * ez
+            nx = w * ex + ew * x + y * ez - z * ey
+            ny = w * ey + ew * y + z * ex - x * ez
+            nz = w * ez + ew * z + x * ey - y * ex
+            if nx * x + ny * y + nz * z + nw * w < 0.0:
+                nx, ny, nz, nw = -nx, -ny, -nz, -nw
+            alpha = (3.0 - (nx * nx + ny * ny + nz * nz + nw * nw)) / 2.0
+            q_out[iq + 3] = alpha * nx
+            q_out[iq + 4] = alpha * ny
+            q_out[iq + 5] = alpha * nz
+            q_out[iq + 6] = alpha * nw
+
+
+@njit(cache=True, inline="always")
+def _log3(r00, r01, r02, r10, r11, r12, r20, r21, r22):  # pragma: no cover - compiled
+    """``log3(R)``: the rotation vector ``theta n``, ``theta in [0, pi]`` (``pin.log3``).
+
+    ``theta = atan2(|a|, (tr R - 1)/2)`` with ``a = vee(R - R^T)/2 = sin(theta) n``; then
+    ``theta n = theta/sin(theta) a`` (series ``1 + s^2/6 + 3 s^4/40`` in ``s = |a|`` near 0).
+    Near pi ``a`` vanishes: ``n`` comes from ``n n^T = (R + R^T - 2 cos(theta) I) / (2 (1 - cos))``
+    (largest diagonal entry, others by division), its sign from ``a``.
+    """
+    ax = 0.5 * (r21 - r12)
+    ay = 0.5 * (r02 - r20)
+    az = 0.5 * (r10 - r01)
+    s = math.sqrt(ax * ax + ay * ay + az * az)
+    co = 0.5 * (r00 + r11 + r22 - 1.0)
+    theta = math.atan2(s, co)
+    if co > _NEAR_PI_COS:
+        if s < _SMALL_LOG:
+            s2 = s * s
+            k = 1.0 + s2 / 6.0 + 3.0 * s2 * s2 / 40.0
+        else:
+            k = theta / s
+        return k * ax, k * ay, k * az
+    d = 1.0 / (2.0 * (1.0 - co))
+    m00 = (2.0 * r00 - 2.0 * co) * d
+    m11 = (2.0 * r11 - 2.0 * co) * d
+    m22 = (2.0 * r22 - 2.0 * co) * d
+    m01 = (r01 + r10) * d
+    m02 = (r02 + r20) * d
+    m12 = (r12 + r21) * d
+    if m00 >= m11 and m00 >= m22:
+        nx = math.sqrt(max(m00, 0.0))
+        ny = m01 / nx
+        nz = m02 / nx
+    elif m11 >= m22:
+        ny = math.sqrt(max(m11, 0.0))
+        nx = m01 / ny
+        nz = m12 / ny
+    else:
+        nz = math.sqrt(max(m22, 0.0))
+        nx = m02 / nz
+        ny = m12 / nz
+    if nx * ax + ny * ay + nz * az < 0.0:
+        theta = -theta
+    return theta * nx, theta * ny, theta * nz
+
+
+@njit(cache=True)
+def log3(R, out):  # pragma: no cover - compiled
+    """``out (3,) = log3(R (3, 3))`` (see :func:`_log3`)."""
+    x, y, z = _log3(R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2])
+    out[0] = x
+    out[1] = y
+    out[2] = z
+
+
+@njit(cache=True)
+def contact_displacement(tree, q, v, frames_idx, pos_ref, rot_ref, out, q_work, oMi):  # pragma: no cover - compiled
+    """Displacement of frames ``frames_idx`` from ``(pos_ref, rot_ref)`` at ``q_m = q (+) v``:
+
+        out[i] = [p_i(q_m) - pos_ref[i];  log3(R_i(q_m) rot_ref[i]^T)]     (6,), linear; angular
+
+    ``pos_ref (k, 3)``, ``rot_ref (k, 3, 3)``, ``out (k, 6)``; work ``q_work (nq,)``, ``oMi``.
+    """
+    integrate(tree, q, v, q_work)
+    forward_kinematics(tree, q_work, oMi)
+    for i in range(frames_idx.shape[0]):
+        f = frames_idx[i]
+        a00, a01, a02, p0 = _frame(tree, oMi, f, 0)
+        a10, a11, a12, p1 = _frame(tree, oMi, f, 1)
+        a20, a21, a22, p2 = _frame(tree, oMi, f, 2)
+        out[i, 0] = p0 - pos_ref[i, 0]
+        out[i, 1] = p1 - pos_ref[i, 1]
+        out[i, 2] = p2 - pos_ref[i, 2]
+        # E = R R_ref^T: E[r, c] = sum_k R[r, k] R_ref[c, k]
+        b = rot_ref
+        x, y, z = _log3(
+            a00 * b[i, 0, 0] + a01 * b[i, 0, 1] + a02 * b[i, 0, 2],
+            a00 * b[i, 1, 0] + a01 * b[i, 1, 1] + a02 * b[i, 1, 2],
+            a00 * b[i, 2, 0] + a01 * b[i, 2, 1] + a02 * b[i, 2, 2],
+            a10 * b[i, 0, 0] + a11 * b[i, 0, 1] + a12 * b[i, 0, 2],
+            a10 * b[i, 1, 0] + a11 * b[i, 1, 1] + a12 * b[i, 1, 2],
+            a10 * b[i, 2, 0] + a11 * b[i, 2, 1] + a12 * b[i, 2, 2],
+            a20 * b[i, 0, 0] + a21 * b[i, 0, 1] + a22 * b[i, 0, 2],
+            a20 * b[i, 1, 0] + a21 * b[i, 1, 1] + a22 * b[i, 1, 2],
+            a20 * b[i, 2, 0] + a21 * b[i, 2, 1] + a22 * b[i, 2, 2],
+        )
+        out[i, 3] = x
+        out[i, 4] = y
+        out[i, 5] = z
+
+
+@njit(cache=True)
+def contact_displacement_batch(tree, Q, V, frames_idx, POS_REF, ROT_REF, OUT, q_work, oMi):  # pragma: no cover
+    """:func:`contact_displacement` over samples ``Q (S, nq)``, ``V (S, nv)``, ``POS_REF (S, k, 3)``,
+    ``ROT_REF (S, k, 3, 3)`` into ``OUT (S, k, 6)`` (benchmarks, tests)."""
+    for s in range(Q.shape[0]):
+        contact_displacement(tree, Q[s], V[s], frames_idx, POS_REF[s], ROT_REF[s], OUT[s], q_work, oMi)
+

@@ -1,0 +1,252 @@
+"""Forward kinematics of the contact frames, compiled: a :class:`KinematicTree` extracted once
+from a Pinocchio model, and numba functions on it that match Pinocchio to round-off.
+
+``KinematicTree.arrays`` is a plain tuple of arrays (cheap to pass to numba, usable from other
+compiled code); the compiled functions are in :mod:`castigliano.estimators._kinematics`:
+
+* ``integrate(tree, q, v, q_out)`` -- ``pin.integrate`` (``q (+) v``);
+* ``forward_kinematics(tree, q, oMi)`` -- every joint's world placement ``[R | p]``;
+* ``frame_placements(tree, q, frames_idx, pos_out, rot_out, oMi)`` -- ``data.oMf`` of the frames;
+* ``contact_displacement(tree, q, v, frames_idx, pos_ref, rot_ref, out, q_work, oMi)`` --
+  ``[p(q (+) v) - p_ref;  log3(R(q (+) v) R_ref^T)]`` per frame;
+* ``log3(R, out)`` -- ``pin.log3``.
+
+Supported joints: the planar composite root (PX, PZ, RY: ``q = (x, z, pitch)``; any composite of
+supported 1-dof joints), the free flyer (``q = (x, y, z, qx, qy, qz, qw)``, tangent ``v = (v_lin,
+w)`` in the local frame), RX/RY/RZ, RevoluteUnaligned, RUBX/RUBY/RUBZ and
+RevoluteUnboundedUnaligned (``q = (cos, sin)``), PX/PY/PZ and PrismaticUnaligned. Any other
+joint raises :class:`~castigliano.errors.ModelError`.
+
+How the exact-geometry fixed point will use it (``EnergyEstimator(geometry="exact")``,
+docs/design.md section 2): per sample, build the tree once per model and preallocate ``q_work
+(nq,)``, ``oMi (n, 3, 4)``, ``out (k, 6)``; the reference contact placements ``p_c(q), R_c(q)`` are
+the dynamics terms' ``contact_position`` / ``contact_rotation``. Each fixed-point iteration, after
+the kernel solve with gap ``c_k`` gives the deflections ``a`` and the least-squares free
+displacements ``delta``, assemble the tangent vector ``u`` (``a`` on the compliant joints, ``delta``
+on the base and passive joints) and call ``contact_displacement(tree, q, u, active_frames,
+p_ref, R_ref, out, q_work, oMi)``; its rows ``out[:, wrench_rows]`` are ``r(u)`` and ``c_{k+1} = c_k
+- r(u)`` (precisely ``J u - r(u)``). All inside the kernel, without leaving compiled code.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from castigliano.errors import ModelError, UnknownNameError
+from castigliano.estimators import _kinematics as _k
+
+__all__ = ["KinematicTree", "TreeArrays", "log3"]
+
+#: ``(joint_index, joint_placement, joint_axis, frame_joint, frame_placement)``
+TreeArrays = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+_E = np.eye(3)
+#: Pinocchio joint short name -> (type code, axis in the joint frame or None: read jm.axis)
+_JOINTS: dict[str, tuple[int, np.ndarray | None]] = {
+    "JointModelRX": (_k.REVOLUTE, _E[0]),
+    "JointModelRY": (_k.REVOLUTE, _E[1]),
+    "JointModelRZ": (_k.REVOLUTE, _E[2]),
+    "JointModelRevoluteUnaligned": (_k.REVOLUTE, None),
+    "JointModelRUBX": (_k.REVOLUTE_UNBOUNDED, _E[0]),
+    "JointModelRUBY": (_k.REVOLUTE_UNBOUNDED, _E[1]),
+    "JointModelRUBZ": (_k.REVOLUTE_UNBOUNDED, _E[2]),
+    "JointModelRevoluteUnboundedUnaligned": (_k.REVOLUTE_UNBOUNDED, None),
+    "JointModelPX": (_k.PRISMATIC, _E[0]),
+    "JointModelPY": (_k.PRISMATIC, _E[1]),
+    "JointModelPZ": (_k.PRISMATIC, _E[2]),
+    "JointModelPrismaticUnaligned": (_k.PRISMATIC, None),
+    "JointModelFreeFlyer": (_k.FREEFLYER, np.zeros(3)),
+}
+_NQ = {_k.REVOLUTE: 1, _k.REVOLUTE_UNBOUNDED: 2, _k.PRISMATIC: 1, _k.FREEFLYER: 7}
+_NV = {_k.REVOLUTE: 1, _k.REVOLUTE_UNBOUNDED: 1, _k.PRISMATIC: 1, _k.FREEFLYER: 6}
+
+
+def _mat34(M: pin.SE3) -> np.ndarray:
+    return np.hstack([M.rotation, M.translation[:, None]])
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a)
+    a.flags.writeable = False
+    return a
+
+
+@dataclass(frozen=True)
+class KinematicTree:
+    """The kinematic tree of a Pinocchio model and a set of frames, as plain arrays.
+
+    Attributes:
+        joint_index: ``(n, 4)`` int64 per elementary joint: parent elementary joint (-1: world),
+            type code (``_kinematics.REVOLUTE`` ...), ``idx_q``, ``idx_v``.
+        joint_placement: ``(n, 3, 4)`` ``[R | p]`` [-, m] of each joint in its parent's frame
+            (Pinocchio's ``jointPlacements``; composite sub-joints carry their own).
+        joint_axis: ``(n, 3)`` unit axis in the joint frame (zero for the free flyer).
+        frame_joint: ``(k,)`` int64 elementary joint that carries each frame.
+        frame_placement: ``(k, 3, 4)`` ``[R | p]`` of each frame in its joint's frame.
+        joint_names: name of each elementary joint (composite sub-joints: ``"root_joint[1]"``).
+        frame_names: the frames, in the order of the frame rows.
+        nq, nv: configuration and tangent sizes of the whole model.
+    """
+
+    joint_index: np.ndarray
+    joint_placement: np.ndarray
+    joint_axis: np.ndarray
+    frame_joint: np.ndarray
+    frame_placement: np.ndarray
+    joint_names: tuple[str, ...]
+    frame_names: tuple[str, ...]
+    nq: int
+    nv: int
+
+    # -- construction ---------------------------------------------------------------------
+    @classmethod
+    def from_pinocchio(cls, pin_model: pin.Model, frames: Sequence[str]) -> KinematicTree:
+        """Extract the tree of ``pin_model`` with the frames ``frames`` (names).
+
+        Raises:
+            ModelError: a joint type the compiled kinematics do not support (named).
+            UnknownNameError: a frame that does not exist.
+        """
+        rows: list[tuple[int, int, int, int, np.ndarray, np.ndarray]] = []
+        names: list[str] = []
+        last = {0: -1}  # Pinocchio joint id -> its last elementary joint
+
+        def add(jm: Any, name: str, parent: int, placement: pin.SE3, iq: int, iv: int) -> int:
+            short = jm.shortname()
+            if short == "JointModelComposite":
+                comp = jm.extract() if hasattr(jm, "extract") else jm
+                for s, (sub, P) in enumerate(zip(comp.joints, comp.jointPlacements)):
+                    parent = add(sub, f"{name}[{s}]", parent, placement * P if s == 0 else P, iq, iv)
+                    iq += sub.nq
+                    iv += sub.nv
+                return parent
+            if short not in _JOINTS:
+                raise ModelError(
+                    f"joint {name!r} of type {short} is not supported by the compiled kinematics "
+                    "(supported: " + ", ".join(s.removeprefix("JointModel") for s in _JOINTS) + ", Composite)",
+                    parameter="multibody",
+                    value=name,
+                )
+            code, axis = _JOINTS[short]
+            if axis is None:
+                concrete = jm.extract() if hasattr(jm, "extract") else jm
+                axis = np.asarray(concrete.axis, dtype=float)
+                axis = axis / np.linalg.norm(axis)
+            rows.append((parent, code, iq, iv, _mat34(placement), np.asarray(axis, dtype=float)))
+            names.append(name)
+            return len(rows) - 1
+
+        for jid in range(1, pin_model.njoints):
+            jm = pin_model.joints[jid]
+            last[jid] = add(
+                jm,
+                pin_model.names[jid],
+                last[int(pin_model.parents[jid])],
+                pin_model.jointPlacements[jid],
+                int(jm.idx_q),
+                int(jm.idx_v),
+            )
+        fj, fp = [], []
+        for name in frames:
+            if not pin_model.existFrame(name):
+                raise UnknownNameError(name, "frame", [f.name for f in pin_model.frames], parameter="frames")
+            fr = pin_model.frames[pin_model.getFrameId(name)]
+            fj.append(last[int(fr.parentJoint)])
+            fp.append(_mat34(fr.placement))
+        n = len(rows)
+        return cls(
+            joint_index=_readonly(np.array([r[:4] for r in rows], dtype=np.int64).reshape(n, 4)),
+            joint_placement=_readonly(np.array([r[4] for r in rows], dtype=float).reshape(n, 3, 4)),
+            joint_axis=_readonly(np.array([r[5] for r in rows], dtype=float).reshape(n, 3)),
+            frame_joint=_readonly(np.array(fj, dtype=np.int64).reshape(len(fj))),
+            frame_placement=_readonly(np.array(fp, dtype=float).reshape(len(fp), 3, 4)),
+            joint_names=tuple(names),
+            frame_names=tuple(frames),
+            nq=int(pin_model.nq),
+            nv=int(pin_model.nv),
+        )
+
+    @classmethod
+    def from_robot(cls, model: Any) -> KinematicTree:
+        """The tree of a :class:`~castigliano.RobotModel` with its contact frames, in contact order."""
+        return cls.from_pinocchio(model.pin, [c.frame for c in model.contacts])
+
+    # -- the compiled interface ---------------------------------------------------------------
+    @property
+    def arrays(self) -> TreeArrays:
+        """``(joint_index, joint_placement, joint_axis, frame_joint, frame_placement)``: the
+        ``tree`` argument of the compiled functions."""
+        return (self.joint_index, self.joint_placement, self.joint_axis, self.frame_joint, self.frame_placement)
+
+    @property
+    def n_joints(self) -> int:
+        """Number of elementary joints (composites flattened)."""
+        return int(self.joint_index.shape[0])
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.frame_joint.shape[0])
+
+    def work(self) -> np.ndarray:
+        """A joint-placement work buffer ``oMi (n, 3, 4)``."""
+        return np.zeros((self.n_joints, 3, 4))
+
+    def _frames(self, frames_idx: Sequence[int] | np.ndarray | None) -> np.ndarray:
+        if frames_idx is None:
+            return np.arange(self.n_frames, dtype=np.int64)
+        idx = np.asarray(frames_idx, dtype=np.int64).reshape(-1)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.n_frames):
+            raise ModelError(f"frame indices must be in [0, {self.n_frames}), got {idx.tolist()}", parameter="frames")
+        return idx
+
+    # -- Python conveniences (allocate their outputs) -------------------------------------
+    def integrate(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """``q (+) v`` (``pin.integrate``), ``q (nq,)``, ``v (nv,)``."""
+        out = np.empty(self.nq)
+        _k.integrate(self.arrays, np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(v, dtype=float), out)
+        return out
+
+    def frame_placements(
+        self, q: np.ndarray, frames_idx: Sequence[int] | np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """World positions ``(k, 3)`` [m] and rotations ``(k, 3, 3)`` of the frames at ``q``."""
+        idx = self._frames(frames_idx)
+        pos, rot = np.empty((idx.size, 3)), np.empty((idx.size, 3, 3))
+        _k.frame_placements(self.arrays, np.ascontiguousarray(q, dtype=float), idx, pos, rot, self.work())
+        return pos, rot
+
+    def contact_displacement(
+        self,
+        q: np.ndarray,
+        v: np.ndarray,
+        pos_ref: np.ndarray,
+        rot_ref: np.ndarray,
+        frames_idx: Sequence[int] | np.ndarray | None = None,
+    ) -> np.ndarray:
+        """``(k, 6)``: ``[p(q (+) v) - pos_ref;  log3(R(q (+) v) rot_ref^T)]`` per frame [m, rad]."""
+        idx = self._frames(frames_idx)
+        out = np.empty((idx.size, 6))
+        _k.contact_displacement(
+            self.arrays,
+            np.ascontiguousarray(q, dtype=float),
+            np.ascontiguousarray(v, dtype=float),
+            idx,
+            np.ascontiguousarray(pos_ref, dtype=float).reshape(idx.size, 3),
+            np.ascontiguousarray(rot_ref, dtype=float).reshape(idx.size, 3, 3),
+            out,
+            np.empty(self.nq),
+            self.work(),
+        )
+        return out
+
+
+def log3(R: np.ndarray) -> np.ndarray:
+    """``log3(R)`` (3,) [rad], compiled (matches ``pin.log3``)."""
+    out = np.empty(3)
+    _k.log3(np.ascontiguousarray(R, dtype=float), out)
+    return out
