@@ -67,9 +67,9 @@ def forward_kinematics(tree, q, oMi):  # pragma: no cover - compiled
                 oMi[j, r, 3] = oMi[par, r, 3] + a0 * jplace[j, 0, 3] + a1 * jplace[j, 1, 3] + a2 * jplace[j, 2, 3]
         # oMi[j] = oMi[j] M_j(q)
         if typ == PRISMATIC:
-            d = q[iq]
+            d0, d1, d2 = q[iq] * jaxis[j, 0], q[iq] * jaxis[j, 1], q[iq] * jaxis[j, 2]
             for r in range(3):
-                oMi[j, r, 3] += d * (oMi[j, r, 0] * jaxis[j, 0] + oMi[j, r, 1] * jaxis[j, 1] + oMi[j, r, 2] * jaxis[j, 2])
+                oMi[j, r, 3] += oMi[j, r, 0] * d0 + oMi[j, r, 1] * d1 + oMi[j, r, 2] * d2
             continue
         if typ == FREEFLYER:
             x, y, z, w = q[iq + 3], q[iq + 4], q[iq + 5], q[iq + 6]
@@ -329,4 +329,3 @@ def contact_displacement_batch(tree, Q, V, frames_idx, POS_REF, ROT_REF, OUT, q_
     ``ROT_REF (S, k, 3, 3)`` into ``OUT (S, k, 6)`` (benchmarks, tests)."""
     for s in range(Q.shape[0]):
         contact_displacement(tree, Q[s], V[s], frames_idx, POS_REF[s], ROT_REF[s], OUT[s], q_work, oMi)
-
