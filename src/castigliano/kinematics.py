@@ -70,6 +70,23 @@ def _mat34(M: pin.SE3) -> np.ndarray:
     return np.hstack([M.rotation, M.translation[:, None]])
 
 
+def _unaligned_axis(jm: Any) -> np.ndarray:
+    """Unit axis of an unaligned joint: its ``axis`` attribute, or (RevoluteUnboundedUnaligned,
+    whose axis Pinocchio's Python bindings hide) probed from ``M(90 deg)``: ``R = [a]x + a a^T``,
+    so ``a = vee(R - R^T) / 2`` exactly."""
+    concrete = jm.extract() if hasattr(jm, "extract") else jm
+    if hasattr(concrete, "axis"):
+        axis = np.asarray(concrete.axis, dtype=float)
+    else:
+        jd = jm.createData()
+        q = np.zeros(jm.idx_q + jm.nq)  # calc reads its coordinates at idx_q of a whole q
+        q[jm.idx_q :] = (0.0, 1.0) if jm.nq == 2 else (np.pi / 2,)
+        jm.calc(jd, q)
+        R = jd.M.rotation
+        axis = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return axis / np.linalg.norm(axis)
+
+
 def _readonly(a: np.ndarray) -> np.ndarray:
     a = np.ascontiguousarray(a)
     a.flags.writeable = False
@@ -134,9 +151,7 @@ class KinematicTree:
                 )
             code, axis = _JOINTS[short]
             if axis is None:
-                concrete = jm.extract() if hasattr(jm, "extract") else jm
-                axis = np.asarray(concrete.axis, dtype=float)
-                axis = axis / np.linalg.norm(axis)
+                axis = _unaligned_axis(jm)
             rows.append((parent, code, iq, iv, _mat34(placement), np.asarray(axis, dtype=float)))
             names.append(name)
             return len(rows) - 1
