@@ -15,13 +15,13 @@ import pinocchio as pin
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from tolerances import EXACT, rel_err
 
 import castigliano as cg
 from biped import write_biped
 from castigliano.errors import ModelError, UnknownNameError
 from castigliano.estimators import _kinematics as K
 from castigliano.kinematics import KinematicTree, log3
+from tolerances import EXACT, rel_err
 
 # -- models -------------------------------------------------------------------------------------
 _CHAIN = [  # (joint type, axis, xyz, rpy)
@@ -128,7 +128,7 @@ def test_unsupported_joint_is_refused_by_name() -> None:
     pm = pin.Model()
     jid = pm.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "base")
     pm.addJoint(jid, pin.JointModelSpherical(), pin.SE3.Identity(), "shoulder_ball")
-    with pytest.raises(ModelError, match="shoulder_ball.*JointModelSpherical") as err:
+    with pytest.raises(ModelError, match=r"shoulder_ball.*JointModelSpherical") as err:
         KinematicTree.from_pinocchio(pm, [])
     assert err.value.value == "shoulder_ball"
 
