@@ -32,7 +32,7 @@ from castigliano.estimators import _kinematics as K
 from castigliano.kinematics import KinematicTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from biped import write_biped  # noqa: E402
+from biped import write_biped
 
 
 @njit(cache=True)
@@ -78,7 +78,8 @@ def bench(model: cg.RobotModel, n: int, repeats: int) -> dict[str, float]:
                 M = pin.updateFramePlacement(pm, data, f)
                 np.concatenate([M.translation - P[s, c], pin.log3(M.rotation @ R[s, c].T)])
 
-    arrays, idx, out, qw, oMi = tree.arrays, np.arange(k, dtype=np.int64), np.empty((k, 6)), np.empty(pm.nq), tree.work()
+    arrays, idx, out = tree.arrays, np.arange(k, dtype=np.int64), np.empty((k, 6))
+    qw, oMi = np.empty(pm.nq), tree.work()
 
     def c_python() -> None:
         for s in range(n):
