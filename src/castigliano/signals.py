@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntFlag
 
 import numpy as np
 import pandas as pd
 import pinocchio as pin
+from numba import njit
 from scipy.signal import butter, savgol_filter, sosfiltfilt
 
 from castigliano.errors import InputError, LogError
@@ -26,6 +27,9 @@ from castigliano.io import SPATIAL_POSE, LogInfo, column, validate_log
 from castigliano.model import RobotModel
 
 FloatArray = np.ndarray
+
+#: the choices of :attr:`SignalOptions.derivative`
+DERIVATIVES = ("savgol", "spline", "kalman")
 
 
 @dataclass(frozen=True)
@@ -45,6 +49,31 @@ class SignalOptions:
             of order 2-3 fits is much more biased).
         filter_measured: also low-pass ``qd.*`` / ``qdd.*`` columns given in the log (by default
             they are used as given).
+        derivative: how positions become velocities and accelerations (``docs/signals.md``,
+            "Choosing the derivative filter", for the measurement behind the default):
+
+            * ``"savgol"``: the Butterworth low-pass at ``cutoff_hz`` (``filter_order``), then
+              Savitzky–Golay derivatives (``sg_window_s``, ``sg_polyorder``) of the filtered
+              positions;
+            * ``"spline"``: a cubic smoothing spline per column (``scipy.interpolate.
+              make_smoothing_spline``), positions and derivatives from the spline; its
+              smoothing ``spline_lambda``, or by default the cutoff-equivalent
+              ``lambda = rate / (2 pi cutoff_hz)^4`` [s^3] (gain 1/2 at ``cutoff_hz``, the
+              frequency response of the default Butterworth pass);
+            * ``"kalman"``: a Rauch–Tung–Striebel smoother per column with a white-jerk model
+              (state position, velocity, acceleration); measurement noise ``kalman_noise``,
+              jerk spectral density ``kalman_jerk_psd``, or by default the cutoff rule
+              ``q = kalman_noise^2 / rate * (2 pi cutoff_hz)^6`` (gain 1/2 at ``cutoff_hz``).
+
+            With ``"spline"`` and ``"kalman"`` the Butterworth filter and the Savitzky–Golay
+            options are not used (``cutoff_hz`` only sets the smoothing).
+        spline_lambda: smoothing parameter of ``"spline"`` [s^3] (``None``: from ``cutoff_hz``).
+        kalman_noise: measurement noise standard deviation of ``"kalman"`` [rad or m]; the
+            default, 2.4e-5, is the bench encoder (2e-5 white noise and 17-bit quantisation,
+            4.8e-5 / sqrt(12)). With the cutoff rule only the ratio q / noise^2 matters: the
+            smoothed values do not depend on it.
+        kalman_jerk_psd: white-jerk spectral density ``q`` [rad^2/s^5 or m^2/s^5] of
+            ``"kalman"`` (``None``: from ``cutoff_hz``).
         max_nan_gap: longest run of consecutive NaN samples bridged by linear interpolation in a
             used column; those rows are kept but flagged and not estimated. 0 refuses any NaN.
         contact_threshold_m: a sole is in contact when it is within this height [m] of the
@@ -58,6 +87,10 @@ class SignalOptions:
     sg_window_s: float = 0.04
     sg_polyorder: int = 4
     filter_measured: bool = False
+    derivative: str = "savgol"
+    spline_lambda: float | None = None
+    kalman_noise: float = 2.4e-5
+    kalman_jerk_psd: float | None = None
     max_nan_gap: int = 3
     contact_threshold_m: float = 0.01
     contact_hysteresis_m: float = 0.005
@@ -83,6 +116,18 @@ class SignalOptions:
             raise bad("sg_window_s", "must be a positive duration [s]")
         if not is_int(self.sg_polyorder) or not 2 <= self.sg_polyorder <= 6:
             raise bad("sg_polyorder", "must be an integer in 2..6 (accelerations need >= 2)")
+        if self.derivative not in DERIVATIVES:
+            raise bad("derivative", "must be one of " + ", ".join(repr(d) for d in DERIVATIVES))
+        if self.spline_lambda is not None and not positive(self.spline_lambda):
+            raise bad("spline_lambda", "must be a positive smoothing parameter [s^3] or None")
+        if not positive(self.kalman_noise):
+            raise bad("kalman_noise", "must be a positive standard deviation")
+        if self.kalman_jerk_psd is not None and not positive(self.kalman_jerk_psd):
+            raise bad("kalman_jerk_psd", "must be a positive spectral density or None")
+        if self.derivative == "spline" and self.cutoff_hz is None and self.spline_lambda is None:
+            raise bad("cutoff_hz", 'derivative="spline" needs cutoff_hz or spline_lambda')
+        if self.derivative == "kalman" and self.cutoff_hz is None and self.kalman_jerk_psd is None:
+            raise bad("cutoff_hz", 'derivative="kalman" needs cutoff_hz or kalman_jerk_psd')
         if not is_int(self.max_nan_gap) or self.max_nan_gap < 0:
             raise bad("max_nan_gap", "must be an integer >= 0")
         for name in ("contact_threshold_m", "contact_hysteresis_m", "contact_min_duration_s"):
@@ -208,16 +253,32 @@ def differentiate(
     order: int = 1,
     window_s: float = 0.04,
     polyorder: int = 4,
+    *,
+    method: str = "savgol",
+    options: SignalOptions | None = None,
 ) -> FloatArray:
     """Savitzky–Golay derivative of ``x`` (``(S,)`` or ``(S, n)``) along axis 0, ``order`` 1 or 2
     (0 smooths). Local least-squares polynomial fits of degree ``polyorder`` over a centred
     window of ``window_s`` seconds (see :func:`sg_window`); at the ends the fit of the first or
     last window is evaluated (``mode="interp"``). Exact on polynomials of degree <= polyorder.
+
+    ``method="spline"`` or ``"kalman"``: the ``order``-th output of :func:`derivatives` with
+    ``options`` (their smoothing; ``window_s`` and ``polyorder`` are not used), computed on
+    ``x`` itself (no low-pass before).
     """
     arr = _as_float(x, "x")
     rate = _check_rate(rate)
     if isinstance(order, bool) or order not in (0, 1, 2):
         raise InputError(f"must be 0, 1 or 2, got {order!r}", parameter="order")
+    if method not in DERIVATIVES:
+        raise InputError(f"must be one of {', '.join(DERIVATIVES)}, got {method!r}", parameter="method")
+    if method != "savgol":
+        opts = options if options is not None else SignalOptions(derivative=method)
+        if not isinstance(opts, SignalOptions):
+            raise InputError(f"must be a SignalOptions, got {type(opts).__name__}", parameter="options")
+        if opts.derivative != method:
+            opts = replace(opts, derivative=method)
+        return derivatives(arr, rate, opts)[order]
     if isinstance(polyorder, bool) or not isinstance(polyorder, int) or not order <= polyorder <= 10:
         raise InputError(f"must be an integer in {order}..10, got {polyorder!r}", parameter="polyorder")
     if not (isinstance(window_s, int | float) and math.isfinite(window_s) and window_s > 0):
@@ -230,6 +291,216 @@ def differentiate(
         )
     w = sg_window(rate, window_s, polyorder, n)
     return savgol_filter(arr, w, polyorder, deriv=order, delta=1.0 / rate, axis=0, mode="interp")
+
+
+def _check_cutoff(cutoff_hz: object, name: str = "cutoff_hz") -> float:
+    if isinstance(cutoff_hz, bool) or not (
+        isinstance(cutoff_hz, int | float | np.floating) and math.isfinite(cutoff_hz) and cutoff_hz > 0
+    ):
+        raise InputError(f"must be a positive frequency [Hz], got {cutoff_hz!r}", parameter=name)
+    return float(cutoff_hz)
+
+
+def _check_positive(v: object, name: str) -> float:
+    if isinstance(v, bool) or not (isinstance(v, int | float | np.floating) and math.isfinite(v) and v > 0):
+        raise InputError(f"must be a positive number, got {v!r}", parameter=name)
+    return float(v)
+
+
+def spline_lambda(rate: float, cutoff_hz: float) -> float:
+    """The cutoff-equivalent smoothing parameter [s^3] of a cubic smoothing spline on samples at
+    ``rate``: ``lambda = rate / (2 pi cutoff_hz)^4``.
+
+    On uniform samples (step ``h``) far from the ends, the spline minimising
+    ``sum (y_i - g(t_i))^2 + lambda int g''(t)^2 dt`` is the linear filter
+    ``H(f) = 1 / (1 + lambda h (2 pi f)^4)``: with this ``lambda``,
+    ``H(f) = 1 / (1 + (f / cutoff_hz)^4)``, the magnitude of a 2nd-order Butterworth filter run
+    forward and backward (gain 1/2 at the cutoff)."""
+    return _check_rate(rate) / (2.0 * math.pi * _check_cutoff(cutoff_hz)) ** 4
+
+
+def spline_derivatives(
+    x: FloatArray, rate: float, cutoff_hz: float | None = 6.0, lam: float | None = None
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Cubic smoothing spline of ``x`` (``(S,)`` or ``(S, n)``, along axis 0) on the uniform
+    grid ``t = i / rate``: ``(g, g', g'')`` at the samples.
+
+    The smoothing is ``lam`` [s^3] if given, else :func:`spline_lambda` of ``cutoff_hz``.
+    ``scipy.interpolate.make_smoothing_spline`` (natural spline, one banded solve for all
+    columns; O(S)). Exact on straight lines everywhere and on cubics away from the ends (the
+    natural end conditions ``g'' = 0`` bend the fit within ~``1 / (2 pi cutoff)`` s of them).
+    """
+    from scipy.interpolate import make_smoothing_spline
+
+    arr = _as_float(x, "x")
+    rate = _check_rate(rate)
+    if lam is None:
+        if cutoff_hz is None:
+            raise InputError("needs cutoff_hz or lam", parameter="cutoff_hz")
+        lam = spline_lambda(rate, cutoff_hz)
+    lam = _check_positive(lam, "lam")
+    n = arr.shape[0]
+    if n < 5:
+        raise InputError(f"{n} samples are too few for a smoothing spline (need 5)", parameter="x")
+    u = np.arange(n, dtype=float)  # time in samples: better conditioned; lambda in samples = lam rate^3
+    spl = make_smoothing_spline(u, arr, lam=lam * rate**3, axis=0)
+    return spl(u), spl.derivative(1)(u) * rate, spl.derivative(2)(u) * rate**2
+
+
+def kalman_jerk_psd(rate: float, cutoff_hz: float, noise: float) -> float:
+    """The cutoff-equivalent white-jerk spectral density ``q = noise^2 h (2 pi cutoff_hz)^6``
+    (``h = 1 / rate``) of :func:`kalman_derivatives`.
+
+    Far from the ends the steady-state smoother of a triple integrator driven by white noise
+    of density ``q``, measured with white noise of variance ``noise^2`` every ``h`` s, is the
+    Wiener filter ``H(f) = 1 / (1 + (noise^2 h / q) (2 pi f)^6)``: with this ``q``,
+    ``H(f) = 1 / (1 + (f / cutoff_hz)^6)`` (gain 1/2 at the cutoff, steeper than the spline)."""
+    rate = _check_rate(rate)
+    return _check_positive(noise, "noise") ** 2 / rate * (2.0 * math.pi * _check_cutoff(cutoff_hz)) ** 6
+
+
+@njit(cache=True)
+def _rts_gains(rho: float, n_max: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:  # pragma: no cover - numba
+    """Data-independent gains of the white-jerk Kalman filter and RTS smoother, in the scaled
+    state ``s = (p, h v, h^2 a)`` with unit measurement noise and ``Q = rho M``; computed until
+    they stop changing (then steady) or for ``n_max`` steps. The filter starts at sample 2 with
+    the quadratic through samples 0, 1, 2 (exact initialisation, no prior)."""
+    F = np.array([[1.0, 1.0, 0.5], [0.0, 1.0, 1.0], [0.0, 0.0, 1.0]])
+    Q = rho * np.array([[1 / 20, 1 / 8, 1 / 6], [1 / 8, 1 / 3, 1 / 2], [1 / 6, 1 / 2, 1.0]])
+    A = np.array([[0.0, 0.0, 1.0], [0.5, -2.0, 1.5], [1.0, -2.0, 1.0]])  # (y0, y1, y2) -> s_2
+    P = A @ A.T
+    K = np.zeros((n_max, 3))  # filter gain at step k (sample k + 3)
+    C = np.zeros((n_max, 3, 3))  # smoother gain between samples k + 2 and k + 3
+    n = n_max
+    for k in range(n_max):
+        Pp = F @ P @ F.T + Q
+        Pp = 0.5 * (Pp + Pp.T)
+        C[k] = P @ F.T @ np.linalg.inv(Pp)
+        g = Pp[:, 0] / (Pp[0, 0] + 1.0)
+        K[k] = g
+        IKH = np.eye(3)
+        IKH[:, 0] -= g
+        P = IKH @ Pp @ IKH.T + np.outer(g, g)  # Joseph form
+        if k > 10 and np.max(np.abs(K[k] - K[k - 1])) <= 1e-15 * np.max(np.abs(K[k])) + 1e-300:
+            n = k + 1
+            break
+    return K, C, F, n
+
+
+@njit(cache=True)
+def _rts_run(y: np.ndarray, K: np.ndarray, C: np.ndarray, F: np.ndarray, n_gain: int) -> np.ndarray:  # pragma: no cover
+    """Filter and smooth every column of ``y (S, m)``: the smoothed scaled states ``(S, 3, m)``."""
+    S, m = y.shape
+    xf = np.empty((S, 3, m))
+    xs = np.empty((S, 3, m))
+    for j in range(m):
+        xf[2, 0, j] = y[2, j]
+        xf[2, 1, j] = 0.5 * y[0, j] - 2.0 * y[1, j] + 1.5 * y[2, j]
+        xf[2, 2, j] = y[0, j] - 2.0 * y[1, j] + y[2, j]
+    for t in range(3, S):
+        k = min(t - 3, n_gain - 1)
+        for j in range(m):
+            p = xf[t - 1, 0, j] + xf[t - 1, 1, j] + 0.5 * xf[t - 1, 2, j]
+            v = xf[t - 1, 1, j] + xf[t - 1, 2, j]
+            a = xf[t - 1, 2, j]
+            e = y[t, j] - p
+            xf[t, 0, j] = p + K[k, 0] * e
+            xf[t, 1, j] = v + K[k, 1] * e
+            xf[t, 2, j] = a + K[k, 2] * e
+    xs[S - 1] = xf[S - 1]
+    for t in range(S - 2, 1, -1):
+        k = min(t - 2, n_gain - 1)
+        for j in range(m):
+            pp = xf[t, 0, j] + xf[t, 1, j] + 0.5 * xf[t, 2, j]
+            vp = xf[t, 1, j] + xf[t, 2, j]
+            ap = xf[t, 2, j]
+            d0 = xs[t + 1, 0, j] - pp
+            d1 = xs[t + 1, 1, j] - vp
+            d2 = xs[t + 1, 2, j] - ap
+            for i in range(3):
+                xs[t, i, j] = xf[t, i, j] + C[k, i, 0] * d0 + C[k, i, 1] * d1 + C[k, i, 2] * d2
+    # samples 0 and 1: the smoothed state of sample 2 run back through the model (no noise)
+    Fi = np.linalg.inv(F)
+    for t in range(1, -1, -1):
+        for j in range(m):
+            for i in range(3):
+                xs[t, i, j] = Fi[i, 0] * xs[t + 1, 0, j] + Fi[i, 1] * xs[t + 1, 1, j] + Fi[i, 2] * xs[t + 1, 2, j]
+    return xs
+
+
+def kalman_derivatives(
+    x: FloatArray,
+    rate: float,
+    cutoff_hz: float | None = 6.0,
+    noise: float = 2.4e-5,
+    jerk_psd: float | None = None,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Rauch–Tung–Striebel smoother of ``x`` (``(S,)`` or ``(S, n)``, each column alone) with a
+    white-jerk model: ``(position, velocity, acceleration)`` at the samples.
+
+    State ``(p, v, a)``, ``da/dt = w`` with ``w`` white of density ``jerk_psd`` (exact
+    discretisation at ``h = 1 / rate``), measurement ``y = p + e``, ``e`` white of standard
+    deviation ``noise``. ``jerk_psd=None``: :func:`kalman_jerk_psd` of ``cutoff_hz`` (then the
+    result does not depend on ``noise``). No prior: the filter starts from the quadratic
+    through the first three samples, so the smoother is exact on quadratics everywhere and on
+    quintics away from the ends (it is the discrete quintic smoothing spline); the gains are
+    the same for every column, computed once until steady. Cost O(S n) (numba).
+    """
+    arr = _as_float(x, "x")
+    rate = _check_rate(rate)
+    noise = _check_positive(noise, "noise")
+    if jerk_psd is None:
+        if cutoff_hz is None:
+            raise InputError("needs cutoff_hz or jerk_psd", parameter="cutoff_hz")
+        jerk_psd = kalman_jerk_psd(rate, cutoff_hz, noise)
+    q = _check_positive(jerk_psd, "jerk_psd")
+    S = arr.shape[0]
+    if S < 4:
+        raise InputError(f"{S} samples are too few for the Kalman smoother (need 4)", parameter="x")
+    h = 1.0 / rate
+    rho = q * h**5 / noise**2
+    K, C, F, n_gain = _rts_gains(rho, max(S - 3, 1))
+    y2 = arr.reshape(S, -1)
+    offset = y2[0].copy()  # the model is translation invariant: a smaller dynamic range
+    xs = _rts_run(np.ascontiguousarray(y2 - offset), K, C, F, n_gain)
+    shape = arr.shape
+    p = (xs[:, 0, :] + offset).reshape(shape)
+    v = (xs[:, 1, :] * rate).reshape(shape)
+    a = (xs[:, 2, :] * rate**2).reshape(shape)
+    return p, v, a
+
+
+def derivatives(
+    x: FloatArray, rate: float, options: SignalOptions | None = None
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Smoothed positions, velocities and accelerations of ``x`` (``(S,)`` or ``(S, n)``) by the
+    method of ``options.derivative`` (default :class:`SignalOptions`): ``"savgol"`` low-passes
+    (:func:`lowpass`) and differentiates the filtered signal (:func:`differentiate`),
+    ``"spline"`` is :func:`spline_derivatives`, ``"kalman"`` :func:`kalman_derivatives`."""
+    opts = options if options is not None else SignalOptions()
+    if not isinstance(opts, SignalOptions):
+        raise InputError(f"must be a SignalOptions, got {type(opts).__name__}", parameter="options")
+    rate = _check_rate(rate)
+    if opts.derivative == "spline":
+        return spline_derivatives(x, rate, opts.cutoff_hz, opts.spline_lambda)
+    if opts.derivative == "kalman":
+        return kalman_derivatives(x, rate, opts.cutoff_hz, opts.kalman_noise, opts.kalman_jerk_psd)
+    arr = _as_float(x, "x")
+    xs = _smooth(arr, rate, opts)
+    d = {"rate": rate, "window_s": opts.sg_window_s, "polyorder": opts.sg_polyorder}
+    return xs, differentiate(xs, order=1, **d), differentiate(xs, order=2, **d)
+
+
+def effective_cutoff(rate: float, options: SignalOptions) -> float | None:
+    """The frequency [Hz] where the smoothing of ``options`` halves the gain (``cutoff_hz`` or
+    the one equivalent to ``spline_lambda`` / ``kalman_jerk_psd``); ``None`` without smoothing."""
+    if options.derivative == "spline" and options.spline_lambda is not None:
+        return (rate / options.spline_lambda) ** 0.25 / (2 * math.pi)
+    if options.derivative == "kalman" and options.kalman_jerk_psd is not None:
+        return (options.kalman_jerk_psd * rate / options.kalman_noise**2) ** (1 / 6) / (2 * math.pi)
+    if options.derivative == "savgol" and options.cutoff_hz is not None and options.cutoff_hz >= rate / 2:
+        return None
+    return options.cutoff_hz
 
 
 # -- kinematics helpers ----------------------------------------------------------------------
@@ -488,6 +759,8 @@ def _spatial_base(
     quat = quat.copy()
     flip = np.cumsum(np.concatenate(([False], np.einsum("ij,ij->i", quat[1:], quat[:-1]) < 0))) % 2 == 1
     quat[flip] *= -1.0  # sign continuity (q and -q are the same rotation)
+    if opts.derivative != "savgol":
+        return _spatial_base_smoother(pos, quat, opts, rate)
     pos = _smooth(pos, rate, opts)
     quat = _smooth(quat, rate, opts)
     quat /= np.linalg.norm(quat, axis=1, keepdims=True)
@@ -501,11 +774,38 @@ def _spatial_base(
     return np.concatenate([pos, quat], axis=1), v, a
 
 
+def _spatial_base_smoother(
+    pos: FloatArray, quat: FloatArray, opts: SignalOptions, rate: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`_spatial_base` with the spline / Kalman smoother: positions, quaternion components
+    and their first two derivatives from one smoothing pass each, then analytically (with
+    ``s = |q|`` of the smoothed, not quite unit quaternion ``q``): ``w = 2 Im(q* q') / s^2``,
+    ``w' = 2 Im(q* q'') / s^2 - 2 w (q . q') / s^2``, ``v = (R^T p', w)``,
+    ``a = (R^T p'' - w x R^T p', w')``."""
+    p, dp, ddp = derivatives(pos, rate, opts)
+    q, dq, ddq = derivatives(quat, rate, opts)
+    s2 = np.einsum("ij,ij->i", q, q)[:, None]
+    conj = q * np.array([-1.0, -1.0, -1.0, 1.0])
+    omega = 2.0 * _quat_mul(conj, dq)[:, :3] / s2
+    domega = 2.0 * _quat_mul(conj, ddq)[:, :3] / s2 - 2.0 * omega * np.einsum("ij,ij->i", q, dq)[:, None] / s2
+    unit = q / np.sqrt(s2)
+    v_lin = _quat_rotate_inv(unit, dp)
+    a_lin = _quat_rotate_inv(unit, ddp) - np.cross(omega, v_lin)
+    return (
+        np.concatenate([p, unit], axis=1),
+        np.concatenate([v_lin, omega], axis=1),
+        np.concatenate([a_lin, domega], axis=1),
+    )
+
+
 # -- prepare -------------------------------------------------------------------------------------
 
 
 def _smooth(x: FloatArray, rate: float, opts: SignalOptions) -> FloatArray:
-    if opts.cutoff_hz is None or opts.cutoff_hz >= rate / 2:
+    """The position pre-filter of ``"savgol"``: the Butterworth low-pass. The ``"spline"`` and
+    ``"kalman"`` smoothers act inside :func:`differentiate` (``method=``): ``x`` unchanged, so
+    each signal is smoothed once."""
+    if opts.derivative != "savgol" or opts.cutoff_hz is None or opts.cutoff_hz >= rate / 2:
         return x
     return lowpass(x, rate, opts.cutoff_hz, opts.filter_order)
 
@@ -566,14 +866,21 @@ def prepare(
     t = column(df, "time")
     rate = info.rate
     notes = list(info.warnings)
-    if opts.cutoff_hz is not None and opts.cutoff_hz >= rate / 2:
+    if opts.derivative == "savgol" and opts.cutoff_hz is not None and opts.cutoff_hz >= rate / 2:
         notes.append(
             f"cutoff {opts.cutoff_hz:g} Hz is not below the Nyquist frequency {rate / 2:g} Hz: low-pass disabled"
         )
     flags = np.zeros(S, dtype=np.uint8)
     flags[info.gap_rows] |= np.uint8(RowFlag.FILLED)
     sources: dict[str, str] = {}
-    diff = {"rate": rate, "window_s": opts.sg_window_s, "polyorder": opts.sg_polyorder}
+    diff = {
+        "rate": rate,
+        "window_s": opts.sg_window_s,
+        "polyorder": opts.sg_polyorder,
+        "method": opts.derivative,
+        "options": opts,
+    }
+    smoother = opts.derivative != "savgol"  # spline / kalman: positions and derivatives in one pass
 
     # joints
     nj = len(schema.joints)
@@ -590,36 +897,36 @@ def prepare(
             Jraw[:, i] = x
     cols = [i for i, j in enumerate(schema.joints) if j in measured]
     J = Jraw.copy()
-    J[:, cols] = _smooth(Jraw[:, cols], rate, opts)
     JD = np.zeros((S, nj))
     JDD = np.zeros((S, nj))
+    if cols:
+        J[:, cols], JD[:, cols], JDD[:, cols] = derivatives(Jraw[:, cols], rate, opts)
+
+    def filtered(x: FloatArray) -> FloatArray:  # the option filter_measured
+        return differentiate(x, order=0, **diff) if smoother else _smooth(x, rate, opts)
+
     if info.has_velocities:
         sources["velocities"] = "measured"
         vel = np.stack([_filled(df, f"qd.{j}", t) for j in schema.encoder_joints], axis=1)
         enc = [schema.joints.index(j) for j in schema.encoder_joints]
-        JD[:, enc] = _smooth(vel, rate, opts) if opts.filter_measured else vel
+        JD[:, enc] = filtered(vel) if opts.filter_measured else vel
         if not info.has_accelerations:
             JDD[:, enc] = differentiate(_smooth(vel, rate, opts), order=1, **diff)
-        rest = [i for i in cols if i not in enc]
     else:
         sources["velocities"] = "differentiated"
-        rest = cols
-    if rest:
-        JD[:, rest] = differentiate(J[:, rest], order=1, **diff)
-        JDD[:, rest] = differentiate(J[:, rest], order=2, **diff)
     if info.has_accelerations:
         sources["accelerations"] = "measured"
         acc = np.stack([_filled(df, f"qdd.{j}", t) for j in schema.encoder_joints], axis=1)
         enc = [schema.joints.index(j) for j in schema.encoder_joints]
-        JDD[:, enc] = _smooth(acc, rate, opts) if opts.filter_measured else acc
+        JDD[:, enc] = filtered(acc) if opts.filter_measured else acc
     else:
         sources["accelerations"] = "differentiated"
 
     # contacts (need the base orientation only)
     if model.base == "planar":
-        pitch = _smooth(_filled(df, "base.pitch", t), rate, opts)
+        pitch = _smooth(_filled(df, "base.pitch", t), rate, opts)  # spline / kalman: raw (smoothed below)
         base_pose = np.zeros((S, 3))
-        base_pose[:, 2] = pitch
+        base_pose[:, 2] = differentiate(pitch, order=0, **diff) if smoother else pitch  # (for the contacts)
     else:
         pos = np.stack([_filled(df, c, t) for c in SPATIAL_POSE[:3]], axis=1)
         quat = np.stack([_filled(df, c, t) for c in SPATIAL_POSE[3:]], axis=1)
@@ -640,6 +947,9 @@ def prepare(
             min_duration_s=opts.contact_min_duration_s,
         )
 
+    if smoother and model.base == "planar":
+        base_pose[:, 2] = pitch  # the raw pitch: smoothed once, with its derivatives, below
+
     # planar base position
     if model.base == "planar":
         if info.has_base_position:
@@ -652,6 +962,8 @@ def prepare(
         base_v = differentiate(base_pose, order=1, **diff)
         base_a = differentiate(base_pose, order=2, **diff)
 
+    if smoother and model.base == "planar":  # base positions smoothed once, by the same smoother
+        base_pose = differentiate(base_pose, order=0, **diff)
     Q = configurations(model, base_pose, J)
     nb = model.n_base
     QD = np.empty((S, model.nv))
@@ -664,8 +976,9 @@ def prepare(
     no_contact = ~C.any(axis=1)
     flags[no_contact] |= np.uint8(RowFlag.NO_CONTACT)
     half = sg_window(rate, opts.sg_window_s, opts.sg_polyorder, S) // 2
-    if opts.cutoff_hz is not None and opts.cutoff_hz < rate / 2:
-        half = max(half, math.ceil(rate / opts.cutoff_hz))  # the filter's edge transient: ~1/cutoff s
+    fc = effective_cutoff(rate, opts)
+    if fc is not None and (smoother or fc < rate / 2):
+        half = max(half, math.ceil(rate / fc))  # the filter's edge transient: ~1/cutoff s
     half = min(half, S)
     if half:
         flags[:half] |= np.uint8(RowFlag.EDGE)
@@ -677,15 +990,22 @@ def prepare(
 
 
 __all__ = [
+    "DERIVATIVES",
     "RowFlag",
     "SignalOptions",
     "Signals",
     "base_from_stance",
     "configurations",
+    "derivatives",
     "detect_contacts",
     "differentiate",
+    "effective_cutoff",
+    "kalman_derivatives",
+    "kalman_jerk_psd",
     "lowpass",
     "prepare",
     "sg_window",
     "sole_positions",
+    "spline_derivatives",
+    "spline_lambda",
 ]
