@@ -496,3 +496,182 @@ def test_prepare_spatial_base_velocities_follow_pinocchio(tmp_path):
     assert rel_err(sig.QDD[32:-32, :6], a_fd) < 1e-3
     assert np.allclose(np.linalg.norm(sig.Q[:, 3:7], axis=1), 1.0)
     assert np.max(np.abs(np.abs(np.einsum("ij,ij->i", sig.Q[:, 3:7], exact[:, 3:7])) - 1.0)) < 1e-12
+
+
+# -- derivative choices: spline and Kalman smoothers ----------------------------------------------
+
+SMOOTHERS = ["spline", "kalman"]
+
+
+def _smoother(name):
+    from castigliano.signals import kalman_derivatives, spline_derivatives
+
+    return {"spline": spline_derivatives, "kalman": kalman_derivatives}[name]
+
+
+@pytest.mark.parametrize("name", SMOOTHERS)
+def test_smoothers_are_exact_on_polynomials_inside(name):
+    """Cubic smoothing spline: exact on degree <= 3 away from the natural ends (g'' = 0 there);
+    white-jerk RTS smoother (a discrete quintic smoothing spline, exact 3-sample start): exact on
+    quadratics everywhere and on degree <= 5 inside. "Inside": 1 s from the ends. The end
+    correction decays like exp(-sigma t), sigma the slowest pole of the equivalent filter:
+    1 / (1 + (s/wc)^4) has sigma = wc / sqrt(2), 1 / (1 + (s/wc)^6) sigma = wc / 2, wc = 2 pi 6 Hz:
+    exp(-27) and exp(-19) = 6e-9 after 1 s. Tolerances: that and round-off (relative 1e-9..1e-6)."""
+    rate = 1000.0
+    t = np.arange(4000) / rate
+    deg = 3 if name == "spline" else 5
+    y = np.stack([1.0 + 0.5 * t - 0.7 * t**2 + 0.2 * t**3, (t - 1.2) ** deg], axis=1)
+    dy = np.stack([0.5 - 1.4 * t + 0.6 * t**2, deg * (t - 1.2) ** (deg - 1)], axis=1)
+    ddy = np.stack([-1.4 + 1.2 * t, deg * (deg - 1) * (t - 1.2) ** (deg - 2)], axis=1)
+    p, v, a = _smoother(name)(y, rate, 6.0)
+    assert p.shape == v.shape == a.shape == y.shape
+    inner = slice(1000, -1000)
+    assert rel_err(p[inner], y[inner]) < 1e-9
+    assert rel_err(v[inner], dy[inner]) < 1e-7
+    assert rel_err(a[inner], ddy[inner]) < 1e-6
+    if name == "kalman":  # a quadratic: exact to the very ends
+        q = 0.3 - 2.0 * t + 4.0 * t**2
+        p, v, a = _smoother(name)(q, rate, 6.0)
+        assert p.shape == q.shape
+        assert rel_err(p, q) < 1e-12 and rel_err(v, -2.0 + 8.0 * t) < 1e-10 and rel_err(a, np.full_like(t, 8.0)) < 1e-8
+
+
+@pytest.mark.parametrize("name", SMOOTHERS)
+def test_smoothers_on_a_slow_sine_and_their_cutoff_rule(name):
+    """A 1 Hz sine with a 6 Hz cutoff: gain 1 - (1/6)^4 (spline) or 1 - (1/6)^6 (Kalman) on the
+    positions, so 8e-4 / 2e-5 relative on all three outputs inside; the rule puts gain 1/2 at the
+    cutoff (10 periods of a 6 Hz sine, measured inside to 1e-3)."""
+    rate, f = 1000.0, 1.0
+    t = np.arange(4000) / rate
+    w = 2 * np.pi * f
+    p, v, a = _smoother(name)(np.sin(w * t), rate, 6.0)
+    inner = slice(1000, -1000)
+    tol = 1e-3 if name == "spline" else 5e-5
+    assert rel_err(p[inner], np.sin(w * t[inner])) < tol
+    assert rel_err(v[inner], w * np.cos(w * t[inner])) < tol
+    assert rel_err(a[inner], -(w**2) * np.sin(w * t[inner])) < tol
+    s = np.sin(2 * np.pi * 6.0 * t)
+    g = _smoother(name)(s, rate, 6.0)[0]
+    assert np.std(g[inner]) / np.std(s[inner]) == pytest.approx(0.5, abs=1e-3)
+
+
+def test_smoother_parameters_equivalent_to_the_cutoff():
+    from castigliano.signals import kalman_derivatives, kalman_jerk_psd, spline_derivatives, spline_lambda
+
+    rng = np.random.default_rng(0)
+    x = np.cumsum(rng.normal(size=(800, 2)), axis=0) * 1e-3
+    lam = spline_lambda(500.0, 5.0)
+    assert lam == pytest.approx(500.0 / (2 * np.pi * 5.0) ** 4)
+    for a, b in zip(spline_derivatives(x, 500.0, 5.0), spline_derivatives(x, 500.0, None, lam=lam)):
+        assert np.allclose(a, b, rtol=0, atol=1e-12 * np.abs(a).max())
+    q = kalman_jerk_psd(500.0, 5.0, 1e-4)
+    for a, b in zip(kalman_derivatives(x, 500.0, 5.0), kalman_derivatives(x, 500.0, None, noise=1e-4, jerk_psd=q)):
+        assert np.allclose(a, b, rtol=0, atol=1e-9 * np.abs(a).max())
+    # the cutoff rule: the result does not depend on the measurement noise
+    p1 = kalman_derivatives(x, 500.0, 5.0, noise=1e-5)[2]
+    p2 = kalman_derivatives(x, 500.0, 5.0, noise=1e-2)[2]
+    assert np.allclose(p1, p2, rtol=0, atol=1e-9 * np.abs(p1).max())
+
+
+def test_derivative_option_dispatch_and_refusals():
+    from castigliano.errors import InputError
+    from castigliano.signals import derivatives, kalman_derivatives
+
+    t = np.arange(400) / 200.0
+    x = np.sin(t)
+    assert np.array_equal(
+        differentiate(x, 200.0, 2, method="kalman", options=SignalOptions(cutoff_hz=5.0)),
+        kalman_derivatives(x, 200.0, 5.0)[2],
+    )
+    sg = derivatives(x, 200.0, SignalOptions(cutoff_hz=5.0))
+    assert np.array_equal(sg[1], differentiate(lowpass(x, 200.0, 5.0), 200.0, 1))
+    for kw in (
+        {"derivative": "butterworth"},
+        {"derivative": 1},
+        {"derivative": "spline", "cutoff_hz": None},
+        {"derivative": "kalman", "cutoff_hz": None},
+        {"spline_lambda": -1.0},
+        {"spline_lambda": float("nan")},
+        {"kalman_noise": 0.0},
+        {"kalman_jerk_psd": -2.0},
+    ):
+        with pytest.raises(InputError, match=r"options\."):
+            SignalOptions(**kw)
+    SignalOptions(derivative="spline", cutoff_hz=None, spline_lambda=1e-3)  # explicit smoothing: fine
+    with pytest.raises(InputError, match="method"):
+        differentiate(x, 200.0, 1, method="gcv")
+    with pytest.raises(InputError, match="too few"):
+        kalman_derivatives(x[:3], 200.0)
+    with pytest.raises(InputError, match="NaN"):
+        _smoother("spline")(np.array([0.0, 1, np.nan, 2, 3, 4]), 200.0)
+    with pytest.raises(InputError, match="cutoff"):
+        _smoother("kalman")(x, 200.0, -1.0)
+
+
+def test_kalman_smoother_is_fast_on_long_logs():
+    """An hour of 1 kHz data in a column: well under a minute (measured ~1 s)."""
+    import time
+
+    from castigliano.signals import kalman_derivatives
+
+    x = np.random.default_rng(1).normal(size=(600_000, 1))
+    kalman_derivatives(x[:100], 1000.0)  # numba compile / cache load
+    t0 = time.perf_counter()
+    kalman_derivatives(x, 1000.0)
+    assert (time.perf_counter() - t0) * 6 < 30.0
+
+
+@pytest.mark.parametrize("name", SMOOTHERS)
+def test_prepare_with_a_smoother_differentiates_to_the_analytic_states(model, name):
+    df, (Q, QD, QDD) = analytic_log(model)
+    sig = prepare(df, model, SignalOptions(derivative=name, cutoff_hz=20.0))
+    inner = (sig.flags & RowFlag.EDGE) == 0
+    assert np.count_nonzero(~inner) == 50  # 1/cutoff = 25 rows at 500 Hz from each end
+    assert rel_err(sig.Q[inner], Q[inner]) < 1e-4
+    assert rel_err(sig.QD[inner], QD[inner]) < 1e-3
+    assert rel_err(sig.QDD[inner], QDD[inner]) < 1e-2
+
+
+@pytest.mark.parametrize("name", ["savgol", *SMOOTHERS])
+@pytest.mark.parametrize("filter_measured", [False, True])
+def test_prepare_passes_exact_measured_derivatives_through(model, name, filter_measured):
+    """qd.* and qdd.* in the log are used as given, whatever the derivative filter (and, with
+    filter_measured, smoothed by it: still exact here on these slow sines, to 1e-2)."""
+    df, (Q, QD, QDD) = analytic_log(model)
+    for j in LEGS:
+        iv = model.pin.joints[model.pin.getJointId(j)].idx_v
+        df[f"qd.{j}"] = QD[:, iv]
+        df[f"qdd.{j}"] = QDD[:, iv]
+    sig = prepare(df, model, SignalOptions(derivative=name, cutoff_hz=20.0, filter_measured=filter_measured))
+    assert sig.sources["velocities"] == "measured" and sig.sources["accelerations"] == "measured"
+    for j in LEGS:
+        iv = model.pin.joints[model.pin.getJointId(j)].idx_v
+        if filter_measured:
+            inner = slice(50, -50)
+            assert rel_err(sig.QDD[inner, iv], QDD[inner, iv]) < 1e-2
+        else:
+            assert np.array_equal(sig.QD[:, iv], QD[:, iv])
+            assert np.array_equal(sig.QDD[:, iv], QDD[:, iv])
+
+
+def test_filters_command_runs_on_a_tiny_log(model, tmp_path, capsys):
+    """python -m castigliano.bench.filters on a synthetic 'bench' log: the analytic motion with its
+    own truth columns and wrenches (whatever they are: the table is only checked for shape)."""
+    from castigliano.bench import filters
+
+    df, (Q, QD, QDD) = analytic_log(model)
+    df = df.drop(columns=["base.x", "base.z"], errors="ignore")
+    df["true.base.x"], df["true.base.z"], df["true.base.pitch"] = Q[:, 0], Q[:, 1], Q[:, 2]
+    for j in model.joint_names:
+        df[f"true.q.{j}"] = Q[:, model.pin.joints[model.pin.getJointId(j)].idx_q]
+    for c in model.contact_names:
+        df[f"true.{c}.Fz"] = model.weight / len(model.contact_names)
+    path = tmp_path / "tiny.parquet"
+    df.to_parquet(path)
+    out = tmp_path / "table.md"
+    assert filters.main([str(path), "--quick", "--stride", "10", "-o", str(out)]) == 0
+    text = out.read_text()
+    rows = [r for r in text.splitlines() if r.startswith("| tiny |")]
+    assert len(rows) == 2 * len(filters.candidates(quick=True))  # two base variants
+    assert "kalman 6 Hz" in text and "spline 6 Hz" in text and "savgol 6 Hz, SG 0.04 s" in text
+    assert "nan" not in text
