@@ -67,6 +67,10 @@ class SignalOptions:
 
             With ``"spline"`` and ``"kalman"`` the Butterworth filter and the Savitzky–Golay
             options are not used (``cutoff_hz`` only sets the smoothing).
+            Default ``"savgol"``: on the four bench logs (``python -m castigliano.bench.filters``)
+            the three give the same Fz within 0.04 % body weight at equal cutoff with the
+            true base, and savgol is best or tied on the ``step`` log and with the base rebuilt
+            from the stance legs (the others smooth after that reconstruction).
         spline_lambda: smoothing parameter of ``"spline"`` [s^3] (``None``: from ``cutoff_hz``).
         kalman_noise: measurement noise standard deviation of ``"kalman"`` [rad or m]; the
             default, 2.4e-5, is the bench encoder (2e-5 white noise and 17-bit quantisation,
