@@ -675,3 +675,21 @@ def test_filters_command_runs_on_a_tiny_log(model, tmp_path, capsys):
     assert len(rows) == 2 * len(filters.candidates(quick=True))  # two base variants
     assert "kalman 6 Hz" in text and "spline 6 Hz" in text and "savgol 6 Hz, SG 0.04 s" in text
     assert "nan" not in text
+
+
+@pytest.mark.parametrize("name", ["savgol", *SMOOTHERS])
+def test_spatial_base_with_each_derivative(name):
+    """A rotation about y (0.5 Hz) with a translation along x: body angular velocity and
+    acceleration and the body-frame linear velocity against the analytic ones, inside."""
+    from castigliano.signals import _spatial_base
+
+    rate = 500.0
+    t = np.arange(1000) / rate
+    ang, dang, ddang = 0.3 * np.sin(np.pi * t), 0.3 * np.pi * np.cos(np.pi * t), -0.3 * np.pi**2 * np.sin(np.pi * t)
+    quat = np.stack([0 * t, np.sin(ang / 2), 0 * t, np.cos(ang / 2)], axis=1)
+    pos = np.stack([0.1 * t**2, 0 * t, 0.9 + 0 * t], axis=1)
+    q, v, a = _spatial_base(pos, quat, SignalOptions(derivative=name, cutoff_hz=20.0), rate)
+    m = slice(100, -100)
+    assert np.abs(v[m, 4] - dang[m]).max() < 1e-5 and np.abs(a[m, 4] - ddang[m]).max() < 1e-4
+    assert np.abs(v[m, 0] - np.cos(ang[m]) * 0.2 * t[m]).max() < 1e-6
+    assert np.abs(v[m, 2] - np.sin(ang[m]) * 0.2 * t[m]).max() < 1e-6
