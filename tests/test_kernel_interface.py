@@ -10,7 +10,7 @@ import pytest
 
 import castigliano as cg
 from castigliano import _flags
-from castigliano.demo import weight_shift
+from castigliano.exo2d import weight_shift
 from castigliano.estimators import _kernel as K
 from castigliano.results import Estimate, EstimateLabels
 
