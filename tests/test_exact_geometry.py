@@ -117,8 +117,6 @@ def test_exact_geometry_on_the_spatial_biped(tmp_path) -> None:  # type: ignore[
 def test_exact_geometry_options_are_checked(model: cg.RobotModel) -> None:
     with pytest.raises(cg.InputError, match="geometry"):
         cg.EnergyEstimator(model, geometry="nonlinear")
-    with pytest.raises(cg.InputError, match="forward kinematics"):
-        cg.EnergyEstimator(model, geometry="exact").stream()
 
 
 def test_exact_geometry_refuses_terms_only_and_flags_honestly(model: cg.RobotModel) -> None:
@@ -130,3 +128,24 @@ def test_exact_geometry_refuses_terms_only_and_flags_honestly(model: cg.RobotMod
     assert np.all(st & cg.Status.MAX_ITER) and not np.any(st & cg.Status.CONVERGED)
     with pytest.raises(cg.InputError, match="geometry"):
         cg.make_estimator("energy_exact", model, geometry="linear")
+
+
+def test_exact_geometry_streams_like_its_batch_and_warm_starts_the_closure(model: cg.RobotModel) -> None:
+    from castigliano.exo2d import weight_shift
+
+    _, Q, QD, QDD = (x[:30] for x in weight_shift(model, duration=4.0, rate=1000.0))  # 1 kHz
+    ex = cg.EnergyEstimator(model, geometry="exact")
+    batch = ex.estimate_batch(Q, QD, QDD)
+    assert batch.ok.all()
+    cold = ex.geometry_iterations  # the largest over the batch: its first sample starts from a zero gap
+    stream = ex.stream()
+    iters = []
+    for i in range(len(Q)):
+        r = stream.step(Q[i], QD[i], QDD[i])
+        iters.append(stream.geometry_iterations)
+        assert r.method == "energy_exact" and closure_error(model, Q[i], r) < 1e-9
+        # the same computation, sample after sample: the stream carries the gap like the batch
+        assert np.abs(r.wrench - batch.wrench[i]).max() <= 1e-9 * np.abs(batch.wrench[i]).max()
+    single = cg.EnergyEstimator(model, geometry="exact").estimate(Q[-1], QD[-1], QDD[-1])
+    assert closure_error(model, Q[-1], single) < 1e-9
+    assert cold >= 4 and max(iters[1:]) < cold  # warm-started from the previous sample's gap

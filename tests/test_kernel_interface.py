@@ -10,8 +10,8 @@ import pytest
 
 import castigliano as cg
 from castigliano import _flags
-from castigliano.exo2d import weight_shift
 from castigliano.estimators import _kernel as K
+from castigliano.exo2d import weight_shift
 from castigliano.results import Estimate, EstimateLabels
 
 

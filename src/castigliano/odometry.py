@@ -401,7 +401,9 @@ class StanceOdometry:
         if not (isinstance(rate, int | float) and math.isfinite(rate) and rate > 0):
             raise InputError(f"must be a positive sample rate [Hz], got {rate!r}", parameter="rate")
         if pitch_crossover_hz is not None and not (0 < pitch_crossover_hz < rate / 2):
-            raise InputError(f"must be in (0, {rate / 2:g}) Hz, got {pitch_crossover_hz!r}", parameter="pitch_crossover_hz")
+            raise InputError(
+                f"must be in (0, {rate / 2:g}) Hz, got {pitch_crossover_hz!r}", parameter="pitch_crossover_hz"
+            )
         self.model = model
         self.origin = np.asarray(origin, dtype=float)
         self.handover_m = float(handover_m)

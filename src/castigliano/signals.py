@@ -12,7 +12,6 @@ has no flags. The math and the limits are in ``docs/signals.md``.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from enum import IntFlag
 
@@ -884,7 +883,9 @@ def prepare(
             base_pose[:, :2] = _smooth(xz, rate, opts)
         else:
             sources["base"] = "stance"
-            fuse = opts.pitch_crossover_hz if opts.pitch_crossover_hz is None or opts.pitch_crossover_hz < rate / 2 else None
+            fuse = opts.pitch_crossover_hz
+            if fuse is not None and fuse >= rate / 2:
+                fuse = None
             base_pose = base_from_stance(
                 model, J, pitch, C, rate=rate, pitch_crossover_hz=fuse, filter_order=opts.filter_order
             )

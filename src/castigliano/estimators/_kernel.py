@@ -62,6 +62,7 @@ from castigliano._piecewise import (
     law_strain_energy,
     piece_of_deflection,
 )
+from castigliano.estimators._kinematics import contact_displacement
 
 METHOD_PINV = 0
 METHOD_ENERGY = 1
@@ -584,11 +585,14 @@ IP_USE_START = 5  #: 1: the first sample starts from ``start`` (streaming)
 IP_FZ = 6  #: index of Fz in a contact wrench
 IP_MY = 7  #: index of My
 IP_MX = 8  #: index of Mx, -1 if the wrench has none (planar)
-N_INT_PARAMS = 9
+IP_GEOMETRY_EXACT = 9  #: 1: exact compatibility (closure fixed point, docs/design.md (G1)-(G3)); 0: linearized
+IP_GEOMETRY_MAX_ITER = 10  #: cap of the closure fixed-point iterations per sample
+N_INT_PARAMS = 11
 FP_TOL = 0  #: tolerance on the compatibility residual
 FP_RANK_TOL = 1  #: relative threshold of the rank decisions
 FP_MIN_NORMAL_FORCE = 2  #: [N] below this Fz a contact has no centre of pressure
-N_FLOAT_PARAMS = 3
+FP_GEOMETRY_TOL = 3  #: [m, rad] the closure fixed point stops when the gap changes by less than this
+N_FLOAT_PARAMS = 4
 
 
 def kernel_parameters(
@@ -605,6 +609,9 @@ def kernel_parameters(
     tol: float,
     rank_tol: float,
     min_normal_force: float,
+    geometry_exact: bool = False,
+    geometry_max_iter: int = 25,
+    geometry_tol: float = 1e-9,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(int_params, float_params)`` of :func:`solve_batch` (the ``IP_*`` and ``FP_*`` entries)."""
     ints = np.zeros(N_INT_PARAMS, dtype=np.int64)
@@ -617,10 +624,13 @@ def kernel_parameters(
     ints[IP_FZ] = i_fz
     ints[IP_MY] = i_my
     ints[IP_MX] = i_mx
+    ints[IP_GEOMETRY_EXACT] = geometry_exact
+    ints[IP_GEOMETRY_MAX_ITER] = geometry_max_iter
     floats = np.zeros(N_FLOAT_PARAMS)
     floats[FP_TOL] = tol
     floats[FP_RANK_TOL] = rank_tol
     floats[FP_MIN_NORMAL_FORCE] = min_normal_force
+    floats[FP_GEOMETRY_TOL] = geometry_tol
     return ints, floats
 
 
@@ -628,8 +638,9 @@ def kernel_parameters(
 OUT_STATUS = 0  #: int outputs: Status flags,
 OUT_ITERATIONS = 1  #: Newton iterations,
 OUT_NULL_DIM = 2  #: statically indeterminate directions,
-OUT_UNRESOLVED_DIM = 3  #: of those, the ones no spring resolves
-N_INT_OUTPUTS = 4
+OUT_UNRESOLVED_DIM = 3  #: of those, the ones no spring resolves,
+OUT_GEOMETRY_ITERATIONS = 4  #: closure fixed-point iterations (exact geometry; 0 linearized)
+N_INT_OUTPUTS = 5
 
 
 @dataclass(frozen=True)
@@ -724,6 +735,83 @@ def active_columns(active, dim):  # pragma: no cover - compiled
     return cols
 
 
+
+@njit(cache=True)
+def _closure_gap(
+    jacobian,
+    cols,
+    n_base,
+    passive_index,
+    element_index,
+    deflection,
+    gap,
+    configuration,
+    tree,
+    contact_frames,
+    contact_position,
+    rotation_contact_to_world,
+    wrench_rows,
+    gap_out,
+    work,
+):  # pragma: no cover - compiled
+    """The next closure gap of exact geometry, ``c' = J u - r(u)`` (docs/design.md (G3)).
+
+    ``u`` (tangent, ``nv``): the deflections ``a`` on the compliant joints, and on the free
+    coordinates (base, passive joints) the least-squares solution of ``J_free d = c - J_c a``
+    (exactly solvable after the solve with gap ``c``); ``r(u)`` the displacement of the active
+    contact frames at ``q_m = q (+) u`` from their pose at ``q`` (compiled forward kinematics,
+    rows ``wrench_rows`` of ``[dp; log3(R_m R^T)]``). Writes ``gap_out`` on the active
+    components ``cols`` (0 elsewhere) and returns ``max |c' - c|`` over them.
+    ``work = (u (nv,), normal (n_f, n_f), rhs (n_f,), step (n_f,), disp (k, 6), q_work (nq,), oMi)``.
+    """
+    u, normal, rhs, step, disp, q_work, oMi = work
+    nv = jacobian.shape[1]
+    p = cols.shape[0]
+    n_f = n_base + passive_index.shape[0]
+    m = element_index.shape[0]
+    dim = wrench_rows.shape[0]
+    for v in range(nv):
+        u[v] = 0.0
+    for e in range(m):
+        u[n_base + element_index[e]] = deflection[e]
+    # normal equations of J_free d = c - J u (J_free: a few well-scaled columns, full rank in contact)
+    for i in range(n_f):
+        ci = i if i < n_base else n_base + passive_index[i - n_base]
+        s_ = 0.0
+        for j in range(p):
+            r_ = gap[cols[j]]
+            for v in range(nv):
+                r_ -= jacobian[cols[j], v] * u[v]
+            s_ += jacobian[cols[j], ci] * r_
+        rhs[i] = s_
+        for k in range(i + 1):
+            ck = k if k < n_base else n_base + passive_index[k - n_base]
+            s_ = 0.0
+            for j in range(p):
+                s_ += jacobian[cols[j], ci] * jacobian[cols[j], ck]
+            normal[i, k] = s_
+            normal[k, i] = s_
+    if not _cholesky_solve(normal, rhs, step):
+        return np.inf  # the free coordinates cannot move the contacts: no closure step
+    for i in range(n_f):
+        u[i if i < n_base else n_base + passive_index[i - n_base]] = step[i]
+    contact_displacement(
+        tree, configuration, u, contact_frames, contact_position, rotation_contact_to_world, disp, q_work, oMi
+    )
+    change = 0.0
+    for j in range(gap_out.shape[0]):
+        gap_out[j] = 0.0
+    for j in range(p):
+        c = cols[j] // dim
+        d = cols[j] - c * dim
+        s_ = -disp[c, wrench_rows[d]]
+        for v in range(nv):
+            s_ += jacobian[cols[j], v] * u[v]
+        gap_out[cols[j]] = s_
+        change = max(change, abs(s_ - gap[cols[j]]))
+    return change
+
+
 @njit(cache=True)
 def solve_batch(
     jacobian,
@@ -737,7 +825,11 @@ def solve_batch(
     int_params,
     float_params,
     start,
-    closure_gap,
+    configuration,
+    tree,
+    contact_frames,
+    wrench_rows,
+    gap_state,
     contact_position,
     rotation_contact_to_world,
     sole_vertices,
@@ -762,7 +854,14 @@ def solve_batch(
         int_params, float_params: from :func:`kernel_parameters`.
         start: ``(m_w + m,)`` ``[wrench, deflection]`` start point of the first sample (with
             ``IP_USE_START``); overwritten with the last sample's solution (streaming).
-        closure_gap: ``(S, m_w)`` closure gaps of exact geometry, or ``(0, m_w)`` for none.
+        configuration: ``(S, nq)`` link-side configurations ``q`` (read with ``IP_GEOMETRY_EXACT``;
+            ``(0, nq)`` otherwise).
+        tree: :attr:`castigliano.kinematics.KinematicTree.arrays` of the model, its frames the
+            contacts ``contact_frames (k,)``; wrench_rows: ``(d,)`` rows of ``[dp; dtheta]`` kept
+            per contact (``model.wrench_rows``).
+        gap_state: ``(2, m_w)`` closure gaps of the last two samples (exact geometry; row 1 NaN
+            when unknown): a warm-started sample starts its fixed point from their linear
+            extrapolation ``2 c_{t-1} - c_{t-2}`` (or ``c_{t-1}``); overwritten (streaming).
         contact_position: ``(S, k, 3)`` [m]; rotation_contact_to_world: ``(S, k, 3, 3)``.
         sole_vertices: ``(k, n_max, 2)`` [m] sole polygons in the contact frames, the first
             ``n_sole_vertices (k,)`` of each (fewer than 3: no sole test).
@@ -773,6 +872,12 @@ def solve_batch(
 
     Later samples warm-start from the previous one when the active contact set is unchanged and
     ``IP_WARM_START``. A sample whose dynamics terms are not finite gets BAD_INPUT and NaN outputs.
+
+    Exact geometry (``IP_GEOMETRY_EXACT``), per sample: solve with the closure gap ``c`` (from the
+    previous sample when warm, else 0), then ``c' = J u - r(u)`` (:func:`_closure_gap`), until
+    ``max |c' - c| <= FP_GEOMETRY_TOL``; each solve starts from the previous iterate. A sample
+    still moving after ``IP_GEOMETRY_MAX_ITER`` is solved once more with the last gap and flagged
+    MAX_ITER. Determinate samples have nothing to close.
     """
     n_base = int_params[IP_N_BASE]
     dim = int_params[IP_WRENCH_DIM]
@@ -788,9 +893,25 @@ def solve_batch(
     m = element_index.shape[0]
     prev_w = start[:mw].copy()
     prev_a = start[mw : mw + m].copy()
-    has_gap = closure_gap.shape[0] > 0
+    exact = int_params[IP_GEOMETRY_EXACT] != 0 and method == METHOD_ENERGY
+    geometry_max_iter = int_params[IP_GEOMETRY_MAX_ITER]
+    geometry_tol = float_params[FP_GEOMETRY_TOL]
     nogap = np.empty(0)
     gap_work = np.zeros(mw)
+    gap_last = gap_state[0].copy()
+    gap_before = gap_state[1].copy()
+    gap = np.zeros(mw)
+    gap_next = np.zeros(mw)
+    n_free = n_base + passive_index.shape[0]
+    closure_work = (
+        np.empty(jacobian.shape[2]),
+        np.empty((n_free, n_free)),
+        np.empty(n_free),
+        np.empty(n_free),
+        np.empty((contact_frames.shape[0], 6)),
+        np.empty(configuration.shape[1]),
+        np.empty((tree[0].shape[0], 3, 4)),
+    )
     for i in range(S):
         cols = active_columns(active[i], dim)
         if i == 0:
@@ -816,34 +937,92 @@ def solve_batch(
             counts[i, OUT_ITERATIONS] = 0
             counts[i, OUT_NULL_DIM] = 0
             counts[i, OUT_UNRESOLVED_DIM] = 0
+            counts[i, OUT_GEOMETRY_ITERATIONS] = 0
             continue
         wrench = row[o_wrench : o_wrench + mw]
         deflection = row[o_deflection : o_deflection + m]
-        status, iterations, compat_res, equilibrium_res, n_null, n_unresolved = solve_sample(
-            jacobian[i],
-            tau_dyn[i],
-            n_base,
-            passive_index,
-            cols,
-            wrench_scale,
-            element_index,
-            laws,
-            deflection_range,
-            method,
-            tol,
-            max_iter,
-            rank_tol,
-            prev_w,
-            prev_a,
-            use_start,
-            closure_gap[i] if has_gap else nogap,
-            gap_work,
-            wrench,
-            row[o_torque : o_torque + nj],
-            row[o_load : o_load + m],
-            deflection,
-            row[o_energy : o_energy + m],
-        )
+        if exact:
+            if not use_start:  # a new contact set: the chain closes differently, start from 0
+                gap_last[:] = np.nan
+                gap_before[:] = np.nan
+            for j in range(mw):  # the gap moves smoothly in time: extrapolate the last two samples
+                if np.isnan(gap_last[j]):
+                    gap[j] = 0.0
+                elif np.isnan(gap_before[j]):
+                    gap[j] = gap_last[j]
+                else:
+                    gap[j] = 2.0 * gap_last[j] - gap_before[j]
+        geometry_iterations = 0
+        settled = not exact
+        while True:
+            status, iterations, compat_res, equilibrium_res, n_null, n_unresolved = solve_sample(
+                jacobian[i],
+                tau_dyn[i],
+                n_base,
+                passive_index,
+                cols,
+                wrench_scale,
+                element_index,
+                laws,
+                deflection_range,
+                method,
+                tol,
+                max_iter,
+                rank_tol,
+                prev_w,
+                prev_a,
+                use_start,
+                gap if exact else nogap,
+                gap_work,
+                wrench,
+                row[o_torque : o_torque + nj],
+                row[o_load : o_load + m],
+                deflection,
+                row[o_energy : o_energy + m],
+            )
+            if settled:
+                break
+            if n_null == 0 or not np.isfinite(deflection).all():  # determinate: nothing to close
+                break
+            if geometry_iterations == geometry_max_iter:  # solved once more with the last gap
+                status = (status & ~CONVERGED) | MAX_ITER
+                break
+            change = _closure_gap(
+                jacobian[i],
+                cols,
+                n_base,
+                passive_index,
+                element_index,
+                deflection,
+                gap,
+                configuration[i],
+                tree,
+                contact_frames,
+                contact_position[i],
+                rotation_contact_to_world[i],
+                wrench_rows,
+                gap_next,
+                closure_work,
+            )
+            geometry_iterations += 1
+            if not np.isfinite(change):
+                status = (status & ~CONVERGED) | MAX_ITER
+                break
+            gap[:] = gap_next
+            settled = change <= geometry_tol
+            if settled:  # the outputs of this solve close the chain to the tolerance
+                break
+            prev_w[:] = wrench  # the next solve starts from this iterate
+            prev_a[:] = deflection
+            use_start = True
+        counts[i, OUT_GEOMETRY_ITERATIONS] = geometry_iterations
+        if exact:
+            if geometry_iterations > 0:
+                gap_before[:] = gap_last
+                gap_last[:] = gap
+            else:  # nothing closed (determinate): no history to extrapolate
+                gap_last[:] = np.nan
+                gap_before[:] = np.nan
         counts[i, OUT_STATUS] = status | _contact_sample(
             wrench,
             contact_position[i],
@@ -868,6 +1047,8 @@ def solve_batch(
         prev_a[:] = deflection
     start[:mw] = prev_w  # the start point of the next call (streaming)
     start[mw : mw + m] = prev_a
+    gap_state[0] = gap_last
+    gap_state[1] = gap_before
 
 
 @njit(cache=True)

@@ -15,12 +15,12 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
-import pinocchio as pin
 
-from castigliano._flags import BAD_INPUT, CONVERGED, MAX_ITER
+from castigliano._flags import BAD_INPUT
 from castigliano.dynamics import Dynamics, DynamicsTerms, check_state
 from castigliano.errors import InputError, UnknownNameError
 from castigliano.estimators import _kernel as K
+from castigliano.kinematics import KinematicTree
 from castigliano.model import RobotModel
 from castigliano.results import Estimate, EstimateLabels
 
@@ -82,7 +82,13 @@ class Estimator:
         self._stream: Stream | None = None
         mw, m = k * self._dim, self._eidx.size
         self._start = np.zeros(mw + m)  # [w, a] of the previous streaming sample
-        self._nogap = np.empty((0, mw))  # K.solve_batch's closure_gap when compatibility is linearized
+        # exact geometry: compiled forward kinematics of the contact frames, and the last closure gap
+        self._tree = KinematicTree.from_robot(model).arrays
+        self._contact_frames = np.arange(k, dtype=np.int64)
+        self._wrench_rows = np.asarray(model.wrench_rows, dtype=np.int64)
+        self._gap_state = np.full((2, mw), np.nan)  # closure gaps of the last two samples (exact geometry)
+        self._no_configuration = np.empty((0, model.nq))  # linearized compatibility reads no q
+        exact = getattr(self, "geometry", "linear") == "exact"
         self._layout = K.OutputLayout(n_wrench=mw, n_joints=model.n_joints, n_elements=m)
         self._labels = EstimateLabels.for_model(model, self.method)
         comps = model.wrench_components
@@ -99,6 +105,9 @@ class Estimator:
             tol=self.tol,
             rank_tol=self.rank_tol,
             min_normal_force=self.min_normal_force,
+            geometry_exact=exact,
+            geometry_max_iter=getattr(self, "geometry_max_iter", 25),
+            geometry_tol=getattr(self, "geometry_tol", 1e-9),
         )
         nmax = max([c.sole.shape[0] for c in model.contacts if c.sole is not None] + [1])
         self._soles = np.zeros((k, nmax, 2))
@@ -241,7 +250,7 @@ class Estimator:
         return np.ascontiguousarray(A), np.ascontiguousarray(b)
 
     def _solve(
-        self, t: DynamicsTerms, active: np.ndarray, single: bool, gap: np.ndarray | None = None
+        self, t: DynamicsTerms, active: np.ndarray, single: bool, configuration: np.ndarray | None = None
     ) -> dict[str, np.ndarray]:
         """The kernel's outputs, keyed by :class:`Estimate` field (all but ``contact_point``,
         ``active``; ``wrench`` flat ``(..., m_w)``); one-sample views without the sample axis."""
@@ -267,7 +276,11 @@ class Estimator:
             int_params,
             self._float_params,
             self._start if single else self._start.copy(),
-            self._nogap if gap is None else gap,
+            self._no_configuration if configuration is None else configuration,
+            self._tree,
+            self._contact_frames,
+            self._wrench_rows,
+            self._gap_state if single else self._gap_state.copy(),
             t.contact_position,
             t.contact_rotation,
             self._soles,
@@ -278,6 +291,7 @@ class Estimator:
             cop,
             cop_inside_sole,
         )
+        self.geometry_iterations = int(counts[:, K.OUT_GEOMETRY_ITERATIONS].max()) if S else 0
         if single:  # one-sample views, no leading axis
             values, counts, cop, cop_inside_sole = values[0], counts[0], cop[0], cop_inside_sole[0]
         return {**self._layout.views(values, counts), "cop": cop, "cop_inside_sole": cop_inside_sole}
@@ -305,6 +319,8 @@ class Stream:
         e = self.estimator = estimator
         m = e.model
         k, dim, nv = e._k, e._dim, m.nv
+        self._q = np.empty((1, m.nq))  # read by exact geometry
+        self._gap_state = np.full((2, k * dim), np.nan)
         self._tau = np.empty((1, nv))
         self._jac = np.empty((1, k * dim, nv))
         self._pos = np.empty((1, k, 3))
@@ -330,7 +346,11 @@ class Stream:
             self._int_params,
             e._float_params,
             self._start,
-            e._nogap,
+            self._q,
+            e._tree,
+            e._contact_frames,
+            e._wrench_rows,
+            self._gap_state,
             self._pos,
             self._rot,
             e._soles,
@@ -348,6 +368,11 @@ class Stream:
     def reset(self) -> None:
         """Forget the warm start."""
         self._have_prev = False
+
+    @property
+    def geometry_iterations(self) -> int:
+        """Closure fixed-point iterations of the last step (exact geometry; 0 linearized)."""
+        return int(self._counts[0, K.OUT_GEOMETRY_ITERATIONS])
 
     def step(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, contacts: ContactSpec = None) -> Estimate:
         """Estimate one sample; returns :attr:`result`, overwritten in place."""
@@ -369,6 +394,7 @@ class Stream:
             act[:] = True
         else:
             act[:] = e._active(contacts, None)
+        self._q[0] = q
         self._eval(q, qd, qdd, self._tau[0], self._jac[0], self._pos[0], self._rot[0])
         self._int_params[K.IP_USE_START] = self._have_prev and e.warm_start and bool((act == self._prev_active).all())
         K.solve_batch(self._jac, self._tau, *self._args)
@@ -403,19 +429,20 @@ class EnergyEstimator(Estimator):
             ``"exact"``: the motor-side configuration ``q_m = q (+) u`` (SEA joints at
             ``q + a``, passive springs at rest, base and passive joints free) places every
             active contact frame exactly where it is at ``q``; solved by fixed-point iterations
-            on the closure gap ``c = J u - r(u)`` (one kernel solve and one forward-kinematics
-            pass per iteration, docs/design.md §2). Batches and single samples; no ``stream()``.
+            on the closure gap ``c = J u - r(u)`` inside the compiled kernel (one solve and one
+            compiled forward-kinematics pass per iteration, docs/design.md (G1)-(G3)); streams
+            like the linear one, the gap warm-started from the previous sample.
         geometry_tol: [m, rad] stop when the closure gap changes by less than this (1 nm). The
             iterations converge linearly with a rate of about the largest deflection [rad]
-            (~0.1 on exo2d: 5-9 iterations).
+            (~0.1 on exo2d: 5-9 iterations from zero, 1-3 warm-started at 1 kHz).
         geometry_max_iter: cap of the fixed-point iterations (samples still moving get MAX_ITER).
+        **options: see :class:`Estimator`.
 
     With ``geometry="exact"`` the result's ``compatibility_residual`` is the residual of the
     gapped equations ``B^T a = N^T S c`` of the last solve and ``iterations`` its Newton
-    iterations; :attr:`geometry_iterations` counts the fixed-point iterations of the last call.
-    In ``RANK_DEFICIENT`` samples the unresolved directions keep the minimum-norm rule, so the
-    closure stays open along them (micrometres on exo2d).
-        **options: see :class:`Estimator`.
+    iterations; :attr:`geometry_iterations` is the largest number of fixed-point iterations of
+    a sample in the last call. In ``RANK_DEFICIENT`` samples the unresolved directions keep the
+    minimum-norm rule, so the closure stays open along them (micrometres on exo2d).
     """
 
     method = "energy"
@@ -436,24 +463,14 @@ class EnergyEstimator(Estimator):
             raise InputError(f"must be > 0, got {geometry_tol}", parameter="geometry_tol")
         if int(geometry_max_iter) < 1:
             raise InputError(f"must be >= 1, got {geometry_max_iter}", parameter="geometry_max_iter")
-        if geometry == "exact":
-            self.method = "energy_exact"  # before the base class builds the result labels
-        super().__init__(model, **options)
+        # before the base class builds the result labels and the kernel parameters
         self.geometry = geometry
         self.geometry_tol = float(geometry_tol)
         self.geometry_max_iter = int(geometry_max_iter)
-        self.geometry_iterations = 0  # fixed-point iterations of the last exact-geometry call
         if geometry == "exact":
-            self._gdata = model.pin.createData()
-
-    def estimate(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, contacts: ContactSpec = None) -> Estimate:
-        if self.geometry == "linear":
-            return super().estimate(q, qd, qdd, contacts)
-        q, qd, qdd = check_state(self.model, q, qd, qdd)
-        if q.ndim != 1:
-            raise InputError("estimate() takes one sample; use estimate_batch() for arrays", parameter="q")
-        act = None if contacts is None else self._active(contacts, None)[None, :]
-        return self.estimate_batch(q[None], qd[None], qdd[None], act)[0]
+            self.method = "energy_exact"
+        super().__init__(model, **options)
+        self.geometry_iterations = 0  # largest fixed-point iterations of a sample in the last call
 
     def solve(self, terms: DynamicsTerms, active: np.ndarray | None = None) -> Estimate:
         if self.geometry == "exact":  # the closure needs the configurations, not only the terms
@@ -463,77 +480,10 @@ class EnergyEstimator(Estimator):
             )
         return super().solve(terms, active)
 
-    def stream(self) -> Stream:
-        if self.geometry == "exact":
-            raise InputError(
-                "geometry='exact' needs forward kinematics per iteration: use estimate()/estimate_batch()",
-                parameter="geometry",
-            )
-        return super().stream()
-
     def _solve_states(self, Q: np.ndarray, terms: DynamicsTerms, active: np.ndarray) -> Estimate:
         if self.geometry == "linear":
             return super()._solve_states(Q, terms, active)
-        gap = np.zeros((Q.shape[0], self._k * self._dim))
-        moving = np.ones(Q.shape[0], dtype=bool)
-        for it in range(1, self.geometry_max_iter + 1):
-            out = self._solve(terms, active, False, gap)
-            new = self._closure_gap(Q, terms, active, out, gap, moving)
-            change = np.abs(new - gap).max(axis=1)
-            gap = new
-            moving &= change > self.geometry_tol  # settled samples keep their gap
-            self.geometry_iterations = it
-            if not moving.any():
-                break
-        if moving.any():  # one more solve with the last gap; flag what still moved
-            out = self._solve(terms, active, False, gap)
-            out["status"][moving] = (out["status"][moving] & ~CONVERGED) | MAX_ITER
-        return self._assemble(terms, active, out)
-
-    def _closure_gap(
-        self,
-        Q: np.ndarray,
-        terms: DynamicsTerms,
-        active: np.ndarray,
-        out: dict[str, np.ndarray],
-        gap_used: np.ndarray,
-        rows_mask: np.ndarray,
-    ) -> np.ndarray:
-        """The next closure gap ``c' = J u - r(u) = c - r(u)`` per sample, ``r(u)`` the displacement
-        of the contact frames at ``q_m = q (+) u``. The solve with gap ``c`` makes ``c - J_c a``
-        lie in the range of the free columns (base, passive joints), so ``J u = c`` exactly with
-        their least-squares displacement; the fixed point ``c' = c`` is the exact closure ``r = 0``."""
-        m = self.model
-        pm, data = m.pin, self._gdata
-        nb, dim, k = m.n_base, self._dim, self._k
-        rows = np.asarray(m.wrench_rows)
-        ei = nb + self._eidx
-        free = np.concatenate([np.arange(nb), nb + self._pidx]).astype(int)
-        fids = [c.frame_id for c in m.contacts]
-        gap = gap_used.copy()
-        A, NZ = out["deflection"], out["null_space_dim"]
-        for i in np.flatnonzero(rows_mask):
-            if NZ[i] == 0 or not np.isfinite(A[i]).all():  # determinate: nothing to close
-                continue
-            cols = np.flatnonzero(np.repeat(active[i], dim))
-            J = terms.jacobian[i][cols]
-            u = np.zeros(m.nv)
-            u[ei] = A[i]
-            rhs = gap_used[i, cols] - J[:, ei] @ A[i]
-            u[free] = np.linalg.lstsq(J[:, free], rhs, rcond=None)[0]
-            pin.framesForwardKinematics(pm, data, pin.integrate(pm, Q[i], u))
-            r = np.empty(k * dim)
-            for c, fid in enumerate(fids):
-                if not active[i, c]:
-                    continue
-                M = data.oMf[fid]
-                d6 = np.concatenate(
-                    [M.translation - terms.contact_position[i, c],
-                     pin.log3(M.rotation @ terms.contact_rotation[i, c].T)]
-                )  # fmt: skip
-                r[c * dim : (c + 1) * dim] = d6[rows]
-            gap[i, cols] = J @ u - r[cols]
-        return gap
+        return self._assemble(terms, active, self._solve(terms, active, False, np.ascontiguousarray(Q)))
 
 
 ESTIMATORS: dict[str, type[Estimator]] = {"pinv": PinvEstimator, "energy": EnergyEstimator}
