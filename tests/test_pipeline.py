@@ -42,7 +42,17 @@ def test_cli_estimate_on_a_handwritten_csv(model: cg.RobotModel, tmp_path) -> No
     # static pose: the weight balances, and the split equals the direct estimate at that pose
     fz = est["energy.left.Fz"] + est["energy.right.Fz"]
     assert rel_err(fz.to_numpy(), np.full(len(est), model.weight)) < 1e-6  # 12-digit angles in the CSV
-    direct = cg.EnergyEstimator(model).estimate(q, np.zeros(model.nv), np.zeros(model.nv))
+    # the direct estimate at that pose, with the unencoded pelvis slides at their own deflections
+    # (q_e = -a_e, iterated here by hand: the pipeline's odometry fixed point must agree)
+    z = np.zeros(model.nv)
+    ests = cg.EnergyEstimator(model)
+    slides = [(i, model.pin.joints[model.pin.getJointId(e.joint)].idx_q) for i, e in enumerate(model.elements) if not e.encoder]
+    qq = q.copy()
+    for _ in range(8):
+        direct = ests.estimate(qq, z, z)
+        for i, iq in slides:
+            qq[iq] = -direct.deflection[i]
+    assert est["signal_flags"].iloc[60] == 0
     assert abs(est["energy.left.Fz"].iloc[60] - direct.component("left", "Fz")) < 1e-6 * model.weight
     assert abs(est["energy.tau.left_knee"].iloc[60] - direct.torque("left_knee")) < 1e-6 * model.weight
 

@@ -101,6 +101,12 @@ def estimate(
         "or a comma-separated list, e.g. energy,energy_exact,pinv",
     ),
     cutoff: float | None = typer.Option(None, help="low-pass cutoff of the encoder signals [Hz] (default: see docs)"),
+    odometry: bool = typer.Option(
+        True,
+        "--odometry/--no-odometry",
+        help="rebuild the base with the estimated deflections of the compliant joints without encoder "
+        "(a fixed point, 2-5 passes; docs/signals.md); --no-odometry takes them at zero",
+    ),
 ) -> None:
     """Estimate contact wrenches and spring loads for every row of a log.
 
@@ -116,7 +122,8 @@ def estimate(
     df = read_log(log)
     meths = parse_methods(method)
     opts = SignalOptions() if cutoff is None else SignalOptions(cutoff_hz=cutoff)
-    with _progress("estimating", len(df) * len(meths)) as update:
+    passes = 5 if odometry else 0  # the odometry fixed point's cap of passes (it usually stops earlier)
+    with _progress("estimating", len(df) * (len(meths) + passes)) as update:
         done: dict[str, int] = {}
 
         def progress(name: str, n: int) -> None:
@@ -124,7 +131,7 @@ def estimate(
             update(sum(done.values()))
 
         try:
-            run = estimate_log(df, m, meths, options=opts, progress=progress)
+            run = estimate_log(df, m, meths, options=opts, progress=progress, odometry=odometry)
         except LogError as exc:  # name the file in schema errors found after reading it
             if exc.path is not None:
                 raise

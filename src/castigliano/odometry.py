@@ -165,7 +165,7 @@ def choose_anchors(contacts: np.ndarray, heights: FloatArray, handover_m: float)
 # -- the base pose -------------------------------------------------------------------------------------
 
 
-def base_from_stance(
+def base_and_anchors(
     model: RobotModel,
     joints: FloatArray,
     pitch: FloatArray,
@@ -176,7 +176,8 @@ def base_from_stance(
     rate: float | None = None,
     pitch_crossover_hz: float | None = None,
     filter_order: int = 2,
-) -> FloatArray:
+    anchors: Anchors | None = None,
+) -> tuple[FloatArray, Anchors]:
     """Planar base trajectory ``(S, 3)`` = ``(x, z, pitch)`` from the stance-foot kinematics (O1-O3).
 
     One foot in contact is the *anchor*: its contact frame is held fixed in the world and the
@@ -208,6 +209,11 @@ def base_from_stance(
         pitch_crossover_hz: fuse the IMU pitch (below) with the stance-kinematics pitch (above)
             at this frequency [Hz] (O3); ``None``: the IMU pitch as given.
         filter_order: order of the zero-lag Butterworth of the fusion.
+        anchors: the anchor sequence to use (from :func:`choose_anchors`), instead of choosing
+            it from these kinematics (the fixed point (O4) keeps the first pass's anchors, so
+            that moving the unencoded joints never moves a handover).
+
+    Returns the base trajectory and the anchors used.
 
     Raises:
         LogError: a spatial model (its log must carry the base pose), or no contact at all.
@@ -243,7 +249,10 @@ def base_from_stance(
         )
     feet = feet_in_base(model, J)
     r_imu = feet.in_world_axes(pitch)
-    anchors = choose_anchors(C, r_imu[..., 1], handover_m)
+    if anchors is None:
+        anchors = choose_anchors(C, r_imu[..., 1], handover_m)
+    elif anchors.anchor.shape != (S,):
+        raise InputError(f"anchors are for {anchors.anchor.size} rows, not {S}", parameter="anchors")
     rows = np.arange(S)
     a, h, ref = anchors.anchor, anchors.handover_rows, anchors.reference_rows
     old = a[h - 1] if h.size else h
@@ -260,7 +269,19 @@ def base_from_stance(
     out = np.empty((S, 3))
     out[:, :2] = P - r[rows, a]
     out[:, 2] = pitch
-    return out
+    return out, anchors
+
+
+def base_from_stance(
+    model: RobotModel,
+    joints: FloatArray,
+    pitch: FloatArray,
+    contacts: np.ndarray,
+    **options: Any,
+) -> FloatArray:
+    """Planar base trajectory ``(S, 3)`` = ``(x, z, pitch)`` from the stance-foot kinematics:
+    :func:`base_and_anchors` without the anchors (same arguments and options)."""
+    return base_and_anchors(model, joints, pitch, contacts, **options)[0]
 
 
 # -- deflection-consistent odometry ----------------------------------------------------------------------
@@ -309,24 +330,30 @@ def deflection_consistent_signals(
     options: SignalOptions | None = None,
     info: LogInfo | None = None,
     *,
-    tol: float = 1e-7,
-    max_passes: int = 6,
+    tol: float = 1e-6,
+    max_passes: int = 5,
     progress: Callable[[int, int], Any] | None = None,
 ) -> tuple[Signals, OdometryReport, Estimate | None]:
     """Signals whose base and unencoded joints agree with the estimated deflections (O4).
 
     Iterates: signals with the unencoded joints at ``q_e`` -> ``estimator.estimate_batch`` on
-    the estimable rows -> ``q_e = -a_e`` (rows not estimated: interpolated in time) until the
-    largest change of ``q_e`` is below ``tol`` [m | rad] or after ``max_passes`` estimates.
+    the estimable rows -> ``q_e = -a_e`` (rows not estimated, failed or with a tensile contact:
+    interpolated in time) until the largest change of ``q_e`` is below ``tol`` [m | rad] (1 um:
+    a tenth of what one link-encoder count moves a foot; measured away from the filters' edge
+    zones) or after ``max_passes`` estimates. A pass whose change grows halves the step taken
+    (under-relaxation, down to 1/4). The anchors of the first pass are kept.
     Without unencoded compliances, or when the log measures the base position (``base.x``,
     ``base.z``) or the unencoded joints (``q.<joint>``), one pass (nothing to iterate).
 
-    Returns the final signals, the report, and the last estimate (on ``estimable_rows``) or
-    ``None`` when no row was estimable.
+    ``progress(pass, rows_done)`` is called every 1000 rows of each pass.
+
+    Returns the final signals, the report, and the last estimate (on ``estimable_rows``; made
+    on the final signals only when the report says converged) or ``None``.
     """
     from castigliano.io import validate_log
     from castigliano.pipeline import estimable_rows
-    from castigliano.signals import SignalOptions, prepare
+    from castigliano.results import Status
+    from castigliano.signals import RowFlag, SignalOptions, prepare
 
     opts = options if options is not None else SignalOptions()
     if info is None:
@@ -341,28 +368,38 @@ def deflection_consistent_signals(
         and "unmeasured_positions" not in info.used
     )
     sig = prepare(log, model, opts, info=info)
+    anchors = sig.anchors  # kept for every pass: moving the unencoded joints never moves a handover
     changes: list[float] = []
+    relax = 1.0
     est: Estimate | None = None
     q_u = np.zeros((sig.n_samples, len(names)))
     for k in range(max_passes if iterate else 1):
         idx = np.flatnonzero(estimable_rows(sig))
         est = None
         if idx.size:
-            est = estimator.estimate_batch(sig.Q[idx], sig.QD[idx], sig.QDD[idx], contacts=sig.contacts[idx])
-        if progress is not None:
-            progress(k + 1, max_passes if iterate else 1)
+            cb = None if progress is None else (lambda n, k=k: progress(k + 1, n))  # type: ignore[misc]
+            est = estimator.estimate_batch(
+                sig.Q[idx], sig.QD[idx], sig.QDD[idx], contacts=sig.contacts[idx], progress=cb
+            )
         if not iterate or est is None:
             break
         new = unencoded_positions(model, est.deflection)
-        good = np.isfinite(new).all(axis=1)
+        # rows whose loads can be trusted; the others (tensile contacts, failures) are bridged in time
+        good = np.isfinite(new).all(axis=1) & np.asarray(est.ok) & ((est.status & int(Status.TENSILE_CONTACT)) == 0)
         if not good.any():
             break
-        q_new = np.stack([np.interp(sig.time, sig.time[idx[good]], new[good, j]) for j in range(len(names))], axis=1)
-        changes.append(float(np.abs(q_new - q_u).max()))
-        q_u = q_new
+        t_good = sig.time[idx[good]]
+        q_new = np.stack([np.interp(sig.time, t_good, new[good, j]) for j in range(len(names))], axis=1)
+        step = q_new - q_u
+        # convergence away from the filters' edge zones, where differentiation amplifies any change
+        inner = (np.asarray(sig.flags).astype(np.int64) & int(RowFlag.EDGE)) == 0
+        changes.append(float(np.abs(step[inner if inner.any() else slice(None)]).max()))
         if changes[-1] <= tol:
             break
-        sig = prepare(log, model, opts, info=info, unencoded_positions=q_u)
+        if len(changes) > 1 and changes[-1] > changes[-2]:
+            relax = max(0.25, 0.5 * relax)  # diverging: under-relax
+        q_u = q_u + relax * step
+        sig = prepare(log, model, opts, info=info, unencoded_positions=q_u, anchors=anchors)
     converged = not iterate or (bool(changes) and changes[-1] <= tol)
     report = OdometryReport(len(changes) if iterate else 1, tuple(changes), converged, estimator.method)
     return sig, report, est
@@ -500,6 +537,7 @@ __all__ = [
     "FeetInBase",
     "OdometryReport",
     "StanceOdometry",
+    "base_and_anchors",
     "base_from_stance",
     "choose_anchors",
     "deflection_consistent_signals",

@@ -20,6 +20,7 @@ import pandas as pd
 from castigliano.errors import InputError
 from castigliano.estimators import make_estimator
 from castigliano.model import RobotModel
+from castigliano.odometry import OdometryReport, deflection_consistent_signals
 from castigliano.results import Estimate, Status
 from castigliano.signals import SignalOptions, Signals, prepare
 
@@ -30,12 +31,14 @@ COPIED_COLUMNS = ("time", "phase")
 
 @dataclass
 class EstimateRun:
-    """Result of :func:`estimate_log`: the estimate table, the signals it came from and notes."""
+    """Result of :func:`estimate_log`: the estimate table, the signals it came from, how the
+    odometry fixed point converged (``None`` when it did not run) and notes."""
 
     table: pd.DataFrame
     signals: Signals
     methods: tuple[str, ...]
     notes: list[str] = field(default_factory=list)
+    odometry: OdometryReport | None = None
 
     def summary(self) -> str:
         lines = [f"{len(self.table)} rows, methods: {', '.join(self.methods)}"]
@@ -186,19 +189,35 @@ def estimate_log(
     options: SignalOptions | None = None,
     estimator_options: Mapping[str, Any] | None = None,
     progress: Callable[[str, int], None] | None = None,
+    odometry: bool = True,
 ) -> EstimateRun:
-    """The whole pipeline on a log table (validated against the model's schema first)."""
+    """The whole pipeline on a log table (validated against the model's schema first).
+
+    ``odometry``: when the base is rebuilt from the stance feet, put the compliant joints without
+    encoder at their estimated deflections (:func:`castigliano.odometry.deflection_consistent_signals`,
+    driven by the first energy method asked for, else ``energy``); ``False``: at zero.
+    """
     from castigliano.io import validate_log
 
     meths = parse_methods(methods)
     opts = options or SignalOptions()
     info = validate_log(log, model, max_nan_gap=opts.max_nan_gap)
-    sig = prepare(log, model, opts, info=info)
+    report: OdometryReport | None = None
+    if odometry:
+        driver = next((m for m in meths if m.startswith("energy")), "energy")
+        cb = (lambda k, n: progress(f"odometry pass {k} ({driver})", n)) if progress else None
+        sig, report, _ = deflection_consistent_signals(
+            log, model, make_estimator(driver, model, **dict(estimator_options or {})), opts, info, progress=cb
+        )
+    else:
+        sig = prepare(log, model, opts, info=info)
     table = estimate_table(model, sig, meths, source=log, estimator_options=estimator_options, progress=progress)
     table.attrs["weight"] = model.weight
     table.attrs["model"] = model.name
     notes = list(sig.notes)
+    if report is not None and report.passes > 1:
+        notes.append(str(report))
     n_bad = int((~estimable_rows(sig)).sum())
     if n_bad:
         notes.append(f"{n_bad} rows could not be estimated (bad input); they are kept with status BAD_INPUT")
-    return EstimateRun(table=table, signals=sig, methods=meths, notes=notes)
+    return EstimateRun(table=table, signals=sig, methods=meths, notes=notes, odometry=report)

@@ -24,7 +24,7 @@ from scipy.signal import butter, savgol_filter, sosfiltfilt
 from castigliano.errors import InputError, LogError
 from castigliano.io import SPATIAL_POSE, LogInfo, column, validate_log
 from castigliano.model import RobotModel
-from castigliano.odometry import base_from_stance
+from castigliano.odometry import Anchors, base_and_anchors, base_from_stance
 
 FloatArray = np.ndarray
 
@@ -84,9 +84,11 @@ class SignalOptions:
             lowest sole (contact detection without flags).
         contact_hysteresis_m: it stays in contact until it is this much [m] higher still.
         contact_min_duration_s: contact or swing phases shorter than this [s] are removed.
-        pitch_crossover_hz: when the base is rebuilt from the stance feet, fuse the IMU pitch
-            (below this frequency [Hz]) with the pitch of the stance-foot kinematics (above it),
-            ``castigliano.odometry`` (O3); ``None``: the IMU pitch alone.
+        pitch_crossover_hz: when the base is rebuilt from the stance feet and every contact has
+            a sole (a flat foot holds its orientation), fuse the IMU pitch (below this frequency
+            [Hz]) with the pitch of the stance-foot kinematics (above it), ``castigliano.odometry``
+            (O3); ``None``: the IMU pitch alone. 1 Hz: the IMU's white noise, differentiated
+            twice, was the largest error of the rebuilt base on the bench (docs/signals.md §4).
     """
 
     cutoff_hz: float | None = 6.0
@@ -102,7 +104,7 @@ class SignalOptions:
     contact_threshold_m: float = 0.01
     contact_hysteresis_m: float = 0.005
     contact_min_duration_s: float = 0.03
-    pitch_crossover_hz: float | None = None
+    pitch_crossover_hz: float | None = 1.0
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> InputError:
@@ -173,6 +175,7 @@ class Signals:
             ``contacts`` (``"flags"`` or ``"detected"``).
         notes: warnings of the validation and of the processing.
         info: the :class:`~castigliano.io.LogInfo` of the log.
+        anchors: the stance anchors of a base rebuilt from the feet (``None`` otherwise).
     """
 
     time: FloatArray
@@ -186,6 +189,7 @@ class Signals:
     sources: dict[str, str]
     notes: list[str] = field(default_factory=list)
     info: LogInfo | None = field(default=None, repr=False)
+    anchors: Anchors | None = field(default=None, repr=False)
 
     @property
     def n_samples(self) -> int:
@@ -743,6 +747,7 @@ def prepare(
     info: LogInfo | None = None,
     *,
     unencoded_positions: FloatArray | None = None,
+    anchors: Anchors | None = None,
 ) -> Signals:
     """States, contacts and row validity for every row of a log (``docs/signals.md``).
 
@@ -756,6 +761,8 @@ def prepare(
             encoder (:func:`castigliano.odometry.unencoded_joints` order), e.g. from the estimated
             deflections (:func:`castigliano.odometry.deflection_consistent_signals`); filtered and
             differentiated like measured joints. Default: the log's ``q.<joint>`` if present, else 0.
+        anchors: the stance anchors of a base rebuilt from the feet (``Signals.anchors`` of an
+            earlier call on the same log), instead of choosing them again.
 
     Raises:
         LogError: the log does not follow the schema (from :func:`validate_log`), is too short
@@ -886,9 +893,13 @@ def prepare(
             fuse = opts.pitch_crossover_hz
             if fuse is not None and fuse >= rate / 2:
                 fuse = None
-            base_pose = base_from_stance(
-                model, J, pitch, C, rate=rate, pitch_crossover_hz=fuse, filter_order=opts.filter_order
-            )
+            if fuse is not None and any(c.sole is None for c in model.contacts):
+                fuse = None  # a point foot turns freely: its kinematics say nothing of the base pitch
+                notes.append("pitch from the IMU alone: the stance-kinematics pitch needs a sole on every contact")
+            base_pose, anchors = base_and_anchors(
+                model, J, pitch, C, rate=rate, pitch_crossover_hz=fuse, filter_order=opts.filter_order,
+                anchors=anchors,
+            )  # fmt: skip
             if fuse is not None:
                 sources["pitch"] = f"imu below {fuse:g} Hz, stance kinematics above"
         base_v = differentiate(base_pose, order=1, **diff)
@@ -918,7 +929,7 @@ def prepare(
     if no_contact.any():
         notes.append(f"{int(no_contact.sum())} row(s) without contact (first: row {int(np.argmax(no_contact))})")
     valid = (flags & np.uint8(RowFlag.FILLED | RowFlag.NO_CONTACT)) == 0
-    return Signals(t.copy(), Q, QD, QDD, C, valid, flags, rate, sources, notes, info)
+    return Signals(t.copy(), Q, QD, QDD, C, valid, flags, rate, sources, notes, info, anchors)
 
 
 __all__ = [

@@ -1,0 +1,136 @@
+"""Odometry (castigliano.odometry): the base from the stance feet with the IMU/kinematics pitch
+fusion (O3), the streaming form, and the deflection fixed point (O4)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import castigliano as cg
+from castigliano.odometry import (
+    StanceOdometry,
+    base_and_anchors,
+    base_from_stance,
+    deflection_consistent_signals,
+    unencoded_joints,
+    unencoded_positions,
+)
+from castigliano.signals import SignalOptions, differentiate, lowpass, prepare
+from test_signals import walk, walk_log
+from tolerances import EXACT
+
+
+def test_fused_pitch_is_exact_on_exact_kinematics_over_two_steps(model):
+    """Feet flat and fixed while in contact: the stance-kinematics pitch is the true pitch, so the
+    fusion (O3) returns it whatever the crossover, through both handovers."""
+    t, base, J, C, _ = walk(model)
+    for fc in (0.2, 1.0, 5.0):
+        est = base_from_stance(model, J, base[:, 2], C, rate=500.0, pitch_crossover_hz=fc)
+        assert np.max(np.abs(est - base)) < 1e-9
+
+
+def test_fused_pitch_removes_the_imu_noise_from_the_accelerations(model):
+    """White IMU pitch noise (0.2 mrad) against 17-bit-like encoder noise: above the crossover the
+    kinematics carry the pitch, and the base accelerations lose most of the IMU noise."""
+    rate = 500.0
+    t, base, J, C, _ = walk(model, rate=rate)
+    rng = np.random.default_rng(0)
+    imu = base[:, 2] + rng.normal(0.0, 2e-4, t.size)
+    enc = J + rng.normal(0.0, 1.5e-5, J.shape)
+
+    def acc_error(fc: float | None) -> float:  # noise only: against the same pipeline on exact inputs
+        f = lambda x: lowpass(x, rate, 6.0)  # noqa: E731 - the signal stage's default low-pass
+        b = base_from_stance(model, f(enc), f(imu), C, rate=rate, pitch_crossover_hz=fc)
+        b0 = base_from_stance(model, f(J), f(base[:, 2]), C, rate=rate, pitch_crossover_hz=fc)
+        d = differentiate(b, rate, 2) - differentiate(b0, rate, 2)
+        return np.sqrt(np.mean(d[100:-100] ** 2, axis=0))  # (x, z, pitch)
+
+    fused, imu_only = acc_error(1.0), acc_error(None)
+    assert fused[2] < imu_only[2] / 4  # the pitch acceleration: encoder noise instead of the IMU's
+    assert np.all(fused[:2] < 1.05 * imu_only[:2])  # the position: no worse
+
+
+def test_anchors_can_be_reused_and_are_checked(model):
+    t, base, J, C, _ = walk(model)
+    b1, anchors = base_and_anchors(model, J, base[:, 2], C)
+    assert anchors.handover_rows.size == 1  # the left foot anchors until it lifts, then the right one
+    b2, same = base_and_anchors(model, J, base[:, 2], C, anchors=anchors)
+    assert same is anchors and np.array_equal(b1, b2)
+    with pytest.raises(cg.InputError) as exc:
+        base_and_anchors(model, J[:10], base[:10, 2], C[:10], anchors=anchors)
+    assert exc.value.parameter == "anchors"
+
+
+@pytest.mark.parametrize("fc", [None, 1.0])
+def test_stance_odometry_streams_the_batch_base(model, fc):
+    """One sample at a time, causal: equal to the batch form without fusion; with the fusion, the
+    causal first-order split differs from the zero-lag one by little on exact inputs."""
+    t, base, J, C, _ = walk(model, rate=200.0)
+    odo = StanceOdometry(model, rate=200.0, pitch_crossover_hz=fc)
+    out = np.array([odo.update(J[i], base[i, 2], C[i]) for i in range(t.size)])
+    if fc is None:
+        ref = base_from_stance(model, J, base[:, 2], C)
+        assert np.max(np.abs(out - ref)) < EXACT
+    else:
+        assert np.max(np.abs(out - base)) < 1e-9  # exact inputs: kinematics and IMU agree
+    odo.reset()
+    assert np.allclose(odo.update(J[0], base[0, 2], C[0])[:2], out[0, :2])
+    with pytest.raises(cg.InputError):
+        odo.update(J[0], 0.0, [True])
+    with pytest.raises(cg.InputError):
+        StanceOdometry(model, rate=100.0, pitch_crossover_hz=60.0)
+
+
+def test_unencoded_positions_follow_the_passive_spring_convention(model):
+    names = unencoded_joints(model)
+    assert names == ("left_pelvis_x", "left_pelvis_z", "right_pelvis_x", "right_pelvis_z")
+    a = np.arange(len(model.elements), dtype=float)[None] * 1e-3
+    q = unencoded_positions(model, a)
+    idx = [model.element_names.index(n) for n in names]
+    assert np.array_equal(q, -a[:, idx])  # a = -q (docs/conventions.md)
+
+
+def static_log(model: cg.RobotModel, rows: int = 300, rate: float = 200.0) -> tuple[pd.DataFrame, np.ndarray]:
+    """A step stance held still (six encoders and the IMU pitch)."""
+    from conftest import stance_q
+
+    q = stance_q(model, (0.05, 0.88, 0.03), -0.15, 0.15)
+    cols = {"time": np.arange(rows) / rate, "base.pitch": np.full(rows, q[2])}
+    for j in model.joint_names:
+        if j in unencoded_joints(model):
+            continue
+        cols[f"q.{j}"] = np.full(rows, q[3 + model.joint_index(j)])
+    return pd.DataFrame(cols), q
+
+
+def test_deflection_fixed_point_converges_to_its_own_deflections(model):
+    log, _ = static_log(model)
+    est = cg.EnergyEstimator(model, geometry="exact")
+    sig, report, last = deflection_consistent_signals(log, model, est, tol=1e-9, max_passes=8)
+    assert report.converged and 2 <= report.passes <= 8 and report.method == "energy_exact"
+    assert all(b < a for a, b in zip(report.change, report.change[1:]))  # a contraction
+    assert "converged" in str(report)
+    # the fixed point: the signals' slide positions are minus the deflections they produce
+    final = est.estimate_batch(sig.Q, sig.QD, sig.QDD, contacts=sig.contacts)
+    iq = [model.pin.joints[model.pin.getJointId(j)].idx_q for j in unencoded_joints(model)]
+    assert np.max(np.abs(sig.Q[:, iq] - unencoded_positions(model, final.deflection))) < 1e-8
+    assert np.abs(sig.Q[:, iq]).max() > 1e-4  # the slides really moved (about a millimetre)
+    assert last is not None
+
+
+def test_deflection_fixed_point_is_a_no_op_when_the_log_measures_the_base(model):
+    log, q = static_log(model)
+    log["base.x"], log["base.z"] = q[0], q[1]
+    sig, report, _ = deflection_consistent_signals(log, model, cg.EnergyEstimator(model))
+    assert report.passes == 1 and report.change == () and report.converged
+    assert np.array_equal(sig.Q, prepare(log, model).Q)
+    with pytest.raises(cg.InputError):
+        deflection_consistent_signals(log, model, cg.EnergyEstimator(model), max_passes=0)
+
+
+def test_point_feet_keep_the_imu_pitch(model, tmp_path):
+    log, _ = walk_log(model)
+    sig = prepare(log, model, SignalOptions(pitch_crossover_hz=1.0))
+    assert "pitch" in sig.sources
+    assert not any("IMU alone" in n for n in sig.notes)
