@@ -39,7 +39,7 @@ def linearized(model: cg.RobotModel, scale: float = 1.0) -> cg.RobotModel:
 
 def test_agrees_with_nlp_on_100_random_double_stances(model: cg.RobotModel) -> None:
     Q, QD, QDD = random_stances(model, 100, seed=11)
-    energy = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
+    energy = cg.EnergyEstimator(model, geometry="linear").estimate_batch(Q, QD, QDD)
     nlp = NlpEstimator(model).estimate_batch(Q, QD, QDD)
     assert np.all(energy.status & cg.Status.CONVERGED)
     assert np.all(nlp.status & cg.Status.CONVERGED)
@@ -55,7 +55,7 @@ def test_agrees_with_nlp_on_100_random_double_stances(model: cg.RobotModel) -> N
 def test_linear_springs_equal_the_closed_form(model: cg.RobotModel) -> None:
     lin = linearized(model)
     Q, QD, QDD = random_stances(lin, 20, seed=5)
-    est = cg.EnergyEstimator(lin).estimate_batch(Q, QD, QDD)
+    est = cg.EnergyEstimator(lin, geometry="linear").estimate_batch(Q, QD, QDD)
     terms = cg.Dynamics(lin).batch(Q, QD, QDD)
     C = np.diag([1.0 / e.law.k for e in lin.elements])
     eidx = lin.element_indices
@@ -75,7 +75,7 @@ def test_linear_springs_equal_the_closed_form(model: cg.RobotModel) -> None:
 def test_compatibility_holds_in_an_independent_basis(model: cg.RobotModel) -> None:
     """Castigliano's theorem: deflections produce no motion along any null-space direction."""
     Q, QD, QDD = random_stances(model, 10, seed=8)
-    est = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
+    est = cg.EnergyEstimator(model, geometry="linear").estimate_batch(Q, QD, QDD)
     terms = cg.Dynamics(model).batch(Q, QD, QDD)
     eidx = model.element_indices
     for i in range(len(Q)):
@@ -87,7 +87,7 @@ def test_compatibility_holds_in_an_independent_basis(model: cg.RobotModel) -> No
 
 def test_energy_is_minimal_along_random_null_space_directions(model: cg.RobotModel) -> None:
     Q, QD, QDD = random_stances(model, 5, seed=9)
-    est = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
+    est = cg.EnergyEstimator(model, geometry="linear").estimate_batch(Q, QD, QDD)
     terms = cg.Dynamics(model).batch(Q, QD, QDD)
     rng = np.random.default_rng(0)
     laws = [e.law for e in model.elements]
@@ -113,7 +113,7 @@ def test_energy_is_minimal_along_random_null_space_directions(model: cg.RobotMod
 
 def test_symmetric_stance_splits_equally(model: cg.RobotModel) -> None:
     rng = np.random.default_rng(2)
-    est_e = cg.EnergyEstimator(model)
+    est_e = cg.EnergyEstimator(model, geometry="linear")
     for _ in range(5):
         q = stance_q(model, (rng.uniform(-0.05, 0.05), rng.uniform(0.82, 0.95), rng.uniform(-0.1, 0.1)), 0.0, 0.0)
         # identical leg motion on both sides
@@ -138,7 +138,7 @@ def test_static_pose_balances_weight_and_gravity_torques(model: cg.RobotModel) -
             for c in model.contacts
         ]
     )
-    for est in (cg.EnergyEstimator(model), cg.PinvEstimator(model)):
+    for est in (cg.EnergyEstimator(model, geometry="linear"), cg.PinvEstimator(model)):
         e = est.estimate(q, z, z)
         w = e.wrench.ravel()
         assert e.wrench[:, 1].sum() == pytest.approx(model.weight, rel=EXACT)
@@ -154,8 +154,8 @@ def test_stiffer_leg_carries_more(model: cg.RobotModel) -> None:
     stiff = model.with_laws({f"right_{j}": scaled_law(model, f"right_{j}", 2.0) for j in ("hip", "knee", "ankle")})
     q = stance_q(model, (0.02, 0.9, 0.05), 0.0, 0.0)
     z = zeros(model)
-    same = cg.EnergyEstimator(model).estimate(q, z, z)
-    e = cg.EnergyEstimator(stiff).estimate(q, z, z)
+    same = cg.EnergyEstimator(model, geometry="linear").estimate(q, z, z)
+    e = cg.EnergyEstimator(stiff, geometry="linear").estimate(q, z, z)
     assert same.component("left", "Fz") == pytest.approx(same.component("right", "Fz"), rel=SOLVER)
     assert e.component("right", "Fz") > 1.2 * e.component("left", "Fz")
     with pytest.raises(cg.InputError, match="left_pelvis_x"):
@@ -168,8 +168,8 @@ def test_stiffer_leg_carries_more(model: cg.RobotModel) -> None:
 def test_scaling_all_stiffnesses_leaves_the_split_unchanged(model: cg.RobotModel) -> None:
     Q, QD, QDD = random_stances(model, 5, seed=4)
     # linear laws: any common factor
-    a = cg.EnergyEstimator(linearized(model)).estimate_batch(Q, QD, QDD)
-    b = cg.EnergyEstimator(linearized(model, 7.0)).estimate_batch(Q, QD, QDD)
+    a = cg.EnergyEstimator(linearized(model), geometry="linear").estimate_batch(Q, QD, QDD)
+    b = cg.EnergyEstimator(linearized(model, 7.0), geometry="linear").estimate_batch(Q, QD, QDD)
     assert rel_err(a.wrench, b.wrench) < SOLVER
     # nonlinear laws: scaling the deflection axis, f_c(a) = f(a / c), scales every deflection
     c = 2.5
@@ -182,8 +182,8 @@ def test_scaling_all_stiffnesses_leaves_the_split_unchanged(model: cg.RobotModel
         else:
             laws[e.joint] = cg.LinearLaw(e.law.k / c, e.law.k0)
     soft = model.with_laws(laws)
-    x = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
-    y = cg.EnergyEstimator(soft).estimate_batch(Q, QD, QDD)
+    x = cg.EnergyEstimator(model, geometry="linear").estimate_batch(Q, QD, QDD)
+    y = cg.EnergyEstimator(soft, geometry="linear").estimate_batch(Q, QD, QDD)
     assert rel_err(x.wrench, y.wrench) < SOLVER
     assert rel_err(y.deflection, c * x.deflection) < SOLVER
     # whereas scaling the load axis of a nonlinear law does change the split
@@ -194,7 +194,7 @@ def test_scaling_all_stiffnesses_leaves_the_split_unchanged(model: cg.RobotModel
             if isinstance(e.law, cg.CubicLaw)
         }
     )
-    s = cg.EnergyEstimator(stiff).estimate_batch(Q, QD, QDD)
+    s = cg.EnergyEstimator(stiff, geometry="linear").estimate_batch(Q, QD, QDD)
     assert rel_err(s.wrench, x.wrench) > 1e-4
 
 
@@ -228,8 +228,8 @@ def test_reference_point_invariance(model: cg.RobotModel) -> None:
     # centres of pressure are physical: moving the contact point within the sole plane keeps them
     # (the CoP lies on the horizontal plane through the contact point: keep that point on the sole)
     in_plane = _offset_contacts(model, {"left": [0.12, 0.0, 0.0], "right": [-0.06, 0.0, 0.0]})
-    a = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
-    b = cg.EnergyEstimator(in_plane).estimate_batch(Q, QD, QDD)
+    a = cg.EnergyEstimator(model, geometry="linear").estimate_batch(Q, QD, QDD)
+    b = cg.EnergyEstimator(in_plane, geometry="linear").estimate_batch(Q, QD, QDD)
     assert rel_err(b.cop, a.cop) < SOLVER
 
 
@@ -238,8 +238,8 @@ def test_length_scale_does_not_change_the_energy_solution(model: cg.RobotModel, 
     spec["model"]["length_scale"] = 0.1
     other = model_from_spec(spec)
     Q, QD, QDD = random_stances(model, 10, seed=12)
-    a = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
-    b = cg.EnergyEstimator(other).estimate_batch(Q, QD, QDD)
+    a = cg.EnergyEstimator(model, geometry="linear").estimate_batch(Q, QD, QDD)
+    b = cg.EnergyEstimator(other, geometry="linear").estimate_batch(Q, QD, QDD)
     assert rel_err(a.wrench, b.wrench) < SOLVER
 
 
@@ -249,7 +249,7 @@ def test_length_scale_does_not_change_the_energy_solution(model: cg.RobotModel, 
 def test_single_stance_is_determinate(model: cg.RobotModel) -> None:
     q = stance_q(model, (0.0, 0.9, 0.0), 0.0, 0.0)
     z = zeros(model)
-    e = cg.EnergyEstimator(model).estimate(q, z, z, contacts=["left"])
+    e = cg.EnergyEstimator(model, geometry="linear").estimate(q, z, z, contacts=["left"])
     p = cg.PinvEstimator(model).estimate(q, z, z, contacts=["left"])
     assert e.status & cg.Status.DETERMINATE and e.null_space_dim == 0 and e.iterations == 0
     assert e.component("left", "Fz") == pytest.approx(model.weight, rel=EXACT)
@@ -262,7 +262,7 @@ def test_no_contact(model: cg.RobotModel) -> None:
     q = stance_q(model, (0.0, 0.9, 0.0), 0.0, 0.0)
     z = zeros(model)
     t = cg.Dynamics(model)(q, z, z)
-    e = cg.EnergyEstimator(model).estimate(q, z, z, contacts=[])
+    e = cg.EnergyEstimator(model, geometry="linear").estimate(q, z, z, contacts=[])
     assert e.status & cg.Status.NO_CONTACT
     assert e.status & cg.Status.BASE_UNBALANCED  # nothing holds the weight
     assert not e.ok
@@ -271,7 +271,7 @@ def test_no_contact(model: cg.RobotModel) -> None:
     # in free fall the base rows vanish and the sample is consistent
     qdd = np.zeros(model.nv)
     qdd[1] = -model.gravity
-    ff = cg.EnergyEstimator(model).estimate(q, z, qdd, contacts=[])
+    ff = cg.EnergyEstimator(model, geometry="linear").estimate(q, z, qdd, contacts=[])
     assert ff.ok and ff.equilibrium_residual < 1e-9
 
 
@@ -282,14 +282,14 @@ def test_rigid_pelvis_and_stretched_legs_leave_one_direction_unresolved(model: c
     height = geometry.thigh + geometry.shank + geometry.ankle_height
     q = stance_q(rigid, (0.0, height - 1e-12, 0.0), 0.0, 0.0)
     z = zeros(model)
-    e = cg.EnergyEstimator(rigid).estimate(q, z, z)
+    e = cg.EnergyEstimator(rigid, geometry="linear").estimate(q, z, z)
     assert e.status & cg.Status.RANK_DEFICIENT
     assert e.unresolved_dim == 1 and e.null_space_dim == 3
     assert e.status & cg.Status.CONVERGED and e.ok
     # the vertical internal force is undecided: the documented rule (minimum norm) splits it equally
     assert e.component("left", "Fz") == pytest.approx(e.component("right", "Fz"), rel=SOLVER)
     # the pelvis springs resolve it in the same pose
-    full = cg.EnergyEstimator(model).estimate(stance_q(model, (0.0, height - 1e-12, 0.0)), z, z)
+    full = cg.EnergyEstimator(model, geometry="linear").estimate(stance_q(model, (0.0, height - 1e-12, 0.0)), z, z)
     assert not full.status & cg.Status.RANK_DEFICIENT and full.unresolved_dim == 0
 
 
@@ -298,7 +298,7 @@ def test_batch_matches_streaming_and_contact_changes(model: cg.RobotModel) -> No
     flags = np.ones((30, 2), dtype=bool)
     flags[10:15, 1] = False  # right foot lifted
     flags[20:22, 0] = False
-    est = cg.EnergyEstimator(model)
+    est = cg.EnergyEstimator(model, geometry="linear")
     batch = est.estimate_batch(Q, QD, QDD, contacts=flags)
     for i in range(30):
         s = est.estimate(Q[i], QD[i], QDD[i], contacts=flags[i])
@@ -313,8 +313,8 @@ def test_warm_start_saves_iterations(model: cg.RobotModel) -> None:
     from castigliano.exo2d import weight_shift
 
     _, Q, QD, QDD = weight_shift(model, duration=1.0, rate=200.0)
-    warm = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
-    cold = cg.EnergyEstimator(model, warm_start=False).estimate_batch(Q, QD, QDD)
+    warm = cg.EnergyEstimator(model, geometry="linear").estimate_batch(Q, QD, QDD)
+    cold = cg.EnergyEstimator(model, geometry="linear", warm_start=False).estimate_batch(Q, QD, QDD)
     assert rel_err(warm.wrench, cold.wrench) < SOLVER
     assert warm.iterations[1:].mean() < cold.iterations[1:].mean()
 
@@ -326,18 +326,18 @@ def test_flags_out_of_range_cop_outside_sole_and_tension(model: cg.RobotModel) -
     z = zeros(model)
     # pelvis far ahead of both feet: CoPs pushed beyond the toes
     q = stance_q(model, (0.3, 0.85, 0.0), 0.0, 0.0)
-    e = cg.EnergyEstimator(model).estimate(q, z, z)
+    e = cg.EnergyEstimator(model, geometry="linear").estimate(q, z, z)
     assert e.status & cg.Status.COP_OUTSIDE_SOLE
     assert not e.cop_inside_sole.all()
     # a violent upward acceleration overloads the springs beyond their declared range
     qdd = np.zeros(model.nv)
     qdd[1] = 200.0
-    e = cg.EnergyEstimator(model).estimate(stance_q(model, (0.0, 0.85, 0.0)), z, qdd)
+    e = cg.EnergyEstimator(model, geometry="linear").estimate(stance_q(model, (0.0, 0.85, 0.0)), z, qdd)
     assert e.status & cg.Status.OUT_OF_RANGE
     assert np.max(np.abs(e.deflection[:6])) > 0.3
     # a downward acceleration beyond g: the feet would have to pull on the ground
     qdd[1] = -15.0
-    e = cg.EnergyEstimator(model).estimate(stance_q(model, (0.0, 0.85, 0.0)), z, qdd)
+    e = cg.EnergyEstimator(model, geometry="linear").estimate(stance_q(model, (0.0, 0.85, 0.0)), z, qdd)
     assert e.status & cg.Status.TENSILE_CONTACT
     assert "TENSILE_CONTACT" in e.status_text()
 
@@ -368,7 +368,7 @@ def test_solver_properties(
     except cg.InputError:
         return
     z = zeros(m)
-    e = cg.EnergyEstimator(m).estimate(q, z, z)
+    e = cg.EnergyEstimator(m, geometry="linear").estimate(q, z, z)
     p = cg.PinvEstimator(m).estimate(q, z, z)
     assert e.status & cg.Status.CONVERGED
     assert e.compatibility_residual <= 1e-10

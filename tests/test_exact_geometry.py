@@ -45,9 +45,9 @@ def closure_error(model: cg.RobotModel, q: np.ndarray, est: cg.Estimate) -> floa
 
 def test_exact_geometry_closes_the_chain(model: cg.RobotModel) -> None:
     Q, QD, QDD = random_stances(model, 20, seed=3)
-    lin = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
+    lin = cg.EnergyEstimator(model, geometry="linear").estimate_batch(Q, QD, QDD)
     ex = cg.EnergyEstimator(model, geometry="exact").estimate_batch(Q, QD, QDD)
-    assert ex.method == "energy_exact"
+    assert ex.method == "energy"  # exact geometry is the default energy method
     assert np.array_equal(ex.ok, lin.ok)  # converged wherever the linearized solve did (the rest: tensile contacts)
     for i in range(len(Q)):
         assert closure_error(model, Q[i], ex[i]) < 1e-9  # [m]: exact closure
@@ -88,7 +88,7 @@ def test_exact_geometry_matches_an_independent_least_squares_oracle(model: cg.Ro
 def test_exact_equals_linear_in_single_stance(model: cg.RobotModel) -> None:
     Q, QD, QDD = random_stances(model, 5, seed=1)
     C = np.tile([True, False], (5, 1))
-    lin = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD, contacts=C)
+    lin = cg.EnergyEstimator(model, geometry="linear").estimate_batch(Q, QD, QDD, contacts=C)
     ex = cg.EnergyEstimator(model, geometry="exact").estimate_batch(Q, QD, QDD, contacts=C)
     assert np.array_equal(ex.wrench, lin.wrench)
 
@@ -100,7 +100,7 @@ def test_the_correction_is_second_order_in_the_deflections(model: cg.RobotModel)
     diffs = []
     for f in (1.0, 10.0):
         m = perturbed_model(model, scale_laws(f, lambda j: True))
-        lin = cg.EnergyEstimator(m).estimate(q, z, z)
+        lin = cg.EnergyEstimator(m, geometry="linear").estimate(q, z, z)
         ex = cg.EnergyEstimator(m, geometry="exact").estimate(q, z, z)
         diffs.append(np.abs(ex.wrench - lin.wrench).max())
     assert 5.0 < diffs[0] / diffs[1] < 20.0
@@ -143,9 +143,23 @@ def test_exact_geometry_streams_like_its_batch_and_warm_starts_the_closure(model
     for i in range(len(Q)):
         r = stream.step(Q[i], QD[i], QDD[i])
         iters.append(stream.geometry_iterations)
-        assert r.method == "energy_exact" and closure_error(model, Q[i], r) < 1e-9
+        assert r.method == "energy" and closure_error(model, Q[i], r) < 1e-9
         # the same computation, sample after sample: the stream carries the gap like the batch
         assert np.abs(r.wrench - batch.wrench[i]).max() <= 1e-9 * np.abs(batch.wrench[i]).max()
     single = cg.EnergyEstimator(model, geometry="exact").estimate(Q[-1], QD[-1], QDD[-1])
     assert closure_error(model, Q[-1], single) < 1e-9
     assert cold >= 4 and max(iters[1:]) < cold  # warm-started from the previous sample's gap
+
+
+def test_method_names_of_the_energy_estimators(model: cg.RobotModel) -> None:
+    from castigliano.estimators.base import METHOD_NAMES
+
+    assert cg.EnergyEstimator(model).geometry == "exact"  # the default
+    for name, geometry in (("energy", "exact"), ("energy_exact", "exact"), ("energy_linear", "linear")):
+        est = cg.make_estimator(name, model)
+        assert est.geometry == geometry and est.method == name and name in METHOD_NAMES
+        q = stance_q(model, (0.05, 0.88, 0.03), -0.15, 0.15)
+        assert est.estimate(q, np.zeros(model.nv), np.zeros(model.nv)).method == name
+    with pytest.raises(cg.InputError) as exc:
+        cg.make_estimator("energy_quadratic", model)
+    assert exc.value.parameter == "method" and "energy_linear" in str(exc.value)

@@ -106,9 +106,9 @@ def static_log(model: cg.RobotModel, rows: int = 300, rate: float = 200.0) -> tu
 
 def test_deflection_fixed_point_converges_to_its_own_deflections(model):
     log, _ = static_log(model)
-    est = cg.EnergyEstimator(model, geometry="exact")
+    est = cg.EnergyEstimator(model)  # exact geometry, the default
     sig, report, last = deflection_consistent_signals(log, model, est, tol=1e-9, max_passes=8)
-    assert report.converged and 2 <= report.passes <= 8 and report.method == "energy_exact"
+    assert report.converged and 2 <= report.passes <= 8 and report.method == "energy"
     assert all(b < a for a, b in zip(report.change, report.change[1:]))  # a contraction
     assert "converged" in str(report)
     # the fixed point: the signals' slide positions are minus the deflections they produce

@@ -125,7 +125,7 @@ def test_static_double_stance(tmp_path, pose):
     model = _model(tmp_path)
     q = stance_configuration(model, **POSES[pose])
     qd, qdd = _zeros(model)
-    est = cg.EnergyEstimator(model).estimate(q, qd, qdd)
+    est = cg.EnergyEstimator(model, geometry="linear").estimate(q, qd, qdd)
     assert cg.Status(int(est.status)) == cg.Status.CONVERGED, est.status_text()
     assert est.null_space_dim == 6 and est.unresolved_dim == 0
     assert est.wrench.shape == (2, 6)
@@ -157,10 +157,10 @@ def test_heading_and_position_invariance(tmp_path):
     kw = {"knee": 0.7, "lean": 0.05, "step": -0.1}
     q0 = stance_configuration(model, **kw)
     qd, qdd = stance_motion(model, q0, rng)  # body-frame base velocities: unchanged by the turn
-    e0 = cg.EnergyEstimator(model).estimate(q0, qd, qdd)
+    e0 = cg.EnergyEstimator(model, geometry="linear").estimate(q0, qd, qdd)
     h = 1.1
     q1 = stance_configuration(model, heading=h, position=(2.0, -0.5), **kw)
-    e1 = cg.EnergyEstimator(model).estimate(q1, qd, qdd)
+    e1 = cg.EnergyEstimator(model, geometry="linear").estimate(q1, qd, qdd)
     Rz = pin.utils.rpyToMatrix(0.0, 0.0, h)
     scale = np.max(np.abs(e0.wrench))
     for c in range(2):
@@ -177,7 +177,7 @@ def test_agrees_with_nlp_on_random_double_stance_states(tmp_path):
 
     model = _model(tmp_path)
     rng = np.random.default_rng(20240613)
-    energy = cg.EnergyEstimator(model)
+    energy = cg.EnergyEstimator(model, geometry="linear")
     nlp = NlpEstimator(model)
     worst = 0.0
     n_states = 24
@@ -210,7 +210,7 @@ def test_agrees_with_nlp_on_random_double_stance_states(tmp_path):
 # -- symmetry and stiffness --------------------------------------------------------------------
 def test_symmetric_stance_gives_mirror_symmetric_wrenches(tmp_path):
     model = _model(tmp_path)
-    est = cg.EnergyEstimator(model)
+    est = cg.EnergyEstimator(model, geometry="linear")
     rng = np.random.default_rng(3)
     W = model.weight
     for knee, pitch in ((0.6, 0.0), (1.0, 0.1)):
@@ -241,7 +241,7 @@ def test_stiffer_right_leg_carries_more_load(tmp_path):
         model = _model(tmp_path / f"s{scale}", stiffness_scale_right=scale)
         W = model.weight
         q = stance_configuration(model, knee=0.8)
-        e = cg.EnergyEstimator(model).estimate(q, *_zeros(model))
+        e = cg.EnergyEstimator(model, geometry="linear").estimate(q, *_zeros(model))
         assert cg.Status(int(e.status)) == cg.Status.CONVERGED
         assert e.wrench[:, 2].sum() == pytest.approx(W, rel=1e-9)
         _check_equations_of_motion(model, q, *_zeros(model), e)
@@ -253,7 +253,7 @@ def test_stiffer_right_leg_carries_more_load(tmp_path):
     model = _model(tmp_path / "deep", stiffness_scale_right=2.0)
     shift = []
     for knee in (0.3, 0.6, 1.0):
-        e = cg.EnergyEstimator(model).estimate(stance_configuration(model, knee=knee), *_zeros(model))
+        e = cg.EnergyEstimator(model, geometry="linear").estimate(stance_configuration(model, knee=knee), *_zeros(model))
         shift.append(e.wrench[1, 2] - e.wrench[0, 2])
     assert 0 < shift[0] < shift[1] < shift[2]
 
@@ -263,7 +263,7 @@ def test_straight_legs_split_the_weight_by_statics(tmp_path):
     springs only see the roll moments Mx; the energy minimum has Mx = 0 at both feet and the
     vertical split is the statically determinate one (equal), whatever the stiffnesses."""
     model = _model(tmp_path, stiffness_scale_right=2.0)
-    e = cg.EnergyEstimator(model).estimate(stance_configuration(model, knee=0.0), *_zeros(model))
+    e = cg.EnergyEstimator(model, geometry="linear").estimate(stance_configuration(model, knee=0.0), *_zeros(model))
     assert e.status & cg.Status.CONVERGED and e.null_space_dim == 6
     W = model.weight
     np.testing.assert_allclose(e.wrench[:, 2], [W / 2, W / 2], rtol=1e-9)
@@ -277,7 +277,7 @@ def test_linear_laws_mirror_of_inverse_stiffness_ratio(tmp_path):
     for scale in (2.0, 0.5):
         model = _model(tmp_path / f"s{scale}", stiffness_scale_right=scale, law="linear")
         q = stance_configuration(model, knee=0.8)
-        e[scale] = cg.EnergyEstimator(model).estimate(q, *_zeros(model))
+        e[scale] = cg.EnergyEstimator(model, geometry="linear").estimate(q, *_zeros(model))
     W = model.weight
     np.testing.assert_allclose(e[2.0].wrench[1], MIRROR_WRENCH * e[0.5].wrench[0], atol=1e-9 * W)
     np.testing.assert_allclose(e[2.0].wrench[0], MIRROR_WRENCH * e[0.5].wrench[1], atol=1e-9 * W)
@@ -287,7 +287,7 @@ def test_linear_laws_mirror_of_inverse_stiffness_ratio(tmp_path):
 def test_single_support_is_determinate(tmp_path):
     model = _model(tmp_path)
     W = model.weight
-    est = cg.EnergyEstimator(model)
+    est = cg.EnergyEstimator(model, geometry="linear")
     # leaning over the left foot: the centre of mass is above the left sole
     q = stance_configuration(model, knee=0.6, lean=-0.15)
     qd, qdd = _zeros(model)
@@ -327,9 +327,9 @@ def test_batch_equals_streaming(tmp_path):
     active = np.ones((S, 2), dtype=bool)
     active[5:8, 1] = False  # right foot lifted
     active[12, 0] = False  # left foot lifted
-    batch = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD, contacts=active)
+    batch = cg.EnergyEstimator(model, geometry="linear").estimate_batch(Q, QD, QDD, contacts=active)
     assert len(batch) == S and batch.wrench.shape == (S, 2, 6)
-    stream = cg.EnergyEstimator(model)
+    stream = cg.EnergyEstimator(model, geometry="linear")
     W = model.weight
     for i in range(S):
         names = [c for c, a in zip(model.contact_names, active[i]) if a]

@@ -97,8 +97,8 @@ def estimate(
     output: Path = typer.Option(..., "--output", "-o", help="estimate table (.parquet, .csv or .csv.gz)"),
     method: str = typer.Option(
         "all",
-        help="energy | energy_exact (exact geometry, ~300 us/sample) | pinv | nlp | all (= energy,pinv), "
-        "or a comma-separated list, e.g. energy,energy_exact,pinv",
+        help="energy (exact geometry) | energy_linear (linearized compatibility) | energy_exact (= energy) | "
+        "pinv | nlp | all (= energy,pinv), or a comma-separated list, e.g. energy,energy_linear,pinv",
     ),
     cutoff: float | None = typer.Option(None, help="low-pass cutoff of the encoder signals [Hz] (default: see docs)"),
     odometry: bool = typer.Option(

@@ -50,15 +50,18 @@ class EstimateRun:
 
 
 def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:
-    """``"energy"``, ``"energy_exact"``, ``"pinv"``, ``"nlp"``, ``"all"`` (= energy, pinv) or a
-    comma-separated list / sequence of those."""
+    """``"energy"`` (exact geometry), ``"energy_linear"``, ``"energy_exact"`` (= energy, under its
+    old name), ``"pinv"``, ``"nlp"``, ``"all"`` (= energy, pinv) or a comma-separated list /
+    sequence of those."""
+    from castigliano.estimators.base import METHOD_NAMES
+
     items = [m.strip() for m in methods.split(",")] if isinstance(methods, str) else [str(m) for m in methods]
     out: list[str] = []
     for m in items:
         for name in METHODS if m == "all" else (m,):
-            if name not in (*METHODS, "energy_exact", "nlp"):
+            if name not in METHOD_NAMES:
                 raise InputError(
-                    f"unknown method {name!r}; use energy, energy_exact, pinv, nlp or all", parameter="method"
+                    f"unknown method {name!r}; use {', '.join(METHOD_NAMES)} or all", parameter="method"
                 )
             if name not in out:
                 out.append(name)

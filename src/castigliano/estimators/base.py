@@ -424,14 +424,16 @@ class EnergyEstimator(Estimator):
     stationarity conditions ``B^T a(l) = 0`` are the compatibility equations.
 
     Args:
-        geometry: ``"linear"`` (default): compatibility linearized at the measured pose — the
-            deflections move the feet by ``J u = 0`` to first order; exact to ``O(a^2)``.
-            ``"exact"``: the motor-side configuration ``q_m = q (+) u`` (SEA joints at
+        geometry: ``"exact"`` (default): the motor-side configuration ``q_m = q (+) u`` (SEA joints at
             ``q + a``, passive springs at rest, base and passive joints free) places every
             active contact frame exactly where it is at ``q``; solved by fixed-point iterations
             on the closure gap ``c = J u - r(u)`` inside the compiled kernel (one solve and one
-            compiled forward-kinematics pass per iteration, docs/design.md (G1)-(G3)); streams
-            like the linear one, the gap warm-started from the previous sample.
+            compiled forward-kinematics pass per iteration, docs/design.md (G1)-(G3)); streams,
+            the gap warm-started from the previous samples (``make bench``: ~1.3x the linear
+            step). ``"linear"`` (method ``energy_linear``): compatibility linearized at the
+            measured pose — the deflections move the feet by ``J u = 0`` to first order; exact
+            to ``O(a^2)`` (~2 mm of foot motion at 6° of knee deflection: a vertical-split bias
+            of a few N on exo2d, docs/results.md).
         geometry_tol: [m, rad] stop when the closure gap changes by less than this (1 nm). The
             iterations converge linearly with a rate of about the largest deflection [rad]
             (~0.1 on exo2d: 5-9 iterations from zero, 1-3 warm-started at 1 kHz).
@@ -452,7 +454,7 @@ class EnergyEstimator(Estimator):
         self,
         model: RobotModel,
         *,
-        geometry: str = "linear",
+        geometry: str = "exact",
         geometry_tol: float = 1e-9,
         geometry_max_iter: int = 25,
         **options: Any,
@@ -467,8 +469,8 @@ class EnergyEstimator(Estimator):
         self.geometry = geometry
         self.geometry_tol = float(geometry_tol)
         self.geometry_max_iter = int(geometry_max_iter)
-        if geometry == "exact":
-            self.method = "energy_exact"
+        if geometry == "linear":
+            self.method = "energy_linear"
         super().__init__(model, **options)
         self.geometry_iterations = 0  # largest fixed-point iterations of a sample in the last call
 
@@ -487,21 +489,27 @@ class EnergyEstimator(Estimator):
 
 
 ESTIMATORS: dict[str, type[Estimator]] = {"pinv": PinvEstimator, "energy": EnergyEstimator}
+#: every name :func:`make_estimator` takes
+METHOD_NAMES = ("energy", "energy_linear", "energy_exact", "pinv", "nlp")
 
 
 def make_estimator(method: str, model: RobotModel, **options: object) -> Estimator:
-    """An estimator by name: ``"energy"``, ``"energy_exact"`` (exact geometry), ``"pinv"`` or
-    ``"nlp"`` (needs the ``nlp`` extra)."""
+    """An estimator by name: ``"energy"`` (exact geometry, the default), ``"energy_linear"``
+    (linearized compatibility), ``"energy_exact"`` (exact geometry under that name, for scripts
+    that asked for it before it became the default), ``"pinv"`` or ``"nlp"`` (needs the ``nlp``
+    extra)."""
     if method == "nlp":
         from castigliano.estimators.nlp import NlpEstimator
 
         return NlpEstimator(model, **options)  # type: ignore[arg-type]
-    if method == "energy_exact":
+    if method in ("energy_exact", "energy_linear"):
         if "geometry" in options:
-            raise InputError("'energy_exact' sets geometry='exact'; do not pass geometry", parameter="geometry")
-        return EnergyEstimator(model, geometry="exact", **options)  # type: ignore[arg-type]
+            raise InputError(f"{method!r} sets the geometry; do not pass geometry", parameter="geometry")
+        est = EnergyEstimator(model, geometry=method.removeprefix("energy_"), **options)  # type: ignore[arg-type]
+        if method == "energy_exact":  # results (and table columns) under the name asked for
+            est.method = method
+            est._labels = EstimateLabels.for_model(model, method)
+        return est
     if method not in ESTIMATORS:
-        raise InputError(
-            f"unknown method {method!r}; use 'energy', 'energy_exact', 'pinv' or 'nlp'", parameter="method"
-        )
+        raise InputError(f"unknown method {method!r}; use {', '.join(METHOD_NAMES)}", parameter="method")
     return ESTIMATORS[method](model, **options)  # type: ignore[arg-type]
