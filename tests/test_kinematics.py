@@ -21,7 +21,7 @@ from biped import write_biped
 from castigliano.errors import ModelError, UnknownNameError
 from castigliano.estimators import _kinematics as K
 from castigliano.kinematics import KinematicTree, log3
-from tolerances import EXACT, rel_err
+from tolerances import EXACT, FD, rel_err
 
 # -- models -------------------------------------------------------------------------------------
 _CHAIN = [  # (joint type, axis, xyz, rpy)
@@ -320,3 +320,69 @@ def test_print_cost_per_evaluation(model: cg.RobotModel, biped: cg.RobotModel) -
         print(
             f"\n{m.name}: compiled contact_displacement {np.median(runs) * 1e9:.0f} ns per evaluation (in a compiled loop)"
         )
+
+
+# -- frame Jacobians ----------------------------------------------------------------------------
+_ROW_SETS = [(0, 1, 2, 3, 4, 5), (0, 2, 4), (5, 1)]
+
+
+def test_frame_jacobians_match_pinocchio(case: tuple[pin.Model, list[str]]) -> None:
+    """``LOCAL_WORLD_ALIGNED`` Jacobians and ``oMf`` against ``getFrameJacobian`` at random
+    configurations, for the full rows, the planar rows and an arbitrary subset in another order."""
+    pm, frames = case
+    tree = KinematicTree.from_pinocchio(pm, frames)
+    data = pm.createData()
+    fids = [pm.getFrameId(f) for f in frames]
+    Q, _ = _random_states(pm, 200, seed=9, v_scale=1.0)
+    for q in Q:
+        pin.computeJointJacobians(pm, data, q)
+        pin.updateFramePlacements(pm, data)
+        full = [pin.getFrameJacobian(pm, data, fid, pin.LOCAL_WORLD_ALIGNED) for fid in fids]
+        for rows in _ROW_SETS:
+            jac, pos, rot = tree.frame_jacobians(q, rows)
+            expected = np.vstack([J[list(rows)] for J in full])
+            assert np.max(np.abs(jac - expected)) <= EXACT * max(1.0, np.max(np.abs(expected)))
+            for i, fid in enumerate(fids):
+                assert rel_err(pos[i], data.oMf[fid].translation) <= EXACT
+                assert np.max(np.abs(rot[i] - data.oMf[fid].rotation)) <= EXACT
+
+
+def test_frame_jacobians_match_finite_differences_of_the_compiled_kinematics(
+    case: tuple[pin.Model, list[str]],
+) -> None:
+    """Column i = d/dh [p_f(q (+) h e_i);  log3(R_f(q (+) h e_i) R_f(q)^T)] at h = 0 (central
+    differences of the compiled integrate + frame placements: independent of Pinocchio)."""
+    pm, frames = case
+    tree = KinematicTree.from_pinocchio(pm, frames)
+    Q, _ = _random_states(pm, 10, seed=10, v_scale=1.0)
+    h = 1e-6
+    for q in Q:
+        jac, _, _ = tree.frame_jacobians(q)
+        fd = np.zeros_like(jac)
+        for i in range(pm.nv):
+            dv = np.zeros(pm.nv)
+            dv[i] = h
+            p_plus, r_plus = tree.frame_placements(tree.integrate(q, dv))
+            p_minus, r_minus = tree.frame_placements(tree.integrate(q, -dv))
+            for f in range(len(frames)):
+                fd[6 * f : 6 * f + 3, i] = (p_plus[f] - p_minus[f]) / (2 * h)
+                fd[6 * f + 3 : 6 * f + 6, i] = log3(r_plus[f] @ r_minus[f].T) / (2 * h)
+        assert rel_err(jac, fd) <= FD
+
+
+def test_frame_jacobians_batch_equals_single(biped: cg.RobotModel) -> None:
+    tree = KinematicTree.from_robot(biped)
+    Q, _ = _random_states(biped.pin, 30, seed=11, v_scale=1.0)
+    k, rows = tree.n_frames, np.arange(6, dtype=np.int64)
+    JAC, POS, ROT = np.full((len(Q), 6 * k, biped.nv), np.nan), np.empty((len(Q), k, 3)), np.empty((len(Q), k, 3, 3))
+    K.frame_jacobians_batch(tree.arrays, Q, np.arange(k, dtype=np.int64), rows, JAC, POS, ROT, tree.work())
+    for s, q in enumerate(Q):
+        jac, pos, rot = tree.frame_jacobians(q)
+        np.testing.assert_array_equal(JAC[s], jac)
+        np.testing.assert_array_equal(POS[s], pos)
+        np.testing.assert_array_equal(ROT[s], rot)
+
+
+def test_frame_jacobian_rows_out_of_range(model: cg.RobotModel) -> None:
+    with pytest.raises(ModelError, match="Jacobian rows"):
+        KinematicTree.from_robot(model).frame_jacobians(model.neutral(), (0, 6))

@@ -7,6 +7,9 @@ compiled code); the compiled functions are in :mod:`castigliano.estimators._kine
 * ``integrate(tree, q, v, q_out)`` -- ``pin.integrate`` (``q (+) v``);
 * ``forward_kinematics(tree, q, oMi)`` -- every joint's world placement ``[R | p]``;
 * ``frame_placements(tree, q, frames_idx, pos_out, rot_out, oMi)`` -- ``data.oMf`` of the frames;
+* ``frame_jacobians(tree, q, frames_idx, rows, jac_out, pos_out, rot_out, oMi)`` -- ``data.oMf``
+  and the rows ``rows`` of each frame's ``LOCAL_WORLD_ALIGNED`` Jacobian (``pin.getFrameJacobian``),
+  stacked; ``frame_jacobians_batch`` over samples (what :class:`~castigliano.Dynamics` calls);
 * ``contact_displacement(tree, q, v, frames_idx, pos_ref, rot_ref, out, q_work, oMi)`` --
   ``[p(q (+) v) - p_ref;  log3(R(q (+) v) R_ref^T)]`` per frame;
 * ``log3(R, out)`` -- ``pin.log3``.
@@ -234,6 +237,24 @@ class KinematicTree:
         pos, rot = np.empty((idx.size, 3)), np.empty((idx.size, 3, 3))
         _k.frame_placements(self.arrays, np.ascontiguousarray(q, dtype=float), idx, pos, rot, self.work())
         return pos, rot
+
+    def frame_jacobians(
+        self,
+        q: np.ndarray,
+        rows: Sequence[int] = (0, 1, 2, 3, 4, 5),
+        frames_idx: Sequence[int] | np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``LOCAL_WORLD_ALIGNED`` frame Jacobians at ``q``: ``(k * len(rows), nv)``, the rows
+        ``rows`` (0-2 linear [m/s per unit v], 3-5 angular [rad/s per unit v]) of each frame in
+        turn; with the world positions ``(k, 3)`` [m] and rotations ``(k, 3, 3)``."""
+        idx = self._frames(frames_idx)
+        r = np.asarray(rows, dtype=np.int64).reshape(-1)
+        if r.size == 0 or r.min() < 0 or r.max() > 5:
+            raise ModelError(f"Jacobian rows must be in [0, 6), got {r.tolist()}", parameter="rows")
+        jac = np.empty((idx.size * r.size, self.nv))
+        pos, rot = np.empty((idx.size, 3)), np.empty((idx.size, 3, 3))
+        _k.frame_jacobians(self.arrays, np.ascontiguousarray(q, dtype=float), idx, r, jac, pos, rot, self.work())
+        return jac, pos, rot
 
     def contact_displacement(
         self,

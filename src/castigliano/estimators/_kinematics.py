@@ -329,3 +329,100 @@ def contact_displacement_batch(tree, Q, V, frames_idx, POS_REF, ROT_REF, OUT, q_
     ``ROT_REF (S, k, 3, 3)`` into ``OUT (S, k, 6)`` (benchmarks, tests)."""
     for s in range(Q.shape[0]):
         contact_displacement(tree, Q[s], V[s], frames_idx, POS_REF[s], ROT_REF[s], OUT[s], q_work, oMi)
+
+
+@njit(cache=True)
+def frame_jacobians(tree, q, frames_idx, rows, jac_out, pos_out, rot_out, oMi):  # pragma: no cover - compiled
+    """Placements and ``LOCAL_WORLD_ALIGNED`` Jacobians of frames ``frames_idx`` at ``q``.
+
+    ``pos_out[i] (3,)`` [m], ``rot_out[i] (3, 3)`` as :func:`frame_placements` (``data.oMf``);
+    ``jac_out (k * m, nv)`` stacks, per frame ``i``, the rows ``rows (m,)`` (0-2 linear, 3-5
+    angular) of its 6 x nv frame Jacobian ``J_f`` in world-aligned axes at the frame origin
+    ``p_f``: ``J_f v = [velocity of p_f; angular velocity]``, both in world axes
+    (``pin.getFrameJacobian(model, data, fid, LOCAL_WORLD_ALIGNED)``). Column ``idx_v`` of each
+    elementary joint ``j`` on the path from the frame to the root, with ``R_j, p_j = oMi[j]``:
+
+        revolute (bounded or not)   w = R_j a:   [w x (p_f - p_j);  w]
+        prismatic                   [R_j a;  0]
+        free flyer, k = 0..2        [R_j e_k;  0]          (Pinocchio's local v = (v_lin, w))
+                    k = 3..5        [(R_j e_k) x (p_f - p_j);  R_j e_k]
+
+    and zero for the joints that do not move the frame. Allocation-free; work ``oMi (n, 3, 4)``.
+    """
+    forward_kinematics(tree, q, oMi)
+    frame_jacobians_from_placements(tree, oMi, frames_idx, rows, jac_out, pos_out, rot_out)
+
+
+@njit(cache=True)
+def frame_jacobians_from_placements(tree, oMi, frames_idx, rows, jac_out, pos_out, rot_out):  # pragma: no cover
+    """:func:`frame_jacobians` given the joint placements ``oMi`` of :func:`forward_kinematics`."""
+    jidx, jaxis, fj = tree[0], tree[2], tree[3]
+    m = rows.shape[0]
+    nv = jac_out.shape[1]
+    for i in range(frames_idx.shape[0]):
+        f = frames_idx[i]
+        for r in range(3):
+            c0, c1, c2, p = _frame(tree, oMi, f, r)
+            rot_out[i, r, 0] = c0
+            rot_out[i, r, 1] = c1
+            rot_out[i, r, 2] = c2
+            pos_out[i, r] = p
+        px, py, pz = pos_out[i, 0], pos_out[i, 1], pos_out[i, 2]
+        r0 = i * m
+        for r in range(m):
+            for c in range(nv):
+                jac_out[r0 + r, c] = 0.0
+        j = fj[f]
+        while j >= 0:
+            typ = jidx[j, 1]
+            iv = jidx[j, 3]
+            if typ == FREEFLYER:
+                dx, dy, dz = px - oMi[j, 0, 3], py - oMi[j, 1, 3], pz - oMi[j, 2, 3]
+                for k in range(3):
+                    ex, ey, ez = oMi[j, 0, k], oMi[j, 1, k], oMi[j, 2, k]
+                    _put_column(jac_out, r0, rows, iv + k, ex, ey, ez, 0.0, 0.0, 0.0)
+                    _put_column(
+                        jac_out, r0, rows, iv + 3 + k,
+                        ey * dz - ez * dy, ez * dx - ex * dz, ex * dy - ey * dx, ex, ey, ez,
+                    )  # fmt: skip
+            else:
+                ax, ay, az = jaxis[j, 0], jaxis[j, 1], jaxis[j, 2]
+                wx = oMi[j, 0, 0] * ax + oMi[j, 0, 1] * ay + oMi[j, 0, 2] * az
+                wy = oMi[j, 1, 0] * ax + oMi[j, 1, 1] * ay + oMi[j, 1, 2] * az
+                wz = oMi[j, 2, 0] * ax + oMi[j, 2, 1] * ay + oMi[j, 2, 2] * az
+                if typ == PRISMATIC:
+                    _put_column(jac_out, r0, rows, iv, wx, wy, wz, 0.0, 0.0, 0.0)
+                else:  # REVOLUTE, REVOLUTE_UNBOUNDED
+                    dx, dy, dz = px - oMi[j, 0, 3], py - oMi[j, 1, 3], pz - oMi[j, 2, 3]
+                    _put_column(
+                        jac_out, r0, rows, iv, wy * dz - wz * dy, wz * dx - wx * dz, wx * dy - wy * dx, wx, wy, wz
+                    )
+            j = jidx[j, 0]
+
+
+@njit(cache=True, inline="always")
+def _put_column(jac_out, r0, rows, col, v0, v1, v2, w0, w1, w2):  # pragma: no cover - compiled
+    """``jac_out[r0 + r, col] = [v; w][rows[r]]`` for every kept row ``r``."""
+    for r in range(rows.shape[0]):
+        k = rows[r]
+        if k == 0:
+            x = v0
+        elif k == 1:
+            x = v1
+        elif k == 2:
+            x = v2
+        elif k == 3:
+            x = w0
+        elif k == 4:
+            x = w1
+        else:
+            x = w2
+        jac_out[r0 + r, col] = x
+
+
+@njit(cache=True)
+def frame_jacobians_batch(tree, Q, frames_idx, rows, JAC, POS, ROT, oMi):  # pragma: no cover - compiled
+    """:func:`frame_jacobians` over samples ``Q (S, nq)`` into ``JAC (S, k * m, nv)``, ``POS (S, k, 3)``,
+    ``ROT (S, k, 3, 3)``."""
+    for s in range(Q.shape[0]):
+        frame_jacobians(tree, Q[s], frames_idx, rows, JAC[s], POS[s], ROT[s], oMi)
