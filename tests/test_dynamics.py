@@ -1,5 +1,5 @@
-"""Dynamics terms: contact Jacobians by finite differences, RNEA against CRBA + NLE, batches,
-bad inputs."""
+"""Dynamics terms: against a pure-Pinocchio reference (exo2d and the spatial biped), contact
+Jacobians by finite differences, RNEA against CRBA + NLE, batches, bad inputs."""
 
 from __future__ import annotations
 
@@ -8,13 +8,79 @@ import pinocchio as pin
 import pytest
 
 import castigliano as cg
+from biped import write_biped
 from conftest import random_stances
 from tolerances import EXACT, FD, rel_err
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
 @pytest.fixture(scope="module")
 def states(model: cg.RobotModel):  # type: ignore[no-untyped-def]
     return random_stances(model, 5, seed=3)
+
+
+@pytest.fixture(scope="module")
+def biped(tmp_path_factory: pytest.TempPathFactory) -> cg.RobotModel:
+    return cg.load_model(write_biped(tmp_path_factory.mktemp("biped")))
+
+
+def _pinocchio_terms(model: cg.RobotModel, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray):  # type: ignore[no-untyped-def]
+    """The reference: Pinocchio alone, own Data (RNEA, getFrameJacobian LOCAL_WORLD_ALIGNED, oMf)."""
+    data = model.pin.createData()
+    tau = pin.rnea(model.pin, data, q, qd, qdd).copy()
+    pin.computeJointJacobians(model.pin, data, q)
+    pin.updateFramePlacements(model.pin, data)
+    rows = list(model.wrench_rows)
+    jac = np.vstack([pin.getFrameJacobian(model.pin, data, c.frame_id, _LWA)[rows] for c in model.contacts])
+    pos = np.array([data.oMf[c.frame_id].translation for c in model.contacts])
+    rot = np.array([data.oMf[c.frame_id].rotation for c in model.contacts])
+    return tau, jac, pos, rot
+
+
+def _biped_states(model: cg.RobotModel, n: int, seed: int):  # type: ignore[no-untyped-def]
+    """Random configurations (any base orientation), velocities and accelerations."""
+    rng = np.random.default_rng(seed)
+    pin.seed(seed)
+    Q = np.array(
+        [pin.randomConfiguration(model.pin, -np.full(model.nq, 2.0), np.full(model.nq, 2.0)) for _ in range(n)]
+    )
+    return Q, rng.normal(0, 1.0, (n, model.nv)), rng.normal(0, 3.0, (n, model.nv))
+
+
+@pytest.mark.parametrize("which", ["exo2d", "biped"])
+def test_terms_match_the_pinocchio_reference(model: cg.RobotModel, biped: cg.RobotModel, which: str) -> None:
+    """tau, J, contact placements of __call__, batch (one compiled call; in progress chunks) and
+    the Pinocchio fallback path against the pure-Pinocchio reference, to round-off."""
+    m = model if which == "exo2d" else biped
+    Q, QD, QDD = random_stances(m, 40, seed=4) if which == "exo2d" else _biped_states(m, 40, seed=4)
+    dyn = cg.Dynamics(m)
+    assert dyn.tree is not None  # the compiled kinematics are in use
+    seen: list[int] = []
+    dyn.PROGRESS_EVERY = 7  # type: ignore[misc]  # chunks that do not divide the batch
+    batches = [dyn.batch(Q, QD, QDD), dyn.batch(Q, QD, QDD, progress=seen.append)]
+    assert seen == []  # 40 samples: no multiple of 1000 reached
+    k, dim = len(m.contacts), m.wrench_dim
+    fallback = [np.empty(m.nv), np.empty((k * dim, m.nv)), np.empty((k, 3)), np.empty((k, 3, 3))]
+    for i in range(len(Q)):
+        tau, jac, pos, rot = _pinocchio_terms(m, Q[i], QD[i], QDD[i])
+        dyn._eval_into_pinocchio(Q[i], QD[i], QDD[i], *fallback)
+        one = dyn(Q[i], QD[i], QDD[i])
+        for t in (one, *(b[i] for b in batches)):
+            assert rel_err(t.tau, tau) <= EXACT
+            assert np.max(np.abs(t.jacobian - jac)) <= EXACT * max(1.0, np.max(np.abs(jac)))
+            assert rel_err(t.contact_position, pos) <= EXACT
+            assert np.max(np.abs(t.contact_rotation - rot)) <= EXACT
+        for got, ref in zip(fallback, (tau, jac, pos, rot)):
+            assert np.max(np.abs(got - ref)) <= EXACT * max(1.0, np.max(np.abs(ref)))
+
+
+def test_batch_progress_every_thousand_samples(model: cg.RobotModel) -> None:
+    Q, QD, QDD = (np.repeat(x, 500, axis=0) for x in random_stances(model, 5, seed=5))
+    seen: list[int] = []
+    b = cg.Dynamics(model).batch(Q, QD, QDD, progress=seen.append)
+    assert seen == [1000, 2000]
+    np.testing.assert_array_equal(b.jacobian, cg.Dynamics(model).batch(Q, QD, QDD).jacobian)
 
 
 def test_contact_jacobian_matches_finite_differences(model: cg.RobotModel, states) -> None:  # type: ignore[no-untyped-def]

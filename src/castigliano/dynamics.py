@@ -13,19 +13,28 @@ Split into the base rows (no actuator) and the joint rows:
     joints:  tau       = tau_dyn_j - J_j^T w
 
 :class:`DynamicsTerms` holds ``tau_dyn_b, tau_dyn_j, J_b, J_j`` for one sample or, with a leading
-axis, for many samples. :class:`Dynamics` evaluates them with preallocated Pinocchio data.
+axis, for many samples. :class:`Dynamics` evaluates them: ``tau_dyn`` by Pinocchio's RNEA (the
+reference rigid-body dynamics; batches through ``pin.rneaInParallel``), the contact placements and
+Jacobians by the compiled kinematics of :mod:`castigliano.kinematics` (one compiled call per sample
+or per batch, matching ``pin.getFrameJacobian(..., LOCAL_WORLD_ALIGNED)`` and ``data.oMf`` to
+round-off). Models with joints the compiled kinematics do not support fall back to Pinocchio's
+``computeJointJacobians`` + ``getFrameJacobian`` per contact.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
 
-from castigliano.errors import InputError
+from castigliano.errors import InputError, ModelError
 from castigliano.model import RobotModel
+
+if TYPE_CHECKING:
+    from castigliano.kinematics import KinematicTree
 
 FloatArray = np.ndarray
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -137,14 +146,29 @@ def check_state(
 
 
 class Dynamics:
-    """Evaluates :class:`DynamicsTerms` with Pinocchio, reusing one ``pin.Data``.
+    """Evaluates :class:`DynamicsTerms`: Pinocchio's RNEA for ``tau_dyn = M qdd + h`` and the
+    compiled kinematics (``castigliano.estimators._kinematics.frame_jacobians``) for the
+    contact placements and the ``LOCAL_WORLD_ALIGNED`` contact Jacobians.
 
     >>> dyn = Dynamics(model)
     >>> terms = dyn(q, qd, qdd)                       # one sample
     >>> batch = dyn.batch(Q, QD, QDD)                 # (S, n) arrays
+
+    Args:
+        model: the robot.
+        threads: OpenMP threads of ``pin.rneaInParallel`` in :meth:`batch` (measured on 2 shared
+            cores: 1 thread is as fast as 2, see ``benchmarks/speed.py``).
+
+    Attributes:
+        tree: the :class:`~castigliano.kinematics.KinematicTree` of the contact frames, or
+            ``None`` when the model has a joint the compiled kinematics do not support (then the
+            Jacobians and placements come from Pinocchio, as :meth:`_eval_into_pinocchio`).
     """
 
-    def __init__(self, model: RobotModel):
+    #: samples per compiled call of :meth:`batch` when a progress callback is given
+    PROGRESS_EVERY = 1000
+
+    def __init__(self, model: RobotModel, *, threads: int = 1):
         self.model = model
         self.data = model.pin.createData()
         self._fids = [c.frame_id for c in model.contacts]
@@ -152,6 +176,26 @@ class Dynamics:
         self._rows = slice(0, 5, 2) if rows == (0, 2, 4) else slice(None) if rows == tuple(range(6)) else list(rows)
         self._dim = len(rows)
         self._nb = model.n_base
+        self._threads = int(threads)
+        if self._threads < 1:
+            raise InputError(f"must be >= 1, got {threads!r}", parameter="threads")
+        self._pool: pin.ModelPool | None = None  # built on the first batch
+        # imported here: castigliano.estimators imports this module
+        from castigliano.estimators import _kinematics
+        from castigliano.kinematics import KinematicTree
+
+        self._frame_jacobians = _kinematics.frame_jacobians
+        self._frame_jacobians_batch = _kinematics.frame_jacobians_batch
+        try:
+            self.tree: KinematicTree | None = KinematicTree.from_robot(model)
+        except ModelError:
+            self.tree = None
+            self._eval_into = self._eval_into_pinocchio  # type: ignore[method-assign]
+            return
+        self._tree_arrays = self.tree.arrays
+        self._frames_idx = np.arange(len(self._fids), dtype=np.int64)
+        self._rows_idx = np.array(rows, dtype=np.int64)
+        self._oMi = self.tree.work()
 
     def _eval_into(
         self,
@@ -163,6 +207,22 @@ class Dynamics:
         pos: FloatArray,
         rot: FloatArray,
     ) -> None:
+        """Fill ``tau (nv,)``, ``jac (k m, nv)``, ``pos (k, 3)``, ``rot (k, 3, 3)`` at one state
+        (float arrays, checked by the caller): one RNEA call and one compiled kinematics call."""
+        tau[:] = pin.rnea(self.model.pin, self.data, q, v, a)
+        self._frame_jacobians(self._tree_arrays, q, self._frames_idx, self._rows_idx, jac, pos, rot, self._oMi)
+
+    def _eval_into_pinocchio(
+        self,
+        q: FloatArray,
+        v: FloatArray,
+        a: FloatArray,
+        tau: FloatArray,
+        jac: FloatArray,
+        pos: FloatArray,
+        rot: FloatArray,
+    ) -> None:
+        """:meth:`_eval_into` through Pinocchio alone (models the compiled kinematics do not support)."""
         m, d, dim, rows = self.model.pin, self.data, self._dim, self._rows
         pin.computeJointJacobians(m, d, q)  # forward kinematics + joint Jacobians
         tau[:] = pin.rnea(m, d, q, v, a)  # RNEA does not update the world placements d.oMi
@@ -197,7 +257,10 @@ class Dynamics:
     ) -> DynamicsTerms:
         """Dynamics terms of ``S`` states (arrays ``(S, nq)``, ``(S, nv)``, ``(S, nv)``).
 
-        ``progress(n)`` is called every 1000 samples with the number done.
+        ``tau`` by ``pin.rneaInParallel`` over the batch, the Jacobians and placements by one
+        compiled call (:func:`~castigliano.estimators._kinematics.frame_jacobians_batch`); both
+        in chunks of :attr:`PROGRESS_EVERY` samples when ``progress`` is given, which is then
+        called every 1000 samples with the number done.
         """
         if check:
             Q, QD, QDD = check_state(self.model, Q, QD, QDD)
@@ -208,8 +271,27 @@ class Dynamics:
         jac = np.empty((S, k * dim, nv))
         pos = np.empty((S, k, 3))
         rot = np.empty((S, k, 3, 3))
-        for i in range(S):
-            self._eval_into(Q[i], QD[i], QDD[i], tau[i], jac[i], pos[i], rot[i])
-            if progress is not None and (i + 1) % 1000 == 0:
-                progress(i + 1)
+        if self.tree is None:
+            for i in range(S):
+                self._eval_into(Q[i], QD[i], QDD[i], tau[i], jac[i], pos[i], rot[i])
+                if progress is not None and (i + 1) % 1000 == 0:
+                    progress(i + 1)
+            return DynamicsTerms(tau, jac, pos, rot, self._nb)
+        Q, QD, QDD = (np.ascontiguousarray(x, dtype=float) for x in (Q, QD, QDD))
+        step = self.PROGRESS_EVERY if progress is not None else max(S, 1)
+        for i0 in range(0, S, step):
+            sl = slice(i0, min(i0 + step, S))
+            self._rnea_batch(Q[sl], QD[sl], QDD[sl], tau[sl])
+            self._frame_jacobians_batch(
+                self._tree_arrays, Q[sl], self._frames_idx, self._rows_idx, jac[sl], pos[sl], rot[sl], self._oMi
+            )
+            if progress is not None and sl.stop % 1000 == 0:
+                progress(sl.stop)
         return DynamicsTerms(tau, jac, pos, rot, self._nb)
+
+    def _rnea_batch(self, Q: FloatArray, QD: FloatArray, QDD: FloatArray, tau: FloatArray) -> None:
+        """``tau[i] = rnea(Q[i], QD[i], QDD[i])`` for C-contiguous ``(S, n)`` arrays, by
+        ``pin.rneaInParallel`` on the transposed (column-per-sample, Fortran-ordered: no copy) views."""
+        if self._pool is None:
+            self._pool = pin.ModelPool(self.model.pin, self._threads)
+        pin.rneaInParallel(self._threads, self._pool, Q.T, QD.T, QDD.T, tau.T)
