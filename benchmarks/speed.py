@@ -228,6 +228,8 @@ class Breakdown:
 
 def wrap_stages(bd: Breakdown, est: cg.Estimator) -> None:
     """Timers on the estimator's front end, the dynamics, the compiled calls and the result assembly."""
+    import pinocchio as pin
+
     from castigliano import dynamics as D
     from castigliano import results as R
     from castigliano.estimators import _kernel as K
@@ -238,7 +240,9 @@ def wrap_stages(bd: Breakdown, est: cg.Estimator) -> None:
     bd.wrap("step", "Stream.step", getattr(B, "Stream", None), "step")
     bd.wrap("check", "check_state", B, "check_state")
     bd.wrap("dyn", "Dynamics.__call__", D.Dynamics, "__call__")
-    bd.wrap("eval", "Dynamics._eval_into (Pinocchio)", est.dynamics, "_eval_into")
+    bd.wrap("eval", "Dynamics._eval_into", est.dynamics, "_eval_into")
+    bd.wrap("rnea", "pin.rnea", pin, "rnea")
+    bd.wrap("fjac", "frame_jacobians (numba call)", est.dynamics, "_frame_jacobians")  # older versions: absent
     bd.wrap("active", "_active", est, "_active")
     bd.wrap("_solve", "_solve", est, "_solve")
     bd.wrap("rows", "_rows", est, "_rows")

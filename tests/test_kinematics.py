@@ -386,3 +386,17 @@ def test_frame_jacobians_batch_equals_single(biped: cg.RobotModel) -> None:
 def test_frame_jacobian_rows_out_of_range(model: cg.RobotModel) -> None:
     with pytest.raises(ModelError, match="Jacobian rows"):
         KinematicTree.from_robot(model).frame_jacobians(model.neutral(), (0, 6))
+
+
+def test_packed_frame_jacobians_equal_the_tuple_form(case: tuple[pin.Model, list[str]]) -> None:
+    """The streaming form (two flat arrays) gives the same bits, for a frame subset and row subset."""
+    pm, frames = case
+    tree = KinematicTree.from_pinocchio(pm, frames)
+    ints, floats = tree.packed((0, 2, 4), [len(frames) - 1, 0])
+    Q, _ = _random_states(pm, 20, seed=12, v_scale=1.0)
+    for q in Q:
+        jac, pos, rot = np.empty((6, pm.nv)), np.empty((2, 3)), np.empty((2, 3, 3))
+        K.frame_jacobians_packed(ints, floats, q, jac, pos, rot)
+        expected = tree.frame_jacobians(q, (0, 2, 4), [len(frames) - 1, 0])
+        for got, ref in zip((jac, pos, rot), expected):
+            np.testing.assert_array_equal(got, ref)

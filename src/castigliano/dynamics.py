@@ -147,8 +147,9 @@ def check_state(
 
 class Dynamics:
     """Evaluates :class:`DynamicsTerms`: Pinocchio's RNEA for ``tau_dyn = M qdd + h`` and the
-    compiled kinematics (``castigliano.estimators._kinematics.frame_jacobians``) for the
-    contact placements and the ``LOCAL_WORLD_ALIGNED`` contact Jacobians.
+    compiled kinematics (``castigliano.estimators._kinematics.frame_jacobians``; per sample its
+    packed-argument form ``frame_jacobians_packed``) for the contact placements and the
+    ``LOCAL_WORLD_ALIGNED`` contact Jacobians.
 
     >>> dyn = Dynamics(model)
     >>> terms = dyn(q, qd, qdd)                       # one sample
@@ -184,7 +185,7 @@ class Dynamics:
         from castigliano.estimators import _kinematics
         from castigliano.kinematics import KinematicTree
 
-        self._frame_jacobians = _kinematics.frame_jacobians
+        self._frame_jacobians = _kinematics.frame_jacobians_packed
         self._frame_jacobians_batch = _kinematics.frame_jacobians_batch
         try:
             self.tree: KinematicTree | None = KinematicTree.from_robot(model)
@@ -196,6 +197,7 @@ class Dynamics:
         self._frames_idx = np.arange(len(self._fids), dtype=np.int64)
         self._rows_idx = np.array(rows, dtype=np.int64)
         self._oMi = self.tree.work()
+        self._packed = self.tree.packed(rows)  # (ints, floats): six-array streaming calls
 
     def _eval_into(
         self,
@@ -210,7 +212,8 @@ class Dynamics:
         """Fill ``tau (nv,)``, ``jac (k m, nv)``, ``pos (k, 3)``, ``rot (k, 3, 3)`` at one state
         (float arrays, checked by the caller): one RNEA call and one compiled kinematics call."""
         tau[:] = pin.rnea(self.model.pin, self.data, q, v, a)
-        self._frame_jacobians(self._tree_arrays, q, self._frames_idx, self._rows_idx, jac, pos, rot, self._oMi)
+        ints, floats = self._packed
+        self._frame_jacobians(ints, floats, q, jac, pos, rot)
 
     def _eval_into_pinocchio(
         self,

@@ -222,6 +222,25 @@ class KinematicTree:
             raise ModelError(f"frame indices must be in [0, {self.n_frames}), got {idx.tolist()}", parameter="frames")
         return idx
 
+    def packed(
+        self, rows: Sequence[int] = (0, 1, 2, 3, 4, 5), frames_idx: Sequence[int] | np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(ints, floats)``: the tree, the frames ``frames_idx``, the Jacobian rows ``rows`` and
+        an ``oMi`` work buffer as two flat writable arrays, the first two arguments of
+        ``_kinematics.frame_jacobians_packed`` (the layout is documented there). ``floats`` is
+        written by every call (work buffer): one pair per caller."""
+        idx = self._frames(frames_idx)
+        r = np.asarray(rows, dtype=np.int64).reshape(-1)
+        if r.size == 0 or r.min() < 0 or r.max() > 5:
+            raise ModelError(f"Jacobian rows must be in [0, 6), got {r.tolist()}", parameter="rows")
+        n, k = self.n_joints, self.n_frames
+        head = np.array([n, k, idx.size, r.size], dtype=np.int64)
+        ints = np.concatenate([head, self.joint_index.ravel(), self.frame_joint, idx, r]).astype(np.int64)
+        floats = np.concatenate(
+            [self.joint_placement.ravel(), self.joint_axis.ravel(), self.frame_placement.ravel(), np.zeros(12 * n)]
+        )
+        return ints, floats
+
     # -- Python conveniences (allocate their outputs) -------------------------------------
     def integrate(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """``q (+) v`` (``pin.integrate``), ``q (nq,)``, ``v (nv,)``."""

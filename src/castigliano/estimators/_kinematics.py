@@ -426,3 +426,30 @@ def frame_jacobians_batch(tree, Q, frames_idx, rows, JAC, POS, ROT, oMi):  # pra
     ``ROT (S, k, 3, 3)``."""
     for s in range(Q.shape[0]):
         frame_jacobians(tree, Q[s], frames_idx, rows, JAC[s], POS[s], ROT[s], oMi)
+
+
+@njit(cache=True)
+def frame_jacobians_packed(ints, floats, q, jac_out, pos_out, rot_out):  # pragma: no cover - compiled
+    """:func:`frame_jacobians` with the tree, the frame and row selections and the work buffer
+    packed into two flat arrays (``KinematicTree.packed``): six array arguments instead of a
+    tuple and seven, which halves numba's per-call dispatch (~0.5 us) in a streaming loop::
+
+        ints   = [n, k, k_sel, m,  joint_index (n*4), frame_joint (k), frames_idx (k_sel), rows (m)]
+        floats = [joint_placement (n*12), joint_axis (n*3), frame_placement (k*12), oMi work (n*12)]
+    """
+    n, k, ks, m = ints[0], ints[1], ints[2], ints[3]
+    o = 4
+    jidx = ints[o : o + 4 * n].reshape((n, 4))
+    o += 4 * n
+    fj = ints[o : o + k]
+    o += k
+    frames_idx = ints[o : o + ks]
+    rows = ints[o + ks : o + ks + m]
+    jplace = floats[: 12 * n].reshape((n, 3, 4))
+    o = 12 * n
+    jaxis = floats[o : o + 3 * n].reshape((n, 3))
+    o += 3 * n
+    fplace = floats[o : o + 12 * k].reshape((k, 3, 4))
+    o += 12 * k
+    oMi = floats[o : o + 12 * n].reshape((n, 3, 4))
+    frame_jacobians((jidx, jplace, jaxis, fj, fplace), q, frames_idx, rows, jac_out, pos_out, rot_out, oMi)
