@@ -32,6 +32,9 @@ from castigliano.exo2d import weight_shift
 
 TARGET_RATIO = 0.50  # energy estimator cost alone / dynamics terms cost
 TARGET_STREAM_US = 50.0  # median EnergyEstimator.estimate() call, dynamics included
+TARGET_STEP_LINEAR_US = 12.0  # median stream().step(), linearized compatibility, dynamics included
+TARGET_STEP_EXACT_US = 25.0  # median stream().step(), exact geometry (the default), dynamics included
+TARGET_EXACT_OVER_LINEAR = 1.5  # exact geometry is the default while its step is within this of the linear one
 TARGET_NLP_SPEEDUP = 100.0  # NLP time per sample / energy time per sample
 TARGET_NLP_AGREEMENT = 1e-7  # max|w_energy - w_nlp| / max|w_energy|
 
@@ -108,9 +111,10 @@ def maxrss_mb() -> float:
 
 
 # -- workload ------------------------------------------------------------------------------------
-def make_workload(model: cg.RobotModel, n: int, seed: int) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-    """``n`` samples: the weight shift tiled, with smooth random joint-space perturbations."""
-    rate = 200.0
+def make_workload(
+    model: cg.RobotModel, n: int, seed: int, rate: float = 200.0
+) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` samples at ``rate`` [Hz]: the weight shift tiled, with smooth random joint-space perturbations."""
     _, Q0, _, _ = weight_shift(model, duration=4.0, rate=rate)  # one period of a sine: tiles seamlessly
     reps = -(-n // Q0.shape[0])
     Q = np.tile(Q0, (reps, 1))[:n].copy()
@@ -299,7 +303,7 @@ def batch_split(model: cg.RobotModel, terms: cg.DynamicsTerms) -> dict[str, Brea
     """Where the time of ``solve(terms)`` goes in batch, per estimator (one timed call each)."""
     out = {}
     for cls in (cg.PinvEstimator, cg.EnergyEstimator):
-        est = cls(model)
+        est = cls(model) if cls is cg.PinvEstimator else cls(model, geometry="linear")  # solve(terms): linearized
         est.solve(terms[:100])
         bd = Breakdown()
         try:
@@ -411,7 +415,9 @@ def main(argv: list[str] | None = None) -> int:
 
     dyn = cg.Dynamics(model)
     pinv = cg.PinvEstimator(model)
-    energy = cg.EnergyEstimator(model)
+    energy = cg.EnergyEstimator(model, geometry="linear")  # the solve(terms) figures: no configurations needed
+    exact = cg.EnergyEstimator(model)  # exact geometry, the default
+    all_active = np.ones((S, len(model.contacts)), dtype=bool)
 
     # -- warm up: compile / load numba caches, Pinocchio first calls ---------------------------
     t0 = time.perf_counter()
@@ -421,6 +427,7 @@ def main(argv: list[str] | None = None) -> int:
     energy.solve(Tw)
     pinv.estimate_batch(Q[w], QD[w], QDD[w])
     energy.estimate_batch(Q[w], QD[w], QDD[w])
+    exact.estimate_batch(Q[w], QD[w], QDD[w])
     for i in range(20):
         energy.estimate(Q[i], QD[i], QDD[i])
         dyn(Q[i], QD[i], QDD[i])
@@ -455,6 +462,8 @@ def main(argv: list[str] | None = None) -> int:
             "energy": lambda o: energy.solve(o["dyn"]),
             "pinv_e2e": lambda o: _discard(pinv.estimate_batch(Q, QD, QDD)),
             "energy_e2e": lambda o: energy.estimate_batch(Q, QD, QDD),
+            "exact": lambda o: _discard(exact._solve_states(Q, o["dyn"], all_active)),
+            "exact_e2e": lambda o: _discard(exact.estimate_batch(Q, QD, QDD)),
         },
         R,
     )
@@ -474,14 +483,17 @@ def main(argv: list[str] | None = None) -> int:
     labels = {
         "dyn": "1. Dynamics.batch (dynamics terms)",
         "pinv": "2. PinvEstimator.solve(terms)",
-        "energy": "2. EnergyEstimator.solve(terms)",
+        "energy": "2. EnergyEstimator(geometry='linear').solve(terms)",
+        "exact": "2. EnergyEstimator() exact geometry, solve(terms, Q)",
         "pinv_e2e": "2. PinvEstimator.estimate_batch",
-        "energy_e2e": "2. EnergyEstimator.estimate_batch",
+        "energy_e2e": "2. EnergyEstimator(geometry='linear').estimate_batch",
+        "exact_e2e": "2. EnergyEstimator().estimate_batch (exact geometry)",
     }
     table([(lab, fmt(us[k]), fmt(run_s[k], 3), spread(k)) for k, lab in labels.items()],
           ("", "µs/sample", "run [s]", "range µs/sample"))
-    print(f"3. energy estimator cost alone / dynamics terms cost = {ratio:.0%} (median of the per-round ratios "
-          f"{', '.join(f'{r:.0%}' for r in ratios)}; target <= {TARGET_RATIO:.0%})")
+    print(f"3. energy estimator cost alone / dynamics terms cost = {ratio:.0%} (linearized; median of the per-round "
+          f"ratios {', '.join(f'{r:.0%}' for r in ratios)}; target <= {TARGET_RATIO:.0%}); exact geometry: "
+          f"{float(np.median(np.array(times['exact']) / np.array(times['dyn']))):.0%}")
     print(
         f"   energy solve: Newton iterations mean {it.mean():.2f}, max {int(it.max())}; all ok: {ok_frac == 1.0} "
         f"({ok_frac:.2%}); status flags seen: {cg.Status.describe(int(flags))}; "
@@ -493,8 +505,10 @@ def main(argv: list[str] | None = None) -> int:
         f"Dynamics.batch peak traced {peak_dyn / 2**20:,.1f} MB; inputs Q, QD, QDD ({input_mb:,.1f} MB) not included"
     )
 
-    # -- 4. streaming ---------------------------------------------------------------------------
+    # -- 4. streaming (a 1 kHz control loop: consecutive samples 1 ms apart) -----------------------
     n_s = args.stream
+    Qb, QDb, QDDb = Q, QD, QDD  # the batch workload (200 Hz)
+    _, Q, QD, QDD = make_workload(model, n_s + 200, args.seed, rate=1000.0)
     stream = cg.EnergyEstimator(model)
     for i in range(min(200, S)):
         stream.estimate(Q[-1 - i], QD[-1 - i], QDD[-1 - i])  # warm up on other samples
@@ -529,9 +543,19 @@ def main(argv: list[str] | None = None) -> int:
             stepper.step(Q[-1 - i], QD[-1 - i], QDD[-1 - i])
         stepper.reset()
         tst = per_call(stepper.step)
+    stepper_lin = cg.EnergyEstimator(model, geometry="linear").stream()
+    for i in range(min(200, S)):
+        stepper_lin.step(Q[-1 - i], QD[-1 - i], QDD[-1 - i])
+    stepper_lin.reset()
+    tsl = per_call(stepper_lin.step)
+    step_exact = float(np.median(tst)) * US if tst is not None else float("nan")
+    step_linear = float(np.median(tsl)) * US
     stream_med, stream_p99 = float(np.median(ts)) * US, float(np.percentile(ts, 99)) * US
-    w_stream = energy.solve(T[:n_s]).wrench  # the same samples in one batch (also warm-started)
-    banner(f"4. streaming: {n_s:,} consecutive EnergyEstimator.estimate(q, qd, qdd) calls (warm start active)")
+    Ts = dyn.batch(Q[:n_s], QD[:n_s], QDD[:n_s])
+    w_stream = exact._solve_states(Q[:n_s], Ts, all_active[:n_s]).wrench  # the same samples in one batch
+    Q, QD, QDD = Qb, QDb, QDDb  # back to the batch workload
+    banner(f"4. streaming: {n_s:,} consecutive samples at 1 kHz, EnergyEstimator.estimate(q, qd, qdd) calls "
+           "(warm start active)")
 
     def stats(label: str, x: np.ndarray) -> tuple[str, ...]:
         return (label, *(fmt(float(v) * US, 1) for v in (np.median(x), np.percentile(x, 99), np.mean(x), x.max())))
@@ -539,7 +563,8 @@ def main(argv: list[str] | None = None) -> int:
     table(
         [
             stats("EnergyEstimator.estimate (incl. dynamics)", ts),
-            *([stats("EnergyEstimator.stream().step (no copy)", tst)] if tst is not None else []),
+            *([stats("EnergyEstimator().stream().step (exact, no copy)", tst)] if tst is not None else []),
+            stats("EnergyEstimator(geometry='linear').stream().step", tsl),
             stats("Dynamics.__call__ alone (checks included)", td),
             stats("Dynamics.__call__(check=False)", tdn),
         ],
@@ -606,19 +631,17 @@ def main(argv: list[str] | None = None) -> int:
             f"IPOPT converged on {nlp_res['ok']:.0%}, mean {nlp_res['iters']:.1f} iterations"
         )
 
-    # -- exact geometry (offline option) ------------------------------------------------------------
+    # -- exact geometry vs linearized ----------------------------------------------------------------
     n_x = min(S, 2000)
-    exact = cg.EnergyEstimator(model, geometry="exact")
-    exact.estimate_batch(Q[:20], QD[:20], QDD[:20])  # warm up
-    t0 = clock()
     est_x = exact.estimate_batch(Q[:n_x], QD[:n_x], QDD[:n_x])
-    t_x = (clock() - t0) / n_x * US
     d_x = float(np.abs(est_x.wrench - est_e2e.wrench[:n_x]).max())
-    banner(f"exact geometry: EnergyEstimator(geometry='exact').estimate_batch on {n_x:,} samples (offline option)")
+    banner(f"exact geometry (the default) vs linearized compatibility on {n_x:,} samples")
     print(
-        f"   {t_x:,.1f} µs/sample incl. dynamics ({t_x / us['energy_e2e']:.1f}x the linearized estimate_batch), "
-        f"{exact.geometry_iterations} fixed-point iterations; max |w_exact - w_linear| = {d_x:.3g} N / N m "
-        f"(the second-order correction on this workload); all ok: {bool(np.all(est_x.ok))}"
+        f"   batch {us['exact_e2e']:,.2f} µs/sample incl. dynamics ({us['exact_e2e'] / us['energy_e2e']:.2f}x the "
+        f"linearized estimate_batch), at most {exact.geometry_iterations} fixed-point iterations per sample; "
+        f"streaming step {step_exact:.1f} vs {step_linear:.1f} µs ({step_exact / step_linear:.2f}x); "
+        f"max |w_exact - w_linear| = {d_x:.3g} N / N m (the second-order correction on this workload); "
+        f"all ok: {bool(np.all(est_x.ok))}"
     )
 
     # -- streaming stage breakdown -----------------------------------------------------------------
@@ -635,6 +658,12 @@ def main(argv: list[str] | None = None) -> int:
           f"measured {ratio:.0%} ({us['energy']:.2f} / {us['dyn']:.2f} µs) — reached: {yes(ratio <= TARGET_RATIO)}")
     print(f"target: streaming estimate() median <= {TARGET_STREAM_US:.0f} µs: measured {stream_med:.1f} µs "
           f"(p99 {stream_p99:.1f} µs) — reached: {yes(stream_med <= TARGET_STREAM_US)}")
+    print(f"target: stream().step median, linearized <= {TARGET_STEP_LINEAR_US:.0f} µs: measured {step_linear:.1f} µs "
+          f"— reached: {yes(step_linear <= TARGET_STEP_LINEAR_US)}; exact geometry <= {TARGET_STEP_EXACT_US:.0f} µs: "
+          f"measured {step_exact:.1f} µs — reached: {yes(step_exact <= TARGET_STEP_EXACT_US)}")
+    ratio_x = step_exact / step_linear
+    print(f"target: exact geometry is the default while its step is <= {TARGET_EXACT_OVER_LINEAR}x the linear one: "
+          f"measured {ratio_x:.2f}x — reached: {yes(ratio_x <= TARGET_EXACT_OVER_LINEAR)}")
     if nlp_res is None:
         print(f"target: NLP >= {TARGET_NLP_SPEEDUP:.0f}x slower, agreeing to {TARGET_NLP_AGREEMENT:.0e}: not measured")
     else:

@@ -190,6 +190,22 @@ class KinematicTree:
         )
 
     @classmethod
+    def empty(cls) -> KinematicTree:
+        """A tree without joints or frames: the typed placeholder the kernel takes when a model
+        has none (linearized estimators of a model the compiled kinematics do not support)."""
+        return cls(
+            _readonly(np.zeros((0, 4), dtype=np.int64)),
+            _readonly(np.zeros((0, 3, 4))),
+            _readonly(np.zeros((0, 3))),
+            _readonly(np.zeros(0, dtype=np.int64)),
+            _readonly(np.zeros((0, 3, 4))),
+            (),
+            (),
+            0,
+            0,
+        )
+
+    @classmethod
     def from_robot(cls, model: Any) -> KinematicTree:
         """The tree of a :class:`~castigliano.RobotModel` with its contact frames, in contact order."""
         return cls.from_pinocchio(model.pin, [c.frame for c in model.contacts])

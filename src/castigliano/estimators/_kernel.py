@@ -62,7 +62,7 @@ from castigliano._piecewise import (
     law_strain_energy,
     piece_of_deflection,
 )
-from castigliano.estimators._kinematics import contact_displacement
+from castigliano.estimators._kinematics import contact_displacement, frame_jacobians
 
 METHOD_PINV = 0
 METHOD_ENERGY = 1
@@ -587,7 +587,8 @@ IP_MY = 7  #: index of My
 IP_MX = 8  #: index of Mx, -1 if the wrench has none (planar)
 IP_GEOMETRY_EXACT = 9  #: 1: exact compatibility (closure fixed point, docs/design.md (G1)-(G3)); 0: linearized
 IP_GEOMETRY_MAX_ITER = 10  #: cap of the closure fixed-point iterations per sample
-N_INT_PARAMS = 11
+IP_KINEMATICS = 11  #: 1: fill the contact Jacobians and poses from ``configuration`` first (streaming)
+N_INT_PARAMS = 12
 FP_TOL = 0  #: tolerance on the compatibility residual
 FP_RANK_TOL = 1  #: relative threshold of the rank decisions
 FP_MIN_NORMAL_FORCE = 2  #: [N] below this Fz a contact has no centre of pressure
@@ -612,6 +613,7 @@ def kernel_parameters(
     geometry_exact: bool = False,
     geometry_max_iter: int = 25,
     geometry_tol: float = 1e-9,
+    kinematics: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(int_params, float_params)`` of :func:`solve_batch` (the ``IP_*`` and ``FP_*`` entries)."""
     ints = np.zeros(N_INT_PARAMS, dtype=np.int64)
@@ -626,6 +628,7 @@ def kernel_parameters(
     ints[IP_MX] = i_mx
     ints[IP_GEOMETRY_EXACT] = geometry_exact
     ints[IP_GEOMETRY_MAX_ITER] = geometry_max_iter
+    ints[IP_KINEMATICS] = kinematics
     floats = np.zeros(N_FLOAT_PARAMS)
     floats[FP_TOL] = tol
     floats[FP_RANK_TOL] = rank_tol
@@ -873,6 +876,10 @@ def solve_batch(
     Later samples warm-start from the previous one when the active contact set is unchanged and
     ``IP_WARM_START``. A sample whose dynamics terms are not finite gets BAD_INPUT and NaN outputs.
 
+    With ``IP_KINEMATICS`` the kernel first writes ``jacobian[i]``, ``contact_position[i]`` and
+    ``rotation_contact_to_world[i]`` from ``configuration[i]`` by the compiled kinematics (the
+    streaming step: Pinocchio computes only ``tau_dyn``, and one compiled call does the rest).
+
     Exact geometry (``IP_GEOMETRY_EXACT``), per sample: solve with the closure gap ``c`` (from the
     previous sample when warm, else 0), then ``c' = J u - r(u)`` (:func:`_closure_gap`), until
     ``max |c' - c| <= FP_GEOMETRY_TOL``; each solve starts from the previous iterate. A sample
@@ -894,6 +901,7 @@ def solve_batch(
     prev_w = start[:mw].copy()
     prev_a = start[mw : mw + m].copy()
     exact = int_params[IP_GEOMETRY_EXACT] != 0 and method == METHOD_ENERGY
+    kinematics = int_params[IP_KINEMATICS] != 0
     geometry_max_iter = int_params[IP_GEOMETRY_MAX_ITER]
     geometry_tol = float_params[FP_GEOMETRY_TOL]
     nogap = np.empty(0)
@@ -921,6 +929,17 @@ def solve_batch(
             for c in range(active.shape[1]):
                 if active[i, c] != active[i - 1, c]:
                     use_start = False
+        if kinematics:
+            frame_jacobians(
+                tree,
+                configuration[i],
+                contact_frames,
+                wrench_rows,
+                jacobian[i],
+                contact_position[i],
+                rotation_contact_to_world[i],
+                closure_work[6],
+            )
         row = values[i]
         finite = True
         for r in range(tau_dyn.shape[1]):

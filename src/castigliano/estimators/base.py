@@ -15,10 +15,11 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
+import pinocchio as pin
 
 from castigliano._flags import BAD_INPUT
 from castigliano.dynamics import Dynamics, DynamicsTerms, check_state
-from castigliano.errors import InputError, UnknownNameError
+from castigliano.errors import InputError, ModelError, UnknownNameError
 from castigliano.estimators import _kernel as K
 from castigliano.kinematics import KinematicTree
 from castigliano.model import RobotModel
@@ -83,7 +84,15 @@ class Estimator:
         mw, m = k * self._dim, self._eidx.size
         self._start = np.zeros(mw + m)  # [w, a] of the previous streaming sample
         # exact geometry: compiled forward kinematics of the contact frames, and the last closure gap
-        self._tree = KinematicTree.from_robot(model).arrays
+        tree = self.dynamics.tree  # None: a joint type the compiled kinematics do not know
+        if tree is None and getattr(self, "geometry", "linear") == "exact":
+            raise ModelError(
+                "exact geometry needs the compiled forward kinematics, which do not support a joint of this "
+                "model (see castigliano.kinematics); use EnergyEstimator(model, geometry='linear')",
+                parameter="geometry",
+                value="exact",
+            )
+        self._tree = (tree or KinematicTree.empty()).arrays
         self._contact_frames = np.arange(k, dtype=np.int64)
         self._wrench_rows = np.asarray(model.wrench_rows, dtype=np.int64)
         self._gap_state = np.full((2, mw), np.nan)  # closure gaps of the last two samples (exact geometry)
@@ -334,8 +343,18 @@ class Stream:
         self._int_params = e._int_params.copy()
         self._int_params[K.IP_N_BASE] = m.n_base
         self._have_prev = False
-        self._prev_active = np.ones(k, dtype=bool)
         self._eval = e.dynamics._eval_into
+        # with the compiled kinematics the kernel fills the Jacobians and poses itself: one
+        # Pinocchio call (RNEA) and one compiled call per step
+        self._kernel_kinematics = e.dynamics.tree is not None
+        self._int_params[K.IP_KINEMATICS] = self._kernel_kinematics
+        self._pin_model, self._pin_data = m.pin, e.dynamics.data
+        # per-step constants and views (Python attribute and view creation costs ~0.1 us each)
+        self._q_shape, self._v_shape, self._spatial = (m.nq,), (m.nv,), m.base == "spatial"
+        self._q0, self._tau0 = self._q[0], self._tau[0]
+        self._status0 = self._counts[0, K.OUT_STATUS : K.OUT_STATUS + 1]
+        self._all_key = np.ones(k, dtype=bool).tobytes()
+        self._key = self._active[0].tobytes()  # contact set of the last step (warm start when unchanged)
         self._args = (  # K.solve_batch's arguments after jacobian and tau_dyn, in its order
             e._pidx,
             self._active,
@@ -377,33 +396,38 @@ class Stream:
     def step(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, contacts: ContactSpec = None) -> Estimate:
         """Estimate one sample; returns :attr:`result`, overwritten in place."""
         e = self.estimator
-        m = e.model
         q = np.asarray(q, dtype=float)
         qd = np.asarray(qd, dtype=float)
         qdd = np.asarray(qdd, dtype=float)
         if (
-            q.shape != (m.nq,)
-            or qd.shape != (m.nv,)
-            or qdd.shape != (m.nv,)
-            or (m.base == "spatial" and abs(q[3:7] @ q[3:7] - 1.0) > 1e-6)
+            q.shape != self._q_shape
+            or qd.shape != self._v_shape
+            or qdd.shape != self._v_shape
+            or (self._spatial and abs(q[3:7] @ q[3:7] - 1.0) > 1e-6)
         ):
-            check_state(m, q, qd, qdd)  # raises with the details
+            check_state(e.model, q, qd, qdd)  # raises with the details
             raise InputError("step() takes one sample; use estimate_batch() for arrays", parameter="q")
         act = self._active[0]
         if contacts is None:
-            act[:] = True
+            key = self._all_key
+            if key != self._key:
+                act[:] = True
         else:
             act[:] = e._active(contacts, None)
-        self._q[0] = q
-        self._eval(q, qd, qdd, self._tau[0], self._jac[0], self._pos[0], self._rot[0])
-        self._int_params[K.IP_USE_START] = self._have_prev and e.warm_start and bool((act == self._prev_active).all())
+            key = act.tobytes()
+        self._q0[:] = q
+        if self._kernel_kinematics:
+            self._tau0[:] = pin.rnea(self._pin_model, self._pin_data, q, qd, qdd)
+        else:
+            self._eval(q, qd, qdd, self._tau0, self._jac[0], self._pos[0], self._rot[0])
+        self._int_params[K.IP_USE_START] = self._have_prev and key == self._key and e.warm_start
+        self._key = key
         K.solve_batch(self._jac, self._tau, *self._args)
-        if self._counts[0, K.OUT_STATUS] & BAD_INPUT:
+        if self._status0[0] & BAD_INPUT:
             self._have_prev = False
-            check_state(m, q, qd, qdd)  # names the NaN or inf
+            check_state(e.model, q, qd, qdd)  # names the NaN or inf
             raise InputError("the dynamics terms are not finite at this state", parameter="q")
         self._have_prev = True
-        self._prev_active[:] = act
         return self.result
 
 
