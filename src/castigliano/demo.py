@@ -27,6 +27,7 @@ from rich.table import Table
 
 from castigliano.model import RobotModel
 from castigliano.modelfile import load_model
+from castigliano.signals import SignalOptions
 
 NOISE_FIELDS = (
     "link_noise",
@@ -66,7 +67,7 @@ def simulate_scenario(
         )
 
 
-METHODS = ("energy", "energy_exact", "pinv")
+METHODS = ("energy", "energy_linear", "pinv")
 
 
 def _scenario_job(args: tuple[dict[str, Any], str | None, str, float | None, int, tuple[str, ...]]) -> Any:
@@ -145,22 +146,22 @@ def simulate_all(
 
 def _headline_table(rows: list[dict[str, Any]]) -> Table:
     tab = Table(
-        title="headline figures (reference: force plates and SEA torques from the encoders; "
-        "energy = linearized compatibility, exact = exact geometry)",
+        title="headline figures, all scored rows (reference: force plates and SEA torques from the encoders, raw; "
+        "energy = exact geometry, the default; linear = linearized compatibility)",
         title_justify="left",
     )
     heads = (
         "scenario",
-        "Fz RMSE [% BW]\nenergy / exact / pinv",
+        "Fz RMSE [% BW]\nenergy / linear / pinv",
         "pinv / energy RMSE\n(double-stance rows)",
-        "knee+ankle RMSE [% peak]\nenergy / exact",
-        "hip RMSE [% peak]\nenergy / exact",
+        "knee+ankle RMSE [% peak]\nenergy / linear",
+        "hip RMSE [% peak]\nenergy / linear",
         "energy rows\nok [%]",
     )
     for c in heads:
         tab.add_column(c, justify="left" if c == "scenario" else "right")
     for r in rows:
-        e, x, p = r["energy"], r.get("energy_exact", {}), r["pinv"]
+        e, x, p = r["energy"], r.get("energy_linear", {}), r["pinv"]
         tab.add_row(
             r["scenario"],
             f"{e['fz']:.2f} / {x.get('fz', float('nan')):.2f} / {p['fz']:.2f}",
@@ -168,6 +169,57 @@ def _headline_table(rows: list[dict[str, Any]]) -> Table:
             f"{e['tau_knee_ankle']:.2f} / {x.get('tau_knee_ankle', float('nan')):.2f}",
             f"{e['tau_hip']:.2f} / {x.get('tau_hip', float('nan')):.2f}",
             f"{r['ok']:.2f}",
+        )
+    return tab
+
+
+def double_stance_figures(
+    estimates: pd.DataFrame, log: pd.DataFrame, model: RobotModel, cutoff_hz: float | None
+) -> dict[str, Any] | None:
+    """The issue-6 figures on the settled double-stance rows (``bench.phase_groups``): per method the
+    worst per-foot Fz RMSE [% BW] and the worst knee/ankle torque RMSE [% peak], against the raw
+    reference and against it low-passed at the kinematics' cutoff ``cutoff_hz`` (in band); and
+    the median pinv/energy RMSE ratio of the per-foot wrench components in band. ``None``: no
+    such rows."""
+    from castigliano.bench import phase_groups
+    from castigliano.pipeline import scored_rows
+    from castigliano.validation import validate
+
+    rows = phase_groups(log, model.contact_names)["double (settled)"] & scored_rows(estimates)
+    if rows.sum() < 10:
+        return None
+    out: dict[str, Any] = {"samples": int(rows.sum())}
+    for band, key in ((None, "raw"), (cutoff_hz, "in band")):
+        v = validate(estimates, reference="meas", weight=model.weight, rows=rows, reference_cutoff_hz=band)
+        out[key] = {meth: method_headline(v.table, meth) for meth in METHODS}
+        out[key]["ratio"] = split_ratio(v.table)
+    return out
+
+
+def _double_stance_table(rows: list[dict[str, Any]], cutoff_hz: float | None) -> Table:
+    tab = Table(
+        title="settled double stance (reference: plates and SEA encoders, raw and low-passed at the "
+        f"kinematics' {cutoff_hz:g} Hz cutoff: in band)",
+        title_justify="left",
+    )
+    for c in (
+        "scenario",
+        "samples",
+        "Fz RMSE [% BW] raw\nenergy / linear / pinv",
+        "Fz RMSE [% BW] in band\nenergy / linear / pinv",
+        "pinv / energy RMSE\nin band",
+        "knee+ankle [% peak]\nraw / in band",
+    ):
+        tab.add_column(c, justify="left" if c == "scenario" else "right")
+    for r in rows:
+        raw, band = r["raw"], r["in band"]
+        tab.add_row(
+            r["scenario"],
+            str(r["samples"]),
+            " / ".join(f"{raw[m]['fz']:.3f}" for m in METHODS),
+            " / ".join(f"{band[m]['fz']:.3f}" for m in METHODS),
+            f"{band['ratio']:.0f}x",
+            f"{raw['energy']['tau_knee_ankle']:.2f} / {band['energy']['tau_knee_ankle']:.2f}",
         )
     return tab
 
@@ -290,6 +342,7 @@ def run_main_job(
     validations: dict[str, Any] = {}
     sections: list[tuple[str, str]] = []
     rows: list[dict[str, Any]] = []
+    ds_rows: list[dict[str, Any]] = []
     metrics = []
     logs: dict[str, pd.DataFrame] = {}
     runs = run_scenarios(m, scenarios, METHODS, duration=duration, seed=seed, workers=workers)
@@ -313,6 +366,9 @@ def run_main_job(
         row.update({meth: method_headline(v.table, meth) for meth in METHODS})
         rows.append(row)
         con.print(str(v), markup=False, highlight=False)
+        ds = double_stance_figures(est.table, run.log, m, SignalOptions().cutoff_hz)
+        if ds is not None:
+            ds_rows.append({"scenario": sc, **ds})
         groups = phase_group_table(est.table, run.log, m)
         if groups is not None:
             text = groups.to_string(index=False, float_format=lambda x: f"{x:.2f}")
@@ -347,7 +403,17 @@ def run_main_job(
         model_description=m.describe(),
         extra_sections=sections,
     )
+    if ds_rows:
+        flat = [
+            {"scenario": r["scenario"], "samples": r["samples"], "reference": band, "method": meth, **r[band][meth]}
+            for r in ds_rows
+            for band in ("raw", "in band")
+            for meth in METHODS
+        ]
+        pd.DataFrame(flat).to_csv(out / "double-stance.csv", index=False)
     con.print()
     con.print(_headline_table(rows))
+    if ds_rows:
+        con.print(_double_stance_table(ds_rows, SignalOptions().cutoff_hz))
     con.print(f"report: {index}  (total {time.perf_counter() - t0:.0f} s)")
-    return {"rows": rows, "report": index}
+    return {"rows": rows, "double_stance": ds_rows, "report": index}

@@ -56,6 +56,10 @@ if TYPE_CHECKING:
 
 FloatArray = np.ndarray
 
+#: the fixed point's convergence test: this percentile of the rows' changes (robust to a few
+#: transient rows; the largest change is reported too)
+CHANGE_PERCENTILE = 99.9
+
 
 # -- kinematics of the feet in the base frame --------------------------------------------------------
 
@@ -307,20 +311,39 @@ class OdometryReport:
 
     Attributes:
         passes: estimates made (1: no unencoded compliance, nothing to iterate).
-        change: largest change of the unencoded joint positions per pass [m | rad].
+        change: per pass, the change of the unencoded joint positions [m | rad] that all but
+            0.1 % of the rows stay below (outside the filters' edge zones): the convergence test.
         converged: the last change is below the tolerance.
         method: the estimator whose deflections drive the fixed point.
+        largest_change: per pass, the largest change of any row (the few rows of a transient,
+            e.g. a robot settling at the start of a log, converge more slowly).
     """
 
     passes: int
     change: tuple[float, ...]
     converged: bool
     method: str
+    largest_change: tuple[float, ...] = ()
 
     def __str__(self) -> str:
         steps = ", ".join(f"{c:.2e}" for c in self.change)
         state = "converged" if self.converged else "NOT converged"
-        return f"odometry fixed point ({self.method}): {state} in {self.passes} passes (max change per pass: {steps})"
+        worst = f"; largest {self.largest_change[-1]:.1e}" if self.largest_change else ""
+        return (
+            f"odometry fixed point ({self.method}): {state} in {self.passes} passes "
+            f"(change per pass, 99.9 % of rows: {steps}{worst})"
+        )
+
+
+def _aitken_gain(step: np.ndarray, prev_step: np.ndarray | None) -> float:
+    """Extrapolation factor ``1 / (1 - rho)`` of a linearly converging fixed point whose steps shrink
+    by ``rho = <s_k, s_k-1> / <s_k-1, s_k-1>`` (Aitken's delta-squared along the dominant mode);
+    1 (a plain step) without a previous step or outside ``0 < rho < 0.9``."""
+    if prev_step is None:
+        return 1.0
+    den = float(np.vdot(prev_step, prev_step))
+    rho = float(np.vdot(step, prev_step)) / den if den > 0 else 0.0
+    return 1.0 / (1.0 - rho) if 0.0 < rho < 0.9 else 1.0
 
 
 def deflection_consistent_signals(
@@ -338,10 +361,12 @@ def deflection_consistent_signals(
 
     Iterates: signals with the unencoded joints at ``q_e`` -> ``estimator.estimate_batch`` on
     the estimable rows -> ``q_e = -a_e`` (rows not estimated, failed or with a tensile contact:
-    interpolated in time) until the largest change of ``q_e`` is below ``tol`` [m | rad] (1 um:
-    a tenth of what one link-encoder count moves a foot; measured away from the filters' edge
-    zones) or after ``max_passes`` estimates. A pass whose change grows halves the step taken
-    (under-relaxation, down to 1/4). The anchors of the first pass are kept.
+    interpolated in time) until the change of ``q_e`` is below ``tol`` [m | rad] (1 um: a tenth
+    of what one link-encoder count moves a foot) in 99.9 % of the rows outside the filters'
+    edge zones or after ``max_passes`` estimates. Steps are extrapolated along their dominant mode
+    (Aitken, :func:`_aitken_gain`: the exo2d pelvis five times softer contracts by ~0.7 per
+    plain pass); a pass whose change grows halves the steps instead (under-relaxation, down to
+    1/4). The anchors of the first pass are kept.
     Without unencoded compliances, or when the log measures the base position (``base.x``,
     ``base.z``) or the unencoded joints (``q.<joint>``), one pass (nothing to iterate).
 
@@ -370,7 +395,9 @@ def deflection_consistent_signals(
     sig = prepare(log, model, opts, info=info)
     anchors = sig.anchors  # kept for every pass: moving the unencoded joints never moves a handover
     changes: list[float] = []
+    largest: list[float] = []
     relax = 1.0
+    prev_step: np.ndarray | None = None
     est: Estimate | None = None
     q_u = np.zeros((sig.n_samples, len(names)))
     for k in range(max_passes if iterate else 1):
@@ -393,15 +420,23 @@ def deflection_consistent_signals(
         step = q_new - q_u
         # convergence away from the filters' edge zones, where differentiation amplifies any change
         inner = (np.asarray(sig.flags).astype(np.int64) & int(RowFlag.EDGE)) == 0
-        changes.append(float(np.abs(step[inner if inner.any() else slice(None)]).max()))
+        moved = np.abs(step[inner if inner.any() else slice(None)]).max(axis=1)
+        changes.append(float(np.percentile(moved, CHANGE_PERCENTILE)))
+        largest.append(float(moved.max()))
         if changes[-1] <= tol:
             break
         if len(changes) > 1 and changes[-1] > changes[-2]:
             relax = max(0.25, 0.5 * relax)  # diverging: under-relax
-        q_u = q_u + relax * step
+            gain = 1.0
+        else:
+            gain = _aitken_gain(step, prev_step)
+        prev_step = step
+        q_u = q_u + relax * gain * step
         sig = prepare(log, model, opts, info=info, unencoded_positions=q_u, anchors=anchors)
     converged = not iterate or (bool(changes) and changes[-1] <= tol)
-    report = OdometryReport(len(changes) if iterate else 1, tuple(changes), converged, estimator.method)
+    report = OdometryReport(
+        len(changes) if iterate else 1, tuple(changes), converged, estimator.method, tuple(largest)
+    )
     return sig, report, est
 
 

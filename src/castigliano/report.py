@@ -33,7 +33,8 @@ _REF_STYLE = dict(color="black", lw=1.3, ls="-", zorder=3)
 _METHOD_STYLES: dict[str, dict[str, Any]] = {
     "pinv": dict(color="tab:orange", lw=1.1, ls="--", zorder=4),
     "energy": dict(color="tab:blue", lw=1.1, ls="-", zorder=5),
-    "energy_exact": dict(color="tab:green", lw=1.0, ls="-", zorder=6),
+    "energy_exact": dict(color="tab:blue", lw=1.1, ls="-", zorder=5),
+    "energy_linear": dict(color="tab:green", lw=1.0, ls="-", zorder=6),
     "nlp": dict(color="tab:green", lw=1.0, ls=":", zorder=6),
 }
 _OTHER_COLORS = ("tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
@@ -41,6 +42,7 @@ _METHOD_LABELS = {
     "pinv": "pseudo-inverse",
     "energy": "estimated (energy)",
     "energy_exact": "estimated (energy, exact geometry)",
+    "energy_linear": "estimated (energy, linearized)",
     "nlp": "estimated (NLP)",
 }
 _REF_LABELS = {"meas": "measured", "true": "true (simulation)"}

@@ -149,7 +149,7 @@ def default_perturbations(model: RobotModel) -> list[Perturbation]:
             out.append(
                 Perturbation("pelvis stiffness", f"x{f:g}", f - 1, edit_spec=scale_laws(f, passive.__contains__))
             )
-    for s in (0.5e-3, 1e-3, 2e-3):
+    for s in (0.2e-3, 0.5e-3, 1e-3, 2e-3):
         out.append(Perturbation("encoder noise [mrad]", f"{s * 1e3:g} mrad", s * 1e3, edit_log=encoder_noise(s)))
     return out
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from castigliano.errors import LogError
+from castigliano.errors import InputError, LogError
 
 __all__ = ["METRIC_COLUMNS", "Validation", "format_value", "validate"]
 
@@ -196,6 +196,7 @@ def validate(
     by_phase: bool = False,
     rows: Any = None,
     units: Mapping[str, str] | None = None,
+    reference_cutoff_hz: float | None = None,
 ) -> Validation:
     """Compare estimates with a reference.
 
@@ -213,6 +214,12 @@ def validate(
         units: unit per quantity, overriding the defaults (also read from ``attrs["units"]``).
             Defaults: ``F*`` N, ``M*`` N m, ``cop_*`` m, ``tau.<joint>`` N m (N for joints named
             ``*_x|_y|_z``, the slides), ``defl.<joint>`` rad (m for slides).
+        reference_cutoff_hz: low-pass the reference columns at this cutoff [Hz] first (the
+            zero-lag Butterworth of :func:`castigliano.signals.lowpass`, over the whole table):
+            scores at the bandwidth of the kinematics, as gait labs filter force-plate and
+            kinematic data at one cutoff (Kristianslund et al. 2012, docs/references.md); an
+            estimate from 6 Hz kinematics cannot follow what the plates see above it
+            (docs/results.md). ``None``: the raw reference. Needs a ``time`` column.
 
     A row is excluded from a (method, quantity) metric when the estimate or the reference is
     NaN or the method's ``ok`` is false (or, without an ``ok`` column, when ``status`` has a
@@ -268,11 +275,13 @@ def validate(
     unit_map.update(units or {})
     weight_f, source = _weight(df, weight, reference, contacts, quantities, mask, col)
 
+    band = _band_limiter(df, reference_cutoff_hz)
+
     def ref_series(q: str) -> np.ndarray:
         if q.startswith("total."):
             comp = q.split(".", 1)[1]
-            return np.sum([col(f"{reference}.{c}.{comp}") for c in contacts], axis=0)
-        return col(f"{reference}.{q}")
+            return np.sum([band(col(f"{reference}.{c}.{comp}")) for c in contacts], axis=0)
+        return band(col(f"{reference}.{q}"))
 
     def est_series(m: str, q: str) -> np.ndarray | None:
         if q.startswith("total."):
@@ -340,6 +349,37 @@ def validate(
         split_table=split_table,
         split_rows=split_rows,
     )
+
+
+def _band_limiter(df: pd.DataFrame, cutoff_hz: float | None) -> Callable[[np.ndarray], np.ndarray]:
+    """The reference filter of :func:`validate`: identity, or a zero-lag low-pass at ``cutoff_hz``
+    over the table's rows (NaN runs bridged for the filter and NaN again after it)."""
+    if cutoff_hz is None:
+        return lambda x: x
+    from castigliano.signals import lowpass
+
+    if "time" not in df.columns:
+        raise LogError("reference_cutoff_hz needs a 'time' column for the sample rate", column="time")
+    t = _numeric(df, "time")
+    if t.size < 2 or not np.all(np.diff(t) > 0):
+        raise LogError("reference_cutoff_hz needs increasing times", column="time")
+    rate = 1.0 / float(np.median(np.diff(t)))
+    if not (isinstance(cutoff_hz, int | float) and 0 < cutoff_hz < rate / 2):
+        raise InputError(f"must be in (0, {rate / 2:g}) Hz, got {cutoff_hz!r}", parameter="reference_cutoff_hz")
+    cache: dict[int, np.ndarray] = {}
+
+    def band(x: np.ndarray) -> np.ndarray:
+        key = id(x)  # the columns are cached by validate() for the whole call: ids are stable
+        if key not in cache:
+            ok = np.isfinite(x)
+            if ok.sum() < 2:
+                cache[key] = x
+            else:
+                filled = np.interp(t, t[ok], x[ok])
+                cache[key] = np.where(ok, lowpass(filled, rate, float(cutoff_hz)), np.nan)
+        return cache[key]
+
+    return band
 
 
 # ---- metrics -----------------------------------------------------------------------------

@@ -1,7 +1,8 @@
-"""``python -m castigliano.bench [--exact] [scenario ...]``: simulate, print the sanity report and the
+"""``python -m castigliano.bench [--linear] [scenario ...]``: simulate, print the sanity report and the
 true-kinematics estimator check (the tables of ``docs/bench.md``). Default: config1, config2,
 dynamic (``step`` and ``step_prestress`` on request: their tables are per phase group, see
-``docs/bench.md``). ``--exact`` adds the exact-geometry estimator (``energy_exact``)."""
+``docs/bench.md``). ``energy`` is the exact-geometry estimator (the default); ``--linear`` adds the
+linearized one (``energy_linear``)."""
 
 from __future__ import annotations
 
@@ -16,8 +17,8 @@ from castigliano.modelfile import load_model
 
 def main(argv: list[str] | None = None) -> None:
     args = list(argv if argv is not None else sys.argv[1:])
-    exact = "--exact" in args  # also the exact-geometry estimator (offline, ~300 us/sample)
-    args = [a for a in args if a != "--exact"]
+    linear = "--linear" in args  # also the linearized compatibility
+    args = [a for a in args if a != "--linear"]
     if any(a in ("-h", "--help") for a in args):
         print(__doc__)
         print("scenarios: " + ", ".join(f"{n} ({s.description})" for n, s in SCENARIOS.items()))
@@ -32,7 +33,7 @@ def main(argv: list[str] | None = None) -> None:
         t0 = time.perf_counter()
         run = simulate(model, name)
         t1 = time.perf_counter()
-        chk = truth_check(model, run.log, scenario=name, exact=exact)
+        chk = truth_check(model, run.log, scenario=name, linear=linear)
         t2 = time.perf_counter()
         print(f"=== {name}: {run.scenario.description}")
         print(f"simulation {t1 - t0:.1f} s wall for {run.sanity.sim_time:.1f} s simulated; estimation {t2 - t1:.1f} s")

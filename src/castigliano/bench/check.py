@@ -67,16 +67,16 @@ class TruthCheck:
 
     def __str__(self) -> str:
         keys = list(self.wrench_rmse["energy"])
-        ex = "energy_exact" in self.wrench_rmse  # exact-geometry column, when computed
+        ex = "energy_linear" in self.wrench_rmse  # linearized-compatibility column, when computed
         lines = [f"{self.scenario}: {self.samples} samples, weight {self.weight:.1f} N"]
-        lines.append(f"{'RMSE':<12}{'energy':>12}{'pinv':>12}{'pinv/energy':>14}" + (f"{'exact':>12}" if ex else ""))
+        lines.append(f"{'RMSE':<12}{'energy':>12}{'pinv':>12}{'pinv/energy':>14}" + (f"{'linear':>12}" if ex else ""))
         for k in keys:
             e, p = self.wrench_rmse["energy"][k], self.wrench_rmse["pinv"][k]
-            x = f"{self.wrench_rmse['energy_exact'][k]:12.3f}" if ex else ""
+            x = f"{self.wrench_rmse['energy_linear'][k]:12.3f}" if ex else ""
             lines.append(f"{k:<12}{e:12.3f}{p:12.3f}{p / max(e, 1e-12):14.1f}{x}")
-        x = f"{'':14}{100 * self.fz_rel('energy_exact'):12.3f}" if ex else ""
+        x = f"{'':14}{100 * self.fz_rel('energy_linear'):12.3f}" if ex else ""
         lines.append(f"{'Fz/W [%]':<12}{100 * self.fz_rel('energy'):12.3f}{100 * self.fz_rel('pinv'):12.3f}{x}")
-        x = f"{'':14}{100 * self.torque_rel['energy_exact']:12.3f}" if ex else ""
+        x = f"{'':14}{100 * self.torque_rel['energy_linear']:12.3f}" if ex else ""
         lines.append(
             f"{'tau/peak[%]':<12}{100 * self.torque_rel['energy']:12.3f}{100 * self.torque_rel['pinv']:12.3f}{x}"
         )
@@ -133,10 +133,11 @@ def _rmse(estimate: object, truth: pd.Series, sel: np.ndarray) -> float:
 
 
 def truth_check(
-    model: RobotModel, log: pd.DataFrame, *, scenario: str = "", skip_settle: bool = True, exact: bool = False
+    model: RobotModel, log: pd.DataFrame, *, scenario: str = "", skip_settle: bool = True, linear: bool = False
 ) -> TruthCheck:
     """Estimate from the true kinematics of a bench log and compare with the true wrenches
-    (``exact``: also with ``EnergyEstimator(geometry="exact")``, method ``energy_exact``)."""
+    (``energy``: exact geometry, the default; ``linear``: also with the linearized compatibility,
+    method ``energy_linear``)."""
     Q, QD, QDD, C = true_state(model, log)
     keep = np.ones(len(log), dtype=bool)
     if skip_settle and "phase" in log:
@@ -148,9 +149,9 @@ def truth_check(
         "energy": EnergyEstimator(model).estimate_batch(Q[idx], QD[idx], QDD[idx], contacts=C[idx]),
         "pinv": PinvEstimator(model).estimate_batch(Q[idx], QD[idx], QDD[idx], contacts=C[idx]),
     }
-    if exact:
-        ee = EnergyEstimator(model, geometry="exact")
-        est["energy_exact"] = ee.estimate_batch(Q[idx], QD[idx], QDD[idx], contacts=C[idx])
+    if linear:
+        el = EnergyEstimator(model, geometry="linear")
+        est["energy_linear"] = el.estimate_batch(Q[idx], QD[idx], QDD[idx], contacts=C[idx])
     sub = log.iloc[idx]
     wr: dict[str, dict[str, float]] = {}
     tq: dict[str, dict[str, float]] = {}
