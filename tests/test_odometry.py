@@ -134,3 +134,25 @@ def test_point_feet_keep_the_imu_pitch(model, tmp_path):
     sig = prepare(log, model, SignalOptions(pitch_crossover_hz=1.0))
     assert "pitch" in sig.sources
     assert not any("IMU alone" in n for n in sig.notes)
+
+
+def test_streaming_odometry_with_the_previous_deflections_meets_the_batch_fixed_point(model):
+    """A real-time loop: the base from StanceOdometry with the unencoded joints at minus the
+    previous sample's deflections, then Stream.step. On a held stance it settles where the batch
+    fixed point of (O4) lands."""
+    log, q = static_log(model, rows=60)
+    names = unencoded_joints(model)
+    est = cg.EnergyEstimator(model)
+    batch_sig, report, _ = deflection_consistent_signals(log, model, est, tol=1e-9, max_passes=8)
+    odo = StanceOdometry(model, rate=200.0, pitch_crossover_hz=None)
+    stream = cg.EnergyEstimator(model).stream()
+    joints = np.array([q[3 + model.joint_index(j)] for j in model.joint_names])
+    slots = [model.joint_names.index(j) for j in names]
+    zero = np.zeros(model.nv)
+    for _ in range(12):
+        base = odo.update(joints, q[2], [True, True])
+        qq = cg.signals.configurations(model, base[None], joints[None])[0]
+        r = stream.step(qq, zero, zero)
+        joints[slots] = unencoded_positions(model, r.deflection)  # used by the next sample
+    iq = [model.pin.joints[model.pin.getJointId(j)].idx_q for j in names]
+    assert np.max(np.abs(joints[slots] - batch_sig.Q[30, iq])) < 1e-8

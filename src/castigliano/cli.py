@@ -151,6 +151,12 @@ def validate(
         False, "--all-rows", help="score every row (default: skip the bench's settle phase and the filter edge rows)"
     ),
     output: Path | None = typer.Option(None, "--output", "-o", help="also write the metrics as CSV"),
+    reference_cutoff: float | None = typer.Option(
+        None,
+        "--reference-cutoff",
+        help="low-pass the reference at this cutoff [Hz] first, e.g. 6 (the kinematics' default): scores in band, "
+        "as gait labs filter plates and kinematics alike (docs/validation.md)",
+    ),
 ) -> None:
     """Metrics of each method against the measured columns: RMSE, % body weight, max error, correlation.
 
@@ -164,7 +170,9 @@ def validate(
     df = read_log(estimates)
     weight = load_model(model).weight if model else None
     rows = None if all_rows else scored_rows(df)
-    v = _validate(df, reference=reference, weight=weight, by_phase=by_phase, rows=rows)
+    v = _validate(
+        df, reference=reference, weight=weight, by_phase=by_phase, rows=rows, reference_cutoff_hz=reference_cutoff
+    )
     typer.echo(str(v))
     if output is not None:
         v.to_csv(output)
