@@ -156,3 +156,28 @@ def test_streaming_odometry_with_the_previous_deflections_meets_the_batch_fixed_
         joints[slots] = unencoded_positions(model, r.deflection)  # used by the next sample
     iq = [model.pin.joints[model.pin.getJointId(j)].idx_q for j in names]
     assert np.max(np.abs(joints[slots] - batch_sig.Q[30, iq])) < 1e-8
+
+
+def test_stance_odometry_refuses_bad_samples_without_losing_its_state(model):
+    t, base, J, C, _ = walk(model, rate=200.0)
+    odo = StanceOdometry(model, rate=200.0, pitch_crossover_hz=1.0)
+    for i in range(50):
+        odo.update(J[i], base[i, 2], C[i])
+    with pytest.raises(cg.InputError) as exc:
+        odo.update(J[50], float("nan"), C[50])
+    assert exc.value.parameter == "pitch"
+    bad = J[50].copy()
+    bad[3] = np.inf
+    with pytest.raises(cg.InputError) as exc:
+        odo.update(bad, base[50, 2], C[50])
+    assert exc.value.parameter == "joints"
+    out = odo.update(J[50], base[50, 2], C[50])  # the state survived the refused samples
+    assert np.all(np.isfinite(out)) and np.max(np.abs(out - base[50])) < 1e-9
+    with pytest.raises(cg.InputError):
+        StanceOdometry(model, origin=(0.0, 0.0, 0.0))
+    with pytest.raises(cg.InputError):
+        StanceOdometry(model, handover_m=-1.0)
+    from castigliano.odometry import choose_anchors
+
+    with pytest.raises(cg.LogError):
+        choose_anchors(np.zeros((5, 2), bool), np.zeros((5, 2)), 1e-3)

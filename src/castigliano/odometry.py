@@ -142,6 +142,8 @@ def choose_anchors(contacts: np.ndarray, heights: FloatArray, handover_m: float)
     ``(S, k)`` relative to the base [m]). See there."""
     S = contacts.shape[0]
     any_contact = contacts.any(axis=1)
+    if not any_contact.any():
+        raise LogError("no contact in any row: no foot can anchor the base", column="contact.*")
     t0 = int(np.flatnonzero(any_contact)[0])
     a = _lowest(np.flatnonzero(contacts[t0]), heights[t0], handover_m)
     anchor = np.empty(S, dtype=np.int64)
@@ -331,8 +333,19 @@ class OdometryReport:
         worst = f"; largest {self.largest_change[-1]:.1e}" if self.largest_change else ""
         return (
             f"odometry fixed point ({self.method}): {state} in {self.passes} passes "
-            f"(change per pass, 99.9 % of rows: {steps}{worst})"
+            f"(change per pass, {CHANGE_PERCENTILE:g} % of rows: {steps}{worst})"
         )
+
+
+def odometry_applies(model: RobotModel, info: LogInfo) -> bool:
+    """Whether (O4) has anything to iterate for this log: a planar base rebuilt from the stance feet
+    (no ``base.x``/``base.z``) and compliant joints without encoder that the log does not measure."""
+    return (
+        model.base == "planar"
+        and bool(unencoded_joints(model))
+        and not info.has_base_position
+        and "unmeasured_positions" not in info.used
+    )
 
 
 def _aitken_gain(step: np.ndarray, prev_step: np.ndarray | None) -> float:
@@ -386,13 +399,10 @@ def deflection_consistent_signals(
     if isinstance(max_passes, bool) or not isinstance(max_passes, int) or max_passes < 1:
         raise InputError(f"must be an integer >= 1, got {max_passes!r}", parameter="max_passes")
     names = unencoded_joints(model)
-    iterate = (
-        model.base == "planar"
-        and bool(names)
-        and not info.has_base_position
-        and "unmeasured_positions" not in info.used
-    )
+    iterate = odometry_applies(model, info)
     sig = prepare(log, model, opts, info=info)
+    if not iterate:  # nothing to iterate: the signals as they are, no estimate spent
+        return sig, OdometryReport(1, (), True, estimator.method), None
     anchors = sig.anchors  # kept for every pass: moving the unencoded joints never moves a handover
     changes: list[float] = []
     largest: list[float] = []
@@ -400,7 +410,7 @@ def deflection_consistent_signals(
     prev_step: np.ndarray | None = None
     est: Estimate | None = None
     q_u = np.zeros((sig.n_samples, len(names)))
-    for k in range(max_passes if iterate else 1):
+    for k in range(max_passes):
         idx = np.flatnonzero(estimable_rows(sig))
         est = None
         if idx.size:
@@ -408,7 +418,7 @@ def deflection_consistent_signals(
             est = estimator.estimate_batch(
                 sig.Q[idx], sig.QD[idx], sig.QDD[idx], contacts=sig.contacts[idx], progress=cb
             )
-        if not iterate or est is None:
+        if est is None:
             break
         new = unencoded_positions(model, est.deflection)
         # rows whose loads can be trusted; the others (tensile contacts, failures) are bridged in time
@@ -433,9 +443,9 @@ def deflection_consistent_signals(
         prev_step = step
         q_u = q_u + relax * gain * step
         sig = prepare(log, model, opts, info=info, unencoded_positions=q_u, anchors=anchors)
-    converged = not iterate or (bool(changes) and changes[-1] <= tol)
+    converged = bool(changes) and changes[-1] <= tol
     report = OdometryReport(
-        len(changes) if iterate else 1, tuple(changes), converged, estimator.method, tuple(largest)
+        len(changes), tuple(changes), converged, estimator.method, tuple(largest)
     )
     return sig, report, est
 
@@ -456,7 +466,8 @@ class StanceOdometry:
     a first-order low-pass of ``theta_imu - theta_kin`` at ``pitch_crossover_hz`` (``None``: the
     IMU pitch as given). Without a low-pass on the inputs its output differs from the zero-lag
     batch form by the filter's phase; with the same inputs and ``pitch_crossover_hz=None`` it
-    equals :func:`base_from_stance` to round-off (tested).
+    equals :func:`base_from_stance` to round-off from the first row with a contact on (tested;
+    before it, the stream cannot know its future anchor and returns the base at ``origin``).
     """
 
     def __init__(
@@ -476,13 +487,17 @@ class StanceOdometry:
             raise InputError(
                 f"must be in (0, {rate / 2:g}) Hz, got {pitch_crossover_hz!r}", parameter="pitch_crossover_hz"
             )
+        o = np.asarray(origin, dtype=float)
+        if o.shape != (2,) or not np.all(np.isfinite(o)):
+            raise InputError(f"must be a finite (x, z) pair, got {origin!r}", parameter="origin")
+        if not (isinstance(handover_m, int | float) and math.isfinite(handover_m) and handover_m >= 0):
+            raise InputError(f"must be a finite number >= 0, got {handover_m!r}", parameter="handover_m")
         self.model = model
-        self.origin = np.asarray(origin, dtype=float)
+        self.origin = o
         self.handover_m = float(handover_m)
         self._alpha = None if pitch_crossover_hz is None else 1.0 - math.exp(-2.0 * math.pi * pitch_crossover_hz / rate)
         self._data = model.pin.createData()
         self._fids = [c.frame_id for c in model.contacts]
-        self._q = model.neutral()
         self.reset()
 
     def reset(self) -> None:
@@ -518,6 +533,20 @@ class StanceOdometry:
         C = np.asarray(contacts, dtype=bool)
         if C.shape != (len(self._fids),):
             raise InputError(f"must have shape ({len(self._fids)},), got {C.shape}", parameter="contacts")
+        try:
+            pitch = float(pitch)
+            joints = np.asarray(joints, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError("pitch and joints must be numbers", parameter="joints") from None
+        if joints.shape != (len(self.model.joint_names),):
+            raise InputError(
+                f"must have shape ({len(self.model.joint_names)},) in model.joint_names order, got {joints.shape}",
+                parameter="joints",
+            )
+        if not math.isfinite(pitch):  # before any state changes: one bad sample must not poison the filter
+            raise InputError(f"NaN or inf value {pitch}", parameter="pitch")
+        if not np.isfinite(joints).all():
+            raise InputError("NaN or inf value", parameter="joints", index=int(np.flatnonzero(~np.isfinite(joints))[0]))
         pos, phi = self._feet(joints)
         r_imu = self._world(pos, float(pitch))
         hz = r_imu[:, 1]
@@ -527,7 +556,7 @@ class StanceOdometry:
                 return np.array([*self.origin, float(pitch)])
             a = _lowest(np.flatnonzero(C), hz, self.handover_m)
             self._theta_foot = float(pitch) + phi[a]
-            self._P = self.origin + r_imu[a] - r_imu[a]
+            self._P = self.origin.copy()
             self._anchor = a
         elif C.any() and self._prev is not None:
             Cp, pos_p, phi_p, theta_p = self._prev
@@ -577,6 +606,7 @@ __all__ = [
     "choose_anchors",
     "deflection_consistent_signals",
     "feet_in_base",
+    "odometry_applies",
     "unencoded_joints",
     "unencoded_positions",
 ]

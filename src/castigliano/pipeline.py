@@ -20,7 +20,7 @@ import pandas as pd
 from castigliano.errors import InputError
 from castigliano.estimators import make_estimator
 from castigliano.model import RobotModel
-from castigliano.odometry import OdometryReport, deflection_consistent_signals
+from castigliano.odometry import OdometryReport, deflection_consistent_signals, odometry_applies
 from castigliano.results import Estimate, Status
 from castigliano.signals import SignalOptions, Signals, prepare
 
@@ -206,7 +206,7 @@ def estimate_log(
     opts = options or SignalOptions()
     info = validate_log(log, model, max_nan_gap=opts.max_nan_gap)
     report: OdometryReport | None = None
-    if odometry:
+    if odometry and odometry_applies(model, info):
         driver = next((m for m in meths if m.startswith("energy")), "energy")
         cb = (lambda k, n: progress(f"odometry pass {k} ({driver})", n)) if progress else None
         sig, report, _ = deflection_consistent_signals(

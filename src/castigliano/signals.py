@@ -893,6 +893,7 @@ def prepare(
             fuse = opts.pitch_crossover_hz
             if fuse is not None and fuse >= rate / 2:
                 fuse = None
+                notes.append(f"pitch crossover {opts.pitch_crossover_hz:g} Hz is not below Nyquist: IMU pitch alone")
             if fuse is not None and any(c.sole is None for c in model.contacts):
                 fuse = None  # a point foot turns freely: its kinematics say nothing of the base pitch
                 notes.append("pitch from the IMU alone: the stance-kinematics pitch needs a sole on every contact")
@@ -929,6 +930,7 @@ def prepare(
     if no_contact.any():
         notes.append(f"{int(no_contact.sum())} row(s) without contact (first: row {int(np.argmax(no_contact))})")
     valid = (flags & np.uint8(RowFlag.FILLED | RowFlag.NO_CONTACT)) == 0
+    anchors = anchors if sources.get("base") == "stance" else None
     return Signals(t.copy(), Q, QD, QDD, C, valid, flags, rate, sources, notes, info, anchors)
 
 

@@ -364,7 +364,7 @@ def _band_limiter(df: pd.DataFrame, cutoff_hz: float | None) -> Callable[[np.nda
     if t.size < 2 or not np.all(np.diff(t) > 0):
         raise LogError("reference_cutoff_hz needs increasing times", column="time")
     rate = 1.0 / float(np.median(np.diff(t)))
-    if not (isinstance(cutoff_hz, int | float) and 0 < cutoff_hz < rate / 2):
+    if isinstance(cutoff_hz, bool) or not (isinstance(cutoff_hz, int | float) and 0 < cutoff_hz < rate / 2):
         raise InputError(f"must be in (0, {rate / 2:g}) Hz, got {cutoff_hz!r}", parameter="reference_cutoff_hz")
     cache: dict[int, np.ndarray] = {}
 

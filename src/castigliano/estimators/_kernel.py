@@ -906,6 +906,7 @@ def solve_batch(
     geometry_tol = float_params[FP_GEOMETRY_TOL]
     nogap = np.empty(0)
     gap_work = np.zeros(mw)
+    after_bad = False
     gap_last = gap_state[0].copy()
     gap_before = gap_state[1].copy()
     gap = np.zeros(mw)
@@ -925,10 +926,11 @@ def solve_batch(
         if i == 0:
             use_start = int_params[IP_USE_START] != 0
         else:
-            use_start = warm
+            use_start = warm and not after_bad  # a bad row may hide a change of the contact set
             for c in range(active.shape[1]):
                 if active[i, c] != active[i - 1, c]:
                     use_start = False
+        after_bad = False
         if kinematics:
             frame_jacobians(
                 tree,
@@ -957,6 +959,9 @@ def solve_batch(
             counts[i, OUT_NULL_DIM] = 0
             counts[i, OUT_UNRESOLVED_DIM] = 0
             counts[i, OUT_GEOMETRY_ITERATIONS] = 0
+            gap_last[:] = np.nan
+            gap_before[:] = np.nan
+            after_bad = True
             continue
         wrench = row[o_wrench : o_wrench + mw]
         deflection = row[o_deflection : o_deflection + m]

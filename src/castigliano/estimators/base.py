@@ -5,8 +5,8 @@ assembly); they differ in how they pick the split of the total contact wrench:
 
 * :class:`PinvEstimator` — minimum-norm split (the seeds' baseline; no physical meaning);
 * :class:`EnergyEstimator` — minimum complementary energy of the springs (exact Newton);
-* :class:`castigliano.estimators.nlp.NlpEstimator` — the same energy problem handed to a general
-  NLP solver (CasADi/IPOPT), for cross-checks.
+* :class:`castigliano.estimators.nlp.NlpEstimator` — the energy problem with linearized
+  compatibility (``energy_linear``) handed to a general NLP solver (CasADi/IPOPT), for cross-checks.
 """
 
 from __future__ import annotations
@@ -79,7 +79,6 @@ class Estimator:
         self._laws = lt.kernel_args()
         self._deflection_range = np.ascontiguousarray(np.stack([lt.range_lo, lt.range_hi], axis=1))
         self._prev_active: np.ndarray | None = None
-        self._all_active = np.ones(k, dtype=bool)
         self._stream: Stream | None = None
         mw, m = k * self._dim, self._eidx.size
         self._start = np.zeros(mw + m)  # [w, a] of the previous streaming sample
@@ -152,8 +151,9 @@ class Estimator:
         return self._stream.step(q, qd, qdd, contacts).copy()
 
     def stream(self) -> Stream:
-        """A real-time stepper: one sample per :meth:`Stream.step`, warm-started, no allocation;
-        each step overwrites and returns the same :class:`Estimate`."""
+        """A real-time stepper: one sample per :meth:`Stream.step`, warm-started, preallocated
+        buffers (the compiled call allocates only a few small work arrays); each step overwrites
+        and returns the same :class:`Estimate`."""
         if not self._compiled:
             raise InputError(f"the {self.method!r} estimator has no real-time stream", parameter="method")
         return Stream(self)
@@ -467,7 +467,8 @@ class EnergyEstimator(Estimator):
     With ``geometry="exact"`` the result's ``compatibility_residual`` is the residual of the
     gapped equations ``B^T a = N^T S c`` of the last solve and ``iterations`` its Newton
     iterations; :attr:`geometry_iterations` is the largest number of fixed-point iterations of
-    a sample in the last call. In ``RANK_DEFICIENT`` samples the unresolved directions keep the
+    a sample in the last batch call (``estimate_batch``; a stream's own count of its last step is
+    :attr:`Stream.geometry_iterations`). In ``RANK_DEFICIENT`` samples the unresolved directions keep the
     minimum-norm rule, so the closure stays open along them (micrometres on exo2d).
     """
 
@@ -496,7 +497,7 @@ class EnergyEstimator(Estimator):
         if geometry == "linear":
             self.method = "energy_linear"
         super().__init__(model, **options)
-        self.geometry_iterations = 0  # largest fixed-point iterations of a sample in the last call
+        self.geometry_iterations = 0  # largest fixed-point iterations of a sample in the last batch call
 
     def solve(self, terms: DynamicsTerms, active: np.ndarray | None = None) -> Estimate:
         if self.geometry == "exact":  # the closure needs the configurations, not only the terms
