@@ -30,15 +30,20 @@ def test_kernel_parameters_land_at_their_indices() -> None:
 def test_output_layout_tiles_the_row() -> None:
     lay = K.OutputLayout(n_wrench=6, n_joints=10, n_elements=4)
     blocks = [lay.wrench, lay.joint_torque, lay.spring_load, lay.deflection, lay.complementary_energy]
-    cols = np.concatenate([np.arange(lay.n_values)[b] for b in blocks] + [[lay.compatibility_residual],
-                                                                           [lay.equilibrium_residual]])  # fmt: skip
+    fused = [lay.wrench_std, lay.spring_load_std]
+    singles = [lay.compatibility_residual, lay.equilibrium_residual, lay.chi2, lay.chi2 + 1]
+    cols = np.concatenate([np.arange(lay.n_values)[b] for b in blocks + fused] + [singles])
     assert sorted(cols.tolist()) == list(range(lay.n_values))  # every column once
-    assert [b.stop - b.start for b in blocks] == [6, 10, 4, 4, 4]
-    assert lay.offsets == (*(b.start for b in blocks), lay.compatibility_residual, lay.equilibrium_residual)
+    assert [b.stop - b.start for b in blocks + fused] == [6, 10, 4, 4, 4, 6, 4]
+    assert lay.offsets == (
+        *(b.start for b in blocks), lay.compatibility_residual, lay.equilibrium_residual,
+        lay.wrench_std.start, lay.spring_load_std.start, lay.chi2,
+    )  # fmt: skip
     row = np.arange(lay.n_values, dtype=float)
     views = lay.views(row, np.arange(K.N_INT_OUTPUTS))
     assert views["compatibility_residual"].shape == () and np.shares_memory(views["equilibrium_residual"], row)
     assert int(views["status"]) == K.OUT_STATUS and int(views["unresolved_dim"]) == K.OUT_UNRESOLVED_DIM
+    assert int(views["chi2_dof"]) == lay.chi2 + 1
 
 
 def test_stream_result_views_the_kernel_rows(model: cg.RobotModel) -> None:

@@ -23,7 +23,7 @@ from castigliano.errors import (
     SolverError,
     UnknownNameError,
 )
-from castigliano.estimators import EnergyEstimator, Estimator, PinvEstimator, make_estimator
+from castigliano.estimators import EnergyEstimator, Estimator, FusedEstimator, PinvEstimator, make_estimator
 from castigliano.laws import ComplianceLaw, CubicLaw, LinearLaw, TabulatedLaw
 from castigliano.model import CompliantElement, Contact, RobotModel
 from castigliano.modelfile import BUILTIN_MODELS, load_model, model_from_spec
@@ -45,6 +45,7 @@ __all__ = [
     "EnergyEstimator",
     "Estimate",
     "Estimator",
+    "FusedEstimator",
     "InputError",
     "LawError",
     "LinearLaw",

@@ -63,6 +63,14 @@ class Contact:
     sole: np.ndarray | None = field(default=None, repr=False)
 
 
+#: default encoder counts of an SEA joint [rad]: a 17-bit link-side encoder, and a 14-bit motor-side
+#: encoder behind a 100:1 gear (the MIRAD-like exo2d and its bench)
+LINK_RESOLUTION = 2.0 * np.pi / 2**17
+MOTOR_RESOLUTION = 2.0 * np.pi / 2**14 / 100.0
+#: default relative uncertainty of a spring law's load (a calibrated SEA spring: a few %)
+LAW_SIGMA = 0.02
+
+
 @dataclass(frozen=True)
 class CompliantElement:
     """A spring on one joint (SEA spring or structural compliance).
@@ -73,6 +81,10 @@ class CompliantElement:
         kind: ``"rotational"`` (load N m, deflection rad) or ``"translational"`` (N, m).
         encoder: whether the joint position is measured; if not, the kinematics take it at 0.
         source: where the parameters come from (free text from the model file).
+        link_resolution, motor_resolution: [rad | m] one count of the link-side and of the
+            motor-side encoder at the joint (the fused estimator's measured deflection
+            ``a = motor − q`` has the variance ``(link² + motor²) / 12`` of two quantizations).
+        law_sigma: relative uncertainty of the law's load [-] (the fused estimator's weight).
     """
 
     joint: str
@@ -80,6 +92,14 @@ class CompliantElement:
     kind: Literal["rotational", "translational"]
     encoder: bool = True
     source: str = ""
+    link_resolution: float = LINK_RESOLUTION
+    motor_resolution: float = MOTOR_RESOLUTION
+    law_sigma: float = LAW_SIGMA
+
+    @property
+    def measurement_variance(self) -> float:
+        """Variance [rad² | m²] of a measured deflection ``motor − q`` from the two encoders' counts."""
+        return (self.link_resolution**2 + self.motor_resolution**2) / 12.0
 
 
 class RobotModel:

@@ -40,7 +40,15 @@ from castigliano import _params as P
 from castigliano import exo2d
 from castigliano.errors import ModelError
 from castigliano.laws import ComplianceLaw, CubicLaw, LinearLaw, TabulatedLaw
-from castigliano.model import CompliantElement, RobotModel, add_contact_frame, root_joint
+from castigliano.model import (
+    LAW_SIGMA,
+    LINK_RESOLUTION,
+    MOTOR_RESOLUTION,
+    CompliantElement,
+    RobotModel,
+    add_contact_frame,
+    root_joint,
+)
 
 BUILTIN_MODELS = ("exo2d",)
 
@@ -131,6 +139,9 @@ def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, so
                 kind="rotational",  # fixed by RobotModel from the joint type
                 encoder=bool(c.get("encoder", True)),
                 source=str(c.get("source", "")),
+                link_resolution=P.number(c, "link_resolution", path, positive=True, default=LINK_RESOLUTION),
+                motor_resolution=P.number(c, "motor_resolution", path, positive=True, default=MOTOR_RESOLUTION),
+                law_sigma=P.number(c, "sigma", path, default=LAW_SIGMA),
             )
         )
     return RobotModel(
@@ -149,7 +160,7 @@ def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, so
 def law_from_spec(c: Mapping[str, Any], path: str) -> ComplianceLaw:
     """A compliance law from one ``[[compliance]]`` table."""
     kind = P.string(c, "law", path)
-    common = {"joint", "law", "encoder", "source"}
+    common = {"joint", "law", "encoder", "source", "link_resolution", "motor_resolution", "sigma"}
     if kind == "linear":
         P.check_keys(c, common | {"stiffness", "preload"}, path)
         return LinearLaw(

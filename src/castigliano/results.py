@@ -32,6 +32,7 @@ class Status(IntFlag):
     COP_OUTSIDE_SOLE = F.COP_OUTSIDE_SOLE  #: a centre of pressure lies outside its sole
     TENSILE_CONTACT = F.TENSILE_CONTACT  #: an active contact pulls on the ground (Fz < 0)
     BAD_INPUT = F.BAD_INPUT  #: the dynamics terms were not finite: no estimate (NaN)
+    MEASUREMENT_MISMATCH = F.MEASUREMENT_MISMATCH  #: fused: measured deflections disagree with the model (chi2)
 
     @classmethod
     def failures(cls) -> Status:
@@ -113,6 +114,13 @@ class Estimate:
             double stance; 0 in single stance).
         unresolved_dim: ``(...)`` of those, directions no spring resolves.
         status: ``(...)`` :class:`Status` flags.
+        wrench_std: ``(..., k, d)`` posterior standard deviation of each wrench component [N, N m]
+            (the fused estimator, docs/design.md §5; NaN for the others).
+        spring_load_std: ``(..., m)`` posterior standard deviation of each spring load [N m | N]
+            (fused; NaN otherwise).
+        chi2: ``(...)`` the measured deflections' chi-square at the solution (fused; NaN otherwise);
+            ``chi2 / chi2_dof`` is the normalized innovation, ~1 when model and sensors agree.
+        chi2_dof: ``(...)`` its degrees of freedom: the number of measured deflections.
     """
 
     labels: EstimateLabels
@@ -131,6 +139,10 @@ class Estimate:
     null_space_dim: np.ndarray
     unresolved_dim: np.ndarray
     status: np.ndarray
+    wrench_std: np.ndarray
+    spring_load_std: np.ndarray
+    chi2: np.ndarray
+    chi2_dof: np.ndarray
 
     # -- labels ------------------------------------------------------------------------------
     @property

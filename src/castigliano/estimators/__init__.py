@@ -4,8 +4,9 @@ from castigliano.estimators.base import (
     ESTIMATORS,
     EnergyEstimator,
     Estimator,
+    FusedEstimator,
     PinvEstimator,
     make_estimator,
 )
 
-__all__ = ["ESTIMATORS", "EnergyEstimator", "Estimator", "PinvEstimator", "make_estimator"]
+__all__ = ["ESTIMATORS", "EnergyEstimator", "Estimator", "FusedEstimator", "PinvEstimator", "make_estimator"]

@@ -48,6 +48,7 @@ from castigliano._flags import (
     DETERMINATE,
     LINE_SEARCH_FAILED,
     MAX_ITER,
+    MEASUREMENT_MISMATCH,
     NO_CONTACT,
     OUT_OF_RANGE,
     RANK_DEFICIENT,
@@ -66,6 +67,7 @@ from castigliano.estimators._kinematics import contact_displacement, frame_jacob
 
 METHOD_PINV = 0
 METHOD_ENERGY = 1
+METHOD_FUSED = 2  #: the energy solution, then the measured SEA deflections fused in (docs/design.md §5)
 
 # -- numerical constants of the solve ----------------------------------------------------------
 #: primal-dual Newton converged when the relative constitutive residual max|f(a) - l| / max(|l| + |f' a|)
@@ -344,6 +346,192 @@ def _line_search_newton(l0, B, z, laws, tol, max_iter, gap):  # pragma: no cover
     return status, iters, residual
 
 
+# -- the fused solve (docs/design.md §5, (F1)-(F4)) ------------------------------------------------
+#: Gauss-Newton of the fused solve: stop when the step is below this relative to |z| + 1 N
+FUSED_STEP_TOL = 1e-12
+#: iteration cap of the fused Gauss-Newton (it converges in 2-4 from the energy solution)
+FUSED_MAX_ITER = 30
+#: the chi-square threshold of MEASUREMENT_MISMATCH: the 99.9 % quantile (normal z = 3.090)
+CHI2_Z = 3.090
+
+
+@njit(cache=True, inline="always")
+def _measurement_variance(laws, e, measured, variance_encoder, law_sigma):  # pragma: no cover - compiled
+    """Variance of a measured deflection (F2): the encoders' counts, and the law's relative load
+    uncertainty turned into a deflection at the measured point, ``sigma_law f(a_m) / f'(a_m)``
+    (evaluated at the measurement, so that the weights do not move with the solution)."""
+    knots, coef, load_at_knots, _, n_pieces, anchor_offset = laws
+    k = piece_of_deflection(knots, n_pieces, e, measured)
+    fa, fp = eval_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, k, measured)
+    law = law_sigma * fa / fp
+    return variance_encoder + law * law
+
+
+@njit(cache=True)
+def _fused_residuals(l0, B, z, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, r, Jr, a, cinv):  # pragma: no cover
+    """Weighted residuals ``r`` (m + n_z,) and their Jacobian ``Jr`` (m + n_z, n_z) at ``z``:
+    rows ``e`` the measured deflections (F2), 0 where ``measured[e]`` is NaN; rows ``m + k`` the
+    compatibility prior (F3). Fills ``a``, ``cinv = 1 / f'(a)``. Returns the cost ``|r|^2``."""
+    knots, coef, load_at_knots, _strain_energy_at_knots, n_pieces, anchor_offset = laws
+    m, n_z = B.shape
+    for e in range(m):
+        le = l0[e]
+        for k in range(n_z):
+            le -= B[e, k] * z[k]
+        ae = law_deflection(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le)
+        a[e] = ae
+        ce = 1.0 / law_stiffness(knots, coef, load_at_knots, n_pieces, anchor_offset, e, ae)
+        cinv[e] = ce
+        if np.isnan(measured[e]):
+            r[e] = 0.0
+            for k in range(n_z):
+                Jr[e, k] = 0.0
+            continue
+        w = 1.0 / np.sqrt(_measurement_variance(laws, e, measured[e], variance_encoder[e], law_sigma[e]))
+        r[e] = (ae - measured[e]) * w
+        for k in range(n_z):
+            Jr[e, k] = -ce * B[e, k] * w  # da_e/dz_k = -B_ek / f'(a_e)
+    cost = 0.0
+    for e in range(m):
+        cost += r[e] * r[e]
+    for k in range(n_z):
+        s_ = -gap[k]
+        for e in range(m):
+            s_ += B[e, k] * a[e]
+        r[m + k] = s_ / prestress_sigma
+        cost += r[m + k] * r[m + k]
+        for j in range(n_z):
+            h = 0.0
+            for e in range(m):
+                h -= B[e, k] * cinv[e] * B[e, j]
+            Jr[m + k, j] = h / prestress_sigma
+    return cost
+
+
+@njit(cache=True)
+def _fused_gauss_newton(l0, B, z, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, cov):  # pragma: no cover
+    """Minimize the fused cost (F4) over ``z`` from its current value (the energy solution) by
+    Gauss-Newton with step halving; ``cov (n_z, n_z)``: the posterior covariance ``(Jr^T Jr)^-1`` at
+    the result (Laplace). Returns (converged, iterations, cost)."""
+    m, n_z = B.shape
+    r = np.empty(m + n_z)
+    Jr = np.empty((m + n_z, n_z))
+    a = np.empty(m)
+    cinv = np.empty(m)
+    H = np.empty((n_z, n_z))
+    g = np.empty(n_z)
+    dz = np.empty(n_z)
+    zt = np.empty(n_z)
+    cost = _fused_residuals(l0, B, z, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, r, Jr, a, cinv)
+    converged = False
+    iters = 0
+    for it in range(FUSED_MAX_ITER):
+        iters = it + 1
+        for i in range(n_z):
+            s_ = 0.0
+            for q in range(m + n_z):
+                s_ -= Jr[q, i] * r[q]
+            g[i] = s_
+            for j in range(i + 1):
+                h = 0.0
+                for q in range(m + n_z):
+                    h += Jr[q, i] * Jr[q, j]
+                H[i, j] = h
+                H[j, i] = h
+        if not _cholesky_solve(H, g, dz):
+            break
+        t = 1.0
+        accepted = False
+        for _ in range(LINE_SEARCH_MAX_HALVINGS):
+            for k in range(n_z):
+                zt[k] = z[k] + t * dz[k]
+            cost_t = _fused_residuals(
+                l0, B, zt, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, r, Jr, a, cinv
+            )
+            if cost_t <= cost * (1.0 + 1e-12) + 1e-300:
+                accepted = True
+                break
+            t *= 0.5
+        if not accepted:
+            cost = _fused_residuals(
+                l0, B, z, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, r, Jr, a, cinv
+            )
+            break
+        step = 0.0
+        size = 1.0
+        for k in range(n_z):
+            step = max(step, abs(zt[k] - z[k]))
+            size = max(size, abs(zt[k]))
+            z[k] = zt[k]
+        cost = cost_t
+        if step <= FUSED_STEP_TOL * size:
+            converged = True
+            break
+    # posterior covariance at z (Jr is current: the last evaluation was at z)
+    for i in range(n_z):
+        for j in range(i + 1):
+            h = 0.0
+            for q in range(m + n_z):
+                h += Jr[q, i] * Jr[q, j]
+            H[i, j] = h
+            H[j, i] = h
+    e_k = np.zeros(n_z)
+    col = np.empty(n_z)
+    for j in range(n_z):
+        Hc = H.copy()
+        e_k[:] = 0.0
+        e_k[j] = 1.0
+        if not _cholesky_solve(Hc, e_k, col):
+            for i in range(n_z):
+                cov[i, j] = np.inf
+            converged = False
+            continue
+        for i in range(n_z):
+            cov[i, j] = col[i]
+    return converged, iters, cost
+
+
+@njit(cache=True)
+def _fused_outputs(
+    wp, N, B, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load, deflection,
+    wrench_std_out, load_std_out, stats_out,
+):  # pragma: no cover - compiled
+    """Standard deviations of the wrench components (F5) and spring loads, and the measurement
+    chi-square ``stats_out = (chi2, dof)`` at the final deflections; returns MEASUREMENT_MISMATCH
+    when chi2 exceeds its 99.9 % quantile (Wilson-Hilferty)."""
+    p = cols.shape[0]
+    m, n_z = B.shape
+    for i in range(wrench_std_out.shape[0]):
+        wrench_std_out[i] = 0.0
+    for j in range(p):
+        v = 0.0
+        for k in range(n_z):
+            for q in range(n_z):
+                v += N[j, k] * cov[k, q] * N[j, q]
+        wrench_std_out[cols[j]] = np.sqrt(max(v, 0.0)) * wrench_scale[cols[j]]
+    for e in range(m):
+        v = 0.0
+        for k in range(n_z):
+            for q in range(n_z):
+                v += B[e, k] * cov[k, q] * B[e, q]
+        load_std_out[e] = np.sqrt(max(v, 0.0))
+    chi2 = 0.0
+    dof = 0
+    for e in range(m):
+        if np.isnan(measured[e]):
+            continue
+        d = deflection[e] - measured[e]
+        chi2 += d * d / _measurement_variance(laws, e, measured[e], variance_encoder[e], law_sigma[e])
+        dof += 1
+    stats_out[0] = chi2
+    stats_out[1] = dof
+    if dof > 0:
+        h = 2.0 / (9.0 * dof)
+        if chi2 > dof * (1.0 - h + CHI2_Z * np.sqrt(h)) ** 3:
+            return MEASUREMENT_MISMATCH
+    return 0
+
+
 @njit(cache=True)
 def solve_sample(
     jacobian,
@@ -369,6 +557,9 @@ def solve_sample(
     spring_load_out,
     deflection_out,
     energy_out,
+    fusion_in,
+    prestress_sigma,
+    fusion_out,
 ):  # pragma: no cover - compiled
     """Solve one sample (steps 1-4 of the module docstring).
 
@@ -391,6 +582,11 @@ def solve_sample(
         gap_work: ``(>= m_w,)`` work space for the gap in null-space coordinates.
         wrench_out ``(m_w,)`` [N, N m], joint_torque_out ``(n_j,)``, spring_load_out ``(m,)``,
             deflection_out ``(m,)``, energy_out ``(m,)`` [J]: outputs in SI units, overwritten.
+        fusion_in: ``(measured (m,), variance_encoder (m,), law_sigma (m,))`` of METHOD_FUSED: the
+            measured deflections [rad | m] (NaN: not measured), their encoder variance and the laws'
+            relative load uncertainty; prestress_sigma [m]: the compatibility prior's scale (F3).
+        fusion_out: ``(wrench_std (m_w,), load_std (m,), stats (2,) = (chi2, dof))``, written by
+            METHOD_FUSED (NaN otherwise).
 
     Returns (status, iterations, compatibility residual, equilibrium residual, null-space dim,
     unresolved dim).
@@ -468,7 +664,7 @@ def solve_sample(
     gap[:] = 0.0
     if n_z == 0:
         status |= DETERMINATE
-    elif method == METHOD_ENERGY:
+    elif method == METHOD_ENERGY or method == METHOD_FUSED:
         # -- rank of the energy in null-space directions (compliance at the start loads) --
         c0 = np.empty(m)
         for e in range(m):
@@ -537,6 +733,15 @@ def solve_sample(
             iters += it2
             if residual > tol and not st & LINE_SEARCH_FAILED:
                 status |= MAX_ITER
+    cov = np.zeros((n_z, n_z))
+    fused_ok = True
+    if method == METHOD_FUSED and n_z > 0:  # from the energy solution: fuse the measured deflections
+        measured, variance_encoder, law_sigma = fusion_in
+        fused_ok, it3, _ = _fused_gauss_newton(
+            l0, B, z, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, cov
+        )
+        iters += it3
+        have_a = False
     # -- 4. outputs in SI units ---------------------------------------------------------
     for i in range(wrench_out.shape[0]):
         wrench_out[i] = 0.0
@@ -572,6 +777,24 @@ def solve_sample(
             status |= CONVERGED
         elif not status & (MAX_ITER | LINE_SEARCH_FAILED):
             status |= MAX_ITER
+    wrench_std_out, load_std_out, stats_out = fusion_out
+    if method == METHOD_FUSED:
+        measured, variance_encoder, law_sigma = fusion_in
+        status |= _fused_outputs(
+            wp, N, B, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load_out,
+            deflection_out, wrench_std_out, load_std_out, stats_out,
+        )  # fmt: skip
+        if n_z > 0:
+            g = np.empty(n_z)
+            residual = _compat_residual(B, deflection_out, g, gap)  # what the measurements left of (F3)
+            if fused_ok:
+                status |= CONVERGED
+            elif not status & (MAX_ITER | LINE_SEARCH_FAILED):
+                status |= MAX_ITER
+    else:
+        wrench_std_out[:] = np.nan
+        load_std_out[:] = np.nan
+        stats_out[:] = np.nan
     return status, iters, residual, eq_res, n_z + n_unres, n_unres
 
 
@@ -593,7 +816,8 @@ FP_TOL = 0  #: tolerance on the compatibility residual
 FP_RANK_TOL = 1  #: relative threshold of the rank decisions
 FP_MIN_NORMAL_FORCE = 2  #: [N] below this Fz a contact has no centre of pressure
 FP_GEOMETRY_TOL = 3  #: [m, rad] the closure fixed point stops when the gap changes by less than this
-N_FLOAT_PARAMS = 4
+FP_PRESTRESS_SIGMA = 4  #: [m] scale of the compatibility prior of the fused solve (F3)
+N_FLOAT_PARAMS = 5
 
 
 def kernel_parameters(
@@ -614,6 +838,7 @@ def kernel_parameters(
     geometry_max_iter: int = 25,
     geometry_tol: float = 1e-9,
     kinematics: bool = False,
+    prestress_sigma: float = 1e-3,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(int_params, float_params)`` of :func:`solve_batch` (the ``IP_*`` and ``FP_*`` entries)."""
     ints = np.zeros(N_INT_PARAMS, dtype=np.int64)
@@ -634,6 +859,7 @@ def kernel_parameters(
     floats[FP_RANK_TOL] = rank_tol
     floats[FP_MIN_NORMAL_FORCE] = min_normal_force
     floats[FP_GEOMETRY_TOL] = geometry_tol
+    floats[FP_PRESTRESS_SIGMA] = prestress_sigma
     return ints, floats
 
 
@@ -685,13 +911,26 @@ class OutputLayout:
         return self.compatibility_residual + 1
 
     @property
-    def n_values(self) -> int:
-        return self.equilibrium_residual + 1
+    def wrench_std(self) -> slice:  # [N, N m], (m_w,): fused only, NaN otherwise
+        return slice(self.equilibrium_residual + 1, self.equilibrium_residual + 1 + self.n_wrench)
 
     @property
-    def offsets(self) -> tuple[int, int, int, int, int, int, int]:
+    def spring_load_std(self) -> slice:  # [N m | N], (m,)
+        return slice(self.wrench_std.stop, self.wrench_std.stop + self.n_elements)
+
+    @property
+    def chi2(self) -> int:  # the measurements' chi-square and its degrees of freedom (fused)
+        return self.spring_load_std.stop
+
+    @property
+    def n_values(self) -> int:
+        return self.chi2 + 2
+
+    @property
+    def offsets(self) -> tuple[int, int, int, int, int, int, int, int, int, int]:
         """Start columns of (wrench, joint_torque, spring_load, deflection, complementary_energy,
-        compatibility_residual, equilibrium_residual): the ``offsets`` argument of the kernel."""
+        compatibility_residual, equilibrium_residual, wrench_std, spring_load_std, chi2): the
+        ``offsets`` argument of the kernel."""
         return (
             self.wrench.start,
             self.joint_torque.start,
@@ -700,6 +939,9 @@ class OutputLayout:
             self.complementary_energy.start,
             self.compatibility_residual,
             self.equilibrium_residual,
+            self.wrench_std.start,
+            self.spring_load_std.start,
+            self.chi2,
         )
 
     def views(self, values: np.ndarray, counts: np.ndarray) -> dict[str, np.ndarray]:
@@ -714,6 +956,10 @@ class OutputLayout:
             "complementary_energy": values[..., self.complementary_energy],
             "compatibility_residual": values[..., self.compatibility_residual],
             "equilibrium_residual": values[..., self.equilibrium_residual],
+            "wrench_std": values[..., self.wrench_std],
+            "spring_load_std": values[..., self.spring_load_std],
+            "chi2": values[..., self.chi2],
+            "chi2_dof": values[..., self.chi2 + 1],
             "status": counts[..., OUT_STATUS],
             "iterations": counts[..., OUT_ITERATIONS],
             "null_space_dim": counts[..., OUT_NULL_DIM],
@@ -833,6 +1079,8 @@ def solve_batch(
     contact_frames,
     wrench_rows,
     gap_state,
+    measured_deflection,
+    measurement_model,
     contact_position,
     rotation_contact_to_world,
     sole_vertices,
@@ -862,6 +1110,9 @@ def solve_batch(
         tree: :attr:`castigliano.kinematics.KinematicTree.arrays` of the model, its frames the
             contacts ``contact_frames (k,)``; wrench_rows: ``(d,)`` rows of ``[dp; dtheta]`` kept
             per contact (``model.wrench_rows``).
+        measured_deflection: ``(S, m)`` measured deflections of METHOD_FUSED [rad | m], NaN where an
+            element has no measurement (``(0, m)``: none); measurement_model: ``(2, m)`` their
+            encoder variance [rad² | m²] and the laws' relative load uncertainty [-].
         gap_state: ``(2, m_w)`` closure gaps of the last two samples (exact geometry; row 1 NaN
             when unknown): a warm-started sample starts its fixed point from their linear
             extrapolation ``2 c_{t-1} - c_{t-2}`` (or ``c_{t-1}``); overwritten (streaming).
@@ -893,14 +1144,19 @@ def solve_batch(
     warm = int_params[IP_WARM_START] != 0
     tol = float_params[FP_TOL]
     rank_tol = float_params[FP_RANK_TOL]
-    o_wrench, o_torque, o_load, o_deflection, o_energy, o_compat, o_equilibrium = offsets
+    o_wrench, o_torque, o_load, o_deflection, o_energy, o_compat, o_equilibrium, o_wstd, o_lstd, o_chi2 = offsets
+    prestress_sigma = float_params[FP_PRESTRESS_SIGMA]
+    has_measurements = measured_deflection.shape[0] > 0
+    no_measurement = np.full(element_index.shape[0], np.nan)
+    variance_encoder = measurement_model[0]
+    law_sigma = measurement_model[1]
     S = jacobian.shape[0]
     mw = jacobian.shape[1]
     nj = tau_dyn.shape[1] - n_base
     m = element_index.shape[0]
     prev_w = start[:mw].copy()
     prev_a = start[mw : mw + m].copy()
-    exact = int_params[IP_GEOMETRY_EXACT] != 0 and method == METHOD_ENERGY
+    exact = int_params[IP_GEOMETRY_EXACT] != 0 and method != METHOD_PINV
     kinematics = int_params[IP_KINEMATICS] != 0
     geometry_max_iter = int_params[IP_GEOMETRY_MAX_ITER]
     geometry_tol = float_params[FP_GEOMETRY_TOL]
@@ -1003,6 +1259,9 @@ def solve_batch(
                 row[o_load : o_load + m],
                 deflection,
                 row[o_energy : o_energy + m],
+                (measured_deflection[i] if has_measurements else no_measurement, variance_encoder, law_sigma),
+                prestress_sigma,
+                (row[o_wstd : o_wstd + mw], row[o_lstd : o_lstd + m], row[o_chi2 : o_chi2 + 2]),
             )
             if settled:
                 break

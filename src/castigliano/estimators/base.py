@@ -72,7 +72,7 @@ class Estimator:
         k = len(model.contacts)
         self._k = k
         self._dim = model.wrench_dim
-        self._wscale = model.wrench_scale if self._code == K.METHOD_ENERGY else np.ones(k * self._dim)
+        self._wscale = model.wrench_scale if self._code != K.METHOD_PINV else np.ones(k * self._dim)
         self._eidx = model.element_indices
         self._pidx = model.passive_indices
         lt = model.laws
@@ -97,6 +97,11 @@ class Estimator:
         self._gap_state = np.full((2, mw), np.nan)  # closure gaps of the last two samples (exact geometry)
         self._no_configuration = np.empty((0, model.nq))  # linearized compatibility reads no q
         exact = getattr(self, "geometry", "linear") == "exact"
+        # the fused solve's measurements: none by default (the FusedEstimator sets them per call)
+        self._measured = np.empty((0, m))
+        self._measurement_model = np.array(
+            [[e.measurement_variance for e in model.elements], [e.law_sigma for e in model.elements]], dtype=float
+        ).reshape(2, m)
         self._layout = K.OutputLayout(n_wrench=mw, n_joints=model.n_joints, n_elements=m)
         self._labels = EstimateLabels.for_model(model, self.method)
         comps = model.wrench_components
@@ -116,6 +121,7 @@ class Estimator:
             geometry_exact=exact,
             geometry_max_iter=getattr(self, "geometry_max_iter", 25),
             geometry_tol=getattr(self, "geometry_tol", 1e-9),
+            prestress_sigma=getattr(self, "prestress_sigma", 1e-3),
         )
         nmax = max([c.sole.shape[0] for c in model.contacts if c.sole is not None] + [1])
         self._soles = np.zeros((k, nmax, 2))
@@ -290,6 +296,8 @@ class Estimator:
             self._contact_frames,
             self._wrench_rows,
             self._gap_state if single else self._gap_state.copy(),
+            self._measured,
+            self._measurement_model,
             t.contact_position,
             t.contact_rotation,
             self._soles,
@@ -312,6 +320,7 @@ class Estimator:
         """An :class:`Estimate` on the arrays of :meth:`_solve` (not copied)."""
         fields = dict(out)
         fields["wrench"] = out["wrench"].reshape((*active.shape, self._dim))
+        fields["wrench_std"] = out["wrench_std"].reshape((*active.shape, self._dim))
         return Estimate(labels=self._labels, contact_point=contact_point, active=active, **fields)
 
 
@@ -329,6 +338,7 @@ class Stream:
         m = e.model
         k, dim, nv = e._k, e._dim, m.nv
         self._q = np.empty((1, m.nq))  # read by exact geometry
+        self._measured = np.full((1 if e._code == K.METHOD_FUSED else 0, e._eidx.size), np.nan)  # fused only
         self._gap_state = np.full((2, k * dim), np.nan)
         self._tau = np.empty((1, nv))
         self._jac = np.empty((1, k * dim, nv))
@@ -370,6 +380,8 @@ class Stream:
             e._contact_frames,
             e._wrench_rows,
             self._gap_state,
+            self._measured,
+            e._measurement_model,
             self._pos,
             self._rot,
             e._soles,
@@ -393,9 +405,24 @@ class Stream:
         """Closure fixed-point iterations of the last step (exact geometry; 0 linearized)."""
         return int(self._counts[0, K.OUT_GEOMETRY_ITERATIONS])
 
-    def step(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, contacts: ContactSpec = None) -> Estimate:
-        """Estimate one sample; returns :attr:`result`, overwritten in place."""
+    def step(
+        self,
+        q: np.ndarray,
+        qd: np.ndarray,
+        qdd: np.ndarray,
+        contacts: ContactSpec = None,
+        measured_deflection: np.ndarray | None = None,
+    ) -> Estimate:
+        """Estimate one sample; returns :attr:`result`, overwritten in place.
+
+        ``measured_deflection`` ``(m,)`` (the fused estimator): deflections measured by motor
+        encoders in ``model.element_names`` order, NaN where not measured; ``None``: none."""
         e = self.estimator
+        if self._measured.shape[0]:
+            if measured_deflection is None:
+                self._measured[0] = np.nan
+            else:
+                self._measured[0] = _measured_deflection(e.model, measured_deflection, None)
         q = np.asarray(q, dtype=float)
         qd = np.asarray(qd, dtype=float)
         qdd = np.asarray(qdd, dtype=float)
@@ -513,9 +540,110 @@ class EnergyEstimator(Estimator):
         return self._assemble(terms, active, self._solve(terms, active, False, np.ascontiguousarray(Q)))
 
 
-ESTIMATORS: dict[str, type[Estimator]] = {"pinv": PinvEstimator, "energy": EnergyEstimator}
+class FusedEstimator(EnergyEstimator):
+    """The energy method fused with measured SEA deflections (motor encoders), with uncertainty.
+
+    Per sample, from the energy solution ``z_E`` (exact geometry by default), Gauss–Newton on the
+    split coordinates ``z`` minimizes (docs/design.md §5)
+
+        sum_{e measured} (a_e(z) - a_meas,e)^2 / sigma_e^2  +  |B^T a(z) - N^T S c|^2 / sigma_c^2     (F4)
+
+    — the measured deflections ``a_meas = motor - q`` with the variance of two encoder counts
+    and the law's relative uncertainty, and the compatibility as a prior of scale ``sigma_c``
+    (``prestress_sigma`` [m]: the closure error the motor side may impose, pre-stress) —, keeping
+    the floating-base rows exact. Returns the posterior standard deviation of every wrench component
+    and spring load (``Estimate.wrench_std``, ``spring_load_std``) and the measurements'
+    ``chi2`` (flag ``MEASUREMENT_MISMATCH`` above its 99.9 % quantile). Without measurements it is
+    the energy method; with every SEA measured and noise-free, the torque-determined split.
+
+    Args:
+        prestress_sigma: [m] scale of the compatibility prior (default 1 mm).
+        **options: see :class:`EnergyEstimator`.
+    """
+
+    method = "fused"
+    _code = K.METHOD_FUSED
+
+    def __init__(self, model: RobotModel, *, prestress_sigma: float = 1e-3, **options: Any):
+        if isinstance(prestress_sigma, bool) or not (
+            isinstance(prestress_sigma, int | float) and np.isfinite(prestress_sigma) and prestress_sigma > 0
+        ):
+            raise InputError(f"must be a length > 0 [m], got {prestress_sigma!r}", parameter="prestress_sigma")
+        self.prestress_sigma = float(prestress_sigma)
+        super().__init__(model, **options)
+        self.method = "fused"
+        self._labels = EstimateLabels.for_model(model, "fused")
+
+    def estimate(
+        self,
+        q: np.ndarray,
+        qd: np.ndarray,
+        qdd: np.ndarray,
+        contacts: ContactSpec = None,
+        measured_deflection: np.ndarray | None = None,
+    ) -> Estimate:
+        if self._stream is None:
+            self._stream = Stream(self)
+        return self._stream.step(q, qd, qdd, contacts, measured_deflection).copy()
+
+    def estimate_batch(
+        self,
+        Q: np.ndarray,
+        QD: np.ndarray,
+        QDD: np.ndarray,
+        contacts: ContactSpec = None,
+        *,
+        measured_deflection: np.ndarray | None = None,
+        progress: Callable[[int], None] | None = None,
+    ) -> Estimate:
+        """:meth:`Estimator.estimate_batch` with ``measured_deflection (S, m)`` [rad | m] in
+        ``model.element_names`` order, NaN where an element is not measured (``None``: none)."""
+        n = np.asarray(Q).shape[0] if np.ndim(Q) == 2 else None
+        self._measured = np.empty((0, self._eidx.size)) if measured_deflection is None else (
+            _measured_deflection(self.model, measured_deflection, n)
+        )
+        try:
+            return super().estimate_batch(Q, QD, QDD, contacts, progress=progress)
+        finally:
+            self._measured = np.empty((0, self._eidx.size))
+
+    def solve(
+        self, terms: DynamicsTerms, active: np.ndarray | None = None, *, measured_deflection: np.ndarray | None = None
+    ) -> Estimate:
+        if measured_deflection is not None:
+            self._measured = _measured_deflection(self.model, measured_deflection, terms.n_samples or 1)
+        try:
+            return super().solve(terms, active)
+        finally:
+            self._measured = np.empty((0, self._eidx.size))
+
+
+def _measured_deflection(model: RobotModel, x: object, n: int | None) -> np.ndarray:
+    """Measured deflections as ``(n, m)`` float (``(m,)`` when ``n`` is None); NaN allowed (not
+    measured), inf refused; an :class:`InputError` naming the parameter otherwise."""
+    m = len(model.elements)
+    try:
+        arr = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):
+        got = type(x).__name__
+        raise InputError(f"must be an array of numbers, got {got}", parameter="measured_deflection") from None
+    want = (m,) if n is None else (n, m)
+    if n is not None and arr.shape == (m,):
+        arr = np.broadcast_to(arr, want)
+    if arr.shape != want:
+        raise InputError(
+            f"must have shape {want} in model.element_names order (NaN: not measured), got {arr.shape}",
+            parameter="measured_deflection",
+        )
+    if np.isinf(arr).any():
+        idx = np.argwhere(np.isinf(arr))[0]
+        raise InputError("inf value", parameter="measured_deflection", sample=int(idx[0]) if n is not None else None)
+    return np.ascontiguousarray(arr)
+
+
+ESTIMATORS: dict[str, type[Estimator]] = {"pinv": PinvEstimator, "energy": EnergyEstimator, "fused": FusedEstimator}
 #: every name :func:`make_estimator` takes
-METHOD_NAMES = ("energy", "energy_linear", "energy_exact", "pinv", "nlp")
+METHOD_NAMES = ("energy", "energy_linear", "energy_exact", "fused", "pinv", "nlp")
 
 
 def make_estimator(method: str, model: RobotModel, **options: object) -> Estimator:

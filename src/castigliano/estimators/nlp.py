@@ -154,6 +154,10 @@ class NlpEstimator(Estimator):
             "equilibrium_residual": np.linalg.norm(np.einsum("sij,sj->si", A_all, W) - b_all, axis=1),
             "null_space_dim": active.sum(axis=1) * self._dim - n_r,
             "unresolved_dim": np.zeros(S, dtype=np.int64),
+            "wrench_std": np.full_like(W, np.nan),
+            "spring_load_std": np.full_like(L, np.nan),
+            "chi2": np.full(S, np.nan),
+            "chi2_dof": np.full(S, np.nan),
         }
 
 
