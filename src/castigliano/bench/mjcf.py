@@ -10,12 +10,13 @@ already merged fixed links, e.g. the payload into the pelvis). The planar root b
 bottom face is the sole polygon's bounding rectangle (``[exo2d.foot]`` heel/toe/half-width) at the
 sole frame's height. Each foot stands on its own force plate: a body welded to the world with a
 box geom (top face at ``z = 0``) and a force + torque sensor at a site at the plate's centre of
-mass.
+mass. The base (pelvis) body carries the IMU: a site ``imu`` (its frame = the base frame) with an
+``accelerometer`` and a ``gyro``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -181,6 +182,7 @@ def build_mjcf(
     *,
     settings: ContactSettings | None = None,
     q0: np.ndarray | None = None,
+    imu_position: Sequence[float] = (0.0, 0.0, 0.0),
 ) -> str:
     """MJCF text of ``model`` standing on one force plate per contact.
 
@@ -190,11 +192,15 @@ def build_mjcf(
         settings: solver and contact parameters (:class:`ContactSettings`).
         q0: configuration used to place default plates (default: a neutral stance from
             :func:`castigliano.exo2d.stance_joint_angles` if the model is exo2d, else neutral).
+        imu_position: position of the IMU site on the base body, base frame [m].
 
     Names: bodies after Pinocchio's links, joints after Pinocchio's joints (root: ``root_x``,
     ``root_z``, ``root_pitch``), sites ``<contact frame>`` on the feet, plate bodies
     ``<contact>_plate`` with sites ``<contact>_plate_ft`` and sensors ``<contact>_plate_force``
-    / ``<contact>_plate_torque``, foot geoms ``<contact>_foot``, plate geoms ``<contact>_plate``.
+    / ``<contact>_plate_torque``, foot geoms ``<contact>_foot``, plate geoms ``<contact>_plate``;
+    the IMU site ``imu`` on the base body (axes of the base frame) with the sensors ``imu_acc``
+    (``accelerometer``: specific force ``R^T (a - g)`` of the site, +9.81 m/s^2 up at rest) and
+    ``imu_gyro`` (angular velocity in the site frame), listed after the plates' sensors.
     """
     settings = settings or ContactSettings()
     pm = model.pin
@@ -210,8 +216,8 @@ def build_mjcf(
         raise BenchError(
             f"solref timeconst {settings.solref[0]} s < 2 x timestep {settings.timestep} s: MuJoCo would clamp it"
         )
-    # contact sites and foot boxes per joint
-    extras: dict[int, list[str]] = {}
+    # contact sites and foot boxes per joint; the IMU site on the base
+    extras: dict[int, list[str]] = {1: [f'<site name="imu" pos="{_vec(np.asarray(imu_position))}" size="0.01"/>']}
     for c in model.contacts:
         fr = pm.frames[c.frame_id]
         M = fr.placement
@@ -280,5 +286,10 @@ def build_mjcf(
             f'    <force name="{c.name}_plate_force" site="{c.name}_plate_ft"/>',
             f'    <torque name="{c.name}_plate_torque" site="{c.name}_plate_ft"/>',
         ]
-    out += ["  </sensor>", "</mujoco>"]
+    out += [
+        '    <accelerometer name="imu_acc" site="imu"/>',
+        '    <gyro name="imu_gyro" site="imu"/>',
+        "  </sensor>",
+        "</mujoco>",
+    ]
     return "\n".join(out)

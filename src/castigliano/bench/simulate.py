@@ -22,6 +22,13 @@ Wrenches at the contact point ``p`` (the sole frame), world axes, ON the foot:
   the site (checked by a test). The plate is static, so the ground's wrench on the foot is
   ``F = R F_s + m_plate g_vec`` (the plate's weight subtracted) and
   ``M_p = R T_s + (s - p) x F`` with the site ``s`` at the plate's centre of mass.
+
+IMU on the base (``true.imu.*``, noisy ``imu.*``): MuJoCo's ``accelerometer`` at the site
+``imu`` gives the specific force ``f = R^T (a_site - g_vec)`` in the site (= base) frame, centripetal
+and angular-acceleration terms included (+9.81 m/s^2 along the base's z at rest; both checked by
+a test), and its ``gyro`` the angular velocity in the site frame. The accelerometer is an
+acceleration-stage sensor: read after ``mj_step2`` it belongs to ``qacc`` of the logged state
+(the first physics step of the sample), like the plates; the gyro to its ``qvel``.
 """
 
 from __future__ import annotations
@@ -305,7 +312,12 @@ def simulate(
     qm0 = ctrl.initial_motor_pose()
     q0 = model.configuration(base=sc.nominal, joints=dict(zip(seas, qm0)))
     plates = plates_under_feet(model, q0)
-    xml = build_mjcf(model, plates, settings=settings)
+    if len(sensors.imu_position) != 3 or not np.all(np.isfinite(sensors.imu_position)):
+        raise InputError(
+            f"SensorModel.imu_position must be 3 finite numbers [m], got {sensors.imu_position!r}",
+            parameter="sensors",
+        )
+    xml = build_mjcf(model, plates, settings=settings, imu_position=sensors.imu_position)
     m = mujoco.MjModel.from_xml_string(xml)
     d = mujoco.MjData(m)
     # index maps (MuJoCo qpos == Pinocchio q for this tree; checked)
@@ -335,6 +347,8 @@ def simulate(
     plate_site = {c: m.site(f"{c}_plate_ft").id for c in contacts}
     f_adr = {c: int(m.sensor(f"{c}_plate_force").adr[0]) for c in contacts}
     t_adr = {c: int(m.sensor(f"{c}_plate_torque").adr[0]) for c in contacts}
+    acc_adr = int(m.sensor("imu_acc").adr[0])
+    gyro_adr = int(m.sensor("imu_gyro").adr[0])
     plate_mass = {c: plates[c].mass for c in contacts}
     gvec = np.array([0.0, 0.0, -model.gravity])
     total_mass = model.total_mass
@@ -378,6 +392,8 @@ def simulate(
     enc_link = np.zeros((N, len(seas)))
     enc_motor = np.zeros((N, len(seas)))
     imu = np.zeros(N)
+    true_acc = np.zeros((N, 2))  # specific force (x, z) in the IMU frame [m/s^2]
+    true_gyro = np.zeros(N)  # base angular rate about y [rad/s]
     base_pos_meas = np.zeros((N, 2))
     D_defl = np.zeros((N, ne))
     D_el = np.zeros((N, ne))
@@ -426,6 +442,9 @@ def simulate(
         mujoco.mj_step2(m, d)  # forces below belong to the state t_q[k]
         if servo_bandwidth > 0:
             _servo(qm_full, qmd_full, cmd_full, sea_el, w_servo, dt)
+        true_acc[k, 0] = d.sensordata[acc_adr]
+        true_acc[k, 1] = d.sensordata[acc_adr + 2]
+        true_gyro[k] = d.sensordata[gyro_adr + 1]
         # contact-force wrenches at the sole points
         P = {c: d.site_xpos[sole_site[c]].copy() for c in contacts}
         cw = contact_wrenches(mujoco, m, d, geom_foot, P, f6)
@@ -466,6 +485,7 @@ def simulate(
     if progress is not None:
         progress(1.0)
     time_s = np.arange(N) / rate
+    meas_acc, meas_gyro = reader.imu(true_acc, true_gyro)
     phase_arr = np.array(phases, dtype=object)
     # ---- log ----------------------------------------------------------------------------
     cols: dict[str, Any] = {"time": time_s}
@@ -477,6 +497,9 @@ def simulate(
     if sensors.base_position:
         cols["base.x"] = base_pos_meas[:, 0]
         cols["base.z"] = base_pos_meas[:, 1]
+    cols["imu.acc_x"] = meas_acc[:, 0]
+    cols["imu.acc_z"] = meas_acc[:, 1]
+    cols["imu.gyro_y"] = meas_gyro
     for i, c in enumerate(contacts):
         cols[f"contact.{c}"] = flags[:, i].astype(np.int8)
     for i, c in enumerate(contacts):
@@ -491,6 +514,9 @@ def simulate(
     cols["true.base.x"] = t_q[:, 0]
     cols["true.base.z"] = t_q[:, 1]
     cols["true.base.pitch"] = t_q[:, 2]
+    cols["true.imu.acc_x"] = true_acc[:, 0]
+    cols["true.imu.acc_z"] = true_acc[:, 1]
+    cols["true.imu.gyro_y"] = true_gyro
     for i, c in enumerate(contacts):
         for n, comp in enumerate(("Fx", "Fz", "My")):
             cols[f"true.{c}.{comp}"] = true_w[:, i, n]
