@@ -20,7 +20,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
 _IMU_STREAM = 0x494D55  # "IMU": the second entropy word of the accelerometer/gyro generator
 
 
