@@ -12,6 +12,7 @@ import pytest
 
 import castigliano as cg
 from castigliano import bench, exo2d
+from castigliano.bench.sensors import SensorReader
 from tolerances import EXACT, rel_err
 
 mujoco = pytest.importorskip("mujoco")
@@ -25,6 +26,11 @@ WEIGHT_AT_REST = 2e-3  # relative to the weight
 #: requirement 5 of the bench: drift < 0.1 mm and tilt < 1 mrad over a run.
 MAX_DRIFT = 1e-4  # [m]
 MAX_TILT = 1e-3  # [rad]
+#: the bench's gravity [m/s^2] (exo2d's model)
+G = 9.81
+#: round-off of a second difference of positions ~1 m at one physics step h = 0.25 ms:
+#: 4 eps |z| / h^2 = 4 * 2.2e-16 * 0.9 / 6.25e-8 = 1.3e-8 m/s^2, with a 10x margin.
+D2_ROUNDOFF = 1e-7  # [m/s^2]
 
 
 @pytest.fixture(scope="module")
@@ -167,6 +173,7 @@ def test_log_columns_match_schema(still_run: bench.BenchRun, model: cg.RobotMode
     expected |= {f"{g}.{c}.{k}" for g in ("meas", "true") for c in model.contact_names for k in ("Fx", "Fz", "My")}
     expected |= {f"true.q.{j}" for j in model.joint_names} | {f"true.base.{k}" for k in ("x", "z", "pitch")}
     expected |= {f"true.{g}.{e}" for g in ("tau", "defl", "damp") for e in model.element_names}
+    expected |= {f"{g}imu.{k}" for g in ("", "true.") for k in ("acc_x", "acc_z", "gyro_y")}
     assert set(still_run.log.columns) == expected
     assert not any(c.startswith("q.") and "pelvis" in c for c in still_run.log.columns)  # no encoder there
     t = still_run.log["time"].to_numpy()
@@ -308,3 +315,186 @@ def test_simulate_checks_its_arguments(model: cg.RobotModel, kw: dict, param: st
     with pytest.raises(cg.InputError) as exc:
         bench.simulate(model, "config1", **kw)
     assert exc.value.parameter == param
+
+
+# -- the IMU: accelerometer and gyro on the base ------------------------------------------------
+def _planar_rotation(pitch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return np.cos(pitch), np.sin(pitch)
+
+
+def _specific_force_from_positions(log, imu_position, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``R^T (a - g)`` in the base frame from second differences of the IMU point's world
+    position ``p = (x, z) + R(pitch) r``, samples 1..N-2 (``R`` about +y: ``x' = c x + s z``)."""
+    x, z, th = (log[f"true.base.{k}"].to_numpy() for k in ("x", "z", "pitch"))
+    rx, _, rz = imu_position
+    c, s = _planar_rotation(th)
+    px, pz = x + c * rx + s * rz, z - s * rx + c * rz
+    ax = (px[2:] - 2 * px[1:-1] + px[:-2]) / dt**2
+    az = (pz[2:] - 2 * pz[1:-1] + pz[:-2]) / dt**2 + G
+    c, s = c[1:-1], s[1:-1]
+    return c * ax - s * az, s * ax + c * az
+
+
+def test_accelerometer_convention_on_the_bench_mjcf(model: cg.RobotModel) -> None:
+    """MuJoCo's accelerometer at the bench's ``imu`` site reads the specific force R^T (a - g) in
+    the base frame: +9.81 m/s^2 along the base's z at rest (so (-g sin, g cos) when pitched), and
+    with velocity and acceleration the point's rigid-body acceleration (centripetal term
+    included); the gyro reads the pitch rate. ``mj_inverse`` evaluates the sensors at a given
+    (q, v, qacc)."""
+    r = np.array([0.1, 0.0, 0.3])
+    m = mujoco.MjModel.from_xml_string(bench.build_mjcf(model, q0=_stance(model), imu_position=tuple(r)))
+    d = mujoco.MjData(m)
+    acc, gyro = m.sensor("imu_acc").adr[0], m.sensor("imu_gyro").adr[0]
+    rng = np.random.default_rng(1)
+    for rest in (True, False, False, False):
+        q = _stance(model)
+        q[2] = rng.uniform(-0.3, 0.3)
+        d.qpos[:] = q
+        d.qvel[:] = 0.0 if rest else rng.normal(0.0, 1.0, model.nv)
+        d.qacc[:] = 0.0 if rest else rng.normal(0.0, 3.0, model.nv)
+        mujoco.mj_inverse(m, d)
+        th, w, al = q[2], d.qvel[2], d.qacc[2]
+        R = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+        Rr, wv, av = R @ r, np.array([0.0, w, 0.0]), np.array([0.0, al, 0.0])
+        a = np.array([d.qacc[0], 0.0, d.qacc[1]]) + np.cross(av, Rr) + np.cross(wv, np.cross(wv, Rr))
+        expected = R.T @ (a - np.array([0.0, 0.0, -G]))
+        if rest:
+            assert np.allclose(expected, [-G * np.sin(th), 0.0, G * np.cos(th)], atol=1e-12)
+        assert np.abs(d.sensordata[acc : acc + 3] - expected).max() < 1e-9
+        assert np.abs(d.sensordata[gyro : gyro + 3] - [0.0, w, 0.0]).max() < 1e-12
+
+
+@pytest.fixture(scope="module")
+def imu_run_4khz(model: cg.RobotModel, still: bench.Scenario) -> bench.BenchRun:
+    """The still scenario in short, logged at the physics rate (one 0.25 ms step per sample),
+    with the IMU off the base origin."""
+    sc = bench.Scenario(**{**still.__dict__, "duration": 0.3})
+    return bench.simulate(model, sc, rate=4000.0, seed=3, sensors=bench.SensorModel(imu_position=(0.1, 0.0, 0.3)))
+
+
+def test_imu_truth_is_the_logged_motion_at_the_physics_rate(imu_run_4khz: bench.BenchRun) -> None:
+    """With one semi-implicit Euler step per sample (v' = v + h a, x' = x + h v') the second
+    difference of a slide coordinate IS qacc and the pitch central difference IS the mean of two
+    successive rates: the logged accelerometer and gyro are the logged motion's, exactly.
+
+    Tolerances: the offset point p = o + R(pitch) r picks up, from the discrete rotation, a term
+    h |r| |omega alpha| (Taylor expansion of the second difference of R(theta) r with the
+    semi-implicit steps), 2x margin, plus round-off; the gyro is exact to round-off, and its
+    central difference lags by h alpha / 2 exactly."""
+    log, h = imu_run_4khz.log, 1.0 / 4000.0
+    r = imu_run_4khz.sensors.imu_position
+    fx, fz = _specific_force_from_positions(log, r, h)
+    w = log["true.imu.gyro_y"].to_numpy()
+    alpha = np.diff(w) / h  # alpha_n = (w_{n+1} - w_n) / h
+    tol = 2 * h * np.hypot(r[0], r[2]) * np.abs(w[1:-1] * alpha[1:]).max() + D2_ROUNDOFF
+    assert np.abs(log["true.imu.acc_x"].to_numpy()[1:-1] - fx).max() < tol
+    assert np.abs(log["true.imu.acc_z"].to_numpy()[1:-1] - fz).max() < tol
+    th = log["true.base.pitch"].to_numpy()
+    dth = (th[2:] - th[:-2]) / (2 * h)
+    assert np.abs(0.5 * (w[1:-1] + w[2:]) - dth).max() < 1e-11
+    assert np.abs(w[1:-1] - dth).max() <= 0.5 * h * np.abs(alpha[1:]).max() + 1e-11
+    assert np.abs(w).max() > 1e-2 and np.abs(log["true.imu.acc_x"]).max() > 0.1  # a motion to check
+
+
+def test_imu_truth_at_the_log_rate(still_run: bench.BenchRun) -> None:
+    """At 1 kHz (4 physics steps per sample) the accelerometer and gyro are the instantaneous
+    values at the logged state, while the central differences of the logged positions are
+    triangle / box averages of them over +-1 ms. The 1 ms motor-command steps put acceleration
+    content above 100 Hz (92 % of the residual's power) that the averages smear. Measured here:
+    acc_x 0.044 m/s^2 rms (0.15 max) against a 0.30 m/s^2 rms signal, acc_z 0.004 rms, gyro
+    1.2e-4 rad/s rms (4e-4 max) against 0.07 rad/s. The bounds: |central difference - w_k| is at
+    most 1 ms x max |alpha|; for the accelerations, a 20-sample mean removes the smeared content
+    (residual 0.03 m/s^2 max measured in the dynamic scenario) and must agree to 0.1 m/s^2."""
+    log, dt = still_run.log, 1e-3
+    settled = (log.phase != "settle").to_numpy()[1:-1]
+    fx, fz = _specific_force_from_positions(log, (0.0, 0.0, 0.0), dt)
+    w = log["true.imu.gyro_y"].to_numpy()
+    th = log["true.base.pitch"].to_numpy()
+    dth = (th[2:] - th[:-2]) / (2 * dt)
+    alpha = np.gradient(w, dt)
+    assert np.abs(w[1:-1] - dth)[settled].max() < dt * np.abs(alpha).max()
+    assert np.sqrt(np.mean((w[1:-1] - dth)[settled] ** 2)) < 0.01 * np.abs(w[1:-1][settled]).max()
+
+    def mean20(v: np.ndarray) -> np.ndarray:
+        return np.convolve(v[settled], np.ones(20) / 20, mode="valid")
+
+    for col, f in (("acc_x", fx), ("acc_z", fz)):
+        err = log[f"true.imu.{col}"].to_numpy()[1:-1] - f
+        assert np.abs(mean20(err)).max() < 0.1, col
+        assert np.sqrt(np.mean(err[settled] ** 2)) < 0.1, col
+
+
+def test_accelerometer_reads_gravity_at_rest(still_run: bench.BenchRun) -> None:
+    """Standing (after the settle) the accelerometer reads (0, +g) rotated into the base frame,
+    (-g sin(pitch), g cos(pitch)), within its bias, its noise and the mean acceleration of the
+    robot's residual sway over the window (|mean true - gravity model| < 0.1 m/s^2)."""
+    log = still_run.log
+    rest = (log.phase != "settle").to_numpy()
+    th = log["true.base.pitch"].to_numpy()[rest]
+    c, s = _planar_rotation(th)
+    sm = still_run.sensors
+    for col, g_model in (("acc_x", -G * s), ("acc_z", G * c)):
+        true_dev = float(np.mean(log[f"true.imu.{col}"].to_numpy()[rest] - g_model))
+        meas_dev = float(np.mean(log[f"imu.{col}"].to_numpy()[rest] - g_model))
+        assert abs(true_dev) < 0.1, col  # the truth: gravity, plus the sway's mean acceleration
+        assert abs(meas_dev - true_dev) < 4 * sm.accel_bias_std + 4 * sm.accel_noise / np.sqrt(rest.sum()), col
+    assert abs(np.mean(log["true.imu.acc_z"].to_numpy()[rest]) - G) < 0.1  # +g up: a small pitch
+    # the gyro: its mean is the pitch change over the window (the sway: ~0.04 rad in 1 s here),
+    # read with its bias and noise
+    t = log["time"].to_numpy()[rest]
+    w_true, w_meas = (log[k].to_numpy()[rest] for k in ("true.imu.gyro_y", "imu.gyro_y"))
+    assert np.mean(w_true) == pytest.approx((th[-1] - th[0]) / (t[-1] - t[0]), abs=1e-3)
+    assert abs(np.mean(w_meas - w_true)) < 4 * sm.gyro_bias_std + 4 * sm.gyro_noise / np.sqrt(rest.sum())
+
+
+def test_imu_noise_and_bias_statistics() -> None:
+    """imu = true + constant bias + white noise: per run the bias is constant (the mean of the
+    error), the white noise has the model's std (N = 2e5: std within 1 %, ~4 sigma of the
+    estimate), and over seeds the biases have their std (400 runs: within 20 %, ~4 sigma)."""
+    sm = bench.SensorModel()
+    n = 200_000
+    acc_true, gyro_true = np.zeros((n, 2)), np.zeros(n)
+    acc, gyro = SensorReader(sm, seed=11).imu(acc_true, gyro_true)
+    assert np.allclose(acc.std(axis=0), sm.accel_noise, rtol=0.01)
+    assert gyro.std() == pytest.approx(sm.gyro_noise, rel=0.01)
+    biases = np.array([SensorReader(sm, seed=s).imu(np.zeros((1, 2)), np.zeros(1))[0][0] for s in range(400)])
+    gb = np.array([SensorReader(sm, seed=s).imu(np.zeros((2, 2)), np.zeros(2))[1] for s in range(400)])
+    # with the white noise (0.02) on top of the bias (0.05): sqrt(0.05^2 + 0.02^2)
+    assert np.allclose(biases.std(axis=0), np.hypot(sm.accel_bias_std, sm.accel_noise), rtol=0.2)
+    assert gb[:, 0].std() == pytest.approx(np.hypot(sm.gyro_bias_std, sm.gyro_noise), rel=0.2)
+    # the bias is one constant per run: differences between samples are noise only
+    e = acc[1:] - acc[:-1]
+    assert np.allclose(e.std(axis=0), np.sqrt(2) * sm.accel_noise, rtol=0.02)
+    # ideal sensors: the truth
+    a0, g0 = SensorReader(bench.SensorModel.ideal(), seed=11).imu(acc_true + 9.81, gyro_true + 0.1)
+    assert np.array_equal(a0, acc_true + 9.81) and np.array_equal(g0, gyro_true + 0.1)
+
+
+def test_imu_in_the_log_noise_scaling_and_other_columns_untouched(model: cg.RobotModel, still: bench.Scenario) -> None:
+    """The IMU columns of a run are true + bias + noise with the --noise scale applied; changing
+    the IMU's noise changes no other column (its generator is its own)."""
+    from castigliano.demo import sensor_model
+
+    sc = bench.Scenario(**{**still.__dict__, "settle": 0.1, "duration": 0.2})
+    base = bench.simulate(model, sc, seed=2, sensors=sensor_model(1.0)).log
+    quiet = bench.simulate(model, sc, seed=2, sensors=sensor_model(0.0)).log
+    loud_imu = bench.SensorModel(accel_noise=0.2, accel_bias_std=0.5, gyro_noise=0.02, gyro_bias_std=0.01)
+    loud = bench.simulate(model, sc, seed=2, sensors=loud_imu).log
+    imu_cols = [f"{g}imu.{k}" for g in ("", "true.") for k in ("acc_x", "acc_z", "gyro_y")]
+    other = [c for c in base.columns if c not in imu_cols]
+    assert base[other].equals(loud[other])
+    for k in ("acc_x", "acc_z", "gyro_y"):
+        assert np.array_equal(quiet[f"imu.{k}"], quiet[f"true.imu.{k}"])  # --noise 0: ideal
+        assert np.array_equal(base[f"true.imu.{k}"], loud[f"true.imu.{k}"])
+        err, err_loud = (x[f"imu.{k}"] - x[f"true.imu.{k}"] for x in (base, loud))
+        assert 5 < np.std(err_loud) / np.std(err) < 20  # 10x the noise
+    sm = bench.SensorModel()
+    err = base["imu.acc_z"] - base["true.imu.acc_z"]
+    assert np.std(err) == pytest.approx(sm.accel_noise, rel=0.2)  # 301 samples: ~4 sigma
+    assert np.std(base["imu.gyro_y"] - base["true.imu.gyro_y"]) == pytest.approx(sm.gyro_noise, rel=0.2)
+
+
+def test_imu_position_is_checked(model: cg.RobotModel) -> None:
+    with pytest.raises(cg.InputError) as exc:
+        bench.simulate(model, "config1", duration=0.01, sensors=bench.SensorModel(imu_position=(0.0, 0.0)))
+    assert exc.value.parameter == "sensors"
