@@ -336,6 +336,7 @@ def test_prepare_differentiates_to_the_analytic_states(model):
         "accelerations": "differentiated",
         "base": "log",
         "contacts": "flags",
+        "base_acceleration": "differentiated",
     }
     assert sig.Q.shape == (len(df), model.nq) and sig.QD.shape == sig.QDD.shape == (len(df), model.nv)
     # 20 Hz low-pass on sines of 0.5-2 Hz: gain 1 - (f / fc)^4 / 2 >= 1 - 1e-4 (no lag)

@@ -24,13 +24,14 @@ import numpy as np
 import pandas as pd
 
 from castigliano.errors import LogError
+from castigliano.imu import GYRO_LIMIT, IMU_COLUMNS
 from castigliano.model import RobotModel
 
 #: file name endings read and written by :func:`read_log` / :func:`write_table`
 SUPPORTED_EXTENSIONS: tuple[str, ...] = (".csv", ".csv.gz", ".parquet", ".pq")
 
 #: column groups whose values must be numbers (everything else, e.g. ``phase``, is carried as is)
-NUMERIC_PREFIXES: tuple[str, ...] = ("q.", "qd.", "qdd.", "motor.", "base.", "contact.", "meas.", "true.")
+NUMERIC_PREFIXES: tuple[str, ...] = ("q.", "qd.", "qdd.", "motor.", "base.", "contact.", "imu.", "meas.", "true.")
 
 #: default longest run of consecutive NaN samples bridged (interpolated and flagged) in a used column
 DEFAULT_MAX_NAN_GAP = 3
@@ -44,7 +45,7 @@ _PANDAS_MAJOR = int(pd.__version__.split(".")[0])
 
 def is_numeric_column(name: str) -> bool:
     """Whether the schema requires column ``name`` to hold numbers (``time`` and the
-    ``q. qd. qdd. motor. base. contact. meas. true.`` groups)."""
+    ``q. qd. qdd. motor. base. contact. imu. meas. true.`` groups)."""
     return name == "time" or name.startswith(NUMERIC_PREFIXES)
 
 
@@ -279,13 +280,14 @@ _OPTIONAL_GROUPS = (
     "base_position",
     "contact_flags",
     "unmeasured_positions",
+    "imu",
     "motor_encoders",
     "measured_wrenches",
     "measured_torques",
     "ground_truth",
 )
 #: groups :func:`castigliano.signals.prepare` uses only when every column is present
-USED_GROUPS = ("velocities", "accelerations", "base_position", "contact_flags", "unmeasured_positions")
+USED_GROUPS = ("velocities", "accelerations", "base_position", "contact_flags", "unmeasured_positions", "imu")
 SPATIAL_POSE = ("base.x", "base.y", "base.z", "base.qx", "base.qy", "base.qz", "base.qw")
 
 
@@ -343,6 +345,7 @@ class LogSchema:
             "base_position": base_pos,
             "contact_flags": tuple(f"contact.{c}" for c in contacts),
             "unmeasured_positions": tuple(f"q.{j}" for j in unmeasured),
+            "imu": IMU_COLUMNS[model.base],
             "motor_encoders": tuple(f"motor.{e.joint}" for e in model.elements if e.encoder),
             "measured_wrenches": tuple(f"meas.{c}.{k}" for c in contacts for k in comps),
             "measured_torques": tuple(f"meas.tau.{e}" for e in elements),
@@ -424,6 +427,10 @@ class LogInfo:
     @property
     def has_contact_flags(self) -> bool:
         return "contact_flags" in self.used
+
+    @property
+    def has_imu(self) -> bool:
+        return "imu" in self.used
 
     @property
     def has_motor_encoders(self) -> bool:
@@ -624,6 +631,9 @@ def validate_log(df: pd.DataFrame, model: RobotModel, *, max_nan_gap: int = DEFA
         if bad.size:
             raise LogError(f"contact flags must be 0 or 1, got {float(x[bad[0]])!r}", column=c, row=int(bad[0]))
 
+    if "imu" in used:
+        _check_imu(values, schema, rate, model.gravity)
+
     # spatial base quaternion
     if schema.base == "spatial":
         quat = np.stack([values[c] for c in SPATIAL_POSE[3:]], axis=1)
@@ -649,6 +659,53 @@ def validate_log(df: pd.DataFrame, model: RobotModel, *, max_nan_gap: int = DEFA
         warnings=warn,
         schema=schema,
     )
+
+
+def _check_imu(values: Mapping[str, np.ndarray], schema: LogSchema, rate: float, gravity: float) -> None:
+    """Units of the IMU columns.
+
+    Accelerometer: the median over the log of the specific-force norm ``|f|`` must be within
+    50 % of ``gravity`` (the trunk's mean acceleration over a gait log is small; at rest
+    ``|f| = g``): a median near 1 is a log in g, refused with "in g? multiply by 9.81".
+    Gyro: a run of ``|w| > GYRO_LIMIT`` (30 rad/s) longer than 50 ms (at least 3 samples) is
+    refused as deg/s (an impact spike is shorter; a trunk turns at a few rad/s). Slow motions
+    logged in deg/s pass here (as degrees below 6.9 do); :func:`castigliano.signals.prepare`
+    compares the gyro with the derivative of the base orientation.
+    """
+    acc = [c for c in schema.optional["imu"] if c.startswith("imu.acc_")]
+    f = np.stack([values[c] for c in acc], axis=1)
+    norm = np.linalg.norm(f, axis=1)
+    ok = np.isfinite(norm)
+    med = float(np.median(norm[ok]))
+    main = acc[int(np.argmax(np.nanmedian(np.abs(f), axis=0)))]  # the axis that carries gravity
+    row = int(np.flatnonzero(ok)[np.argmin(np.abs(norm[ok] - med))])
+    if 0.5 <= med <= 2.0:
+        raise LogError(
+            f"the accelerometer norm is {med:.4g} at its median, not ~{gravity:g} m/s^2: in g? multiply by 9.81 "
+            f"({', '.join(acc)} are the specific force in m/s^2)",
+            column=main,
+            row=row,
+        )
+    if not 0.5 * gravity <= med <= 1.5 * gravity:
+        raise LogError(
+            f"the accelerometer norm is {med:.4g} m/s^2 at its median; a specific force (m/s^2, +{gravity:g} along "
+            "the up axis at rest) has a median norm near the gravity",
+            column=main,
+            row=row,
+        )
+    n_min = max(3, math.ceil(0.05 * rate))
+    for c in (c for c in schema.optional["imu"] if c.startswith("imu.gyro_")):
+        x = values[c]
+        starts, lengths = _runs(np.isfinite(x) & (np.abs(x) > GYRO_LIMIT))
+        long = np.flatnonzero(lengths >= n_min)
+        if long.size:
+            i = int(long[0])
+            raise LogError(
+                f"|rate| above {GYRO_LIMIT:g} rad/s for {_span(int(starts[i]), int(lengths[i]))}: in deg/s? "
+                "multiply by pi/180 (the gyro must be in rad/s)",
+                column=c,
+                row=int(starts[i]),
+            )
 
 
 def column(df: pd.DataFrame, name: str) -> np.ndarray:

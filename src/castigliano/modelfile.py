@@ -23,6 +23,11 @@ Format (documented in full in ``docs/model-file.md``)::
     law = "cubic"               # "linear" | "cubic" | "tabulated"
     k = [0.0, 400.0, 0.0, 1.0e4]
     deflection_range = [-0.3, 0.3]
+
+    [imu]                       # optional: where the IMU of the imu.* log columns sits
+    frame = "pelvis"            # a frame of the multibody (default: the base body)
+    position = [0.0, 0.0, 0.1]  # [m] in that frame (default 0)
+    rpy = [0.0, 0.0, 0.0]       # [rad] roll, pitch, yaw of the IMU axes in that frame (default 0)
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ import tomllib
 from castigliano import _params as P
 from castigliano import exo2d
 from castigliano.errors import ModelError
+from castigliano.imu import mount_from_spec
 from castigliano.laws import ComplianceLaw, CubicLaw, LinearLaw, TabulatedLaw
 from castigliano.model import CompliantElement, RobotModel, add_contact_frame, root_joint
 
@@ -74,7 +80,7 @@ def load_model(name_or_path: str | Path) -> RobotModel:
 
 def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, source: Path | None = None) -> RobotModel:
     """Build a :class:`RobotModel` from a parsed model file."""
-    P.check_keys(spec, {"model", "multibody", "contact", "compliance", "exo2d"}, "")
+    P.check_keys(spec, {"model", "multibody", "contact", "compliance", "exo2d", "imu"}, "")
     m = P.table(spec, "model", "")
     P.check_keys(m, {"name", "description", "base", "length_scale", "gravity", "passive"}, "model")
     name = P.string(m, "name", "model")
@@ -89,6 +95,8 @@ def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, so
 
     pin_model = _multibody(spec, base, base_dir)
     pin_model.gravity = pin.Motion(np.array([0.0, 0.0, -gravity]), np.zeros(3))
+    if "imu" in spec:  # checked now (a typo or an unknown frame is a ModelError at load time)
+        mount_from_spec(spec["imu"], pin_model, base)
 
     contacts = []
     raw_contacts = spec.get("contact", [])

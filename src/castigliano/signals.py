@@ -89,6 +89,10 @@ class SignalOptions:
             [Hz]) with the pitch of the stance-foot kinematics (above it), ``castigliano.odometry``
             (O3); ``None``: the IMU pitch alone. 1 Hz: the IMU's white noise, differentiated
             twice, was the largest error of the rebuilt base on the bench (docs/signals.md §4).
+        use_imu: when the log has every IMU column of its base kind (``imu.acc_*``, ``imu.gyro_*``),
+            take the base's angular rate and acceleration from the gyro (low-passed, one
+            derivative) and its linear acceleration from the accelerometer (docs/signals.md § IMU)
+            instead of differentiating the base pose twice; ``False`` ignores those columns.
     """
 
     cutoff_hz: float | None = 6.0
@@ -105,6 +109,7 @@ class SignalOptions:
     contact_hysteresis_m: float = 0.005
     contact_min_duration_s: float = 0.03
     pitch_crossover_hz: float | None = 1.0
+    use_imu: bool = True
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> InputError:
@@ -142,6 +147,8 @@ class SignalOptions:
             raise bad("max_nan_gap", "must be an integer >= 0")
         if self.pitch_crossover_hz is not None and not positive(self.pitch_crossover_hz):
             raise bad("pitch_crossover_hz", "must be a positive frequency [Hz] or None")
+        if not isinstance(self.use_imu, bool):
+            raise bad("use_imu", "must be True or False")
         for name in ("contact_threshold_m", "contact_hysteresis_m", "contact_min_duration_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
@@ -172,7 +179,8 @@ class Signals:
         rate: sample rate [Hz] (from the median time step).
         sources: where each quantity came from: ``velocities`` / ``accelerations``
             (``"measured"`` or ``"differentiated"``), ``base`` (``"log"`` or ``"stance"``),
-            ``contacts`` (``"flags"`` or ``"detected"``).
+            ``base_acceleration`` (``"imu"``: base angular rate and accelerations from the IMU
+            columns, or ``"differentiated"``), ``contacts`` (``"flags"`` or ``"detected"``).
         notes: warnings of the validation and of the processing.
         info: the :class:`~castigliano.io.LogInfo` of the log.
         anchors: the stance anchors of a base rebuilt from the feet (``None`` otherwise).
@@ -710,6 +718,92 @@ def _spatial_base_smoother(
     )
 
 
+# -- IMU ----------------------------------------------------------------------------------------
+
+
+def _imu_base(
+    df: pd.DataFrame,
+    model: RobotModel,
+    t: FloatArray,
+    Q: FloatArray,
+    QD: FloatArray,
+    QDD: FloatArray,
+    opts: SignalOptions,
+    rate: float,
+) -> None:
+    """Overwrite the base rows of ``QD`` (angular only) and ``QDD`` (all) from the IMU columns
+    (``docs/signals.md`` § IMU; the kinematics in :mod:`castigliano.imu`).
+
+    ``w_b`` (I2, from the raw gyro and the filtered joints) is smoothed with its first
+    derivative by the configured filter: the angular rate and acceleration rows. ``a_P`` (I1,
+    the filtered orientation) is smoothed, and ``a_O = a_P - (a_P - a_O)`` (I3 / I3'). The base
+    linear velocity stays the derivative of the base position (integrating the accelerometer
+    would drift with its bias; the position is the reference of ``q``).
+
+    Raises:
+        LogError: the accelerometer's specific force points down in the world (sign flipped:
+            at rest it reads ``+g`` along the up axis), or the gyro disagrees with the
+            derivative of the base orientation by a factor > 10 (deg/s) or in sign.
+    """
+    from castigliano.imu import (
+        IMU_COLUMNS,
+        base_angular_rate,
+        base_linear_rows,
+        imu_mount,
+        imu_vectors,
+        point_acceleration,
+        relative_acceleration,
+    )
+
+    base = model.base
+    mount = imu_mount(model)
+    cols = {c: _filled(df, c, t) for c in IMU_COLUMNS[base]}
+    f, w = imu_vectors(base, cols)
+    ang = slice(2, 3) if base == "planar" else slice(3, 6)
+    lin = slice(0, 2) if base == "planar" else slice(0, 3)
+
+    a_raw = point_acceleration(mount, model, Q, f)
+    up = a_raw[:, 2] + model.gravity  # (R_wi f)_z: +g on average for an accelerometer the right way up
+    if np.median(up) < 0:
+        axis = int(np.argmax(np.median(np.abs(f), axis=0)))
+        raise LogError(
+            f"the accelerometer's specific force points down in the world (median {np.median(up):.4g} m/s^2 along "
+            f"+z): sign flipped? An accelerometer at rest reads +{model.gravity:g} m/s^2 along its up axis",
+            column=f"imu.acc_{'xyz'[axis]}",
+        )
+
+    w_rows = base_angular_rate(mount, model, Q, QD, w)
+    _check_gyro_gain(w_rows, QD[:, ang], base)
+    w_s, dw_s, _ = derivatives(w_rows, rate, opts)
+    QD[:, ang], QDD[:, ang] = w_s, dw_s
+
+    if opts.derivative == "savgol":
+        a_P = _smooth(a_raw, rate, opts)
+    else:
+        a_P = differentiate(a_raw, rate, 0, method=opts.derivative, options=opts)
+    a_O = a_P - relative_acceleration(mount, model, Q, QD, QDD)
+    QDD[:, lin] = base_linear_rows(base, a_O, Q, QD)
+
+
+def _check_gyro_gain(w_gyro: FloatArray, w_diff: FloatArray, base: str) -> None:
+    """Least-squares gain of the gyro's base rate on the differentiated one; refuse a gain above
+    10 (a log in deg/s: 57.3) or below 0 (a flipped axis), when the motion turns enough (rms of
+    the differentiated rate above 0.02 rad/s) to tell."""
+    for k in range(w_diff.shape[1]):
+        d, g = w_diff[:, k], w_gyro[:, k]
+        if np.sqrt(np.mean(d**2)) < 0.02:
+            continue
+        gain = float(d @ g / (d @ d))
+        if gain > 10.0 or gain < 0.0:
+            axis = "y" if base == "planar" else "xyz"[k]
+            why = "in deg/s? multiply by pi/180" if gain > 10.0 else "sign or axis flipped?"
+            raise LogError(
+                f"the gyro's base rate is {gain:.3g} times the derivative of the base orientation: {why} "
+                "(rad/s, right-handed about the IMU axes)",
+                column=f"imu.gyro_{axis}",
+            )
+
+
 # -- prepare -------------------------------------------------------------------------------------
 
 
@@ -916,6 +1010,13 @@ def prepare(
     for i in range(nj):
         iv = model.pin.joints[i + 2].idx_v
         QD[:, iv], QDD[:, iv] = JD[:, i], JDD[:, i]
+    if info.has_imu and opts.use_imu:
+        _imu_base(df, model, t, Q, QD, QDD, opts, rate)
+        sources["base_acceleration"] = "imu"
+    else:
+        sources["base_acceleration"] = "differentiated"
+        if info.has_imu:
+            notes.append("IMU columns ignored (use_imu=False): base accelerations differentiated from the base pose")
 
     no_contact = ~C.any(axis=1)
     flags[no_contact] |= np.uint8(RowFlag.NO_CONTACT)
