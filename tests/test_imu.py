@@ -133,7 +133,11 @@ def test_imu_beats_differentiation_when_the_pitch_is_noisy(model):
     inner = _inner(sig)
     err_imu = np.abs(sig.QDD[inner, :3] - basedd[inner]).max(axis=0)
     err_diff = np.abs(ref.QDD[inner, :3] - basedd[inner]).max(axis=0)
-    assert np.all(err_imu < 0.3 * err_diff), (err_imu, err_diff)
+    # pitch: the noise differentiated twice (measured 0.026 rad/s^2) against once, low-passed (6e-4)
+    assert err_imu[2] < 0.1 * err_diff[2], (err_imu, err_diff)
+    # x, z: the differentiated rebuilt base also kinks at the anchor handovers (the filtered joints
+    # of a lifting foot; ~10 m/s^2 even without noise), which the accelerometer does not see
+    assert np.all(err_imu[:2] < 0.01 * err_diff[:2]), (err_imu, err_diff)
     assert err_imu[:2].max() < 0.05  # m/s^2: g x (2 mrad low-passed at 6 Hz) and the 6 Hz gain on the walk
     assert np.abs(sig.QD[inner, 2] - based[inner, 2]).max() < 1e-3
 
