@@ -348,3 +348,15 @@ def test_spatial_biped_base_from_the_imu(tmp_path):
         df[f"imu.gyro_{a}"] = np.degrees(df[f"imu.gyro_{a}"])
     with pytest.raises(cg.LogError, match="deg/s"):
         prepare(df, model, F20)
+
+
+@pytest.mark.parametrize("name", ["spline", "kalman"])
+def test_imu_with_each_smoother(model, name):
+    df = _imu_log(model)
+    _, (Q, QD, QDD) = analytic_log(model)
+    sig = prepare(df, model, SignalOptions(cutoff_hz=20.0, derivative=name))
+    ref = prepare(df, model, SignalOptions(cutoff_hz=20.0, derivative=name, use_imu=False))
+    inner = _inner(sig)
+    assert sig.sources["base_acceleration"] == "imu"
+    assert rel_err(sig.QDD[inner, :3], QDD[inner, :3]) < 1e-3
+    assert rel_err(sig.QDD[inner, :3], QDD[inner, :3]) < rel_err(ref.QDD[inner, :3], QDD[inner, :3])
