@@ -24,7 +24,7 @@ from castigliano.signals import RowFlag, SignalOptions, configurations, prepare
 from test_signals import LEGS, analytic_log, walk_log
 from tolerances import EXACT, rel_err
 
-F20 = SignalOptions(cutoff_hz=20.0)
+F20 = SignalOptions(cutoff_hz=20.0, use_imu=True)  # the IMU path is off by default (docs/signals.md)
 G = np.array([0.0, 0.0, -9.81])
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -128,7 +128,7 @@ def test_imu_beats_differentiation_when_the_pitch_is_noisy(model):
         df[c] = v
     df["contact.left"], df["contact.right"] = C[:, 0].astype(float), C[:, 1].astype(float)
     df["base.pitch"] += np.random.default_rng(7).normal(0.0, 2e-3, len(df))
-    sig = prepare(df, model)
+    sig = prepare(df, model, SignalOptions(use_imu=True))
     ref = prepare(df, model, SignalOptions(use_imu=False))
     inner = _inner(sig)
     err_imu = np.abs(sig.QDD[inner, :3] - basedd[inner]).max(axis=0)
@@ -354,7 +354,7 @@ def test_spatial_biped_base_from_the_imu(tmp_path):
 def test_imu_with_each_smoother(model, name):
     df = _imu_log(model)
     _, (Q, QD, QDD) = analytic_log(model)
-    sig = prepare(df, model, SignalOptions(cutoff_hz=20.0, derivative=name))
+    sig = prepare(df, model, SignalOptions(cutoff_hz=20.0, derivative=name, use_imu=True))
     ref = prepare(df, model, SignalOptions(cutoff_hz=20.0, derivative=name, use_imu=False))
     inner = _inner(sig)
     assert sig.sources["base_acceleration"] == "imu"

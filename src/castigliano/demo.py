@@ -71,7 +71,7 @@ def simulate_scenario(
         )
 
 
-METHODS = ("energy", "energy_linear", "pinv")
+METHODS = ("energy", "energy_linear", "fused", "pinv")
 
 
 def _scenario_job(args: tuple[dict[str, Any], str | None, str, float | None, int, tuple[str, ...]]) -> Any:
@@ -156,21 +156,22 @@ def _headline_table(rows: list[dict[str, Any]]) -> Table:
     )
     heads = (
         "scenario",
-        "Fz RMSE [% BW]\nenergy / linear / pinv",
+        "Fz RMSE [% BW]\nenergy / linear / fused / pinv",
         "pinv / energy RMSE\n(double-stance rows)",
-        "knee+ankle RMSE [% peak]\nenergy / linear",
+        "knee+ankle RMSE [% peak]\nenergy / linear / fused",
         "hip RMSE [% peak]\nenergy / linear",
         "energy rows\nok [%]",
     )
     for c in heads:
         tab.add_column(c, justify="left" if c == "scenario" else "right")
     for r in rows:
-        e, x, p = r["energy"], r.get("energy_linear", {}), r["pinv"]
+        e, x, f, p = r["energy"], r.get("energy_linear", {}), r.get("fused", {}), r["pinv"]
         tab.add_row(
             r["scenario"],
-            f"{e['fz']:.2f} / {x.get('fz', float('nan')):.2f} / {p['fz']:.2f}",
+            f"{e['fz']:.2f} / {x.get('fz', float('nan')):.2f} / {f.get('fz', float('nan')):.2f} / {p['fz']:.2f}",
             f"{r['ratio']:.1f}x",
-            f"{e['tau_knee_ankle']:.2f} / {x.get('tau_knee_ankle', float('nan')):.2f}",
+            f"{e['tau_knee_ankle']:.2f} / {x.get('tau_knee_ankle', float('nan')):.2f} / "
+            f"{f.get('tau_knee_ankle', float('nan')):.2f}",
             f"{e['tau_hip']:.2f} / {x.get('tau_hip', float('nan')):.2f}",
             f"{r['ok']:.2f}",
         )
@@ -209,8 +210,8 @@ def _double_stance_table(rows: list[dict[str, Any]], cutoff_hz: float | None) ->
     for c in (
         "scenario",
         "samples",
-        "Fz RMSE [% BW] raw\nenergy / linear / pinv",
-        "Fz RMSE [% BW] in band\nenergy / linear / pinv",
+        "Fz RMSE [% BW] raw\nenergy / linear / fused / pinv",
+        "Fz RMSE [% BW] in band\nenergy / linear / fused / pinv",
         "pinv / energy RMSE\nin band",
         "knee+ankle [% peak]\nraw / in band",
     ):

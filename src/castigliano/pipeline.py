@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from castigliano.errors import InputError
-from castigliano.estimators import make_estimator
+from castigliano.estimators import FusedEstimator, make_estimator
 from castigliano.model import RobotModel
 from castigliano.odometry import OdometryReport, deflection_consistent_signals, odometry_applies
 from castigliano.results import Estimate, Status
@@ -93,8 +93,11 @@ def estimate_table(
         res: Estimate | None = None
         if idx.size:
             cb = (lambda n, m=m: progress(m, n)) if progress else None
+            extra: dict[str, Any] = {}
+            if isinstance(est, FusedEstimator) and signals.measured_deflection is not None:
+                extra["measured_deflection"] = signals.measured_deflection[idx]
             res = est.estimate_batch(
-                signals.Q[idx], signals.QD[idx], signals.QDD[idx], contacts=signals.contacts[idx], progress=cb
+                signals.Q[idx], signals.QD[idx], signals.QDD[idx], contacts=signals.contacts[idx], progress=cb, **extra
             )
         cols.update(_method_columns(model, m, res, idx, S))
         if res is not None and point is None:
@@ -174,6 +177,14 @@ def _method_columns(model: RobotModel, m: str, res: Estimate | None, idx: np.nda
             cols[f"{m}.defl.{name}"] = full(None if res is None else res.deflection[:, e])
     if m != "pinv":
         cols[f"{m}.energy"] = full(None if res is None else res.energy)
+    if m == "fused":  # the posterior standard deviations and the measurements' chi-square
+        for k, c in enumerate(model.contact_names):
+            for j, comp in enumerate(model.wrench_components):
+                cols[f"{m}.{c}.{comp}_std"] = full(None if res is None else res.wrench_std[:, k, j])
+        for e, name in enumerate(model.element_names):
+            cols[f"{m}.tau_std.{name}"] = full(None if res is None else res.spring_load_std[:, e])
+        cols[f"{m}.chi2"] = full(None if res is None else res.chi2)
+        cols[f"{m}.chi2_dof"] = full(None if res is None else res.chi2_dof)
     status = np.full(S, int(Status.BAD_INPUT), dtype=np.int64)
     ok = np.zeros(S, dtype=bool)
     if res is not None:

@@ -92,7 +92,11 @@ class SignalOptions:
         use_imu: when the log has every IMU column of its base kind (``imu.acc_*``, ``imu.gyro_*``),
             take the base's angular rate and acceleration from the gyro (low-passed, one
             derivative) and its linear acceleration from the accelerometer (docs/signals.md § IMU)
-            instead of differentiating the base pose twice; ``False`` ignores those columns.
+            instead of differentiating the base pose twice. Off by default: measured on the
+            bench (config2, settled double stance, in band), an ideal IMU takes Fz from 0.096 to
+            0.031 % BW, but the bench's MEMS-like accelerometer bias (0.05 m/s² per axis) goes
+            straight into the total force (~2.5 N): 0.92 %. Use it with a calibrated accelerometer
+            (bias well below 0.01 m/s²), or for flights and impacts.
     """
 
     cutoff_hz: float | None = 6.0
@@ -109,7 +113,7 @@ class SignalOptions:
     contact_hysteresis_m: float = 0.005
     contact_min_duration_s: float = 0.03
     pitch_crossover_hz: float | None = 1.0
-    use_imu: bool = True
+    use_imu: bool = False
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> InputError:
@@ -184,6 +188,10 @@ class Signals:
         notes: warnings of the validation and of the processing.
         info: the :class:`~castigliano.io.LogInfo` of the log.
         anchors: the stance anchors of a base rebuilt from the feet (``None`` otherwise).
+        measured_deflection: ``(S, m)`` SEA deflections ``a = motor − q`` [rad | m] from the
+            ``motor.<joint>`` columns, low-passed like the positions, in ``model.element_names``
+            order, NaN for elements without a motor column (``None``: the log has none). The
+            fused estimator's measurements.
     """
 
     time: FloatArray
@@ -198,6 +206,7 @@ class Signals:
     notes: list[str] = field(default_factory=list)
     info: LogInfo | None = field(default=None, repr=False)
     anchors: Anchors | None = field(default=None, repr=False)
+    measured_deflection: FloatArray | None = field(default=None, repr=False)
 
     @property
     def n_samples(self) -> int:
@@ -1032,7 +1041,18 @@ def prepare(
         notes.append(f"{int(no_contact.sum())} row(s) without contact (first: row {int(np.argmax(no_contact))})")
     valid = (flags & np.uint8(RowFlag.FILLED | RowFlag.NO_CONTACT)) == 0
     anchors = anchors if sources.get("base") == "stance" else None
-    return Signals(t.copy(), Q, QD, QDD, C, valid, flags, rate, sources, notes, info, anchors)
+    measured = None
+    motor_cols = info.groups.get("motor_encoders", ())
+    if motor_cols:
+        measured = np.full((S, len(model.elements)), np.nan)
+        for k, e in enumerate(model.elements):
+            if f"motor.{e.joint}" in motor_cols and f"q.{e.joint}" in df.columns:
+                raw = _filled(df, f"motor.{e.joint}", t) - _filled(df, f"q.{e.joint}", t)
+                measured[:, k] = _smooth(raw, rate, opts)
+        missing = [e.joint for e in model.elements if e.encoder and f"motor.{e.joint}" not in motor_cols]
+        if missing:
+            notes.append(f"motor encoders missing for {', '.join(missing)}: those springs are not measured")
+    return Signals(t.copy(), Q, QD, QDD, C, valid, flags, rate, sources, notes, info, anchors, measured)
 
 
 __all__ = [

@@ -557,14 +557,16 @@ class FusedEstimator(EnergyEstimator):
     the energy method; with every SEA measured and noise-free, the torque-determined split.
 
     Args:
-        prestress_sigma: [m] scale of the compatibility prior (default 1 mm).
+        prestress_sigma: [m] scale of the compatibility prior (default 1 cm: on the bench the
+            controller's weight-transfer feed-forwards open the motor-side chain by ~cm; 1 mm held
+            the unloading error at 2.0 % BW, 1 cm and more give 1.07 %).
         **options: see :class:`EnergyEstimator`.
     """
 
     method = "fused"
     _code = K.METHOD_FUSED
 
-    def __init__(self, model: RobotModel, *, prestress_sigma: float = 1e-3, **options: Any):
+    def __init__(self, model: RobotModel, *, prestress_sigma: float = 1e-2, **options: Any):
         if isinstance(prestress_sigma, bool) or not (
             isinstance(prestress_sigma, int | float) and np.isfinite(prestress_sigma) and prestress_sigma > 0
         ):

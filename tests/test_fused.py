@@ -1,0 +1,109 @@
+"""The fused estimator (measured SEA deflections + the compatibility prior): its limits."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+import castigliano as cg
+from castigliano.exo2d import weight_shift
+from conftest import stance_q
+from tolerances import SOLVER
+
+
+@pytest.fixture(scope="module")
+def states(model):
+    _, Q, QD, QDD = (x[:20] for x in weight_shift(model, duration=4.0, rate=1000.0))
+    return Q, QD, QDD
+
+
+def sea_mask(model: cg.RobotModel) -> np.ndarray:
+    return np.array([e.encoder for e in model.elements])
+
+
+def test_without_measurements_it_is_the_energy_method(model, states):
+    Q, QD, QDD = states
+    energy = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
+    fused = cg.FusedEstimator(model).estimate_batch(Q, QD, QDD)
+    assert np.abs(fused.wrench - energy.wrench).max() <= SOLVER * np.abs(energy.wrench).max()
+    assert np.all(fused.chi2_dof == 0) and fused.ok.all()
+    # huge measurement variance: the measurements weigh nothing
+    meas = np.where(sea_mask(model), energy.deflection + 0.05, np.nan)
+    loose = cg.FusedEstimator(model)
+    loose._measurement_model[0][:] = 1e6
+    far = loose.estimate_batch(Q, QD, QDD, measured_deflection=meas)
+    assert np.abs(far.wrench - energy.wrench).max() <= 1e-6 * np.abs(energy.wrench).max()
+    assert energy.method == "energy" and fused.method == "fused"
+    assert np.isnan(energy.wrench_std).all() and np.isnan(energy.chi2).all()
+
+
+def test_noise_free_measurements_of_every_sea_give_the_torque_determined_split(model):
+    """The measured deflections of a split that violates compatibility (a pre-stressed one):
+    with every SEA measured, noise-free, the fused estimate is that split, whatever the prior."""
+    q = stance_q(model, (0.05, 0.88, 0.03), -0.15, 0.15)
+    z = np.zeros(model.nv)
+    linear = cg.EnergyEstimator(model, geometry="linear")
+    pinv = cg.PinvEstimator(model).estimate(q, z, z)  # a feasible split: base rows exact, no compatibility
+    meas = np.where(sea_mask(model), pinv.deflection, np.nan)
+    fused = cg.FusedEstimator(model, geometry="linear", prestress_sigma=1.0)
+    fused._measurement_model[0][:] = 1e-20  # noise-free encoders
+    fused._measurement_model[1][:] = 0.0  # exact laws
+    est = fused.solve(linear.dynamics(q, z, z), measured_deflection=meas)
+    assert np.abs(est.wrench - pinv.wrench).max() < 1e-6 * np.abs(pinv.wrench).max()
+    assert float(est.chi2) < 1e-6  # the measurements are met
+    energy = linear.estimate(q, z, z)
+    assert np.abs(energy.wrench - pinv.wrench).max() > 10.0  # and they are far from the energy split
+
+
+def test_measurements_pull_the_split_and_shrink_its_uncertainty(model, states):
+    Q, QD, QDD = states
+    energy = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
+    est = cg.FusedEstimator(model)
+    own = est.estimate_batch(Q, QD, QDD, measured_deflection=np.where(sea_mask(model), energy.deflection, np.nan))
+    assert np.abs(own.wrench - energy.wrench).max() < 1e-5 * np.abs(energy.wrench).max()  # consistent: no pull
+    assert np.all(own.chi2 < 1e-6) and np.all(own.chi2_dof == sea_mask(model).sum())
+    one = np.full(energy.deflection.shape, np.nan)
+    one[:, 0] = energy.deflection[:, 0]
+    few = est.estimate_batch(Q, QD, QDD, measured_deflection=one)
+    assert np.all(own.wrench_std <= few.wrench_std + 1e-12)  # more measurements, less uncertainty
+    assert np.all(own.wrench_std[:, :, 1] > 0)
+    wrong = np.where(sea_mask(model), energy.deflection, np.nan)
+    wrong[:, 1] += 0.02  # a knee encoder 20 mrad off
+    bad = est.estimate_batch(Q, QD, QDD, measured_deflection=wrong)
+    assert np.all(bad.status & cg.Status.MEASUREMENT_MISMATCH)
+    assert not np.any(own.status & cg.Status.MEASUREMENT_MISMATCH)
+
+
+def test_the_covariance_grows_as_the_legs_stretch(model):
+    """Near stretched legs the springs decide the vertical split less and less: under the
+    compatibility prior alone its posterior std grows steadily (no jump), the estimate stays
+    finite. (With every SEA measured the std shrinks instead here: the knee loads, and the laws'
+    uncertainty proportional to them, shrink as the knees straighten.)"""
+    z = np.zeros(model.nv)
+    est = cg.FusedEstimator(model)
+    stds = []
+    for height in (0.88, 0.92, 0.94, 0.95, 0.96):  # knees 0.88 -> 0.20 rad; reach ends at 0.965 m
+        r = est.estimate(stance_q(model, (0.0, height, 0.0), -0.1, 0.1), z, z)
+        assert np.all(np.isfinite(r.wrench)) and r.ok
+        stds.append(float(r.wrench_std[0, 1]))
+    assert all(b > 1.1 * a for a, b in itertools.pairwise(stds)), stds
+
+
+def test_fused_streams_like_its_batch_and_checks_its_input(model, states):
+    Q, QD, QDD = states
+    energy = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
+    meas = np.where(sea_mask(model), energy.deflection + 1e-3, np.nan)
+    est = cg.FusedEstimator(model)
+    batch = est.estimate_batch(Q, QD, QDD, measured_deflection=meas)
+    stream = est.stream()
+    for i in range(len(Q)):
+        r = stream.step(Q[i], QD[i], QDD[i], measured_deflection=meas[i])
+        assert np.abs(r.wrench - batch.wrench[i]).max() <= 1e-9 * np.abs(batch.wrench[i]).max()
+    with pytest.raises(cg.InputError) as exc:
+        est.estimate_batch(Q, QD, QDD, measured_deflection=meas[:, :3])
+    assert exc.value.parameter == "measured_deflection"
+    with pytest.raises(cg.InputError):
+        cg.FusedEstimator(model, prestress_sigma=-1.0)
+    assert cg.make_estimator("fused", model).method == "fused"
