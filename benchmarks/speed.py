@@ -35,6 +35,7 @@ TARGET_STREAM_US = 50.0  # median EnergyEstimator.estimate() call, dynamics incl
 TARGET_STEP_LINEAR_US = 12.0  # median stream().step(), linearized compatibility, dynamics included
 TARGET_STEP_EXACT_US = 25.0  # median stream().step(), exact geometry (the default), dynamics included
 TARGET_EXACT_OVER_LINEAR = 1.5  # exact geometry is the default while its step is within this of the linear one
+TARGET_FUSED_OVER_ENERGY = 1.5  # the fused streaming step against the energy one (issue 7)
 TARGET_NLP_SPEEDUP = 100.0  # NLP time per sample / energy time per sample
 TARGET_NLP_AGREEMENT = 1e-7  # max|w_energy - w_nlp| / max|w_energy|
 
@@ -548,8 +549,22 @@ def main(argv: list[str] | None = None) -> int:
         stepper_lin.step(Q[-1 - i], QD[-1 - i], QDD[-1 - i])
     stepper_lin.reset()
     tsl = per_call(stepper_lin.step)
+    fused = cg.FusedEstimator(model)  # measured deflections: the exact estimate's own, 1 mrad off
+    meas = exact.estimate_batch(Q[:n_s], QD[:n_s], QDD[:n_s]).deflection + 1e-3
+    meas[:, [not e.encoder for e in model.elements]] = np.nan
+    stepper_f = fused.stream()
+    for i in range(min(200, n_s)):
+        stepper_f.step(Q[-1 - i], QD[-1 - i], QDD[-1 - i], measured_deflection=meas[i])
+    stepper_f.reset()
+    tsf = np.empty(n_s)
+    for i in range(n_s):
+        q, qd, qdd, mi = Q[i], QD[i], QDD[i], meas[i]
+        t0 = clock()
+        stepper_f.step(q, qd, qdd, measured_deflection=mi)
+        tsf[i] = clock() - t0
     step_exact = float(np.median(tst)) * US if tst is not None else float("nan")
     step_linear = float(np.median(tsl)) * US
+    step_fused = float(np.median(tsf)) * US
     stream_med, stream_p99 = float(np.median(ts)) * US, float(np.percentile(ts, 99)) * US
     Ts = dyn.batch(Q[:n_s], QD[:n_s], QDD[:n_s])
     w_stream = exact._solve_states(Q[:n_s], Ts, all_active[:n_s]).wrench  # the same samples in one batch
@@ -565,6 +580,7 @@ def main(argv: list[str] | None = None) -> int:
             stats("EnergyEstimator.estimate (incl. dynamics)", ts),
             *([stats("EnergyEstimator().stream().step (exact, no copy)", tst)] if tst is not None else []),
             stats("EnergyEstimator(geometry='linear').stream().step", tsl),
+            stats("FusedEstimator().stream().step (6 SEAs measured)", tsf),
             stats("Dynamics.__call__ alone (checks included)", td),
             stats("Dynamics.__call__(check=False)", tdn),
         ],
@@ -661,6 +677,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"target: stream().step median, linearized <= {TARGET_STEP_LINEAR_US:.0f} µs: measured {step_linear:.1f} µs "
           f"— reached: {yes(step_linear <= TARGET_STEP_LINEAR_US)}; exact geometry <= {TARGET_STEP_EXACT_US:.0f} µs: "
           f"measured {step_exact:.1f} µs — reached: {yes(step_exact <= TARGET_STEP_EXACT_US)}")
+    print(f"target: the fused step within {TARGET_FUSED_OVER_ENERGY}x the energy step: measured {step_fused:.1f} vs "
+          f"{step_exact:.1f} µs ({step_fused / step_exact:.2f}x) — reached: "
+          f"{yes(step_fused / step_exact <= TARGET_FUSED_OVER_ENERGY)}")
     ratio_x = step_exact / step_linear
     print(f"target: exact geometry is the default while its step is <= {TARGET_EXACT_OVER_LINEAR}x the linear one: "
           f"measured {ratio_x:.2f}x — reached: {yes(ratio_x <= TARGET_EXACT_OVER_LINEAR)}")

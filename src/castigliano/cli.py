@@ -98,6 +98,7 @@ def estimate(
     method: str = typer.Option(
         "all",
         help="energy (exact geometry) | energy_linear (linearized compatibility) | energy_exact (= energy) | "
+        "fused (energy + the motor encoders, with uncertainty) | "
         "pinv | nlp | all (= energy,pinv), or a comma-separated list, e.g. energy,energy_linear,pinv",
     ),
     cutoff: float | None = typer.Option(None, help="low-pass cutoff of the encoder signals [Hz] (default: see docs)"),
