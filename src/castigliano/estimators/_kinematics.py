@@ -140,13 +140,18 @@ def frame_placements(tree, q, frames_idx, pos_out, rot_out, oMi):  # pragma: no 
     ``rot_out[i] (3, 3)`` (Pinocchio's ``data.oMf``)."""
     forward_kinematics(tree, q, oMi)
     for i in range(frames_idx.shape[0]):
-        f = frames_idx[i]
-        for r in range(3):
-            c0, c1, c2, p = _frame(tree, oMi, f, r)
-            rot_out[i, r, 0] = c0
-            rot_out[i, r, 1] = c1
-            rot_out[i, r, 2] = c2
-            pos_out[i, r] = p
+        _placement_into(tree, oMi, frames_idx[i], pos_out[i], rot_out[i])
+
+
+@njit(cache=True, inline="always")
+def _placement_into(tree, oMi, f, pos, rot):  # pragma: no cover - compiled
+    """``pos (3,)``, ``rot (3, 3)`` of frame ``f`` from the joint placements ``oMi``."""
+    for r in range(3):
+        c0, c1, c2, p = _frame(tree, oMi, f, r)
+        rot[r, 0] = c0
+        rot[r, 1] = c1
+        rot[r, 2] = c2
+        pos[r] = p
 
 
 @njit(cache=True, inline="always")
@@ -361,12 +366,7 @@ def frame_jacobians_from_placements(tree, oMi, frames_idx, rows, jac_out, pos_ou
     nv = jac_out.shape[1]
     for i in range(frames_idx.shape[0]):
         f = frames_idx[i]
-        for r in range(3):
-            c0, c1, c2, p = _frame(tree, oMi, f, r)
-            rot_out[i, r, 0] = c0
-            rot_out[i, r, 1] = c1
-            rot_out[i, r, 2] = c2
-            pos_out[i, r] = p
+        _placement_into(tree, oMi, f, pos_out[i], rot_out[i])
         px, py, pz = pos_out[i, 0], pos_out[i, 1], pos_out[i, 2]
         r0 = i * m
         for r in range(m):
