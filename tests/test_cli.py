@@ -37,3 +37,21 @@ def test_bad_model_is_a_clean_error(tmp_path) -> None:  # type: ignore[no-untype
     assert proc.returncode == 2
     assert "error:" in proc.stderr and "not found" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_estimate_refuses_to_overwrite_its_input_and_a_cutoff_above_nyquist(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from typer.testing import CliRunner
+
+    import castigliano as cg
+    from castigliano.cli import app
+    from test_pipeline import handwritten_csv
+
+    log = tmp_path / "mylog.csv"
+    handwritten_csv(cg.load_model("exo2d"), log)
+    before = log.read_bytes()
+    res = CliRunner().invoke(app, ["estimate", str(log), "-o", str(log)])
+    assert res.exit_code != 0 and "--force" in str(res.exception) and log.read_bytes() == before
+    assert isinstance(res.exception, cg.CastiglianoError)
+    res = CliRunner().invoke(app, ["estimate", str(log), "-o", str(tmp_path / "e.csv"), "--cutoff", "80"])
+    assert res.exit_code != 0 and "Nyquist" in str(res.exception)  # the hand-written log is at 100 Hz
+    assert isinstance(res.exception, cg.InputError) and res.exception.parameter == "cutoff"

@@ -86,3 +86,36 @@ def test_errors_share_one_root() -> None:
     ):
         assert issubclass(exc, cg.CastiglianoError)
     assert "pip install 'castigliano[nlp]'" in str(cg.MissingExtraError("casadi", "nlp"))
+
+
+def test_contact_flags_as_numbers_or_one_name_and_bad_options(model) -> None:  # type: ignore[no-untyped-def]
+    q = stance_q(model, (0.05, 0.88, 0.03), -0.15, 0.15)
+    z = np.zeros(model.nv)
+    est = cg.EnergyEstimator(model)
+    both = est.estimate(q, z, z)
+    assert np.allclose(est.estimate(q, z, z, contacts=np.array([1.0, 1.0])).wrench, both.wrench, rtol=1e-6)
+    left = est.estimate(q, z, z, contacts="left")  # one name, not its letters
+    assert left.active.tolist() == [True, False]
+    batch = est.estimate_batch(np.stack([q, q]), np.zeros((2, model.nv)), np.zeros((2, model.nv)),
+                               contacts=np.array([[1, 0], [1, 1]]))  # fmt: skip
+    assert batch.active.tolist() == [[True, False], [True, True]]
+    with pytest.raises(cg.InputError) as exc:
+        est.estimate(q, z, z, contacts=np.array([0.5, 1.0]))
+    assert exc.value.parameter == "contacts"
+    with pytest.raises(cg.InputError) as exc:
+        cg.EnergyEstimator(model, max_iter="ten")  # type: ignore[arg-type]
+    assert exc.value.parameter == "max_iter"
+    with pytest.raises(cg.InputError) as exc:
+        cg.EnergyEstimator(model, tol="tiny")  # type: ignore[arg-type]
+    assert exc.value.parameter == "tol"
+
+
+def test_a_quoted_boolean_in_a_model_file_is_refused(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from castigliano.modelfile import builtin_model_path
+
+    text = builtin_model_path("exo2d").read_text().replace("encoder = false", 'encoder = "false"', 1)
+    path = tmp_path / "quoted.toml"
+    path.write_text(text)
+    with pytest.raises(cg.ModelError) as exc:
+        cg.load_model(path)
+    assert "encoder" in str(exc.value.parameter) and "no quotes" in str(exc.value)

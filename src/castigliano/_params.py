@@ -88,6 +88,20 @@ def string(parent: Mapping[str, Any], key: str, path: str, *, default: Any = _MI
     return value
 
 
+def boolean(parent: Mapping[str, Any], key: str, path: str, *, default: Any = _MISSING) -> bool:
+    """A TOML boolean (``true``/``false``); a string such as ``"false"`` is refused (``bool("false")``
+    would read it as true)."""
+    where = f"{path}.{key}" if path else key
+    value = parent.get(key, default)
+    if value is _MISSING:
+        raise ModelError("missing parameter", parameter=where)
+    if not isinstance(value, bool):
+        raise ModelError(
+            f"must be true or false (a TOML boolean, no quotes), got {value!r}", parameter=where, value=value
+        )
+    return value
+
+
 def check_keys(parent: Mapping[str, Any], allowed: set[str], path: str) -> None:
     """Refuse unknown keys (typos would otherwise be silently ignored)."""
     unknown = sorted(set(parent) - allowed)

@@ -21,7 +21,7 @@ from pathlib import Path
 import typer
 
 from castigliano._progress import progress_bar as _progress
-from castigliano.errors import CastiglianoError, LogError
+from castigliano.errors import CastiglianoError, InputError, LogError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__, rich_markup_mode=None)
 
@@ -102,6 +102,7 @@ def estimate(
         "pinv | nlp | all (= energy,pinv), or a comma-separated list, e.g. energy,energy_linear,pinv",
     ),
     cutoff: float | None = typer.Option(None, help="low-pass cutoff of the encoder signals [Hz] (default: see docs)"),
+    force: bool = typer.Option(False, "--force", help="allow the output to overwrite the input log"),
     odometry: bool = typer.Option(
         True,
         "--odometry/--no-odometry",
@@ -119,10 +120,22 @@ def estimate(
     from castigliano.signals import SignalOptions
 
     check_table_path(output)
+    if not force and output.exists() and log.exists() and output.resolve() == log.resolve():
+        raise LogError("the output is the input log: it would be overwritten (pass --force to allow)", path=str(output))
     m = load_model(model)
     df = read_log(log)
     meths = parse_methods(method)
     opts = SignalOptions() if cutoff is None else SignalOptions(cutoff_hz=cutoff)
+    if cutoff is not None and "time" in df.columns and len(df) > 1:
+        import numpy as np
+
+        dt = float(np.nanmedian(np.diff(df["time"].to_numpy(dtype=float))))
+        if dt > 0 and cutoff >= 0.5 / dt:
+            raise InputError(
+                f"--cutoff {cutoff:g} Hz is not below the log's Nyquist frequency {0.5 / dt:g} Hz "
+                "(it would turn the low-pass off)",
+                parameter="cutoff",
+            )
     passes = 5 if odometry else 0  # the odometry fixed point's cap of passes (it usually stops earlier)
     with _progress("estimating", len(df) * (len(meths) + passes)) as update:
         done: dict[str, int] = {}

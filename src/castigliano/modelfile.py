@@ -145,7 +145,7 @@ def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, so
                 joint=joint,
                 law=law_from_spec(c, path),
                 kind="rotational",  # fixed by RobotModel from the joint type
-                encoder=bool(c.get("encoder", True)),
+                encoder=P.boolean(c, "encoder", path, default=True),
                 source=str(c.get("source", "")),
                 link_resolution=P.number(c, "link_resolution", path, positive=True, default=LINK_RESOLUTION),
                 motor_resolution=P.number(c, "motor_resolution", path, positive=True, default=MOTOR_RESOLUTION),

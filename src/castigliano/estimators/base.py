@@ -57,11 +57,14 @@ class Estimator:
         min_normal_force: float = 1.0,
         warm_start: bool = True,
     ):
+        for name, v in (("tol", tol), ("rank_tol", rank_tol), ("min_normal_force", min_normal_force)):
+            if isinstance(v, bool) or not isinstance(v, int | float | np.floating):
+                raise InputError(f"must be a number, got {v!r}", parameter=name)
         for name, v in (("tol", tol), ("rank_tol", rank_tol)):
             if not (np.isfinite(v) and 0 < v < 1):
                 raise InputError(f"must be in (0, 1), got {v}", parameter=name)
-        if int(max_iter) < 1:
-            raise InputError(f"must be >= 1, got {max_iter}", parameter="max_iter")
+        if isinstance(max_iter, bool) or not isinstance(max_iter, int | np.integer) or max_iter < 1:
+            raise InputError(f"must be an integer >= 1, got {max_iter!r}", parameter="max_iter")
         self.model = model
         self.tol = float(tol)
         self.max_iter = int(max_iter)
@@ -244,10 +247,24 @@ class Estimator:
                     )
                 arr[..., names.index(name)] = vv
             return arr
+        if isinstance(contacts, str):  # one name, not its letters
+            contacts = [contacts]
+        if isinstance(contacts, np.ndarray) and contacts.dtype != bool and contacts.dtype.kind in "iuf":
+            flags = np.asarray(contacts, dtype=float)  # 0/1 flags as numbers (what read_log gives)
+            if not np.all(np.isin(flags, (0.0, 1.0))):
+                bad = flags[~np.isin(flags, (0.0, 1.0))].ravel()[0]
+                raise InputError(f"numeric contact flags must be 0 or 1, got {bad!r}", parameter="contacts")
+            contacts = flags.astype(bool)
         if isinstance(contacts, np.ndarray) and contacts.dtype == bool:
             if contacts.shape != shape:
                 raise InputError(f"contact flags must have shape {shape}, got {contacts.shape}", parameter="contacts")
             return contacts.copy()
+        if isinstance(contacts, np.ndarray) or any(not isinstance(c, str) for c in contacts):
+            raise InputError(
+                "contacts must be contact names, a mapping {name: flags}, or boolean (or 0/1) flags of shape "
+                f"{shape}, got {type(contacts).__name__}",
+                parameter="contacts",
+            )
         arr = np.zeros(k, dtype=bool)
         for name in contacts:
             if name not in names:
