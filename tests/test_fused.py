@@ -107,3 +107,35 @@ def test_fused_streams_like_its_batch_and_checks_its_input(model, states):
     with pytest.raises(cg.InputError):
         cg.FusedEstimator(model, prestress_sigma=-1.0)
     assert cg.make_estimator("fused", model).method == "fused"
+
+
+def test_rank_deficient_directions_have_an_infinite_std(model, geometry):
+    """A pelvis without springs on stretched legs leaves the vertical split unresolved
+    (RANK_DEFICIENT, tests/test_energy.py): its posterior std is infinite, never falsely precise."""
+    from castigliano.modelfile import model_from_spec
+
+    rigid = model_from_spec(
+        {**model.spec, "compliance": [c for c in model.spec["compliance"] if "pelvis" not in c["joint"]]}
+    )
+    height = geometry.thigh + geometry.shank + geometry.ankle_height
+    q = stance_q(rigid, (0.0, height - 1e-12, 0.0), 0.0, 0.0)
+    z = np.zeros(rigid.nv)
+    r = cg.FusedEstimator(rigid, geometry="linear").estimate(q, z, z)
+    assert r.status & cg.Status.RANK_DEFICIENT and r.unresolved_dim == 1
+    assert np.isinf(r.wrench_std[:, 1]).all()  # the vertical split
+    assert np.isfinite(r.spring_load_std).all()  # the springs' loads do not move along it
+
+
+def test_contact_and_measurement_inputs_are_checked(model, states):
+    Q, QD, QDD = states
+    est = cg.EnergyEstimator(model)
+    for bad in (5, True, {"left": np.nan}, {"left": 0.5}):
+        with pytest.raises(cg.InputError):
+            est.estimate(Q[0], QD[0], QDD[0], contacts=bad)  # type: ignore[arg-type]
+    with pytest.raises(cg.InputError) as exc:
+        est.stream().step(Q[0], QD[0], QDD[0], measured_deflection=np.zeros(len(model.elements)))
+    assert exc.value.parameter == "method"
+    meas = np.full(len(model.elements), np.nan)
+    meas[1] = 1e300  # a finite but absurd encoder reading
+    r = cg.FusedEstimator(model).estimate(Q[0], QD[0], QDD[0], measured_deflection=meas)
+    assert r.status & cg.Status.MEASUREMENT_MISMATCH

@@ -149,7 +149,7 @@ def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, so
                 source=str(c.get("source", "")),
                 link_resolution=P.number(c, "link_resolution", path, positive=True, default=LINK_RESOLUTION),
                 motor_resolution=P.number(c, "motor_resolution", path, positive=True, default=MOTOR_RESOLUTION),
-                law_sigma=P.number(c, "sigma", path, default=LAW_SIGMA),
+                law_sigma=P.number(c, "sigma", path, default=LAW_SIGMA, nonnegative=True),
             )
         )
     return RobotModel(

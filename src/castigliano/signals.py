@@ -1048,7 +1048,10 @@ def prepare(
         for k, e in enumerate(model.elements):
             if f"motor.{e.joint}" in motor_cols and f"q.{e.joint}" in df.columns:
                 raw = _filled(df, f"motor.{e.joint}", t) - _filled(df, f"q.{e.joint}", t)
-                measured[:, k] = _smooth(raw, rate, opts)
+                if opts.derivative == "savgol":  # one bandwidth with the positions
+                    measured[:, k] = _smooth(raw, rate, opts)
+                else:
+                    measured[:, k] = differentiate(raw, rate, 0, method=opts.derivative, options=opts)
         missing = [e.joint for e in model.elements if e.encoder and f"motor.{e.joint}" not in motor_cols]
         if missing:
             notes.append(f"motor encoders missing for {', '.join(missing)}: those springs are not measured")

@@ -353,6 +353,9 @@ FUSED_STEP_TOL = 1e-12
 FUSED_MAX_ITER = 30
 #: the chi-square threshold of MEASUREMENT_MISMATCH: the 99.9 % quantile (normal z = 3.090)
 CHI2_Z = 3.090
+#: a wrench component moves with an unresolved null-space direction when its (unit-vector) entry
+#: exceeds this: its posterior std is then infinite
+UNRESOLVED_COMPONENT_TOL = 1e-9
 
 
 @njit(cache=True, inline="always")
@@ -494,11 +497,12 @@ def _fused_gauss_newton(l0, B, z, laws, measured, variance_encoder, law_sigma, p
 @njit(cache=True)
 def _fused_outputs(
     wp, N, B, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load, deflection,
-    wrench_std_out, load_std_out, stats_out,
+    wrench_std_out, load_std_out, stats_out, N_unresolved,
 ):  # pragma: no cover - compiled
     """Standard deviations of the wrench components (F5) and spring loads, and the measurement
     chi-square ``stats_out = (chi2, dof)`` at the final deflections; returns MEASUREMENT_MISMATCH
-    when chi2 exceeds its 99.9 % quantile (Wilson-Hilferty)."""
+    when chi2 exceeds its 99.9 % quantile (Wilson-Hilferty) or is not finite. Components that an
+    unresolved direction ``N_unresolved (p, n_u)`` moves (RANK_DEFICIENT) get an infinite std."""
     p = cols.shape[0]
     m, n_z = B.shape
     for i in range(wrench_std_out.shape[0]):
@@ -509,6 +513,9 @@ def _fused_outputs(
             for q in range(n_z):
                 v += N[j, k] * cov[k, q] * N[j, q]
         wrench_std_out[cols[j]] = np.sqrt(max(v, 0.0)) * wrench_scale[cols[j]]
+        for k in range(N_unresolved.shape[1]):
+            if abs(N_unresolved[j, k]) > UNRESOLVED_COMPONENT_TOL:  # no information along it
+                wrench_std_out[cols[j]] = np.inf
     for e in range(m):
         v = 0.0
         for k in range(n_z):
@@ -525,6 +532,8 @@ def _fused_outputs(
         dof += 1
     stats_out[0] = chi2
     stats_out[1] = dof
+    if dof > 0 and not np.isfinite(chi2):
+        return MEASUREMENT_MISMATCH
     if dof > 0:
         h = 2.0 / (9.0 * dof)
         if chi2 > dof * (1.0 - h + CHI2_Z * np.sqrt(h)) ** 3:
@@ -573,7 +582,7 @@ def solve_sample(
         element_index: ``(m,)`` joint (after the base) of each compliant element.
         laws: the plain tuple of :meth:`castigliano.laws.LawTable.kernel_args` (law ``e`` of element ``e``).
         deflection_range: ``(m, 2)`` declared deflection range of each law (OUT_OF_RANGE outside).
-        method: METHOD_PINV or METHOD_ENERGY.
+        method: METHOD_PINV, METHOD_ENERGY or METHOD_FUSED.
         tol: tolerance on the compatibility residual; max_iter: Newton iteration cap.
         rank_tol: relative threshold of the rank decisions (base rows, energy Hessian).
         wrench_start: ``(m_w,)`` [N, N m], deflection_start: ``(m,)``: start point when ``use_start``.
@@ -662,6 +671,7 @@ def solve_sample(
     a = np.empty(m)
     gap = gap_work[:n_z]
     gap[:] = 0.0
+    N_unresolved = np.empty((p, 0))
     if n_z == 0:
         status |= DETERMINATE
     elif method == METHOD_ENERGY or method == METHOD_FUSED:
@@ -696,6 +706,7 @@ def solve_sample(
                 status |= RANK_DEFICIENT
                 n_unres = n_z - keep
                 Vr = np.ascontiguousarray(V[:, n_z - keep :])
+                N_unresolved = np.ascontiguousarray(N @ np.ascontiguousarray(V[:, : n_z - keep]))
                 N = np.ascontiguousarray(N @ Vr)
                 B = np.ascontiguousarray(B @ Vr)
                 n_z = keep
@@ -782,7 +793,7 @@ def solve_sample(
         measured, variance_encoder, law_sigma = fusion_in
         status |= _fused_outputs(
             wp, N, B, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load_out,
-            deflection_out, wrench_std_out, load_std_out, stats_out,
+            deflection_out, wrench_std_out, load_std_out, stats_out, N_unresolved,
         )  # fmt: skip
         if n_z > 0:
             g = np.empty(n_z)

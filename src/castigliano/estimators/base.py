@@ -240,7 +240,7 @@ class Estimator:
             for name, v in contacts.items():
                 if name not in names:
                     raise UnknownNameError(str(name), "contact", list(names), parameter="contacts")
-                vv = np.asarray(v, dtype=bool)
+                vv = _flags(v, f"contacts[{name!r}]")
                 if S is not None and vv.shape not in ((), (S,)):
                     raise InputError(
                         f"contact {name!r} flags must have shape ({S},), got {vv.shape}", parameter="contacts"
@@ -250,11 +250,13 @@ class Estimator:
         if isinstance(contacts, str):  # one name, not its letters
             contacts = [contacts]
         if isinstance(contacts, np.ndarray) and contacts.dtype != bool and contacts.dtype.kind in "iuf":
-            flags = np.asarray(contacts, dtype=float)  # 0/1 flags as numbers (what read_log gives)
-            if not np.all(np.isin(flags, (0.0, 1.0))):
-                bad = flags[~np.isin(flags, (0.0, 1.0))].ravel()[0]
-                raise InputError(f"numeric contact flags must be 0 or 1, got {bad!r}", parameter="contacts")
-            contacts = flags.astype(bool)
+            contacts = _flags(contacts, "contacts")  # 0/1 flags as numbers (what read_log gives)
+        if not isinstance(contacts, np.ndarray | list | tuple):
+            raise InputError(
+                f"contacts must be contact names, a mapping {{name: flags}} or flags of shape {shape}, "
+                f"got {type(contacts).__name__}",
+                parameter="contacts",
+            )
         if isinstance(contacts, np.ndarray) and contacts.dtype == bool:
             if contacts.shape != shape:
                 raise InputError(f"contact flags must have shape {shape}, got {contacts.shape}", parameter="contacts")
@@ -440,6 +442,10 @@ class Stream:
                 self._measured[0] = np.nan
             else:
                 self._measured[0] = _measured_deflection(e.model, measured_deflection, None)
+        elif measured_deflection is not None:
+            raise InputError(
+                f"the {e.method!r} estimator takes no measurements: use method 'fused'", parameter="method"
+            )
         q = np.asarray(q, dtype=float)
         qd = np.asarray(qd, dtype=float)
         qdd = np.asarray(qdd, dtype=float)
@@ -589,6 +595,12 @@ class FusedEstimator(EnergyEstimator):
         ):
             raise InputError(f"must be a length > 0 [m], got {prestress_sigma!r}", parameter="prestress_sigma")
         self.prestress_sigma = float(prestress_sigma)
+        bad = [e.joint for e in model.elements if not (e.measurement_variance > 0 and e.law_sigma >= 0)]
+        if bad:
+            raise InputError(
+                f"the encoder resolutions must be > 0 and the law sigma >= 0 (elements {', '.join(bad)})",
+                parameter="model",
+            )
         super().__init__(model, **options)
         self.method = "fused"
         self._labels = EstimateLabels.for_model(model, "fused")
@@ -635,6 +647,21 @@ class FusedEstimator(EnergyEstimator):
             return super().solve(terms, active)
         finally:
             self._measured = np.empty((0, self._eidx.size))
+
+
+def _flags(x: object, name: str) -> np.ndarray:
+    """Contact flags as booleans: bools, or the numbers 0 and 1 (NaN and anything else refused)."""
+    arr = np.asarray(x)
+    if arr.dtype == bool:
+        return arr
+    try:
+        num = arr.astype(float)
+    except (TypeError, ValueError):
+        raise InputError(f"contact flags must be booleans or 0/1, got {arr.dtype}", parameter=name) from None
+    ok = np.isin(num, (0.0, 1.0))
+    if not np.all(ok):
+        raise InputError(f"contact flags must be booleans or 0/1, got {num[~ok].ravel()[0]!r}", parameter=name)
+    return num.astype(bool)
 
 
 def _measured_deflection(model: RobotModel, x: object, n: int | None) -> np.ndarray:
