@@ -375,3 +375,23 @@ def test_solver_properties(
     assert e.iterations <= 10
     assert e.energy <= p.energy * (1 + 1e-12)
     assert e.wrench[:, 1].sum() == pytest.approx(m.weight, rel=1e-12)
+
+
+def test_springs_carrying_only_round_off_converge(model: cg.RobotModel) -> None:
+    """Spring loads of round-off size (here: gravity scaled by 1e-18 after the estimator was built
+    for the real robot, so every load is ~1e-16 N against a 483 N weight; a quadruped whose clamped
+    feet take the weight is the real case) have nothing to decide: the sample converges at once,
+    instead of 56 iterations of noise over noise ending MAX_ITER (issue 8)."""
+    import pinocchio as pin
+
+    robot = cg.load_model("exo2d")  # its own Pinocchio model: the gravity is changed below
+    q = stance_q(robot, (0.05, 0.88, 0.03), -0.15, 0.15)
+    z = zeros(robot)
+    est = cg.EnergyEstimator(robot, geometry="linear")  # its round-off floor is set by the real weight
+    real = est.estimate(q, z, z)
+    robot.pin.gravity = pin.Motion(np.array([0.0, 0.0, -9.81e-18]), np.zeros(3))
+    est.dynamics = cg.Dynamics(robot)
+    est.reset()
+    e = est.estimate(q, z, z)
+    assert e.ok and e.status & cg.Status.CONVERGED and int(e.iterations) < 10  # (warm-started from the real sample)
+    assert np.abs(e.wrench).max() < 1e-14 and real.ok

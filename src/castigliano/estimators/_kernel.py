@@ -73,6 +73,9 @@ METHOD_FUSED = 2  #: the energy solution, then the measured SEA deflections fuse
 #: primal-dual Newton converged when the relative constitutive residual max|f(a) - l| / max(|l| + |f' a|)
 #: is below this too (a few hundred ulp: the laws are met to round-off, not only compatibility)
 LAW_RESIDUAL_TOL = 1e-13
+#: spring loads below this fraction of the robot's weight are round-off: the relative convergence
+#: tests would be noise over noise there (a quadruped whose clamped feet take the weight)
+LOAD_FLOOR_REL = 1e-12
 #: iteration cap of the primal-dual fast path: it converges quadratically in 2-5 iterations from a
 #: good start, and the safeguarded path takes over when it does not
 PRIMAL_DUAL_MAX_ITER = 12
@@ -133,6 +136,14 @@ def _compat_residual(B, a, g, gap):  # pragma: no cover - compiled
     if smax == 0.0:
         return 0.0
     return gmax / smax
+
+
+@njit(cache=True, inline="always")
+def _max_abs(x):  # pragma: no cover - compiled
+    out = 0.0
+    for i in range(x.shape[0]):
+        out = max(out, abs(x[i]))
+    return out
 
 
 @njit(cache=True, inline="always")
@@ -234,7 +245,7 @@ def _householder_nullspace(Ah, b, rank_tol, wp):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _primal_dual_newton(l0, B, z, a, laws, tol, max_iter, gap):  # pragma: no cover - compiled
+def _primal_dual_newton(l0, B, z, a, laws, tol, max_iter, gap, load_floor):  # pragma: no cover - compiled
     """Newton on (z, a); returns (converged, iterations). ``z``, ``a`` updated in place."""
     knots, coef, load_at_knots, _, n_pieces, anchor_offset = laws
     m, n = B.shape
@@ -247,6 +258,7 @@ def _primal_dual_newton(l0, B, z, a, laws, tol, max_iter, gap):  # pragma: no co
     best = np.inf
     worse = 0
     for it in range(max_iter + 1):
+        lload = 0.0
         lmag = 0.0
         rmax = 0.0
         for e in range(m):
@@ -258,10 +270,11 @@ def _primal_dual_newton(l0, B, z, a, laws, tol, max_iter, gap):  # pragma: no co
             r1[e] = fa - le
             cinv[e] = 1.0 / fp
             lmag = max(lmag, abs(le) + abs(fp * a[e]))
+            lload = max(lload, abs(le))
             rmax = max(rmax, abs(r1[e]))
         res = _compat_residual(B, a, g, gap)
         cres = rmax / lmag if lmag > 0.0 else 0.0
-        if res <= tol and cres <= LAW_RESIDUAL_TOL:
+        if (res <= tol and cres <= LAW_RESIDUAL_TOL) or lload <= load_floor:  # or the springs carry round-off
             return True, it
         if it == max_iter or not np.isfinite(res + cres):
             return False, it
@@ -292,7 +305,7 @@ def _primal_dual_newton(l0, B, z, a, laws, tol, max_iter, gap):  # pragma: no co
 
 
 @njit(cache=True)
-def _line_search_newton(l0, B, z, laws, tol, max_iter, gap):  # pragma: no cover - compiled
+def _line_search_newton(l0, B, z, laws, tol, max_iter, gap, load_floor):  # pragma: no cover - compiled
     """Safeguarded Newton on z with exact inverses and an Armijo line search on
     ``Psi(z) + z . gap`` (stationary where ``B^T a = gap``). Returns (status, iterations, residual)."""
     m, n_z = B.shape
@@ -312,7 +325,7 @@ def _line_search_newton(l0, B, z, laws, tol, max_iter, gap):  # pragma: no cover
     for k in range(n_z):
         psi += z[k] * gap[k]
     residual = _compat_residual(B, a, g, gap)
-    while residual > tol and iters < max_iter:
+    while residual > tol and _max_abs(l) > load_floor and iters < max_iter:
         _hessian(B, c, H)
         if not _cholesky_solve(H, g, dz):  # dz = H^-1 B^T a: the Newton step
             status |= LINE_SEARCH_FAILED
@@ -569,6 +582,7 @@ def solve_sample(
     fusion_in,
     prestress_sigma,
     fusion_out,
+    load_floor,
 ):  # pragma: no cover - compiled
     """Solve one sample (steps 1-4 of the module docstring).
 
@@ -596,6 +610,9 @@ def solve_sample(
             relative load uncertainty; prestress_sigma [m]: the compatibility prior's scale (F3).
         fusion_out: ``(wrench_std (m_w,), load_std (m,), stats (2,) = (chi2, dof))``, written by
             METHOD_FUSED (NaN otherwise).
+        load_floor: [N, N m] spring loads below this are round-off (FP_LOAD_FLOOR): compatibility
+            has nothing to decide and the sample converges (the relative residuals would be noise
+            over noise, e.g. a quadruped whose clamped feet take the weight).
 
     Returns (status, iterations, compatibility residual, equilibrium residual, null-space dim,
     unresolved dim).
@@ -734,15 +751,17 @@ def solve_sample(
                     le -= B[e, k] * z[k]
                 a[e] = law_deflection(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le)
         z_start = z.copy()
-        converged, iters = _primal_dual_newton(l0, B, z, a, laws, tol, min(max_iter, PRIMAL_DUAL_MAX_ITER), gap)
+        converged, iters = _primal_dual_newton(
+            l0, B, z, a, laws, tol, min(max_iter, PRIMAL_DUAL_MAX_ITER), gap, load_floor
+        )
         if converged:
             have_a = True
         else:  # safeguarded path from the start point
             z[:] = z_start
-            st, it2, residual = _line_search_newton(l0, B, z, laws, tol, max_iter, gap)
+            st, it2, residual = _line_search_newton(l0, B, z, laws, tol, max_iter, gap, load_floor)
             status |= st
             iters += it2
-            if residual > tol and not st & LINE_SEARCH_FAILED:
+            if residual > tol and _max_abs(l0) > load_floor and not st & LINE_SEARCH_FAILED:
                 status |= MAX_ITER
     cov = np.zeros((n_z, n_z))
     fused_ok = True
@@ -784,7 +803,7 @@ def solve_sample(
     if method == METHOD_ENERGY and n_z > 0:
         g = np.empty(n_z)
         residual = _compat_residual(B, deflection_out, g, gap)
-        if residual <= tol:
+        if residual <= tol or _max_abs(spring_load_out) <= load_floor:  # round-off loads: nothing to decide
             status |= CONVERGED
         elif not status & (MAX_ITER | LINE_SEARCH_FAILED):
             status |= MAX_ITER
@@ -828,7 +847,8 @@ FP_RANK_TOL = 1  #: relative threshold of the rank decisions
 FP_MIN_NORMAL_FORCE = 2  #: [N] below this Fz a contact has no centre of pressure
 FP_GEOMETRY_TOL = 3  #: [m, rad] the closure fixed point stops when the gap changes by less than this
 FP_PRESTRESS_SIGMA = 4  #: [m] scale of the compatibility prior of the fused solve (F3)
-N_FLOAT_PARAMS = 5
+FP_LOAD_FLOOR = 5  #: [N, N m] spring loads below this are round-off (LOAD_FLOOR_REL x the weight)
+N_FLOAT_PARAMS = 6
 
 
 def kernel_parameters(
@@ -850,6 +870,7 @@ def kernel_parameters(
     geometry_tol: float = 1e-9,
     kinematics: bool = False,
     prestress_sigma: float = 1e-3,
+    load_floor: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(int_params, float_params)`` of :func:`solve_batch` (the ``IP_*`` and ``FP_*`` entries)."""
     ints = np.zeros(N_INT_PARAMS, dtype=np.int64)
@@ -871,6 +892,7 @@ def kernel_parameters(
     floats[FP_MIN_NORMAL_FORCE] = min_normal_force
     floats[FP_GEOMETRY_TOL] = geometry_tol
     floats[FP_PRESTRESS_SIGMA] = prestress_sigma
+    floats[FP_LOAD_FLOOR] = load_floor
     return ints, floats
 
 
@@ -1157,6 +1179,7 @@ def solve_batch(
     rank_tol = float_params[FP_RANK_TOL]
     o_wrench, o_torque, o_load, o_deflection, o_energy, o_compat, o_equilibrium, o_wstd, o_lstd, o_chi2 = offsets
     prestress_sigma = float_params[FP_PRESTRESS_SIGMA]
+    load_floor = float_params[FP_LOAD_FLOOR]
     has_measurements = measured_deflection.shape[0] > 0
     no_measurement = np.full(element_index.shape[0], np.nan)
     variance_encoder = measurement_model[0]
@@ -1273,6 +1296,7 @@ def solve_batch(
                 (measured_deflection[i] if has_measurements else no_measurement, variance_encoder, law_sigma),
                 prestress_sigma,
                 (row[o_wstd : o_wstd + mw], row[o_lstd : o_lstd + m], row[o_chi2 : o_chi2 + 2]),
+                load_floor,
             )
             if settled:
                 break
