@@ -433,3 +433,17 @@ def test_time_column_of_datetimes_is_refused(model):
 def test_rate_is_the_median_step(model):
     df = stance_log(model, n=50, rate=1000.0)
     assert math.isclose(validate_log(df, model).rate, 1000.0, rel_tol=1e-9)
+
+
+def test_a_csv_cut_inside_its_last_value_drops_that_row_with_a_note(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from castigliano.io import read_log
+
+    full = "time,q.a\n0.0,0.1\n0.01,0.2\n0.02,0.0859123\n"
+    cut = tmp_path / "cut.csv"
+    cut.write_text(full[:-6])  # the writer stopped inside the last number: "0.0859123" -> "0.0"
+    df = read_log(cut)
+    assert len(df) == 2 and df["q.a"].tolist() == [0.1, 0.2]
+    assert "no line end" in df.attrs["notes"][0]
+    whole = tmp_path / "whole.csv"
+    whole.write_text(full)
+    assert len(read_log(whole)) == 3 and "notes" not in read_log(whole).attrs

@@ -190,7 +190,26 @@ def _read_csv(path: Path, compressed: bool) -> pd.DataFrame:
         raise LogError(f"cannot read the file: {exc}", path=where) from exc
     except Exception as exc:  # any other reader failure on a corrupt file
         raise LogError(f"cannot read the file: {type(exc).__name__}: {exc}", path=where) from exc
+    if not compressed and len(df) > 1 and not _ends_with_newline(path):
+        # a log cut while being written stops inside its last value ("0.0859..." read as "0.0"): drop it
+        df = df.iloc[:-1].copy()
+        df.attrs["notes"] = [
+            f"the last line of {path.name} has no line end: the file may have been cut inside that row, "
+            f"which was dropped ({len(df)} rows kept)"
+        ]
     return df
+
+
+def _ends_with_newline(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, 2)
+            if f.tell() == 0:
+                return True
+            f.seek(-1, 2)
+            return f.read(1) in (b"\n", b"\r")
+    except OSError:
+        return True
 
 
 def _read_parquet(path: Path) -> pd.DataFrame:
@@ -495,7 +514,7 @@ def validate_log(df: pd.DataFrame, model: RobotModel, *, max_nan_gap: int = DEFA
     schema = LogSchema.for_model(model)
     columns = _check_names(list(df.columns), "")
     present = set(columns)
-    warn: list[str] = []
+    warn: list[str] = list(df.attrs.get("notes", []))  # from read_log (e.g. a cut last row dropped)
 
     missing = [c for c in schema.required if c not in present]
     if missing:
