@@ -155,3 +155,18 @@ def test_law_parser_never_crashes(law: str, fields: dict) -> None:
     else:
         assert isinstance(result, cg.ComplianceLaw)
         assert np.all(np.diff(result.load(np.linspace(-0.3, 0.3, 7))) > 0)
+
+
+def test_model_paths_that_are_not_toml_text_files(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import castigliano as cg
+    from castigliano.modelfile import builtin_model_path
+
+    with pytest.raises(cg.ModelError, match="directory"):
+        cg.load_model(tmp_path)
+    binary = tmp_path / "robot.toml"
+    binary.write_bytes(bytes(range(128, 256)))
+    with pytest.raises(cg.ModelError, match="not a text file"):
+        cg.load_model(binary)
+    bom = tmp_path / "bom.toml"  # a UTF-8 byte-order mark, as some editors write it
+    bom.write_bytes(b"\xef\xbb\xbf" + builtin_model_path("exo2d").read_bytes())
+    assert cg.load_model(bom).name == "exo2d"

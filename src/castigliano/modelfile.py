@@ -80,7 +80,18 @@ def load_model(name_or_path: str | Path) -> RobotModel:
             value=str(name_or_path),
         )
     try:
-        spec = tomllib.loads(p.read_text())
+        if p.is_dir():
+            raise ModelError(f"{p} is a directory, not a model file (.toml)", parameter="model", value=str(p))
+        text = p.read_bytes().decode("utf-8-sig")  # a UTF-8 byte-order mark (some Windows editors) is fine
+        spec = tomllib.loads(text)
+    except UnicodeDecodeError as exc:
+        raise ModelError(
+            f"{p}: not a text file (model files are UTF-8 TOML): {exc.reason} at byte {exc.start}",
+            parameter="model",
+            value=str(p),
+        ) from exc
+    except OSError as exc:
+        raise ModelError(f"{p}: cannot read the file: {exc}", parameter="model", value=str(p)) from exc
     except tomllib.TOMLDecodeError as exc:
         raise ModelError(f"{p}: not valid TOML: {exc}", parameter="model", value=str(p)) from exc
     return model_from_spec(spec, base_dir=p.parent, source=p)
