@@ -170,3 +170,23 @@ def test_model_paths_that_are_not_toml_text_files(tmp_path) -> None:  # type: ig
     bom = tmp_path / "bom.toml"  # a UTF-8 byte-order mark, as some editors write it
     bom.write_bytes(b"\xef\xbb\xbf" + builtin_model_path("exo2d").read_bytes())
     assert cg.load_model(bom).name == "exo2d"
+
+
+@pytest.mark.parametrize(
+    ("inertial", "why"),
+    [
+        ('<mass value="-1.0"/><inertia ixx="0.1" iyy="0.1" izz="0.1" ixy="0" ixz="0" iyz="0"/>', "mass"),
+        ('<mass value="1.0"/><inertia ixx="-0.1" iyy="0.1" izz="0.1" ixy="0" ixz="0" iyz="0"/>', "not physical"),
+        ('<mass value="1.0"/><inertia ixx="0.01" iyy="0.01" izz="0.1" ixy="0" ixz="0" iyz="0"/>', "not physical"),
+    ],
+)
+def test_non_physical_urdf_inertials_are_refused_by_link(tmp_path, inertial, why) -> None:  # type: ignore[no-untyped-def]
+    import castigliano as cg
+    from castigliano.modelfile import _check_inertials
+
+    xml = f'<robot name="r"><link name="thigh"><inertial>{inertial}</inertial></link></robot>'
+    with pytest.raises(cg.ModelError, match=why) as exc:
+        _check_inertials(xml, "multibody.urdf")
+    assert exc.value.value == "thigh"
+    ok = '<robot name="r"><link name="p"><inertial><mass value="1"/><inertia ixx="0" iyy="0" izz="0" ixy="0" ixz="0" iyz="0"/></inertial></link></robot>'
+    _check_inertials(ok, "multibody.urdf")  # a point mass is physical

@@ -222,7 +222,55 @@ def _multibody(spec: Mapping[str, Any], base: str, base_dir: Path | None) -> pin
         if not path.exists():
             raise ModelError(f"URDF file {str(path)!r} not found", parameter="multibody.urdf", value=str(rel))
         xml = path.read_text()
+    _check_inertials(xml, "multibody.urdf" if "urdf" in mb else "multibody")
     try:
         return pin.buildModelFromXML(xml, root_joint(base), "root_joint")  # type: ignore[arg-type]
     except (RuntimeError, ValueError) as exc:
         raise ModelError(f"Pinocchio could not build the multibody: {exc}", parameter="multibody") from exc
+
+
+def _check_inertials(xml: str, parameter: str) -> None:
+    """Refuse non-physical ``<inertial>`` blocks, naming the link: a mass <= 0, or an inertia
+    tensor with a negative principal moment or breaking their triangle inequality (``I1 + I2 >=
+    I3``; a point mass, all zero, is fine): Pinocchio would take them and every estimate would be
+    wrong."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.fromstring(xml)
+    except ET.ParseError as exc:
+        raise ModelError(f"the URDF is not valid XML: {exc}", parameter=parameter) from exc
+    for link in root.iter("link"):
+        name = link.get("name", "?")
+        inertial = link.find("inertial")
+        if inertial is None:
+            continue
+        mass_el = inertial.find("mass")
+        try:
+            mass = float(mass_el.get("value", "nan")) if mass_el is not None else float("nan")
+        except ValueError:
+            mass = float("nan")
+        if not (np.isfinite(mass) and mass > 0):
+            raise ModelError(f"link {name!r}: the mass must be > 0 [kg], got {mass}", parameter=parameter, value=name)
+        it = inertial.find("inertia")
+        if it is None:
+            continue
+        try:
+            v = {k: float(it.get(k, "0")) for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")}
+        except ValueError:
+            raise ModelError(f"link {name!r}: non-numeric inertia", parameter=parameter, value=name) from None
+        tensor = np.array(
+            [[v["ixx"], v["ixy"], v["ixz"]], [v["ixy"], v["iyy"], v["iyz"]], [v["ixz"], v["iyz"], v["izz"]]]
+        )
+        if not np.all(np.isfinite(tensor)):
+            raise ModelError(f"link {name!r}: non-finite inertia", parameter=parameter, value=name)
+        moments = np.sort(np.linalg.eigvalsh(tensor))
+        scale = max(float(moments[-1]), 1e-300)
+        # a point mass (all moments 0) is physical; negative moments or I1 + I2 < I3 are not
+        if moments[0] < -1e-12 * scale or moments[0] + moments[1] < moments[2] * (1 - 1e-9) - 1e-12 * scale:
+            raise ModelError(
+                f"link {name!r}: the inertia tensor is not physical (principal moments {moments.tolist()} "
+                "must be > 0 with I1 + I2 >= I3)",
+                parameter=parameter,
+                value=name,
+            )
