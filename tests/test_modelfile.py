@@ -190,3 +190,16 @@ def test_non_physical_urdf_inertials_are_refused_by_link(tmp_path, inertial, why
     assert exc.value.value == "thigh"
     ok = '<robot name="r"><link name="p"><inertial><mass value="1"/><inertia ixx="0" iyy="0" izz="0" ixy="0" ixz="0" iyz="0"/></inertial></link></robot>'
     _check_inertials(ok, "multibody.urdf")  # a point mass is physical
+
+
+def test_mimic_joints_are_refused_by_name() -> None:
+    import castigliano as cg
+    from castigliano.modelfile import _check_inertials
+
+    xml = (
+        '<robot name="r"><link name="a"/><link name="b"/>'
+        '<joint name="finger" type="revolute"><parent link="a"/><child link="b"/><mimic joint="thumb"/></joint></robot>'
+    )
+    with pytest.raises(cg.ModelError, match="mimic") as exc:
+        _check_inertials(xml, "multibody.urdf")
+    assert exc.value.value == "finger"

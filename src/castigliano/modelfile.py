@@ -230,7 +230,8 @@ def _multibody(spec: Mapping[str, Any], base: str, base_dir: Path | None) -> pin
 
 
 def _check_inertials(xml: str, parameter: str) -> None:
-    """Refuse non-physical ``<inertial>`` blocks, naming the link: a mass <= 0, or an inertia
+    """Refuse ``<mimic>`` joints (Pinocchio's URDF reader would make them independent) and
+    non-physical ``<inertial>`` blocks, naming the joint or link: a mass <= 0, or an inertia
     tensor with a negative principal moment or breaking their triangle inequality (``I1 + I2 >=
     I3``; a point mass, all zero, is fine): Pinocchio would take them and every estimate would be
     wrong."""
@@ -240,6 +241,16 @@ def _check_inertials(xml: str, parameter: str) -> None:
         root = ET.fromstring(xml)
     except ET.ParseError as exc:
         raise ModelError(f"the URDF is not valid XML: {exc}", parameter=parameter) from exc
+    for joint in root.iter("joint"):
+        mimic = joint.find("mimic")
+        if mimic is not None:
+            name = joint.get("name", "?")
+            raise ModelError(
+                f"joint {name!r} mimics {mimic.get('joint', '?')!r}: mimic joints are not supported (they would load "
+                "as independent joints); model the coupling without <mimic> or lock the joint",
+                parameter=parameter,
+                value=name,
+            )
     for link in root.iter("link"):
         name = link.get("name", "?")
         inertial = link.find("inertial")
