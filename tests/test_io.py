@@ -447,3 +447,16 @@ def test_a_csv_cut_inside_its_last_value_drops_that_row_with_a_note(tmp_path) ->
     whole = tmp_path / "whole.csv"
     whole.write_text(full)
     assert len(read_log(whole)) == 3 and "notes" not in read_log(whole).attrs
+
+
+def test_a_parquet_log_with_time_as_its_index(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from castigliano.io import read_log
+
+    df = pd.DataFrame({"time": [0.0, 0.01, 0.02], "q.a": [0.1, 0.2, 0.3]}).set_index("time")
+    path = tmp_path / "indexed.parquet"
+    df.to_parquet(path)  # pandas stores `time` as the index
+    back = read_log(path)
+    assert list(back.columns) == ["time", "q.a"] and back["time"].tolist() == [0.0, 0.01, 0.02]
+    plain = tmp_path / "plain.parquet"
+    df.reset_index().iloc[[2, 0, 1]].to_parquet(plain)  # an unnamed, shuffled index is not a column
+    assert list(read_log(plain).columns) == ["time", "q.a"]

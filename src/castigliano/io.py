@@ -225,7 +225,9 @@ def _read_parquet(path: Path) -> pd.DataFrame:
     except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ... on a corrupt file
         raise LogError(f"cannot read the Parquet file: {type(exc).__name__}: {exc}", path=where) from exc
     if not isinstance(df.index, pd.RangeIndex):
-        df = df.reset_index(drop=True)
+        # a named index (pandas wrote `time` as the index) is a column of the log; an unnamed one is not
+        named = [n for n in df.index.names if n is not None and n not in df.columns]
+        df = df.reset_index(drop=not named)
     return coerce_numeric(df, path=where)
 
 
