@@ -395,3 +395,23 @@ def test_springs_carrying_only_round_off_converge(model: cg.RobotModel) -> None:
     e = est.estimate(q, z, z)
     assert e.ok and e.status & cg.Status.CONVERGED and int(e.iterations) < 10  # (warm-started from the real sample)
     assert np.abs(e.wrench).max() < 1e-14 and real.ok
+
+
+def test_ok_means_physically_plausible(model: cg.RobotModel) -> None:
+    """`ok` is false for an implausible force (here: a base acceleration of 1e6 m/s^2, a unit
+    error's size), a tensile contact and a deflection outside its law's range, not only for a
+    failed solve (issue 8)."""
+    q = stance_q(model, (0.05, 0.88, 0.03), -0.15, 0.15)
+    z = zeros(model)
+    est = cg.EnergyEstimator(model)
+    assert est.estimate(q, z, z).ok
+    qdd = zeros(model)
+    qdd[1] = 1e6  # [m/s^2]
+    wild = est.estimate(q, z, qdd)
+    assert wild.status & cg.Status.IMPLAUSIBLE_WRENCH and not wild.ok
+    qdd[1] = -3 * model.gravity  # pulled down at 2 g: the feet must pull on the ground
+    pulled = est.estimate(q, z, qdd)
+    assert pulled.status & cg.Status.TENSILE_CONTACT and not pulled.ok
+    for flag in (cg.Status.OUT_OF_RANGE, cg.Status.TENSILE_CONTACT, cg.Status.IMPLAUSIBLE_WRENCH):
+        assert flag in cg.Status.failures()
+    assert cg.Status.COP_OUTSIDE_SOLE not in cg.Status.failures()  # a warning: a CoP at the sole's edge

@@ -33,11 +33,22 @@ class Status(IntFlag):
     TENSILE_CONTACT = F.TENSILE_CONTACT  #: an active contact pulls on the ground (Fz < 0)
     BAD_INPUT = F.BAD_INPUT  #: the dynamics terms were not finite: no estimate (NaN)
     MEASUREMENT_MISMATCH = F.MEASUREMENT_MISMATCH  #: fused: measured deflections disagree with the model (chi2)
+    IMPLAUSIBLE_WRENCH = F.IMPLAUSIBLE_WRENCH  #: a contact force above 20 body weights (or not finite)
 
     @classmethod
     def failures(cls) -> Status:
-        """Flags that mean the numbers should not be trusted."""
-        return cls.BASE_UNBALANCED | cls.MAX_ITER | cls.LINE_SEARCH_FAILED | cls.BAD_INPUT
+        """Flags that mean the numbers should not be trusted (``ok`` is false): the solve failed, the
+        input was bad, or the result is not physical — a deflection outside its law's declared range,
+        a contact pulling on the ground, a contact force above 20 body weights."""
+        return (
+            cls.BASE_UNBALANCED
+            | cls.MAX_ITER
+            | cls.LINE_SEARCH_FAILED
+            | cls.BAD_INPUT
+            | cls.OUT_OF_RANGE
+            | cls.TENSILE_CONTACT
+            | cls.IMPLAUSIBLE_WRENCH
+        )
 
     @classmethod
     def describe(cls, value: int) -> str:

@@ -46,6 +46,7 @@ from castigliano._flags import (
     CONVERGED,
     COP_OUTSIDE_SOLE,
     DETERMINATE,
+    IMPLAUSIBLE_WRENCH,
     LINE_SEARCH_FAILED,
     MAX_ITER,
     MEASUREMENT_MISMATCH,
@@ -76,6 +77,9 @@ LAW_RESIDUAL_TOL = 1e-13
 #: spring loads below this fraction of the robot's weight are round-off: the relative convergence
 #: tests would be noise over noise there (a quadruped whose clamped feet take the weight)
 LOAD_FLOOR_REL = 1e-12
+#: a contact force above this many body weights is not a physical estimate (a wrong unit, a spike,
+#: a singular pose): IMPLAUSIBLE_WRENCH (running peaks are 2-5 body weights, hard landings ~10)
+IMPLAUSIBLE_FORCE_REL = 20.0
 #: iteration cap of the primal-dual fast path: it converges quadratically in 2-5 iterations from a
 #: good start, and the safeguarded path takes over when it does not
 PRIMAL_DUAL_MAX_ITER = 12
@@ -848,7 +852,8 @@ FP_MIN_NORMAL_FORCE = 2  #: [N] below this Fz a contact has no centre of pressur
 FP_GEOMETRY_TOL = 3  #: [m, rad] the closure fixed point stops when the gap changes by less than this
 FP_PRESTRESS_SIGMA = 4  #: [m] scale of the compatibility prior of the fused solve (F3)
 FP_LOAD_FLOOR = 5  #: [N, N m] spring loads below this are round-off (LOAD_FLOOR_REL x the weight)
-N_FLOAT_PARAMS = 6
+FP_MAX_FORCE = 6  #: [N] a contact force above this is implausible (IMPLAUSIBLE_FORCE_REL x the weight)
+N_FLOAT_PARAMS = 7
 
 
 def kernel_parameters(
@@ -871,6 +876,7 @@ def kernel_parameters(
     kinematics: bool = False,
     prestress_sigma: float = 1e-3,
     load_floor: float = 0.0,
+    max_force: float = np.inf,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(int_params, float_params)`` of :func:`solve_batch` (the ``IP_*`` and ``FP_*`` entries)."""
     ints = np.zeros(N_INT_PARAMS, dtype=np.int64)
@@ -893,6 +899,7 @@ def kernel_parameters(
     floats[FP_GEOMETRY_TOL] = geometry_tol
     floats[FP_PRESTRESS_SIGMA] = prestress_sigma
     floats[FP_LOAD_FLOOR] = load_floor
+    floats[FP_MAX_FORCE] = max_force
     return ints, floats
 
 
@@ -1180,6 +1187,7 @@ def solve_batch(
     o_wrench, o_torque, o_load, o_deflection, o_energy, o_compat, o_equilibrium, o_wstd, o_lstd, o_chi2 = offsets
     prestress_sigma = float_params[FP_PRESTRESS_SIGMA]
     load_floor = float_params[FP_LOAD_FLOOR]
+    max_force = float_params[FP_MAX_FORCE]
     has_measurements = measured_deflection.shape[0] > 0
     no_measurement = np.full(element_index.shape[0], np.nan)
     variance_encoder = measurement_model[0]
@@ -1356,6 +1364,13 @@ def solve_batch(
             cop[i],
             cop_inside_sole[i],
         )
+        n_force = 2 if dim == 3 else 3  # the force components lead each contact's wrench (planar, spatial)
+        for c in range(active.shape[1]):
+            f2 = 0.0
+            for d in range(n_force):
+                f2 += wrench[c * dim + d] ** 2
+            if not f2 <= max_force * max_force:  # NaN included
+                counts[i, OUT_STATUS] |= IMPLAUSIBLE_WRENCH
         counts[i, OUT_ITERATIONS] = iterations
         counts[i, OUT_NULL_DIM] = n_null
         counts[i, OUT_UNRESOLVED_DIM] = n_unresolved

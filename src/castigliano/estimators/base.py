@@ -126,6 +126,7 @@ class Estimator:
             geometry_tol=getattr(self, "geometry_tol", 1e-9),
             prestress_sigma=getattr(self, "prestress_sigma", 1e-3),
             load_floor=K.LOAD_FLOOR_REL * model.weight,
+            max_force=K.IMPLAUSIBLE_FORCE_REL * model.weight,
         )
         nmax = max([c.sole.shape[0] for c in model.contacts if c.sole is not None] + [1])
         self._soles = np.zeros((k, nmax, 2))
