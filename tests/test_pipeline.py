@@ -154,3 +154,13 @@ def test_reference_cops_follow_the_estimate_convention(model: cg.RobotModel) -> 
     t = estimate_log(log, model, "energy").table
     for c in model.contact_names:
         assert rel_err(t[f"meas.{c}.cop_x"].to_numpy(), t[f"energy.{c}.cop_x"].to_numpy()) < SOLVER
+
+
+def test_the_summary_counts_rows_per_flag(model: cg.RobotModel) -> None:
+    log = weight_shift_log(model)
+    run = estimate_log(log, model, ["energy"])
+    t = run.table
+    t.loc[3, "energy.status"] |= int(cg.Status.TENSILE_CONTACT)  # as if one row pulled on the ground
+    t.loc[3, "energy.ok"] = False
+    text = run.summary()
+    assert "errors: TENSILE_CONTACT 1" in text and "1 not ok" in text

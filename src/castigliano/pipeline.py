@@ -41,12 +41,23 @@ class EstimateRun:
     odometry: OdometryReport | None = None
 
     def summary(self) -> str:
+        """Rows ok per method, with the rows carrying each flag (errors first, then warnings)."""
         lines = [f"{len(self.table)} rows, methods: {', '.join(self.methods)}"]
+        errors = int(Status.failures())
         for m in self.methods:
             ok = self.table[f"{m}.ok"].to_numpy()
-            lines.append(f"  {m}: {int(ok.sum())} rows ok, {int((~ok).sum())} not ok")
+            status = self.table[f"{m}.status"].to_numpy().astype(np.int64)
+            counts = {f: int(((status & int(f)) != 0).sum()) for f in Status if f.name}
+            err = [f"{f.name} {n}" for f, n in counts.items() if n and int(f) & errors]
+            warn = [f"{f.name} {n}" for f, n in counts.items() if n and f in _WARNINGS]
+            extra = (f"; errors: {', '.join(err)}" if err else "") + (f"; warnings: {', '.join(warn)}" if warn else "")
+            lines.append(f"  {m}: {int(ok.sum())} rows ok, {int((~ok).sum())} not ok{extra}")
         lines += [f"  note: {n}" for n in self.notes]
         return "\n".join(lines)
+
+
+#: flags worth counting that do not make a row fail (docs/design.md §3)
+_WARNINGS = (Status.COP_OUTSIDE_SOLE, Status.MEASUREMENT_MISMATCH, Status.RANK_DEFICIENT)
 
 
 def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:
