@@ -129,11 +129,18 @@ def test_deflection_fixed_point_is_a_no_op_when_the_log_measures_the_base(model)
         deflection_consistent_signals(log, model, cg.EnergyEstimator(model), max_passes=0)
 
 
-def test_point_feet_keep_the_imu_pitch(model, tmp_path):
+def test_soled_feet_fuse_the_pitch(model):
+    """exo2d's feet have soles: prepare() fuses the pitch (and says so); without soles it keeps the IMU."""
     log, _ = walk_log(model)
     sig = prepare(log, model, SignalOptions(pitch_crossover_hz=1.0))
-    assert "pitch" in sig.sources
-    assert not any("IMU alone" in n for n in sig.notes)
+    assert "pitch" in sig.sources and not any("IMU alone" in n for n in sig.notes)
+    from castigliano.model import RobotModel
+
+    point = RobotModel(
+        model.name, model.pin, model.base, [(c.name, c.frame, None) for c in model.contacts], model.elements
+    )
+    sig = prepare(log, point, SignalOptions(pitch_crossover_hz=1.0))
+    assert "pitch" not in sig.sources and any("IMU alone" in n for n in sig.notes)
 
 
 def test_streaming_odometry_with_the_previous_deflections_meets_the_batch_fixed_point(model):

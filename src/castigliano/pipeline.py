@@ -89,8 +89,12 @@ def estimate_table(
     source: pd.DataFrame | None = None,
     estimator_options: Mapping[str, Any] | None = None,
     progress: Callable[[str, int], None] | None = None,
+    estimates: Mapping[str, Estimate] | None = None,
 ) -> pd.DataFrame:
-    """Estimate every valid row of ``signals`` with each method and lay the results out as columns."""
+    """Estimate every valid row of ``signals`` with each method and lay the results out as columns.
+
+    ``estimates``: results already made on these signals' estimable rows (e.g. the odometry fixed
+    point's last pass), used instead of estimating that method again."""
     S = signals.time.shape[0]
     cols: dict[str, Any] = {"time": signals.time, "signal_flags": np.asarray(signals.flags, dtype=np.int64)}
     if source is not None:
@@ -100,9 +104,9 @@ def estimate_table(
     idx = np.flatnonzero(estimable_rows(signals))
     point: np.ndarray | None = None  # contact points in the world [m], from the kinematics
     for m in methods:
-        est = make_estimator(m, model, **dict(estimator_options or {}))
-        res: Estimate | None = None
-        if idx.size:
+        res: Estimate | None = (estimates or {}).get(m)
+        est = make_estimator(m, model, **dict(estimator_options or {})) if res is None else None
+        if est is not None and idx.size:
             cb = (lambda n, m=m: progress(m, n)) if progress else None
             extra: dict[str, Any] = {}
             if isinstance(est, FusedEstimator) and signals.measured_deflection is not None:
@@ -228,15 +232,20 @@ def estimate_log(
     opts = options or SignalOptions()
     info = validate_log(log, model, max_nan_gap=opts.max_nan_gap)
     report: OdometryReport | None = None
+    done: dict[str, Estimate] = {}
     if odometry and odometry_applies(model, info):
         driver = next((m for m in meths if m.startswith("energy")), "energy")
         cb = (lambda k, n: progress(f"odometry pass {k} ({driver})", n)) if progress else None
-        sig, report, _ = deflection_consistent_signals(
+        sig, report, last = deflection_consistent_signals(
             log, model, make_estimator(driver, model, **dict(estimator_options or {})), opts, info, progress=cb
         )
+        if report.converged and last is not None and driver in meths:
+            done[driver] = last  # made on the final signals: no second pass for the driver
     else:
         sig = prepare(log, model, opts, info=info)
-    table = estimate_table(model, sig, meths, source=log, estimator_options=estimator_options, progress=progress)
+    table = estimate_table(
+        model, sig, meths, source=log, estimator_options=estimator_options, progress=progress, estimates=done
+    )
     table.attrs["weight"] = model.weight
     table.attrs["model"] = model.name
     notes = list(sig.notes)
