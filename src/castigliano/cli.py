@@ -109,6 +109,12 @@ def estimate(
         help="rebuild the base with the estimated deflections of the compliant joints without encoder "
         "(a fixed point, 2-5 passes; docs/signals.md); --no-odometry takes them at zero",
     ),
+    contacts: str = typer.Option(
+        "check",
+        "--contacts",
+        help="contact flags: trust (as given) | check (as given, rows contradicting the evidence flagged "
+        "CONTACT_MISMATCH, not ok) | detect (flags ignored: the most probable contact mode); docs/contact-modes.md",
+    ),
 ) -> None:
     """Estimate contact wrenches and spring loads for every row of a log.
 
@@ -145,7 +151,7 @@ def estimate(
             update(sum(done.values()))
 
         try:
-            run = estimate_log(df, m, meths, options=opts, progress=progress, odometry=odometry)
+            run = estimate_log(df, m, meths, options=opts, progress=progress, odometry=odometry, contacts=contacts)
         except LogError as exc:  # name the file in schema errors found after reading it
             if exc.path is not None:
                 raise

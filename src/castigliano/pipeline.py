@@ -25,6 +25,8 @@ from castigliano.results import Estimate, Status
 from castigliano.signals import SignalOptions, Signals, prepare
 
 METHODS = ("energy", "pinv")
+#: contact-flag policies of :func:`estimate_log` (docs/contact-modes.md)
+CONTACT_POLICIES = ("trust", "check", "detect")
 COPIED_PREFIXES = ("meas.", "true.")
 COPIED_COLUMNS = ("time", "phase")
 
@@ -39,6 +41,7 @@ class EstimateRun:
     methods: tuple[str, ...]
     notes: list[str] = field(default_factory=list)
     odometry: OdometryReport | None = None
+    modes: Any = None  #: the :class:`castigliano.modes.ContactModes` of the check/detect policies
 
     def summary(self) -> str:
         """Rows ok per method, with the rows carrying each flag (errors first, then warnings)."""
@@ -219,18 +222,37 @@ def estimate_log(
     estimator_options: Mapping[str, Any] | None = None,
     progress: Callable[[str, int], None] | None = None,
     odometry: bool = True,
+    contacts: str = "check",
+    mode_options: Any = None,
 ) -> EstimateRun:
     """The whole pipeline on a log table (validated against the model's schema first).
 
     ``odometry``: when the base is rebuilt from the stance feet, put the compliant joints without
     encoder at their estimated deflections (:func:`castigliano.odometry.deflection_consistent_signals`,
     driven by the first energy method asked for, else ``energy``); ``False``: at zero.
+
+    ``contacts`` (docs/contact-modes.md): ``"trust"`` takes the ``contact.*`` flags as given (or the
+    kinematic detection when the log has none); ``"check"`` (default) takes them and sets
+    ``CONTACT_MISMATCH`` (an error: ``ok`` false) on the rows where they contradict the contact-mode
+    evidence of :mod:`castigliano.modes`; ``"detect"`` ignores the flags and uses the most probable
+    mode of the smoothed posterior (``check`` without flags does that too). Both add the columns
+    ``contact.<c>.p`` and ``contact.mode``. ``mode_options``: a :class:`castigliano.modes.ModeOptions`.
     """
     from castigliano.io import validate_log
 
     meths = parse_methods(methods)
+    if contacts not in CONTACT_POLICIES:
+        raise InputError(f"must be one of {', '.join(CONTACT_POLICIES)}, got {contacts!r}", parameter="contacts")
     opts = options or SignalOptions()
     info = validate_log(log, model, max_nan_gap=opts.max_nan_gap)
+    policy_notes: list[str] = []
+    cm = None
+    if contacts == "check" and not info.has_contact_flags:
+        contacts = "detect"
+        policy_notes.append("contacts: the log has no contact flags: check runs as detect")
+    if contacts == "detect":
+        log, info, cm = _detect_contacts(log, model, opts, info, mode_options)
+        policy_notes.append(f"contacts: detected from the evidence ({_mode_counts(cm)})")
     report: OdometryReport | None = None
     done: dict[str, Estimate] = {}
     if odometry and odometry_applies(model, info):
@@ -248,10 +270,56 @@ def estimate_log(
     )
     table.attrs["weight"] = model.weight
     table.attrs["model"] = model.name
-    notes = list(sig.notes)
+    if contacts == "check":
+        from castigliano import modes as _modes
+
+        mo = mode_options or _modes.ModeOptions()
+        defl = _modes.log_deflections(log, model, sig.rate, mo.deflection_cutoff_hz)
+        cm = _modes.contact_modes(model, sig.Q, sig.QD, sig.QDD, sig.rate, defl, mo)
+        bad, _ = _modes.contact_flag_check(cm, sig.contacts, mo.mismatch_threshold)
+        for m in meths:
+            mismatch = np.where(bad, int(Status.CONTACT_MISMATCH), 0)
+            table[f"{m}.status"] = table[f"{m}.status"].to_numpy() | mismatch
+            table[f"{m}.ok"] = table[f"{m}.ok"].to_numpy() & ~bad
+        if bad.any():
+            policy_notes.append(
+                f"contacts: the flags contradict the evidence in {int(bad.sum())} rows "
+                f"(first: row {int(np.argmax(bad))}); they are flagged CONTACT_MISMATCH"
+            )
+    if cm is not None:
+        for k, c in enumerate(model.contact_names):
+            table[f"contact.{c}.p"] = cm.contact_probability[:, k]
+        from castigliano.modes import mode_labels
+
+        table["contact.mode"] = mode_labels(model, sig.contacts)
+    notes = list(sig.notes) + policy_notes
     if report is not None and report.passes > 1:
         notes.append(str(report))
     n_bad = int((~estimable_rows(sig)).sum())
     if n_bad:
         notes.append(f"{n_bad} rows could not be estimated (bad input); they are kept with status BAD_INPUT")
-    return EstimateRun(table=table, signals=sig, methods=meths, notes=notes, odometry=report)
+    return EstimateRun(table=table, signals=sig, methods=meths, notes=notes, odometry=report, modes=cm)
+
+
+def _mode_counts(cm: Any) -> str:
+    n = np.bincount(cm.map_mode, minlength=len(cm.labels))
+    return ", ".join(f"{lab} {int(c)} rows" for lab, c in zip(cm.labels, n, strict=True) if c)
+
+
+def _detect_contacts(log: pd.DataFrame, model: RobotModel, opts: SignalOptions, info: Any, mode_options: Any) -> tuple:
+    """The ``detect`` policy: the most probable mode of the smoothed posterior, computed on the
+    signals of the log without its flags (kinematic contact guess for the base), written into a copy
+    of the log as its ``contact.*`` columns (so that the base, the odometry and the estimators use it)."""
+    from castigliano import modes as _modes
+    from castigliano.io import validate_log
+
+    mo = mode_options or _modes.ModeOptions()
+    flags = [f"contact.{c}" for c in model.contact_names]
+    bare = log.drop(columns=[c for c in flags if c in log.columns])
+    sig = prepare(bare, model, opts)
+    defl = _modes.log_deflections(bare, model, sig.rate, mo.deflection_cutoff_hz)
+    cm = _modes.contact_modes(model, sig.Q, sig.QD, sig.QDD, sig.rate, defl, mo)
+    out = bare.copy()
+    for k, c in enumerate(flags):
+        out[c] = cm.active[:, k].astype(float)
+    return out, validate_log(out, model, max_nan_gap=opts.max_nan_gap), cm

@@ -34,12 +34,14 @@ class Status(IntFlag):
     BAD_INPUT = F.BAD_INPUT  #: the dynamics terms were not finite: no estimate (NaN)
     MEASUREMENT_MISMATCH = F.MEASUREMENT_MISMATCH  #: fused: measured deflections disagree with the model (chi2)
     IMPLAUSIBLE_WRENCH = F.IMPLAUSIBLE_WRENCH  #: a contact force above 20 body weights (or not finite)
+    CONTACT_MISMATCH = F.CONTACT_MISMATCH  #: the contact flags contradict the evidence (pipeline, contacts="check")
 
     @classmethod
     def failures(cls) -> Status:
         """Flags that mean the numbers should not be trusted (``ok`` is false): the solve failed, the
         input was bad, or the result is not physical — a deflection outside its law's declared range,
-        a contact pulling on the ground, a contact force above 20 body weights."""
+        a contact pulling on the ground, a contact force above 20 body weights, contact flags that
+        contradict the evidence."""
         return (
             cls.BASE_UNBALANCED
             | cls.MAX_ITER
@@ -48,6 +50,7 @@ class Status(IntFlag):
             | cls.OUT_OF_RANGE
             | cls.TENSILE_CONTACT
             | cls.IMPLAUSIBLE_WRENCH
+            | cls.CONTACT_MISMATCH
         )
 
     @classmethod

@@ -1,0 +1,668 @@
+"""Contact modes from evidence: which contacts carry load, sample by sample (docs/contact-modes.md).
+
+A *mode* is a subset of the model's contacts (none, left, right, both, ...). Per sample the
+equations of motion give observations that are linear in the active contacts' wrenches ``w``:
+
+    y = [ (M q̈ + h)_base ;  (M q̈ + h)_passive ;  (M q̈ + h)_e − τ_meas,e ]  =  H_m w + ε
+
+(``τ_meas,e = law_e(motor_e − q_e)`` for every SEA with a motor encoder), with ``H_m`` the rows of
+``Jᵀ`` of the mode's contacts, ``w ~ N(0, P)`` a broad prior scaled by the body weight and
+``ε ~ N(0, R)`` the noise of the differentiated kinematics through ``M`` and of the measured
+loads. The closed-form evidence of a mode is
+
+    p(y | m) = N(y; 0, H_m P_m H_mᵀ + R)                                                   (E1)
+
+— an extra contact fits at least as well but pays for its unknowns with a wider predictive
+density (the Occam factor). Kinematics add per-contact likelihoods of the sole height and speed
+(a foot in contact is on the ground and still), and a hidden Markov model over the modes smooths
+both in time: :func:`forward_backward` offline, :class:`ModeFilter` streaming.
+
+Public API: :class:`ModeOptions`, :func:`enumerate_modes`, :func:`dynamic_log_evidence`,
+:func:`kinematic_log_likelihood`, :func:`transition_matrix`, :func:`forward_backward`,
+:class:`ModeFilter`, :func:`contact_modes` (all of it on a state batch) → :class:`ContactModes`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+import pinocchio as pin
+from numba import njit
+
+from castigliano.dynamics import Dynamics, DynamicsTerms
+from castigliano.errors import InputError
+from castigliano.model import RobotModel
+
+FloatArray = np.ndarray
+_LOG_2PI = math.log(2.0 * math.pi)
+#: variance given to an observation row that is missing in a sample (a NaN measured deflection):
+#: large enough to carry no information, small enough to keep the Cholesky well conditioned
+_UNOBSERVED_VARIANCE = 1e12
+
+
+@dataclass(frozen=True)
+class ModeOptions:
+    """Noise models, priors and the Markov chain of the contact modes (defaults and their reasons in
+    docs/contact-modes.md).
+
+    Attributes:
+        force_sigma_bw: prior std of every contact force component, in body weights (moments:
+            times ``model.length_scale``) — broad: the data decide, the prior only prices unknowns.
+        accel_sigma_linear: [m/s²] std of the error of a translational acceleration (base
+            position, prismatic joints) of the differentiated, low-passed kinematics.
+        accel_sigma_angular: [rad/s²] the same for rotational coordinates (base orientation,
+            revolute joints).
+        torque_sigma_floor: [N m | N] std added to every measured SEA load (unmodelled damping and
+            friction of the drive), beside the encoder counts and the law's relative sigma.
+        height_sigma: [m] std of a contact's height about the ground while in contact.
+        swing_height: [m] scale of the height of a contact off the ground (its likelihood is a
+            Gaussian of std ``hypot(height_sigma, swing_height)``: nearly flat near the ground).
+        speed_sigma: [m/s] std of each velocity component of a contact point in contact.
+        swing_speed: [m/s] scale of the speed of a contact in swing.
+        ground_height: [m] world height of the ground; ``None``: the median over the samples of
+            the lowest contact's height (right whenever a contact is down most of the time).
+        switch_rate_hz: [1/s] rate at which one contact changes state (the Markov chain's
+            transition probability per sample is ``1 − exp(−rate / fs)`` per contact).
+        max_modes: cap of the enumerated modes (``2^k`` up to it; beyond, modes with at most
+            ``n`` active contacts, ``n`` the largest that fits, plus the mode with all contacts).
+        mismatch_threshold: a row's flagged mode contradicts the evidence when its smoothed
+            posterior probability is below this (``CONTACT_MISMATCH`` in the ``check`` policy).
+        deflection_cutoff_hz: [Hz] zero-phase low-pass of the measured deflections ``motor − q`` read by
+            :func:`log_deflections` for the evidence (``None``: raw). Not the kinematics' 6 Hz: a
+            load onset smeared over ±40 ms would move every contact change by tens of ms.
+        use_kinematics, use_dynamics: switch either likelihood off (diagnostics, tests).
+    """
+
+    force_sigma_bw: float = 1.0
+    accel_sigma_linear: float = 0.5
+    accel_sigma_angular: float = 2.0
+    torque_sigma_floor: float = 0.5
+    height_sigma: float = 0.005
+    swing_height: float = 0.05
+    speed_sigma: float = 0.05
+    swing_speed: float = 0.5
+    ground_height: float | None = None
+    switch_rate_hz: float = 2.0
+    max_modes: int = 256
+    mismatch_threshold: float = 1e-3
+    deflection_cutoff_hz: float | None = 50.0
+    use_kinematics: bool = True
+    use_dynamics: bool = True
+
+    def __post_init__(self) -> None:
+        for name in (
+            "force_sigma_bw",
+            "accel_sigma_linear",
+            "accel_sigma_angular",
+            "height_sigma",
+            "swing_height",
+            "speed_sigma",
+            "swing_speed",
+            "switch_rate_hz",
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v > 0):
+                raise InputError(f"must be a finite number > 0, got {v!r}", parameter=name)
+        v = self.torque_sigma_floor
+        if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v >= 0):
+            raise InputError(f"must be a finite number >= 0, got {v!r}", parameter="torque_sigma_floor")
+        if self.ground_height is not None and not (
+            isinstance(self.ground_height, int | float) and math.isfinite(self.ground_height)
+        ):
+            raise InputError(
+                f"must be a finite height [m] or None, got {self.ground_height!r}", parameter="ground_height"
+            )
+        fc = self.deflection_cutoff_hz
+        if fc is not None and (
+            isinstance(fc, bool) or not isinstance(fc, int | float) or not (math.isfinite(fc) and fc > 0)
+        ):
+            raise InputError(f"must be a frequency > 0 [Hz] or None, got {fc!r}", parameter="deflection_cutoff_hz")
+        if isinstance(self.max_modes, bool) or not isinstance(self.max_modes, int) or self.max_modes < 2:
+            raise InputError(f"must be an integer >= 2, got {self.max_modes!r}", parameter="max_modes")
+        t = self.mismatch_threshold
+        if isinstance(t, bool) or not isinstance(t, int | float) or not (0 < t < 1):
+            raise InputError(f"must be in (0, 1), got {t!r}", parameter="mismatch_threshold")
+
+
+# -- modes -----------------------------------------------------------------------------------
+
+
+def enumerate_modes(k: int, max_modes: int = 256) -> np.ndarray:
+    """``(M, k)`` bool: the modes, ordered by the number of active contacts then lexicographically.
+
+    All ``2^k`` subsets when they fit in ``max_modes``; else every subset of at most ``n`` active
+    contacts (``n`` the largest with ``Σ_{i<=n} C(k, i) < max_modes``) plus the mode with every
+    contact (a robot standing on all its feet)."""
+    if k < 1:
+        raise InputError(f"need at least one contact, got {k}", parameter="k")
+    if 2**k <= max_modes:
+        n_max = k
+    else:
+        n_max, total = 0, 1
+        while n_max < k and total + math.comb(k, n_max + 1) < max_modes:
+            n_max += 1
+            total += math.comb(k, n_max)
+    rows = [np.zeros(k, dtype=bool)]
+    for n in range(1, n_max + 1):
+        for sub in itertools.combinations(range(k), n):
+            r = np.zeros(k, dtype=bool)
+            r[list(sub)] = True
+            rows.append(r)
+    if n_max < k:
+        rows.append(np.ones(k, dtype=bool))
+    return np.array(rows)
+
+
+def mode_labels(model: RobotModel, modes: np.ndarray) -> list[str]:
+    """``"none"`` or the active contacts' names joined by ``+`` (``"left+right"``)."""
+    names = model.contact_names
+    return ["+".join(n for n, a in zip(names, m, strict=True) if a) or "none" for m in modes]
+
+
+def mode_index(modes: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """``(S,)`` index in ``modes`` of each row of ``active (S, k)``; −1 where not enumerated."""
+    k = modes.shape[1]
+    w = 1 << np.arange(k, dtype=np.int64)
+    code = modes.astype(np.int64) @ w
+    lookup = {int(c): i for i, c in enumerate(code)}
+    ac = np.asarray(active, dtype=bool).astype(np.int64) @ w
+    return np.array([lookup.get(int(c), -1) for c in ac], dtype=np.int64)
+
+
+# -- the dynamics' evidence (E1) ---------------------------------------------------------------
+
+
+def _dof_is_translational(model: RobotModel) -> np.ndarray:
+    """``(nv,)`` bool: velocity coordinates that are translations (m/s) rather than rotations."""
+    out = np.zeros(model.nv, dtype=bool)
+    if model.base == "planar":
+        out[:2] = True  # x, z, pitch
+    else:
+        out[:3] = True  # free flyer: linear, angular
+    for jid in range(2, model.pin.njoints):
+        jm = model.pin.joints[jid]
+        name = jm.shortname()
+        out[jm.idx_v] = name.startswith("JointModelP") and not name.startswith("JointModelPlanar")
+    return out
+
+
+def _mass_matrices(model: RobotModel, Q: FloatArray) -> FloatArray:
+    """``(S, nv, nv)`` joint-space inertia matrices (Pinocchio's CRBA, symmetrized)."""
+    data = model.pin.createData()
+    S, nv = Q.shape[0], model.nv
+    out = np.empty((S, nv, nv))
+    for i in range(S):
+        Mi = pin.crba(model.pin, data, Q[i])
+        out[i] = np.triu(Mi) + np.triu(Mi, 1).T
+    return out
+
+
+@dataclass(frozen=True)
+class Observations:
+    """The linear-Gaussian observation model of one batch (E1): ``y = H w + ε``, ``ε ~ N(0, R)``.
+
+    Attributes:
+        y: ``(S, n_y)`` observations [N | N m].
+        H: ``(S, n_y, k d)`` their sensitivity to the stacked wrenches of all contacts.
+        R: ``(S, n_y, n_y)`` noise covariance.
+        prior_var: ``(k d,)`` prior variances of the wrench components.
+        rows: names of the observation rows (``base.<i>``, ``passive.<joint>``, ``sea.<joint>``).
+        finite: ``(S,)`` rows whose terms are finite (the others carry no evidence).
+    """
+
+    y: FloatArray
+    H: FloatArray
+    R: FloatArray
+    prior_var: FloatArray
+    rows: tuple[str, ...]
+    finite: np.ndarray
+
+
+def observations(
+    model: RobotModel,
+    Q: FloatArray,
+    QD: FloatArray,
+    QDD: FloatArray,
+    measured_deflection: FloatArray | None = None,
+    options: ModeOptions | None = None,
+    *,
+    terms: DynamicsTerms | None = None,
+) -> Observations:
+    """The observations of (E1) for a batch of states (arrays ``(S, nq)``, ``(S, nv)``, ``(S, nv)``).
+
+    ``measured_deflection (S, m)``: SEA deflections ``motor − q`` in ``model.element_names`` order,
+    NaN where not measured (``None``: no motor encoders: the base and passive rows only). Noise:
+    ``R = (M Σ_q̈ M)_{obs}`` (``Σ_q̈ = diag(σ_acc²)`` per coordinate kind) plus, on each SEA row,
+    ``k(a)² σ_a² + (σ_law τ_meas)² + σ_floor²`` (``σ_a²`` the two encoders' counts,
+    ``CompliantElement.measurement_variance``; ``k = law'``, ``σ_law`` = ``law_sigma``)."""
+    opts = options or ModeOptions()
+    Q, QD, QDD = (np.ascontiguousarray(np.asarray(x, dtype=float)) for x in (Q, QD, QDD))
+    S = Q.shape[0]
+    nb, k = model.n_base, len(model.contacts)
+    finite = np.isfinite(Q).all(axis=1) & np.isfinite(QD).all(axis=1) & np.isfinite(QDD).all(axis=1)
+    Qs, QDs, QDDs = Q.copy(), QD.copy(), QDD.copy()
+    Qs[~finite] = model.neutral()  # placeholders: these rows get no evidence
+    QDs[~finite] = 0.0
+    QDDs[~finite] = 0.0
+    if terms is None:
+        terms = Dynamics(model).batch(Qs, QDs, QDDs, check=False)
+    JT = np.swapaxes(terms.jacobian, 1, 2)  # (S, nv, k d)
+    obs_v = list(range(nb)) + [nb + int(i) for i in model.passive_indices]
+    names = [f"base.{i}" for i in range(nb)] + [f"passive.{p}" for p in model.passive]
+    sea: list[tuple[int, int]] = []  # (element, velocity index)
+    if measured_deflection is not None:
+        A = np.asarray(measured_deflection, dtype=float)
+        if A.shape != (S, len(model.elements)):
+            raise InputError(
+                f"must have shape ({S}, {len(model.elements)}) in model.element_names order, got {A.shape}",
+                parameter="measured_deflection",
+            )
+        for e, el in enumerate(model.elements):
+            if np.isfinite(A[:, e]).any():
+                sea.append((e, nb + int(model.element_indices[e])))
+                names.append(f"sea.{el.joint}")
+    obs_v += [v for _, v in sea]
+    y = np.ascontiguousarray(terms.tau[:, obs_v])
+    H = np.ascontiguousarray(JT[:, obs_v, :])
+    # noise of the differentiated kinematics through M: Cov(M δq̈) = M Σ M
+    sig = np.where(_dof_is_translational(model), opts.accel_sigma_linear, opts.accel_sigma_angular)
+    Mm = _mass_matrices(model, Qs)[:, obs_v, :]  # (S, n_y, nv)
+    R = np.einsum("sik,k,sjk->sij", Mm, sig**2, Mm)
+    n0 = nb + len(model.passive)
+    for r, (e, _) in enumerate(sea):
+        el = model.elements[e]
+        a = A[:, e]
+        ok = np.isfinite(a)
+        a0 = np.where(ok, a, 0.0)
+        tau = np.asarray(el.law.load(a0), dtype=float)
+        stiff = np.asarray(el.law.stiffness(a0), dtype=float)
+        var = stiff**2 * el.measurement_variance + (el.law_sigma * tau) ** 2 + opts.torque_sigma_floor**2
+        y[:, n0 + r] -= np.where(ok, tau, 0.0)
+        R[:, n0 + r, n0 + r] += np.where(ok, var, _UNOBSERVED_VARIANCE)
+        y[~ok, n0 + r] = 0.0
+    fs = opts.force_sigma_bw * model.weight
+    comp_var = np.array(
+        [fs**2 if c.startswith("F") else (fs * model.length_scale) ** 2 for c in model.wrench_components]
+    )
+    prior_var = np.tile(comp_var, k)
+    y[~finite] = 0.0
+    return Observations(y, H, R, prior_var, tuple(names), finite)
+
+
+def dynamic_log_evidence(obs: Observations, modes: np.ndarray) -> FloatArray:
+    """``(S, M)``: ``log N(y; 0, H_m P_m H_mᵀ + R)`` per sample and mode (E1), by a batched
+    Cholesky; rows whose terms are not finite get 0 for every mode (no information)."""
+    S, n_y, _ = obs.H.shape
+    M, k = modes.shape
+    d = obs.H.shape[2] // k
+    out = np.empty((S, M))
+    for i, m in enumerate(modes):
+        cols = np.flatnonzero(np.repeat(m, d))
+        Hm = obs.H[:, :, cols]
+        C = obs.R + np.einsum("sik,k,sjk->sij", Hm, obs.prior_var[cols], Hm)
+        L = np.linalg.cholesky(C)
+        z = np.linalg.solve(L, obs.y[:, :, None])[:, :, 0]
+        logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
+        out[:, i] = -0.5 * ((z**2).sum(axis=1) + logdet + n_y * _LOG_2PI)
+    out[~obs.finite] = 0.0
+    return out
+
+
+# -- kinematic likelihoods ------------------------------------------------------------------------
+
+
+def _log_normal(x: FloatArray, var: float) -> FloatArray:
+    return -0.5 * (x**2 / var + math.log(var) + _LOG_2PI)
+
+
+def contact_kinematics(model: RobotModel, terms: DynamicsTerms, QD: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Heights ``(S, k)`` [m] (world z of each contact point) and linear velocities ``(S, k, n_lin)``
+    [m/s] (world axes, ``J_c q̇`` of the translational wrench rows) of the contact points."""
+    k, d = len(model.contacts), model.wrench_dim
+    comps = model.wrench_components
+    lin = [j for j, c in enumerate(comps) if c.startswith("F")]
+    V = np.einsum("srv,sv->sr", terms.jacobian, QD).reshape(-1, k, d)[:, :, lin]
+    return terms.contact_position[:, :, 2].copy(), V
+
+
+def kinematic_log_likelihood(
+    height: FloatArray,
+    velocity: FloatArray,
+    modes: np.ndarray,
+    options: ModeOptions | None = None,
+    ground_height: float = 0.0,
+) -> FloatArray:
+    """``(S, M)``: ``Σ_c log p(h_c, v_c | c in contact or not)``. In contact ``h − g ~ N(0, σ_h²)``,
+    each velocity component ``~ N(0, σ_v²)``; off the ground the same with the variances
+    ``σ_h² + s_h²`` and ``σ_v² + s_v²`` (broad: a foot just lifted is still low and slow, the
+    dynamics decide there). Non-finite rows give 0."""
+    o = options or ModeOptions()
+    dh = height - ground_height
+    vh, vs = o.height_sigma**2, o.speed_sigma**2
+    on = _log_normal(dh, vh) + _log_normal(velocity, vs).sum(axis=2)
+    off = _log_normal(dh, vh + o.swing_height**2) + _log_normal(velocity, vs + o.swing_speed**2).sum(axis=2)
+    bad = ~(np.isfinite(on) & np.isfinite(off))
+    on[bad] = 0.0
+    off[bad] = 0.0
+    m = modes.astype(float)
+    return on @ m.T + off @ (1.0 - m).T  # (S, k) x (k, M)
+
+
+# -- the hidden Markov model ---------------------------------------------------------------------
+
+
+def transition_matrix(modes: np.ndarray, switch_probability: float) -> FloatArray:
+    """``(M, M)`` row-stochastic: each contact changes state independently with probability ``p``
+    per sample, ``T[i, j] ∝ p^{d_ij} (1 − p)^{k − d_ij}`` (``d_ij`` contacts differ; renormalized
+    over the enumerated modes)."""
+    if not (0.0 < switch_probability < 1.0):
+        raise InputError(f"must be in (0, 1), got {switch_probability!r}", parameter="switch_probability")
+    k = modes.shape[1]
+    dist = (modes[:, None, :] != modes[None, :, :]).sum(axis=2)
+    T = switch_probability**dist * (1.0 - switch_probability) ** (k - dist)
+    return T / T.sum(axis=1, keepdims=True)
+
+
+def switch_probability(rate_hz: float, sample_rate: float) -> float:
+    """Per-sample probability that a contact changes state: ``1 − exp(−rate / fs)``."""
+    return -math.expm1(-rate_hz / sample_rate)
+
+
+@njit(cache=True)
+def _forward_backward(loglik: np.ndarray, T: np.ndarray, prior: np.ndarray) -> tuple:  # pragma: no cover - numba
+    S, M = loglik.shape
+    alpha = np.empty((S, M))
+    beta = np.empty((S, M))
+    lik = np.empty((S, M))
+    for t in range(S):
+        mx = -np.inf
+        for j in range(M):
+            if loglik[t, j] > mx:
+                mx = loglik[t, j]
+        for j in range(M):
+            lik[t, j] = math.exp(loglik[t, j] - mx) if np.isfinite(mx) else 1.0
+    pred = prior.copy()
+    for t in range(S):
+        if t > 0:
+            for j in range(M):
+                s = 0.0
+                for i in range(M):
+                    s += alpha[t - 1, i] * T[i, j]
+                pred[j] = s
+        tot = 0.0
+        for j in range(M):
+            alpha[t, j] = pred[j] * lik[t, j]
+            tot += alpha[t, j]
+        if not (tot > 0.0):  # every mode impossible here: keep the prediction
+            tot = 0.0
+            for j in range(M):
+                alpha[t, j] = pred[j]
+                tot += pred[j]
+        for j in range(M):
+            alpha[t, j] /= tot
+    for j in range(M):
+        beta[S - 1, j] = 1.0
+    for t in range(S - 2, -1, -1):
+        tot = 0.0
+        for i in range(M):
+            s = 0.0
+            for j in range(M):
+                s += T[i, j] * lik[t + 1, j] * beta[t + 1, j]
+            beta[t, i] = s
+            tot += s
+        if not (tot > 0.0):
+            for i in range(M):
+                beta[t, i] = 1.0
+            tot = M
+        for i in range(M):
+            beta[t, i] /= tot
+    post = alpha * beta
+    for t in range(S):
+        tot = 0.0
+        for j in range(M):
+            tot += post[t, j]
+        if tot > 0.0:
+            for j in range(M):
+                post[t, j] /= tot
+        else:
+            for j in range(M):
+                post[t, j] = alpha[t, j]
+    return alpha, post
+
+
+def forward_backward(
+    loglik: FloatArray, T: FloatArray, prior: FloatArray | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """Filtered ``p(m_t | y_1..t)`` and smoothed ``p(m_t | y_1..S)`` mode probabilities ``(S, M)``.
+
+    ``loglik (S, M)``: per-sample log-likelihoods of each mode (any common offset per row cancels);
+    ``T (M, M)`` the transition matrix; ``prior (M,)`` of the first sample (default uniform).
+    Scaled forward–backward (Rabiner): ``α_t ∝ (α_{t−1} T) ⊙ ℓ_t``, ``β_t ∝ T (ℓ_{t+1} ⊙ β_{t+1})``,
+    posterior ``∝ α_t ⊙ β_t``. A row where every mode has likelihood 0 keeps the prediction."""
+    L = np.ascontiguousarray(np.asarray(loglik, dtype=float))
+    if L.ndim != 2 or L.shape[0] == 0:
+        raise InputError(f"must have shape (samples, modes), got {L.shape}", parameter="loglik")
+    M = L.shape[1]
+    T = np.ascontiguousarray(np.asarray(T, dtype=float))
+    if T.shape != (M, M):
+        raise InputError(f"must have shape ({M}, {M}), got {T.shape}", parameter="T")
+    p0 = np.full(M, 1.0 / M) if prior is None else np.asarray(prior, dtype=float) / np.sum(prior)
+    L = np.where(np.isnan(L), 0.0, L)
+    return _forward_backward(L, T, np.ascontiguousarray(p0))
+
+
+class ModeFilter:
+    """Streaming forward filter: :meth:`step` takes one sample's per-mode log-likelihoods and returns
+    the filtered mode probabilities ``p(m_t | y_1..t)`` (the same recursion as :func:`forward_backward`)."""
+
+    def __init__(self, T: FloatArray, prior: FloatArray | None = None):
+        self.T = np.asarray(T, dtype=float)
+        M = self.T.shape[0]
+        self._prior = np.full(M, 1.0 / M) if prior is None else np.asarray(prior, dtype=float) / np.sum(prior)
+        self.probability = self._prior.copy()
+        self._started = False
+
+    def reset(self) -> None:
+        self.probability = self._prior.copy()
+        self._started = False
+
+    def step(self, loglik: FloatArray) -> FloatArray:
+        ll = np.where(np.isnan(loglik), 0.0, np.asarray(loglik, dtype=float))
+        pred = self.probability @ self.T if self._started else self.probability
+        mx = ll.max()
+        a = pred * (np.exp(ll - mx) if np.isfinite(mx) else 1.0)
+        tot = a.sum()
+        self.probability = a / tot if tot > 0 else pred
+        self._started = True
+        return self.probability
+
+
+# -- from a log -------------------------------------------------------------------------------------
+
+
+def log_deflections(
+    df: pd.DataFrame, model: RobotModel, rate: float, cutoff_hz: float | None = 50.0
+) -> FloatArray | None:
+    """``(S, m)`` measured SEA deflections ``motor.<j> − q.<j>`` of a log, NaN-bridged by linear
+    interpolation in time and low-passed (zero phase) at ``cutoff_hz`` (skipped at or above
+    Nyquist), in ``model.element_names`` order, NaN for elements without a motor column; ``None``
+    when the log has no motor column."""
+    from castigliano.signals import lowpass
+
+    cols = [
+        e for e, el in enumerate(model.elements) if f"motor.{el.joint}" in df.columns and f"q.{el.joint}" in df.columns
+    ]
+    if not cols:
+        return None
+    S = len(df)
+    t = np.arange(S, dtype=float)
+    out = np.full((S, len(model.elements)), np.nan)
+    for e in cols:
+        j = model.elements[e].joint
+        x = df[f"motor.{j}"].to_numpy(dtype=float) - df[f"q.{j}"].to_numpy(dtype=float)
+        ok = np.isfinite(x)
+        if ok.sum() < 2:
+            continue
+        out[:, e] = x if ok.all() else np.interp(t, t[ok], x[ok])
+    use = [e for e in cols if np.isfinite(out[:, e]).all()]
+    if cutoff_hz is not None and use and cutoff_hz < rate / 2 and S > 12:
+        out[:, use] = lowpass(out[:, use], rate, cutoff_hz)
+    return out
+
+
+def contact_flag_check(cm: ContactModes, flags: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rows whose contact flags ``(S, k)`` contradict the evidence, and the probability the
+    evidence leaves for them.
+
+    The flags are consistent with the smoothed posterior mass on the modes they allow: the flagged
+    mode and its subsets (a flagged contact that carries no detectable load is not a contradiction:
+    an unloaded foot resting on the ground looks like an absent one to the dynamics). They are
+    contradicted (``True``) when that mass is below ``threshold`` — a flagged-off contact carries
+    load, or the flagged set cannot balance the base — or when a flagged contact is off the ground
+    by its own kinematics (its smoothed kinematic probability of contact below ``threshold``)."""
+    flags = np.asarray(flags, dtype=bool)
+    allowed = ~(cm.modes[None, :, :] & ~flags[:, None, :]).any(axis=2)  # (S, M): mode ⊆ flags
+    mass = (cm.posterior * allowed).sum(axis=1)
+    off_ground = (flags & (cm.kinematic_contact_probability < threshold)).any(axis=1)
+    return (mass < threshold) | off_ground, mass
+
+
+# -- all of it --------------------------------------------------------------------------------------
+
+
+@dataclass
+class ContactModes:
+    """Mode probabilities of a batch (:func:`contact_modes`).
+
+    Attributes:
+        modes: ``(M, k)`` bool, the enumerated modes; ``labels`` their names.
+        log_evidence: ``(S, M)`` dynamics' log evidence (E1) (zeros when switched off).
+        log_kinematic: ``(S, M)`` kinematic log-likelihood.
+        filtered, posterior: ``(S, M)`` forward-filtered and smoothed mode probabilities.
+        contact_probability: ``(S, k)`` smoothed probability that each contact is in contact.
+        map_mode: ``(S,)`` index of the most probable mode (smoothed); ``active`` its ``(S, k)`` flags.
+        ground_height: [m] the ground height used.
+        observation_rows: names of the rows of (E1).
+        kinematic_contact_probability: ``(S, k)`` per contact, smoothed by a two-state chain on its
+            kinematic likelihood alone (used by :func:`contact_flag_check`).
+    """
+
+    modes: np.ndarray
+    labels: list[str]
+    log_evidence: FloatArray
+    log_kinematic: FloatArray
+    filtered: FloatArray
+    posterior: FloatArray
+    contact_probability: FloatArray
+    map_mode: np.ndarray
+    active: np.ndarray
+    ground_height: float
+    observation_rows: tuple[str, ...] = field(default=())
+    kinematic_contact_probability: FloatArray | None = field(default=None, repr=False)
+
+    def probability_of(self, active: np.ndarray) -> FloatArray:
+        """``(S,)`` smoothed posterior probability of the given per-row contact sets ``(S, k)`` (0 for
+        a set that is not enumerated)."""
+        idx = mode_index(self.modes, active)
+        S = self.posterior.shape[0]
+        out = np.zeros(S)
+        ok = idx >= 0
+        out[ok] = self.posterior[np.flatnonzero(ok), idx[ok]]
+        return out
+
+
+def contact_modes(
+    model: RobotModel,
+    Q: FloatArray,
+    QD: FloatArray,
+    QDD: FloatArray,
+    rate: float,
+    measured_deflection: FloatArray | None = None,
+    options: ModeOptions | None = None,
+) -> ContactModes:
+    """Per-sample contact-mode probabilities of a time series of states sampled at ``rate`` [Hz]:
+    dynamics' evidence (E1) × kinematic likelihoods, smoothed by the hidden Markov model."""
+    opts = options or ModeOptions()
+    if not (isinstance(rate, int | float) and math.isfinite(rate) and rate > 0):
+        raise InputError(f"must be a sample rate > 0 [Hz], got {rate!r}", parameter="rate")
+    Q, QD, QDD = (np.asarray(x, dtype=float) for x in (Q, QD, QDD))
+    if Q.ndim != 2 or Q.shape[1] != model.nq or QD.shape != (Q.shape[0], model.nv) or QDD.shape != QD.shape:
+        raise InputError(
+            f"need Q (S, {model.nq}), QD and QDD (S, {model.nv}); got {Q.shape}, {QD.shape}, {QDD.shape}",
+            parameter="Q",
+        )
+    modes = enumerate_modes(len(model.contacts), opts.max_modes)
+    finite = np.isfinite(Q).all(axis=1) & np.isfinite(QD).all(axis=1) & np.isfinite(QDD).all(axis=1)
+    Qs, QDs, QDDs = Q.copy(), QD.copy(), QDD.copy()
+    Qs[~finite], QDs[~finite], QDDs[~finite] = model.neutral(), 0.0, 0.0
+    terms = Dynamics(model).batch(
+        np.ascontiguousarray(Qs), np.ascontiguousarray(QDs), np.ascontiguousarray(QDDs), check=False
+    )
+    S, M = Q.shape[0], modes.shape[0]
+    rows: tuple[str, ...] = ()
+    if opts.use_dynamics:
+        obs = observations(model, Qs, QDs, QDDs, measured_deflection, opts, terms=terms)
+        ev = dynamic_log_evidence(obs, modes)
+        ev[~finite] = 0.0
+        rows = obs.rows
+    else:
+        ev = np.zeros((S, M))
+    h, V = contact_kinematics(model, terms, QDs)
+    h[~finite] = np.nan
+    g = opts.ground_height
+    if g is None:
+        low = np.nanmin(h, axis=1) if finite.any() else np.zeros(1)
+        g = float(np.nanmedian(low)) if np.isfinite(low).any() else 0.0
+    kin = kinematic_log_likelihood(h, V, modes, opts, g) if opts.use_kinematics else np.zeros((S, M))
+    p_switch = switch_probability(opts.switch_rate_hz, float(rate))
+    T = transition_matrix(modes, p_switch)
+    filt, post = forward_backward(ev + kin, T)
+    k = len(model.contacts)
+    kin_p = np.full((S, k), 0.5)
+    if opts.use_kinematics:
+        two = np.array([[False], [True]])
+        T2 = transition_matrix(two, p_switch)
+        for c in range(k):
+            ll = kinematic_log_likelihood(h[:, c : c + 1], V[:, c : c + 1], two, opts, g)
+            kin_p[:, c] = forward_backward(ll, T2)[1][:, 1]
+    cp = post @ modes.astype(float)
+    best = np.argmax(post, axis=1)
+    return ContactModes(
+        modes=modes,
+        labels=mode_labels(model, modes),
+        log_evidence=ev,
+        log_kinematic=kin,
+        filtered=filt,
+        posterior=post,
+        contact_probability=cp,
+        map_mode=best,
+        active=modes[best],
+        ground_height=float(g),
+        observation_rows=rows,
+        kinematic_contact_probability=kin_p,
+    )
+
+
+__all__ = [
+    "ContactModes",
+    "ModeFilter",
+    "ModeOptions",
+    "Observations",
+    "contact_flag_check",
+    "contact_kinematics",
+    "contact_modes",
+    "dynamic_log_evidence",
+    "enumerate_modes",
+    "forward_backward",
+    "kinematic_log_likelihood",
+    "log_deflections",
+    "mode_index",
+    "mode_labels",
+    "observations",
+    "switch_probability",
+    "transition_matrix",
+]
