@@ -1,0 +1,116 @@
+"""Figures of docs/contact-modes.md: contact modes from evidence on the bench logs.
+
+    PYTHONPATH=src python benchmarks/contact_modes.py /work/logs/step.parquet [more logs] [--fused]
+
+Per log: (1) agreement of the modes detected without any flag (``contacts="detect"``) with the
+simulator's truth ``true.contact.*`` and with the plates (``meas.<c>.Fz`` above 5 N and 20 N), in %
+of samples, overall (settle phase and filter edge rows excluded, as the scores) and within ±50 ms of
+a change of the true contact state; (2) ``--fused``: the Fz RMSE [% BW] of ``fused`` with the
+detected contacts vs with the log's flags; (3) the ``check`` policy on corrupted flags: a loaded
+foot's flag cleared for 0.3 s, and a foot more than 3 cm in the air flagged in contact (0.3 s):
+rows caught (``CONTACT_MISMATCH``) in each window, and the rows flagged outside them.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+
+import castigliano as cg
+from castigliano.pipeline import estimate_log, scored_rows
+from castigliano.results import Status
+
+
+def near_changes(truth: np.ndarray, half: int) -> np.ndarray:
+    out = np.zeros(truth.shape[0], dtype=bool)
+    for c in range(truth.shape[1]):
+        for i in np.flatnonzero(np.diff(truth[:, c].astype(np.int8))):
+            out[max(0, i - half + 1) : i + half + 1] = True
+    return out
+
+
+def fz_rmse(table: pd.DataFrame, model: cg.RobotModel, m: str, rows: np.ndarray) -> float:
+    err = np.concatenate(
+        [(table[f"{m}.{c}.Fz"] - table[f"meas.{c}.Fz"]).to_numpy()[rows] for c in model.contact_names]
+    )
+    err = err[np.isfinite(err)]
+    return float(100 * np.sqrt(np.mean(err**2)) / model.weight)
+
+
+def main(paths: list[str], fused: bool) -> None:
+    model = cg.load_model("exo2d")
+    names = model.contact_names
+    for path in paths:
+        df = pd.read_parquet(path)
+        truth = np.stack([df[f"true.contact.{c}"].to_numpy() > 0.5 for c in names], axis=1)
+        t0 = time.perf_counter()
+        run = estimate_log(df, model, "fused" if fused else "energy", contacts="detect")
+        print(f"== {path}: {len(df)} rows, detect in {time.perf_counter() - t0:.1f} s")
+        det = run.signals.contacts
+        keep = scored_rows(run.table)
+        near = near_changes(truth, round(0.05 * run.signals.rate))
+        refs = {"truth": truth}
+        for thr in (5.0, 20.0):
+            refs[f"plates Fz>{thr:g} N"] = np.stack([df[f"meas.{c}.Fz"].to_numpy() > thr for c in names], axis=1)
+        for lab, ref in refs.items():
+            agree = (det == ref).all(axis=1)
+            nn = near & keep
+            print(
+                f"  detected vs {lab:16s}: {100 * agree[keep].mean():7.3f} % of {keep.sum()} scored rows; "
+                f"within ±50 ms of a change {100 * agree[nn].mean() if nn.any() else float('nan'):6.2f} % "
+                f"of {nn.sum()}; all rows {100 * agree.mean():7.3f} %"
+            )
+        flags = np.stack([df[f"contact.{c}"].to_numpy() > 0.5 for c in names], axis=1)
+        print(f"  (the log's own flags vs truth: {100 * (flags == truth).all(axis=1)[keep].mean():.3f} %)")
+        if fused:
+            trust = estimate_log(df, model, "fused", contacts="trust")
+            rows = keep & scored_rows(trust.table)
+            print(
+                f"  fused Fz RMSE [% BW]: detected contacts {fz_rmse(run.table, model, 'fused', rows):.3f}, "
+                f"log flags {fz_rmse(trust.table, model, 'fused', rows):.3f}"
+            )
+        # the check policy on corrupted flags
+        rate = run.signals.rate
+        w = round(0.3 * rate)
+        bad = df.copy()
+        windows = []
+        fz = {c: df[f"meas.{c}.Fz"].to_numpy() for c in names}
+        both = flags.all(axis=1) & keep
+        for c in names:  # a loaded foot flagged off for 0.3 s (in double stance: the other foot holds the base)
+            loaded = np.convolve((both & (fz[c] > 100)).astype(float), np.ones(w), "valid") == w
+            if loaded.any():
+                i0 = int(np.flatnonzero(loaded)[len(np.flatnonzero(loaded)) // 2])
+                bad.loc[i0 : i0 + w - 1, f"contact.{c}"] = 0.0
+                windows.append((f"{c} loaded, flagged off", i0, i0 + w))
+                break
+        h = run.modes.ground_height
+        from castigliano.dynamics import Dynamics
+
+        pos = Dynamics(model).batch(run.signals.Q, run.signals.QD, run.signals.QDD).contact_position[:, :, 2] - h
+        for k, c in enumerate(names):  # a foot 3 cm in the air flagged in contact for 0.3 s
+            air = np.convolve(((pos[:, k] > 0.03) & ~truth[:, k] & keep).astype(float), np.ones(w), "valid") == w
+            if air.any():
+                i0 = int(np.flatnonzero(air)[0])
+                bad.loc[i0 : i0 + w - 1, f"contact.{c}"] = 1.0
+                windows.append((f"{c} >3 cm in the air, flagged on", i0, i0 + w))
+                break
+        chk = estimate_log(bad, model, "energy", contacts="check")
+        mis = (chk.table["energy.status"].to_numpy() & int(Status.CONTACT_MISMATCH)) != 0
+        inside = np.zeros(len(df), dtype=bool)
+        for lab, a, b in windows:
+            inside[a:b] = True
+            print(f"  check, {lab} (rows {a}-{b - 1}): {int(mis[a:b].sum())} of {b - a} rows caught")
+        clean = estimate_log(df, model, "energy", contacts="check")
+        mis0 = (clean.table["energy.status"].to_numpy() & int(Status.CONTACT_MISMATCH)) != 0
+        print(
+            f"  check, rows flagged outside the windows: {int(mis[~inside].sum())}; "
+            f"on the clean log: {int(mis0.sum())} of {len(df)} (scored rows: {int(mis0[keep].sum())})"
+        )
+
+
+if __name__ == "__main__":
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    main(args or ["/work/logs/step.parquet"], "--fused" in sys.argv)

@@ -1,0 +1,226 @@
+"""Contact modes from evidence (castigliano.modes): the evidence formula, the HMM, the policies."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy import integrate
+from scipy.stats import multivariate_normal
+
+import castigliano as cg
+from castigliano import bench
+from castigliano import modes as MD
+from castigliano.pipeline import estimate_log
+from castigliano.results import Status
+from tolerances import EXACT, FD, rel_err
+
+
+def _obs(y, H, R, prior_var) -> MD.Observations:  # type: ignore[no-untyped-def]
+    S = y.shape[0]
+    return MD.Observations(y, H, R, prior_var, tuple(f"r{i}" for i in range(y.shape[1])), np.ones(S, dtype=bool))
+
+
+def test_evidence_is_the_gaussian_marginal_of_scipy() -> None:
+    rng = np.random.default_rng(1)
+    S, n_y, k, d = 5, 4, 2, 2
+    H = rng.normal(size=(S, n_y, k * d))
+    A = rng.normal(size=(S, n_y, n_y))
+    R = A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(n_y)
+    y = rng.normal(size=(S, n_y)) * 3
+    pv = rng.uniform(0.5, 4.0, k * d)
+    modes = MD.enumerate_modes(k)
+    ev = MD.dynamic_log_evidence(_obs(y, H, R, pv), modes)
+    for s in range(S):
+        for i, m in enumerate(modes):
+            cols = np.repeat(m, d)
+            C = R[s] + H[s][:, cols] @ np.diag(pv[cols]) @ H[s][:, cols].T
+            assert abs(ev[s, i] - multivariate_normal(np.zeros(n_y), C).logpdf(y[s])) < 1e-10
+
+
+def test_evidence_equals_the_integral_over_the_unknown_wrench() -> None:
+    """p(y | m) = ∫ N(y; H w, R) N(w; 0, P) dw, by quadrature for one contact with one component."""
+    H = np.array([[[1.3], [-0.4]]])
+    R = np.array([[[0.7, 0.2], [0.2, 0.5]]])
+    y = np.array([[2.0, -0.3]])
+    pv = np.array([2.5])
+    ev = MD.dynamic_log_evidence(_obs(y, H, R, pv), np.array([[True]]))[0, 0]
+
+    def integrand(w: float) -> float:
+        return float(
+            multivariate_normal(H[0, :, 0] * w, R[0]).pdf(y[0]) * math.exp(-0.5 * w * w / pv[0])
+            / math.sqrt(2 * math.pi * pv[0])
+        )
+
+    val, _ = integrate.quad(integrand, -40, 40, epsabs=1e-14, epsrel=1e-12)
+    assert abs(ev - math.log(val)) < FD
+
+
+def _brute_force(loglik: np.ndarray, T: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    S, M = loglik.shape
+    lik = np.exp(loglik)
+    post = np.zeros((S, M))
+    filt = np.zeros((S, M))
+    for path in itertools.product(range(M), repeat=S):
+        p = prior[path[0]] * lik[0, path[0]]
+        for t in range(1, S):
+            p *= T[path[t - 1], path[t]] * lik[t, path[t]]
+        post[np.arange(S), path] += p
+    post /= post.sum(axis=1, keepdims=True)
+    for t in range(S):  # filtered: paths over the first t + 1 samples
+        for path in itertools.product(range(M), repeat=t + 1):
+            p = prior[path[0]] * lik[0, path[0]]
+            for u in range(1, t + 1):
+                p *= T[path[u - 1], path[u]] * lik[u, path[u]]
+            filt[t, path[t]] += p
+        filt[t] /= filt[t].sum()
+    return filt, post
+
+
+def test_forward_backward_equals_the_enumeration_of_paths() -> None:
+    rng = np.random.default_rng(3)
+    S, M = 6, 3
+    loglik = rng.normal(size=(S, M)) * 2
+    T = rng.uniform(0.1, 1.0, (M, M))
+    T /= T.sum(axis=1, keepdims=True)
+    prior = np.array([0.2, 0.5, 0.3])
+    filt, post = MD.forward_backward(loglik, T, prior)
+    bf, bp = _brute_force(loglik, T, prior)
+    assert rel_err(post, bp) < EXACT * 100
+    assert rel_err(filt, bf) < EXACT * 100
+    f = MD.ModeFilter(T, prior)  # the streaming filter is the forward pass
+    assert rel_err(np.array([f.step(r) for r in loglik]), bf) < EXACT * 100
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.integers(1, 40),
+    st.integers(1, 4),
+    st.floats(1e-6, 0.5),
+    st.integers(0, 2**31 - 1),
+    st.floats(0.0, 1e4),
+)
+def test_hmm_probabilities_sum_to_one_without_nan(S: int, k: int, p: float, seed: int, scale: float) -> None:
+    rng = np.random.default_rng(seed)
+    modes = MD.enumerate_modes(k)
+    T = MD.transition_matrix(modes, p)
+    assert np.allclose(T.sum(axis=1), 1.0)
+    ll = rng.normal(size=(S, len(modes))) * scale
+    ll[rng.uniform(size=ll.shape) < 0.1] = -np.inf  # impossible modes, whole impossible rows too
+    ll[rng.uniform(size=ll.shape) < 0.05] = np.nan  # missing evidence
+    filt, post = MD.forward_backward(ll, T)
+    for P in (filt, post):
+        assert np.isfinite(P).all() and (P >= 0).all() and (P <= 1 + 1e-12).all()
+        assert np.allclose(P.sum(axis=1), 1.0)
+
+
+def test_mode_enumeration_and_its_cap() -> None:
+    m = MD.enumerate_modes(2)
+    assert m.tolist() == [[False, False], [True, False], [False, True], [True, True]]
+    assert MD.enumerate_modes(4).shape == (16, 4)
+    big = MD.enumerate_modes(10, max_modes=64)  # at most 2 contacts (1 + 10 + 45 = 56), plus all ten
+    assert big.shape == (57, 10) and big.sum(axis=1).max() == 10 and np.sort(big.sum(axis=1))[-2] == 2
+    assert len({r.tobytes() for r in big}) == len(big)
+    idx = MD.mode_index(m, np.array([[True, True], [False, False], [False, True]]))
+    assert idx.tolist() == [3, 0, 2]
+
+
+def test_switch_probability_per_sample() -> None:
+    assert abs(MD.switch_probability(2.0, 1000.0) - (1 - math.exp(-2e-3))) < EXACT
+    with pytest.raises(cg.InputError):
+        MD.transition_matrix(MD.enumerate_modes(2), 0.0)
+    with pytest.raises(cg.InputError):
+        MD.ModeOptions(switch_rate_hz=-1.0)
+    with pytest.raises(cg.InputError):
+        MD.ModeOptions(max_modes=1)
+
+
+def _static(model: cg.RobotModel, loads: str):  # type: ignore[no-untyped-def]
+    """A static double stance of exo2d with the measured deflections of the energy split ('both') or
+    of all the weight on the right foot ('right'), through the SEA laws."""
+    from conftest import stance_q
+
+    q = stance_q(model, (0.0, 0.88, 0.0), -0.1, 0.1)
+    z = np.zeros(model.nv)
+    est = cg.EnergyEstimator(model).estimate(q, z, z, contacts=["left", "right"] if loads == "both" else ["right"])
+    defl = np.array([e.law.deflection(est.spring_load[i]) for i, e in enumerate(model.elements)], dtype=float)
+    defl[[not e.encoder for e in model.elements]] = np.nan
+    S = 50
+    return np.tile(q, (S, 1)), np.zeros((S, model.nv)), np.zeros((S, model.nv)), np.tile(defl, (S, 1))
+
+
+@pytest.mark.parametrize("loads", ["both", "right"])
+def test_the_measured_loads_decide_single_or_double_stance(model: cg.RobotModel, loads: str) -> None:
+    """Both soles on the ground (kinematics cannot tell): the SEA loads say which foot carries."""
+    Q, QD, QDD, defl = _static(model, loads)
+    cm = MD.contact_modes(model, Q, QD, QDD, 1000.0, defl)
+    want = [True, True] if loads == "both" else [False, True]
+    assert (cm.active == want).all()
+    assert np.allclose(cm.posterior.sum(axis=1), 1.0)
+    # without the encoders the dynamics cannot tell, the kinematics (both feet down) decide
+    cm0 = MD.contact_modes(model, Q, QD, QDD, 1000.0, None)
+    assert (cm0.active == [True, True]).all()
+
+
+def test_a_foot_in_the_air_is_not_in_contact(model: cg.RobotModel) -> None:
+    Q, QD, QDD, _ = _static(model, "right")
+    ground = float(cg.Dynamics(model)(Q[0], QD[0], QDD[0]).contact_position[0, 2])
+    cm = MD.contact_modes(model, Q, QD, QDD, 1000.0, None, MD.ModeOptions(ground_height=ground))
+    assert (cm.kinematic_contact_probability > 0.5).all()
+    opts = MD.ModeOptions(ground_height=ground - 0.03)  # the same feet seen 3 cm above the ground
+    cm = MD.contact_modes(model, Q, QD, QDD, 1000.0, None, opts)
+    assert (cm.kinematic_contact_probability < 1e-3).all()
+    bad, _ = MD.contact_flag_check(cm, np.ones((Q.shape[0], 2), dtype=bool), 1e-3)
+    assert bad.all()
+
+
+# -- the pipeline on a short simulated step ---------------------------------------------------------------
+@pytest.fixture(scope="module")
+def short_step(model: cg.RobotModel) -> pd.DataFrame:
+    """A short bench step (1 kHz, test_bench's ``step_run``): the right foot unloads, lifts 3 cm,
+    lands and reloads; the rows from 0.4 s before lift-off to 0.4 s after touchdown."""
+    cyc = bench.StepCycle("right", 0.3, unload=1.0, lift=0.6, hold=0.3, lower=0.6, load=1.0, height=0.03)
+    sc = bench.Scenario("modes-test", "test: one short step", {"left": 0.0, "right": 0.0}, (0.04, 0.87, 0.05),
+                        steps=(cyc,), duration=cyc.end + 0.3, settle=2.0)  # fmt: skip
+    log = bench.simulate(model, sc, seed=5).log
+    off = np.flatnonzero(log["true.contact.right"].to_numpy() < 0.5)
+    return log.iloc[max(off[0] - 400, 0) : off[-1] + 400].reset_index(drop=True)
+
+
+def test_detect_without_flags_follows_the_plates(model: cg.RobotModel, short_step: pd.DataFrame) -> None:
+    log = short_step.drop(columns=["contact.left", "contact.right"])
+    run = estimate_log(log, model, "energy", contacts="detect", odometry=False)
+    t = run.table
+    assert len(t) == len(log) and {"contact.left.p", "contact.right.p", "contact.mode"} <= set(t.columns)
+    assert ((t["contact.right.p"] >= 0) & (t["contact.right.p"] <= 1)).all()
+    plates = np.stack([log[f"meas.{c}.Fz"].to_numpy() > 20.0 for c in ("left", "right")], axis=1)
+    assert plates[:, 1].mean() < 0.9  # the step is in the slice
+    agree = (run.signals.contacts == plates).all(axis=1)
+    assert agree.mean() > 0.97
+    # check on a log without flags runs as detect
+    run2 = estimate_log(log, model, "energy", contacts="check", odometry=False)
+    assert (run2.signals.contacts == run.signals.contacts).all()
+
+
+def test_check_flags_contradicting_rows(model: cg.RobotModel, short_step: pd.DataFrame) -> None:
+    log = short_step.copy()
+    clean = estimate_log(log, model, "energy", contacts="check", odometry=False).table
+    loaded = np.flatnonzero(log["meas.right.Fz"].to_numpy() > 150)
+    rows = loaded[len(loaded) // 2 - 40 : len(loaded) // 2 + 40]  # 0.16 s of a loaded right foot flagged off
+    log.loc[rows, "contact.right"] = 0.0
+    run = estimate_log(log, model, "energy", contacts="check", odometry=False)
+    st_ = run.table["energy.status"].to_numpy()
+    mis = (st_ & int(Status.CONTACT_MISMATCH)) != 0
+    assert mis[rows].mean() > 0.9 and not run.table["energy.ok"].to_numpy()[rows[mis[rows]]].any()
+    clean_mis = (clean["energy.status"].to_numpy() & int(Status.CONTACT_MISMATCH)) != 0
+    assert clean_mis.mean() < 0.02  # the bench's own flags are (nearly) never contradicted
+    assert "CONTACT_MISMATCH" in run.summary()
+    trust = estimate_log(log, model, "energy", contacts="trust", odometry=False).table
+    assert "contact.mode" not in trust.columns and not (trust["energy.status"] & int(Status.CONTACT_MISMATCH)).any()
+    with pytest.raises(cg.InputError):
+        estimate_log(log, model, "energy", contacts="maybe", odometry=False)
