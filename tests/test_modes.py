@@ -53,7 +53,8 @@ def test_evidence_equals_the_integral_over_the_unknown_wrench() -> None:
 
     def integrand(w: float) -> float:
         return float(
-            multivariate_normal(H[0, :, 0] * w, R[0]).pdf(y[0]) * math.exp(-0.5 * w * w / pv[0])
+            multivariate_normal(H[0, :, 0] * w, R[0]).pdf(y[0])
+            * math.exp(-0.5 * w * w / pv[0])
             / math.sqrt(2 * math.pi * pv[0])
         )
 
