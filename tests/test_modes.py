@@ -141,12 +141,12 @@ def test_switch_probability_per_sample() -> None:
         MD.ModeOptions(max_modes=1)
 
 
-def _static(model: cg.RobotModel, loads: str):  # type: ignore[no-untyped-def]
-    """A static double stance of exo2d with the measured deflections of the energy split ('both') or
-    of all the weight on the right foot ('right'), through the SEA laws."""
+def _static(model: cg.RobotModel, loads: str, q: np.ndarray | None = None):  # type: ignore[no-untyped-def]
+    """A static double stance (exo2d by default) with the measured deflections of the energy split
+    ('both') or of all the weight on the right foot ('right'), through the SEA laws."""
     from conftest import stance_q
 
-    q = stance_q(model, (0.0, 0.88, 0.0), -0.1, 0.1)
+    q = stance_q(model, (0.0, 0.88, 0.0), -0.1, 0.1) if q is None else q
     z = np.zeros(model.nv)
     est = cg.EnergyEstimator(model).estimate(q, z, z, contacts=["left", "right"] if loads == "both" else ["right"])
     defl = np.array([e.law.deflection(est.spring_load[i]) for i, e in enumerate(model.elements)], dtype=float)
@@ -166,6 +166,20 @@ def test_the_measured_loads_decide_single_or_double_stance(model: cg.RobotModel,
     # without the encoders the dynamics cannot tell, the kinematics (both feet down) decide
     cm0 = MD.contact_modes(model, Q, QD, QDD, 1000.0, None)
     assert (cm0.active == [True, True]).all()
+
+
+@pytest.mark.parametrize("loads", ["both", "right"])
+def test_spatial_biped_modes(tmp_path, loads: str) -> None:  # type: ignore[no-untyped-def]
+    """The same on a spatial biped from a URDF (free flyer, 6 SEAs per leg, 6D foot wrenches)."""
+    from biped import stance_configuration, write_biped
+
+    model = cg.load_model(write_biped(tmp_path))
+    q = stance_configuration(model, knee=0.5, lean=0.03, step=0.1)
+    Q, QD, QDD, defl = _static(model, loads, q)
+    cm = MD.contact_modes(model, Q, QD, QDD, 1000.0, defl)
+    assert cm.observation_rows[:6] == tuple(f"base.{i}" for i in range(6)) and len(cm.observation_rows) == 18
+    want = [True, True] if loads == "both" else [False, True]
+    assert (cm.active == want).all() and np.allclose(cm.posterior.sum(axis=1), 1.0)
 
 
 def test_a_foot_in_the_air_is_not_in_contact(model: cg.RobotModel) -> None:
@@ -197,7 +211,7 @@ def test_detect_without_flags_follows_the_plates(model: cg.RobotModel, short_ste
     log = short_step.drop(columns=["contact.left", "contact.right"])
     run = estimate_log(log, model, "energy", contacts="detect", odometry=False)
     t = run.table
-    assert len(t) == len(log) and {"contact.left.p", "contact.right.p", "contact.mode"} <= set(t.columns)
+    assert len(t) == len(log) and {"contact.left.p", "contact.right.p", "contact_mode"} <= set(t.columns)
     assert ((t["contact.right.p"] >= 0) & (t["contact.right.p"] <= 1)).all()
     plates = np.stack([log[f"meas.{c}.Fz"].to_numpy() > 20.0 for c in ("left", "right")], axis=1)
     assert plates[:, 1].mean() < 0.9  # the step is in the slice
@@ -222,6 +236,6 @@ def test_check_flags_contradicting_rows(model: cg.RobotModel, short_step: pd.Dat
     assert clean_mis.mean() < 0.02  # the bench's own flags are (nearly) never contradicted
     assert "CONTACT_MISMATCH" in run.summary()
     trust = estimate_log(log, model, "energy", contacts="trust", odometry=False).table
-    assert "contact.mode" not in trust.columns and not (trust["energy.status"] & int(Status.CONTACT_MISMATCH)).any()
+    assert "contact_mode" not in trust.columns and not (trust["energy.status"] & int(Status.CONTACT_MISMATCH)).any()
     with pytest.raises(cg.InputError):
         estimate_log(log, model, "energy", contacts="maybe", odometry=False)

@@ -236,7 +236,7 @@ def estimate_log(
     ``CONTACT_MISMATCH`` (an error: ``ok`` false) on the rows where they contradict the contact-mode
     evidence of :mod:`castigliano.modes`; ``"detect"`` ignores the flags and uses the most probable
     mode of the smoothed posterior (``check`` without flags does that too). Both add the columns
-    ``contact.<c>.p`` and ``contact.mode``. ``mode_options``: a :class:`castigliano.modes.ModeOptions`.
+    ``contact.<c>.p`` and ``contact_mode``. ``mode_options``: a :class:`castigliano.modes.ModeOptions`.
     """
     from castigliano.io import validate_log
 
@@ -291,7 +291,7 @@ def estimate_log(
             table[f"contact.{c}.p"] = cm.contact_probability[:, k]
         from castigliano.modes import mode_labels
 
-        table["contact.mode"] = mode_labels(model, sig.contacts)
+        table["contact_mode"] = mode_labels(model, sig.contacts)
     notes = list(sig.notes) + policy_notes
     if report is not None and report.passes > 1:
         notes.append(str(report))
