@@ -503,6 +503,12 @@ def calibrate(
         rel = np.array([c.scale_std / c.scale for c in ok])
         common = float(math.exp((w @ logs) / w.sum()))
         common_std = float(common * math.sqrt(1.0 / (1.0 / rel**2).sum()))
+        chi2 = float((((logs - math.log(common)) / rel) ** 2).sum())
+        if len(ok) > 1 and chi2 > 9.0 * (len(ok) - 1):
+            notes.append(
+                f"the scales differ between SEAs (chi2 {chi2:.3g} for {len(ok) - 1} dof): per-SEA stiffness errors; "
+                "the common scale is no mass-or-stiffness figure here"
+            )
     else:
         common, common_std = math.nan, math.nan
     mass, mass_std = math.nan, math.nan

@@ -9,6 +9,7 @@ Examples:
   castigliano validate est.parquet                   # RMSE, % body weight, max error, correlation per method
   castigliano report est.parquet -o report/          # HTML page with the seeds' figures
   castigliano sensitivity log.parquet -o sens/       # error growth with a deliberately wrong model
+  castigliano calibrate log.parquet --model exo2d -o calibrated.toml   # SEA offsets and stiffness scales
   castigliano model exo2d                            # summary of a model (built-in name or model file)
   castigliano tour                                   # static stances printed as tables (no simulator)
 """
@@ -252,6 +253,53 @@ def sensitivity(
 
         res = run_sensitivity(df, m, perts, reference=reference, seed=seed, progress=progress)
     typer.echo(sensitivity_outputs(res, output))
+
+
+@app.command()
+def calibrate(
+    log: Path = typer.Argument(..., help="log with motor.<joint> columns and single-stance (or flight) phases"),
+    model: str = typer.Option("exo2d", "--model", "-m", help=MODEL_HELP),
+    output: Path = typer.Option(..., "--output", "-o", help="corrected model file (.toml)"),
+    guard: float = typer.Option(0.05, help="samples this close to a contact change are not used [s]"),
+    fit_mass: bool = typer.Option(
+        False, "--fit-mass/--no-fit-mass", help="fit the per-SEA parameters jointly with a base-body mass error"
+    ),
+    online: bool = typer.Option(False, "--online", help="also run the online filter and print its final state"),
+) -> None:
+    """Calibrate every SEA's encoder offset and stiffness scale from the determinate samples of a log
+    and write a model file with the corrected laws (docs/calibration.md).
+
+    Example: castigliano calibrate log.parquet --model exo2d -o calibrated.toml
+    """
+    from castigliano.calibration import SelfCalibration, calibration_data, write_model_file
+    from castigliano.calibration import calibrate as _calibrate
+    from castigliano.io import read_log
+    from castigliano.modelfile import load_model
+
+    if output.suffix != ".toml":
+        raise InputError(f"the output must be a .toml model file, got {str(output)!r}", parameter="output")
+    m = load_model(model)
+    data = calibration_data(read_log(log), m, guard=guard)
+    res = _calibrate(data, m, fit_mass=fit_mass)
+    typer.echo(res.table(m))
+    if online:
+        sc = SelfCalibration(m, rate=data.rate, joints=data.joints, guard=guard)
+        sc.run(data)
+        typer.echo("online (end of log): " + ", ".join(
+            f"{j} {d * 1e3:+.2f}±{sd * 1e3:.2f} mrad|mm, scale {s:.4f}±{ss:.4f}"
+            for j, d, sd, s, ss in zip(sc.joints, sc.offset, sc.offset_std, sc.scale, sc.scale_std)
+        ))  # fmt: skip
+    laws = res.corrected_laws(m)
+    src = {
+        c.joint: f"castigliano calibrate {log.name}: offset {c.offset:+.6g} ± {c.offset_std:.2g}, scale "
+        f"{c.scale:.6g} ± {c.scale_std:.2g}, {c.samples} samples"
+        for c in res.elements
+        if c.joint in laws
+    }
+    weak = [c.joint for c in res.elements if c.joint not in laws]
+    header = f"written by castigliano calibrate from {log.name} and {model}\n" + res.table(m)
+    path = write_model_file(m, laws, output, header=header, sources=src)
+    typer.echo(f"wrote {path} ({len(laws)} laws corrected" + (f"; kept: {', '.join(weak)}" if weak else "") + ")")
 
 
 def _run_labels(paths: list[Path]) -> dict[str, Path]:
