@@ -116,7 +116,7 @@ def test_online_filter_recovers_them_and_freezes_outside_determinate_samples(mod
     data = synthetic_data(model, TRUTH, seed=1)
     sc = K.SelfCalibration(model, rate=data.rate, joints=data.joints)
     tr = sc.run(data)
-    for i, (j, (d, s)) in enumerate(TRUTH.items()):
+    for i, (d, s) in enumerate(TRUTH.values()):
         assert abs(tr.offset[-1, i] - d) <= max(4 * tr.offset_std[-1, i], 2e-4)
         assert abs(tr.scale[-1, i] - s) <= max(4 * tr.scale_std[-1, i], 2e-3)
     # frozen in the non-determinate phase (and its guard): no update there
