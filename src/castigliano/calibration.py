@@ -506,8 +506,9 @@ def calibrate(
         chi2 = float((((logs - math.log(common)) / rel) ** 2).sum())
         if len(ok) > 1 and chi2 > 9.0 * (len(ok) - 1):
             notes.append(
-                f"the scales differ between SEAs (chi2 {chi2:.3g} for {len(ok) - 1} dof): per-SEA stiffness errors; "
-                "the common scale is no mass-or-stiffness figure here"
+                f"the scales differ between SEAs (chi2 {chi2:.3g} for {len(ok) - 1} dof): per-SEA stiffness errors, "
+                "or a mass error on part of the robot (see the base-body mass error); the common scale is no "
+                "mass-or-stiffness figure here"
             )
     else:
         common, common_std = math.nan, math.nan
