@@ -69,6 +69,8 @@ LINK_RESOLUTION = 2.0 * np.pi / 2**17
 MOTOR_RESOLUTION = 2.0 * np.pi / 2**14 / 100.0
 #: default relative uncertainty of a spring law's load (a calibrated SEA spring: a few %)
 LAW_SIGMA = 0.02
+#: default velocity scale of the smoothed Coulomb friction ``F tanh(qd / v)`` [rad/s | m/s]
+FRICTION_VELOCITY = 0.01
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,10 @@ class CompliantElement:
             motor-side encoder at the joint (the fused estimator's measured deflection
             ``a = motor − q`` has the variance ``(link² + motor²) / 12`` of two quantizations).
         law_sigma: relative uncertainty of the law's load [-] (the fused estimator's weight).
+        damping: [N m s/rad | N s/m] viscous damping ``c`` in parallel with the spring, on the
+            deflection rate: the SEA's joint load is ``f(a) + c ȧ − F tanh(q̇ / v)`` (docs/design.md (F2)).
+        friction: [N m | N] Coulomb friction level ``F`` of the joint's bearing, opposing the link's
+            motion ``q̇``; friction_velocity: [rad/s | m/s] its smoothing scale ``v``.
     """
 
     joint: str
@@ -95,6 +101,9 @@ class CompliantElement:
     link_resolution: float = LINK_RESOLUTION
     motor_resolution: float = MOTOR_RESOLUTION
     law_sigma: float = LAW_SIGMA
+    damping: float = 0.0
+    friction: float = 0.0
+    friction_velocity: float = FRICTION_VELOCITY
 
     @property
     def measurement_variance(self) -> float:

@@ -47,6 +47,7 @@ from castigliano.errors import ModelError
 from castigliano.imu import mount_from_spec
 from castigliano.laws import ComplianceLaw, CubicLaw, LinearLaw, TabulatedLaw
 from castigliano.model import (
+    FRICTION_VELOCITY,
     LAW_SIGMA,
     LINK_RESOLUTION,
     MOTOR_RESOLUTION,
@@ -161,6 +162,9 @@ def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, so
                 link_resolution=P.number(c, "link_resolution", path, positive=True, default=LINK_RESOLUTION),
                 motor_resolution=P.number(c, "motor_resolution", path, positive=True, default=MOTOR_RESOLUTION),
                 law_sigma=P.number(c, "sigma", path, default=LAW_SIGMA, nonnegative=True),
+                damping=P.number(c, "damping", path, default=0.0, nonnegative=True),
+                friction=P.number(c, "friction", path, default=0.0, nonnegative=True),
+                friction_velocity=P.number(c, "friction_velocity", path, default=FRICTION_VELOCITY, positive=True),
             )
         )
     return RobotModel(
@@ -179,7 +183,10 @@ def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, so
 def law_from_spec(c: Mapping[str, Any], path: str) -> ComplianceLaw:
     """A compliance law from one ``[[compliance]]`` table."""
     kind = P.string(c, "law", path)
-    common = {"joint", "law", "encoder", "source", "link_resolution", "motor_resolution", "sigma"}
+    common = {
+        "joint", "law", "encoder", "source", "link_resolution", "motor_resolution", "sigma",
+        "damping", "friction", "friction_velocity",
+    }
     if kind == "linear":
         P.check_keys(c, common | {"stiffness", "preload"}, path)
         return LinearLaw(

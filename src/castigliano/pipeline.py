@@ -111,6 +111,12 @@ def estimate_table(
             extra: dict[str, Any] = {}
             if isinstance(est, FusedEstimator) and signals.measured_deflection is not None:
                 extra["measured_deflection"] = signals.measured_deflection[idx]
+                if signals.measured_deflection_rate is not None:
+                    extra["measured_deflection_rate"] = signals.measured_deflection_rate[idx]
+                if signals.full_band_deflection is not None:
+                    extra["full_band_deflection"] = signals.full_band_deflection[idx]
+                if signals.full_band_deflection_rate is not None:
+                    extra["full_band_deflection_rate"] = signals.full_band_deflection_rate[idx]
             res = est.estimate_batch(
                 signals.Q[idx], signals.QD[idx], signals.QDD[idx], contacts=signals.contacts[idx], progress=cb, **extra
             )

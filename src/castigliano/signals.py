@@ -32,6 +32,9 @@ FloatArray = np.ndarray
 DERIVATIVES = ("savgol", "spline", "kalman")
 
 
+#: [s] window of the full-bandwidth deflection rate of the SEA dampers (a quadratic Savitzky-Golay fit)
+FULL_BAND_RATE_WINDOW_S = 0.011
+
 @dataclass(frozen=True)
 class SignalOptions:
     """How :func:`prepare` turns log columns into states (defaults: see ``docs/signals.md``).
@@ -192,6 +195,11 @@ class Signals:
             ``motor.<joint>`` columns, low-passed like the positions, in ``model.element_names``
             order, NaN for elements without a motor column (``None``: the log has none). The
             fused estimator's measurements.
+        measured_deflection_rate: ``(S, m)`` their rates ``ȧ`` [rad/s | m/s] by the derivative
+            filter of the positions (the SEA dampers' load, docs/design.md (F2)).
+        full_band_deflection: ``(S, m)`` the deflections ``motor − q`` unfiltered (gaps bridged):
+            the fused estimator's measured joint loads (docs/design.md (F6)); and their rates
+            ``full_band_deflection_rate`` by a short derivative (``FULL_BAND_RATE_WINDOW_S``).
     """
 
     time: FloatArray
@@ -207,6 +215,9 @@ class Signals:
     info: LogInfo | None = field(default=None, repr=False)
     anchors: Anchors | None = field(default=None, repr=False)
     measured_deflection: FloatArray | None = field(default=None, repr=False)
+    measured_deflection_rate: FloatArray | None = field(default=None, repr=False)
+    full_band_deflection: FloatArray | None = field(default=None, repr=False)
+    full_band_deflection_rate: FloatArray | None = field(default=None, repr=False)
 
     @property
     def n_samples(self) -> int:
@@ -1041,21 +1052,36 @@ def prepare(
         notes.append(f"{int(no_contact.sum())} row(s) without contact (first: row {int(np.argmax(no_contact))})")
     valid = (flags & np.uint8(RowFlag.FILLED | RowFlag.NO_CONTACT)) == 0
     anchors = anchors if sources.get("base") == "stance" else None
-    measured = None
+    measured = measured_rate = full_band = full_band_rate = None
     motor_cols = info.groups.get("motor_encoders", ())
     if motor_cols:
         measured = np.full((S, len(model.elements)), np.nan)
-        for k, e in enumerate(model.elements):
-            if f"motor.{e.joint}" in motor_cols and f"q.{e.joint}" in df.columns:
-                raw = _filled(df, f"motor.{e.joint}", t) - _filled(df, f"q.{e.joint}", t)
-                if opts.derivative == "savgol":  # one bandwidth with the positions
-                    measured[:, k] = _smooth(raw, rate, opts)
-                else:
-                    measured[:, k] = differentiate(raw, rate, 0, method=opts.derivative, options=opts)
+        measured_rate = np.full((S, len(model.elements)), np.nan)
+        ks = [
+            k
+            for k, e in enumerate(model.elements)
+            if f"motor.{e.joint}" in motor_cols and f"q.{e.joint}" in df.columns
+        ]
+        if ks:
+            raw = np.column_stack(
+                [_filled(df, f"motor.{model.elements[k].joint}", t) - _filled(df, f"q.{model.elements[k].joint}", t)
+                 for k in ks]
+            )
+            # one bandwidth with the positions: the same smoother and derivative filter
+            measured[:, ks], measured_rate[:, ks], _ = derivatives(raw, rate, opts)
+            full_band = np.full((S, len(model.elements)), np.nan)
+            full_band_rate = np.full((S, len(model.elements)), np.nan)
+            full_band[:, ks] = raw
+            # the dampers' load at full bandwidth: a short quadratic Savitzky-Golay derivative
+            # (FULL_BAND_RATE_WINDOW_S; quantization noise ~1e-3 rad/s at 1 kHz)
+            full_band_rate[:, ks] = differentiate(raw, rate, 1, FULL_BAND_RATE_WINDOW_S, 2)
         missing = [e.joint for e in model.elements if e.encoder and f"motor.{e.joint}" not in motor_cols]
         if missing:
             notes.append(f"motor encoders missing for {', '.join(missing)}: those springs are not measured")
-    return Signals(t.copy(), Q, QD, QDD, C, valid, flags, rate, sources, notes, info, anchors, measured)
+    return Signals(
+        t.copy(), Q, QD, QDD, C, valid, flags, rate, sources, notes, info, anchors, measured, measured_rate, full_band,
+        full_band_rate,
+    )
 
 
 __all__ = [

@@ -60,6 +60,7 @@ from castigliano._piecewise import (
     energy_piece,
     eval_piece,
     law_deflection,
+    law_load,
     law_stiffness,
     law_strain_energy,
     piece_of_deflection,
@@ -558,6 +559,47 @@ def _fused_outputs(
     return 0
 
 
+#: rows of the fused estimator's per-sample measurement array ``(S, N_MEAS_ROWS, m)`` (solve_batch)
+MEAS_DEFLECTION = 0  #: [rad | m] measured deflection, low-passed like the kinematics (NaN: none)
+MEAS_VARIANCE = 1  #: [rad² | m²] its variance on top of the encoders' (damping, friction)
+MEAS_DYNAMICS_VARIANCE = 2  #: [N² m² | N²] variance of the joint row's dynamics ``(M q̈ + h)_e`` (F6)
+MEAS_FULL_BAND = 3  #: [rad | m] the deflection measured at full bandwidth, whose load ``f(a)`` updates the load (F6; NaN: no update)
+N_MEAS_ROWS = 4
+
+
+@njit(cache=True)
+def _fuse_loads(
+    laws, deflection_range, element_index, dynamics_variance, measured_load, load_variance,
+    spring_load, joint_torque, deflection, energy, load_std, innovation,
+):  # pragma: no cover - compiled
+    """(F6) The load of each measured element from its two sources, given the split: the equations
+    of motion's ``l_e`` (variance ``load_std² + dynamics_variance``: the split's and the dynamics
+    terms') and the full-bandwidth measurement (``load_variance``), combined by their precisions;
+    deflection, complementary energy and std follow. ``innovation (m,)``: ``l_meas − l_e`` before
+    the update (NaN: not measured). Returns OUT_OF_RANGE if a new deflection leaves its law's range."""
+    knots, coef, load_at_knots, strain_energy_at_knots, n_pieces, anchor_offset = laws
+    status = 0
+    for e in range(spring_load.shape[0]):
+        lm = measured_load[e]
+        vd = dynamics_variance[e]
+        innovation[e] = lm - spring_load[e]  # NaN when not measured
+        if not (np.isfinite(lm) and vd > 0.0):
+            continue
+        prior = load_std[e] * load_std[e] + vd
+        gain = prior / (prior + load_variance[e])
+        le = spring_load[e] + gain * (lm - spring_load[e])
+        ae, k = deflection_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le)
+        spring_load[e] = le
+        joint_torque[element_index[e]] = le
+        deflection[e] = ae
+        u = energy_piece(knots, coef, load_at_knots, strain_energy_at_knots, n_pieces, anchor_offset, e, k, ae)
+        energy[e] = le * ae - u
+        load_std[e] = np.sqrt((1.0 - gain) * prior)
+        if ae < deflection_range[e, 0] or ae > deflection_range[e, 1]:
+            status |= OUT_OF_RANGE
+    return status
+
+
 @njit(cache=True)
 def solve_sample(
     jacobian,
@@ -609,9 +651,12 @@ def solve_sample(
         gap_work: ``(>= m_w,)`` work space for the gap in null-space coordinates.
         wrench_out ``(m_w,)`` [N, N m], joint_torque_out ``(n_j,)``, spring_load_out ``(m,)``,
             deflection_out ``(m,)``, energy_out ``(m,)`` [J]: outputs in SI units, overwritten.
-        fusion_in: ``(measured (m,), variance_encoder (m,), law_sigma (m,))`` of METHOD_FUSED: the
-            measured deflections [rad | m] (NaN: not measured), their encoder variance and the laws'
-            relative load uncertainty; prestress_sigma [m]: the compatibility prior's scale (F3).
+        fusion_in: ``(measured, variance, law_sigma, dynamics_variance, measured_load,
+            load_variance)``, each ``(m,)``, of METHOD_FUSED: the measured deflections [rad | m]
+            (NaN: not measured), their variance (encoders, losses), the laws' relative load
+            uncertainty (F2); the joint rows' dynamics variance and
+            the full-bandwidth measured loads with their variance (F6); prestress_sigma [m]: the
+            compatibility prior's scale (F3).
         fusion_out: ``(wrench_std (m_w,), load_std (m,), stats (2,) = (chi2, dof))``, written by
             METHOD_FUSED (NaN otherwise).
         load_floor: [N, N m] spring loads below this are round-off (FP_LOAD_FLOOR): compatibility
@@ -770,7 +815,7 @@ def solve_sample(
     cov = np.zeros((n_z, n_z))
     fused_ok = True
     if method == METHOD_FUSED and n_z > 0:  # from the energy solution: fuse the measured deflections
-        measured, variance_encoder, law_sigma = fusion_in
+        measured, variance_encoder, law_sigma, _, _, _, _ = fusion_in
         fused_ok, it3, _ = _fused_gauss_newton(
             l0, B, z, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, cov
         )
@@ -813,10 +858,14 @@ def solve_sample(
             status |= MAX_ITER
     wrench_std_out, load_std_out, stats_out = fusion_out
     if method == METHOD_FUSED:
-        measured, variance_encoder, law_sigma = fusion_in
+        measured, variance_encoder, law_sigma, dynamics_variance, measured_load, load_variance, innovation = fusion_in
         status |= _fused_outputs(
             wp, N, B, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load_out,
             deflection_out, wrench_std_out, load_std_out, stats_out, N_unresolved,
+        )  # fmt: skip
+        status |= _fuse_loads(
+            laws, deflection_range, element_index, dynamics_variance, measured_load, load_variance,
+            spring_load_out, joint_torque_out, deflection_out, energy_out, load_std_out, innovation,
         )  # fmt: skip
         if n_z > 0:
             g = np.empty(n_z)
@@ -853,7 +902,8 @@ FP_GEOMETRY_TOL = 3  #: [m, rad] the closure fixed point stops when the gap chan
 FP_PRESTRESS_SIGMA = 4  #: [m] scale of the compatibility prior of the fused solve (F3)
 FP_LOAD_FLOOR = 5  #: [N, N m] spring loads below this are round-off (LOAD_FLOOR_REL x the weight)
 FP_MAX_FORCE = 6  #: [N] a contact force above this is implausible (IMPLAUSIBLE_FORCE_REL x the weight)
-N_FLOAT_PARAMS = 7
+FP_DYNAMICS_ALPHA = 7  #: [-] per-sample weight of the running innovation variance of the fused loads (F6)
+N_FLOAT_PARAMS = 8
 
 
 def kernel_parameters(
@@ -877,6 +927,7 @@ def kernel_parameters(
     prestress_sigma: float = 1e-3,
     load_floor: float = 0.0,
     max_force: float = np.inf,
+    dynamics_alpha: float = 0.005,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(int_params, float_params)`` of :func:`solve_batch` (the ``IP_*`` and ``FP_*`` entries)."""
     ints = np.zeros(N_INT_PARAMS, dtype=np.int64)
@@ -900,6 +951,7 @@ def kernel_parameters(
     floats[FP_PRESTRESS_SIGMA] = prestress_sigma
     floats[FP_LOAD_FLOOR] = load_floor
     floats[FP_MAX_FORCE] = max_force
+    floats[FP_DYNAMICS_ALPHA] = dynamics_alpha
     return ints, floats
 
 
@@ -1102,6 +1154,38 @@ def _closure_gap(
 
 
 @njit(cache=True)
+def _sample_variances(
+    laws, meas, variance_encoder, law_sigma, dynamics_state, variance, load_variance, dynamics_variance, measured_load
+):  # pragma: no cover - compiled
+    """Per-sample variances of the fused solve from ``meas (N_MEAS_ROWS, m)``: ``load_variance``
+    of each full-bandwidth measured load (F6: encoders and losses through ``f'``, and the law's
+    ``sigma_law l``), ``dynamics_variance`` of each joint row's dynamics (given, or the running
+    innovation variance ``dynamics_state[1]`` less the measurement's), and ``variance`` of each
+    measured deflection for the split (F2: encoders + losses; the dynamics variance is left out of
+    the split's weights — docs/design.md (F6) says why);
+    ``measured_load`` the loads ``f(a)`` of the full-band deflections (NaN: none)."""
+    knots, coef, load_at_knots, _, n_pieces, anchor_offset = laws
+    for e in range(variance.shape[0]):
+        own = variance_encoder[e] + meas[MEAS_VARIANCE, e]
+        variance[e] = own
+        load_variance[e] = 0.0
+        dynamics_variance[e] = 0.0
+        measured_load[e] = np.nan
+        am = meas[MEAS_DEFLECTION, e]
+        af = meas[MEAS_FULL_BAND, e]
+        if not (np.isfinite(am) and np.isfinite(af)):
+            continue
+        lm = law_load(knots, coef, load_at_knots, n_pieces, anchor_offset, e, af)
+        measured_load[e] = lm
+        fp = law_stiffness(knots, coef, load_at_knots, n_pieces, anchor_offset, e, am)
+        load_variance[e] = own * fp * fp + (law_sigma[e] * lm) ** 2
+        vd = meas[MEAS_DYNAMICS_VARIANCE, e]
+        if np.isnan(vd):  # adaptive: what the innovations show beyond the measurement's own variance
+            vd = dynamics_state[1, e] - load_variance[e] if np.isfinite(dynamics_state[1, e]) else 0.0
+        dynamics_variance[e] = max(vd, 0.0)
+
+
+@njit(cache=True)
 def solve_batch(
     jacobian,
     tau_dyn,
@@ -1121,6 +1205,7 @@ def solve_batch(
     gap_state,
     measured_deflection,
     measurement_model,
+    dynamics_state,
     contact_position,
     rotation_contact_to_world,
     sole_vertices,
@@ -1150,9 +1235,15 @@ def solve_batch(
         tree: :attr:`castigliano.kinematics.KinematicTree.arrays` of the model, its frames the
             contacts ``contact_frames (k,)``; wrench_rows: ``(d,)`` rows of ``[dp; dtheta]`` kept
             per contact (``model.wrench_rows``).
-        measured_deflection: ``(S, m)`` measured deflections of METHOD_FUSED [rad | m], NaN where an
-            element has no measurement (``(0, m)``: none); measurement_model: ``(2, m)`` their
-            encoder variance [rad² | m²] and the laws' relative load uncertainty [-].
+        measured_deflection: ``(S, N_MEAS_ROWS, m)`` of METHOD_FUSED, rows ``MEAS_*``: the
+            measured deflections [rad | m] (NaN where an element has no measurement), their
+            per-sample variance on top of the encoders' (damping, friction: docs/design.md (F2)),
+            the joint rows' dynamics variance and the full-bandwidth deflections (F6);
+            ``(0, N_MEAS_ROWS, m)``: none. measurement_model: ``(2, m)`` the encoder variance
+            [rad² | m²] and the laws' relative load uncertainty [-]. dynamics_state: ``(m,)`` the
+            running mean [N m | N] and variance about it [N² m² | N²] of the measured loads'
+            innovations (F6), NaN before the first, ``(2, m)``; the variance is used where
+            ``MEAS_DYNAMICS_VARIANCE`` is NaN; overwritten (streaming).
         gap_state: ``(2, m_w)`` closure gaps of the last two samples (exact geometry; row 1 NaN
             when unknown): a warm-started sample starts its fixed point from their linear
             extrapolation ``2 c_{t-1} - c_{t-2}`` (or ``c_{t-1}``); overwritten (streaming).
@@ -1192,6 +1283,14 @@ def solve_batch(
     no_measurement = np.full(element_index.shape[0], np.nan)
     variance_encoder = measurement_model[0]
     law_sigma = measurement_model[1]
+    # the sample's own parts (rows of measured_deflection, MEAS_*): F2 variance, F6 loads
+    variance_sample = variance_encoder.copy()
+    no_dynamics = np.zeros(element_index.shape[0])
+    load_variance = np.zeros(element_index.shape[0])
+    dynamics_variance = np.zeros(element_index.shape[0])
+    measured_load = np.full(element_index.shape[0], np.nan)
+    innovation = np.full(element_index.shape[0], np.nan)
+    alpha = float_params[FP_DYNAMICS_ALPHA]
     S = jacobian.shape[0]
     mw = jacobian.shape[1]
     nj = tau_dyn.shape[1] - n_base
@@ -1229,6 +1328,12 @@ def solve_batch(
                 if active[i, c] != active[i - 1, c]:
                     use_start = False
         after_bad = False
+        if has_measurements:
+            innovation[:] = np.nan
+            _sample_variances(
+                laws, measured_deflection[i], variance_encoder, law_sigma, dynamics_state,
+                variance_sample, load_variance, dynamics_variance, measured_load,
+            )  # fmt: skip
         if kinematics:
             frame_jacobians(
                 tree,
@@ -1301,7 +1406,20 @@ def solve_batch(
                 row[o_load : o_load + m],
                 deflection,
                 row[o_energy : o_energy + m],
-                (measured_deflection[i] if has_measurements else no_measurement, variance_encoder, law_sigma),
+                (
+                    (
+                        measured_deflection[i, MEAS_DEFLECTION],
+                        variance_sample,
+                        law_sigma,
+                        dynamics_variance,
+                        measured_load,
+                        load_variance,
+                        innovation,
+                    )
+                    if has_measurements
+                    else (no_measurement, variance_encoder, law_sigma, no_dynamics, no_measurement, load_variance,
+                          innovation)
+                ),
                 prestress_sigma,
                 (row[o_wstd : o_wstd + mw], row[o_lstd : o_lstd + m], row[o_chi2 : o_chi2 + 2]),
                 load_floor,
@@ -1342,6 +1460,18 @@ def solve_batch(
             prev_a[:] = deflection
             use_start = True
         counts[i, OUT_GEOMETRY_ITERATIONS] = geometry_iterations
+        if has_measurements:  # the running innovation variance of the measured loads (F6)
+            for e in range(m):
+                r = innovation[e]
+                if not np.isfinite(r):
+                    continue
+                if not np.isfinite(dynamics_state[0, e]):  # the first: the mean, no spread yet
+                    dynamics_state[0, e] = r
+                    dynamics_state[1, e] = 0.0
+                else:  # exponentially weighted mean and variance about it: a bias is not noise
+                    d = r - dynamics_state[0, e]
+                    dynamics_state[0, e] += alpha * d
+                    dynamics_state[1, e] = (1.0 - alpha) * (dynamics_state[1, e] + alpha * d * d)
         if exact:
             if geometry_iterations > 0:
                 gap_before[:] = gap_last

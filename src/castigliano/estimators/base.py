@@ -22,6 +22,7 @@ from castigliano.dynamics import Dynamics, DynamicsTerms, check_state
 from castigliano.errors import InputError, ModelError, UnknownNameError
 from castigliano.estimators import _kernel as K
 from castigliano.kinematics import KinematicTree
+from castigliano.measurement import equivalent_deflection, has_losses
 from castigliano.model import RobotModel
 from castigliano.results import Estimate, EstimateLabels
 
@@ -101,7 +102,7 @@ class Estimator:
         self._no_configuration = np.empty((0, model.nq))  # linearized compatibility reads no q
         exact = getattr(self, "geometry", "linear") == "exact"
         # the fused solve's measurements: none by default (the FusedEstimator sets them per call)
-        self._measured = np.empty((0, m))
+        self._measured = np.empty((0, K.N_MEAS_ROWS, m))  # the fused solve's measurements (K.MEAS_* rows)
         self._measurement_model = np.array(
             [[e.measurement_variance for e in model.elements], [e.law_sigma for e in model.elements]], dtype=float
         ).reshape(2, m)
@@ -125,6 +126,7 @@ class Estimator:
             geometry_max_iter=getattr(self, "geometry_max_iter", 25),
             geometry_tol=getattr(self, "geometry_tol", 1e-9),
             prestress_sigma=getattr(self, "prestress_sigma", 1e-3),
+            dynamics_alpha=1.0 / getattr(self, "dynamics_window", 200.0),
             load_floor=K.LOAD_FLOOR_REL * model.weight,
             max_force=K.IMPLAUSIBLE_FORCE_REL * model.weight,
         )
@@ -319,6 +321,7 @@ class Estimator:
             self._gap_state if single else self._gap_state.copy(),
             self._measured,
             self._measurement_model,
+            np.full((2, self._eidx.size), np.nan),  # a batch starts its running innovation statistics afresh (F6)
             t.contact_position,
             t.contact_rotation,
             self._soles,
@@ -359,7 +362,9 @@ class Stream:
         m = e.model
         k, dim, nv = e._k, e._dim, m.nv
         self._q = np.empty((1, m.nq))  # read by exact geometry
-        self._measured = np.full((1 if e._code == K.METHOD_FUSED else 0, e._eidx.size), np.nan)  # fused only
+        self._measured = np.full((1 if e._code == K.METHOD_FUSED else 0, K.N_MEAS_ROWS, e._eidx.size), np.nan)
+        self._dynamics_state = np.full((2, e._eidx.size), np.nan)  # running innovation mean, variance (F6)
+        self._velocity_index = e.model.n_base + e.model.element_indices  # q̇ of each element (friction)
         self._gap_state = np.full((2, k * dim), np.nan)
         self._tau = np.empty((1, nv))
         self._jac = np.empty((1, k * dim, nv))
@@ -403,6 +408,7 @@ class Stream:
             self._gap_state,
             self._measured,
             e._measurement_model,
+            self._dynamics_state,
             self._pos,
             self._rot,
             e._soles,
@@ -418,8 +424,9 @@ class Stream:
         self.result = e._estimate(out, self._pos[0], self._active[0])
 
     def reset(self) -> None:
-        """Forget the warm start."""
+        """Forget the warm start (and the fused loads' running innovation variance)."""
         self._have_prev = False
+        self._dynamics_state[:] = np.nan
 
     @property
     def geometry_iterations(self) -> int:
@@ -433,17 +440,22 @@ class Stream:
         qdd: np.ndarray,
         contacts: ContactSpec = None,
         measured_deflection: np.ndarray | None = None,
+        measured_deflection_rate: np.ndarray | None = None,
     ) -> Estimate:
         """Estimate one sample; returns :attr:`result`, overwritten in place.
 
         ``measured_deflection`` ``(m,)`` (the fused estimator): deflections measured by motor
-        encoders in ``model.element_names`` order, NaN where not measured; ``None``: none."""
+        encoders in ``model.element_names`` order, NaN where not measured; ``None``: none.
+        ``measured_deflection_rate`` ``(m,)``: their rates, for the elements' dampers (``None``:
+        ignored; friction uses ``qd``)."""
         e = self.estimator
         if self._measured.shape[0]:
             if measured_deflection is None:
-                self._measured[0] = np.nan
+                self._measured[0, K.MEAS_DEFLECTION] = np.nan
+                self._measured[0, K.MEAS_FULL_BAND] = np.nan
             else:
-                self._measured[0] = _measured_deflection(e.model, measured_deflection, None)
+                vel = np.asarray(qd, dtype=float)[self._velocity_index][None] if e._losses else None
+                self._measured[0] = e._measurements(measured_deflection, measured_deflection_rate, vel, None)[0]
         elif measured_deflection is not None:
             raise InputError(
                 f"the {e.method!r} estimator takes no measurements: use method 'fused'", parameter="method"
@@ -591,12 +603,30 @@ class FusedEstimator(EnergyEstimator):
     method = "fused"
     _code = K.METHOD_FUSED
 
-    def __init__(self, model: RobotModel, *, prestress_sigma: float = 1e-2, **options: Any):
+    def __init__(
+        self,
+        model: RobotModel,
+        *,
+        prestress_sigma: float = 1e-2,
+        fuse_loads: bool = True,
+        dynamics_sigma: float | Mapping[str, float] | None = None,
+        dynamics_window: float = 200.0,
+        **options: Any,
+    ):
         if isinstance(prestress_sigma, bool) or not (
             isinstance(prestress_sigma, int | float) and np.isfinite(prestress_sigma) and prestress_sigma > 0
         ):
             raise InputError(f"must be a length > 0 [m], got {prestress_sigma!r}", parameter="prestress_sigma")
         self.prestress_sigma = float(prestress_sigma)
+        if not isinstance(fuse_loads, bool):
+            raise InputError(f"must be True or False, got {fuse_loads!r}", parameter="fuse_loads")
+        self.fuse_loads = fuse_loads
+        if isinstance(dynamics_window, bool) or not (
+            isinstance(dynamics_window, int | float) and np.isfinite(dynamics_window) and dynamics_window >= 1
+        ):
+            raise InputError(f"must be a number of samples >= 1, got {dynamics_window!r}", parameter="dynamics_window")
+        self.dynamics_window = float(dynamics_window)
+        self._dynamics_variance = _dynamics_variance(model, dynamics_sigma)
         bad = [e.joint for e in model.elements if not (e.measurement_variance > 0 and e.law_sigma >= 0)]
         if bad:
             raise InputError(
@@ -605,6 +635,7 @@ class FusedEstimator(EnergyEstimator):
             )
         super().__init__(model, **options)
         self.method = "fused"
+        self._losses = has_losses(model)  # dampers or friction declared: correct the measurements
         self._labels = EstimateLabels.for_model(model, "fused")
 
     def estimate(
@@ -614,10 +645,11 @@ class FusedEstimator(EnergyEstimator):
         qdd: np.ndarray,
         contacts: ContactSpec = None,
         measured_deflection: np.ndarray | None = None,
+        measured_deflection_rate: np.ndarray | None = None,
     ) -> Estimate:
         if self._stream is None:
             self._stream = Stream(self)
-        return self._stream.step(q, qd, qdd, contacts, measured_deflection).copy()
+        return self._stream.step(q, qd, qdd, contacts, measured_deflection, measured_deflection_rate).copy()
 
     def estimate_batch(
         self,
@@ -627,28 +659,116 @@ class FusedEstimator(EnergyEstimator):
         contacts: ContactSpec = None,
         *,
         measured_deflection: np.ndarray | None = None,
+        measured_deflection_rate: np.ndarray | None = None,
+        full_band_deflection: np.ndarray | None = None,
+        full_band_deflection_rate: np.ndarray | None = None,
         progress: Callable[[int], None] | None = None,
     ) -> Estimate:
         """:meth:`Estimator.estimate_batch` with ``measured_deflection (S, m)`` [rad | m] in
-        ``model.element_names`` order, NaN where an element is not measured (``None``: none)."""
+        ``model.element_names`` order, NaN where an element is not measured (``None``: none), and
+        their rates ``measured_deflection_rate (S, m)`` [rad/s | m/s] for the elements' dampers
+        (``None``: ignored). Friction takes the joint velocities from ``QD``.
+        ``full_band_deflection (S, m)``: the same deflections unfiltered, whose loads update the
+        joint loads (F6; ``None``: ``measured_deflection``) — a log's pipeline low-passes the
+        deflections for the split, in the kinematics' bandwidth, and keeps the raw ones for this;
+        ``full_band_deflection_rate (S, m)`` their rates for the dampers (``None``:
+        ``measured_deflection_rate``)."""
         n = np.asarray(Q).shape[0] if np.ndim(Q) == 2 else None
-        self._measured = np.empty((0, self._eidx.size)) if measured_deflection is None else (
-            _measured_deflection(self.model, measured_deflection, n)
-        )
+        if measured_deflection is not None:
+            velocity = None
+            if self._losses and n is not None:
+                velocity = np.asarray(QD, dtype=float)[:, self.model.n_base + self.model.element_indices]
+            self._measured = self._measurements(
+                measured_deflection,
+                measured_deflection_rate,
+                velocity,
+                n,
+                full_band=full_band_deflection,
+                full_band_rate=full_band_deflection_rate,
+            )
         try:
             return super().estimate_batch(Q, QD, QDD, contacts, progress=progress)
         finally:
-            self._measured = np.empty((0, self._eidx.size))
+            self._measured = np.empty((0, K.N_MEAS_ROWS, self._eidx.size))
 
     def solve(
-        self, terms: DynamicsTerms, active: np.ndarray | None = None, *, measured_deflection: np.ndarray | None = None
+        self,
+        terms: DynamicsTerms,
+        active: np.ndarray | None = None,
+        *,
+        measured_deflection: np.ndarray | None = None,
+        measured_deflection_rate: np.ndarray | None = None,
+        joint_velocity: np.ndarray | None = None,
     ) -> Estimate:
+        """:meth:`Estimator.solve` with the measurements of :meth:`estimate_batch`;
+        ``joint_velocity (S, m)`` [rad/s | m/s]: ``q̇`` of each element's joint, for friction."""
         if measured_deflection is not None:
-            self._measured = _measured_deflection(self.model, measured_deflection, terms.n_samples or 1)
+            self._measured = self._measurements(
+                measured_deflection, measured_deflection_rate, joint_velocity, terms.n_samples or 1
+            )
         try:
             return super().solve(terms, active)
         finally:
-            self._measured = np.empty((0, self._eidx.size))
+            self._measured = np.empty((0, K.N_MEAS_ROWS, self._eidx.size))
+
+    def _measurements(
+        self,
+        deflection: object,
+        rate: object | None,
+        velocity: np.ndarray | None,
+        n: int | None,
+        *,
+        full_band: object | None = None,
+        full_band_rate: object | None = None,
+    ) -> np.ndarray:
+        """The kernel's ``(S, N_MEAS_ROWS, m)`` measurements (``K.MEAS_*`` rows): equivalent
+        deflections and their extra variance (:func:`castigliano.measurement.equivalent_deflection`),
+        the dynamics variance (NaN: the running estimate) and the full-band equivalent deflections."""
+
+        def rows(x: object | None) -> np.ndarray | None:
+            if x is None:
+                return None
+            arr = _measured_deflection(self.model, x, n)
+            return arr if arr.ndim == 2 else arr[None]
+
+        a, r = rows(deflection), rows(rate)
+        assert a is not None
+        out = np.empty((a.shape[0], K.N_MEAS_ROWS, a.shape[1]))
+        out[:, K.MEAS_DEFLECTION], out[:, K.MEAS_VARIANCE] = equivalent_deflection(self.model, a, r, velocity)
+        out[:, K.MEAS_DYNAMICS_VARIANCE] = self._dynamics_variance
+        if not self.fuse_loads:
+            out[:, K.MEAS_FULL_BAND] = np.nan
+        elif full_band is None:
+            out[:, K.MEAS_FULL_BAND] = out[:, K.MEAS_DEFLECTION]
+        else:
+            fb = rows(full_band)
+            assert fb is not None
+            fr = rows(full_band_rate)
+            out[:, K.MEAS_FULL_BAND] = equivalent_deflection(self.model, fb, r if fr is None else fr, velocity)[0]
+        return out
+
+
+def _dynamics_variance(model: RobotModel, sigma: float | Mapping[str, float] | None) -> np.ndarray:
+    """``(m,)`` variance [N² m² | N²] of each element's joint-row dynamics for the fused loads (F6)
+    from ``dynamics_sigma``: ``None`` → NaN (the running innovation estimate), one std for all, or
+    ``{joint: std}`` (the others running)."""
+    m = len(model.elements)
+    out = np.full(m, np.nan)
+    if sigma is None:
+        return out
+    if isinstance(sigma, Mapping):
+        for j, v in sigma.items():
+            if j not in model.element_names:
+                raise UnknownNameError(str(j), "compliant joint", list(model.element_names), parameter="dynamics_sigma")
+            out[model.element_names.index(j)] = _std(v, f"dynamics_sigma.{j}")
+        return out**2
+    return np.full(m, _std(sigma, "dynamics_sigma")) ** 2
+
+
+def _std(v: object, name: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not (np.isfinite(v) and v >= 0):
+        raise InputError(f"must be a standard deviation >= 0 [N m | N], got {v!r}", parameter=name)
+    return float(v)
 
 
 def _flags(x: object, name: str) -> np.ndarray:

@@ -1,0 +1,112 @@
+"""SEA measurements with damping and friction (F2), and the fused joint loads (F6)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import castigliano as cg
+from castigliano.measurement import DAMPING_SIGMA, FRICTION_SIGMA, equivalent_deflection
+from castigliano.modelfile import model_from_spec
+from conftest import random_stances
+from tolerances import SOLVER
+
+
+def lossy(model: cg.RobotModel, damping: float = 2.0, friction: float = 0.5) -> cg.RobotModel:
+    spec = {**model.spec, "compliance": [dict(c) for c in model.spec["compliance"]]}
+    for c in spec["compliance"]:
+        if c.get("encoder", True):
+            c["damping"], c["friction"] = damping, friction
+    return model_from_spec(spec)
+
+
+def sea_mask(model: cg.RobotModel) -> np.ndarray:
+    return np.array([e.encoder for e in model.elements])
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    a=st.floats(-0.25, 0.25),
+    rate=st.floats(-3.0, 3.0),
+    velocity=st.floats(-2.0, 2.0),
+)
+def test_the_equivalent_deflection_carries_the_whole_joint_load(model, a, rate, velocity):
+    """f(a_eq) = f(a) + c ȧ − F tanh(q̇ / v), and the variance is the documented one."""
+    m = lossy(model)
+    n = len(m.elements)
+    A = np.full((1, n), a)
+    a_eq, extra = equivalent_deflection(m, A, np.full((1, n), rate), np.full((1, n), velocity))
+    for k, e in enumerate(m.elements):
+        want = e.law.load(a) + e.damping * rate - e.friction * np.tanh(velocity / e.friction_velocity)
+        assert e.law.load(a_eq[0, k]) == pytest.approx(want, rel=SOLVER, abs=SOLVER)
+        s = np.tanh(velocity / e.friction_velocity) ** 2
+        var = (DAMPING_SIGMA * e.damping * rate) ** 2 + (1 - s) * e.friction**2 / 3 + s * (FRICTION_SIGMA * e.friction) ** 2
+        assert extra[0, k] == pytest.approx(var / float(e.law.stiffness(a_eq[0, k])) ** 2, rel=1e-9, abs=0.0)
+
+
+def test_without_losses_the_measurements_are_unchanged(model):
+    a = np.random.default_rng(0).normal(0, 0.05, (5, len(model.elements)))
+    a[0, 2] = np.nan
+    bare = model_from_spec(
+        {**model.spec, "compliance": [{k: v for k, v in c.items() if k != "damping"} for c in model.spec["compliance"]]}
+    )
+    a_eq, extra = equivalent_deflection(bare, a, a, a)
+    assert np.array_equal(a_eq, a, equal_nan=True) and not extra.any()
+    a_eq, extra = equivalent_deflection(lossy(model), a, None, None)  # no rates: nothing to correct
+    assert np.allclose(a_eq, a, atol=1e-12, equal_nan=True) and not extra.any()
+
+
+def test_model_file_keys_are_checked(model):
+    spec = {**model.spec, "compliance": [dict(c) for c in model.spec["compliance"]]}
+    spec["compliance"][0]["damping"] = -1.0
+    with pytest.raises(cg.ModelError) as exc:
+        model_from_spec(spec)
+    assert exc.value.parameter == "compliance.left_hip.damping"
+    spec["compliance"][0]["damping"] = "1.0"
+    with pytest.raises(cg.ModelError):
+        model_from_spec(spec)
+    assert [e.damping for e in model.elements if e.joint.endswith("hip")] == [1.9, 1.9]
+
+
+def test_fused_loads_follow_a_precise_measurement_and_not_noisy_dynamics(model):
+    """(F6) Noisy accelerations corrupt the joint rows; exact full-band measurements of the SEA loads
+    pull the joint torques back to the truth, and farther the more the dynamics are distrusted;
+    with ``fuse_loads=False`` or a zero dynamics std the update is off."""
+    Q, QD, QDD = random_stances(model, 30, seed=3)
+    seas = sea_mask(model)
+    truth = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
+    meas = np.where(seas, truth.deflection, np.nan)
+    noisy = QDD + np.random.default_rng(1).normal(0, 0.5, QDD.shape)
+    off = cg.FusedEstimator(model, fuse_loads=False).estimate_batch(Q, QD, noisy, measured_deflection=meas)
+    zero = cg.FusedEstimator(model, dynamics_sigma=0.0).estimate_batch(Q, QD, noisy, measured_deflection=meas)
+    assert np.array_equal(off.spring_load, zero.spring_load)
+    errs = []
+    for sigma in (0.3, 3.0, 30.0):
+        est = cg.FusedEstimator(model, dynamics_sigma=sigma).estimate_batch(Q, QD, noisy, measured_deflection=meas)
+        errs.append(np.abs(est.spring_load - truth.spring_load)[:, seas].max())
+        assert np.all(est.spring_load_std[:, seas] > 0)
+    err_off = np.abs(off.spring_load - truth.spring_load)[:, seas].max()
+    assert err_off > errs[0] > errs[1] > errs[2]
+    # the torque outputs are the loads of the springs' joints
+    idx = model.element_indices[seas]
+    assert np.array_equal(est.joint_torque[:, idx], est.spring_load[:, seas])
+
+
+def test_the_running_dynamics_variance_streams_like_its_batch_and_does_not_absorb_a_bias(model):
+    Q, QD, QDD = random_stances(model, 40, seed=4)
+    truth = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
+    seas = sea_mask(model)
+    meas = np.where(seas, truth.deflection, np.nan)
+    noisy = QDD + np.random.default_rng(2).normal(0, 0.3, QDD.shape)
+    est = cg.FusedEstimator(model)
+    batch = est.estimate_batch(Q, QD, noisy, measured_deflection=meas)
+    stream = est.stream()
+    for i in range(len(Q)):
+        r = stream.step(Q[i], QD[i], noisy[i], measured_deflection=meas[i])
+        assert np.abs(r.spring_load - batch.spring_load[i]).max() <= SOLVER * np.abs(batch.spring_load[i]).max()
+    biased = meas.copy()
+    biased[:, 1] += 0.02  # a knee encoder 20 mrad off, every sample: a bias, not noise
+    bad = est.estimate_batch(Q, QD, noisy, measured_deflection=biased)
+    assert (bad.status[5:] & cg.Status.MEASUREMENT_MISMATCH).all()
