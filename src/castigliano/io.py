@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import difflib
 import gzip
+import itertools
 import math
 import warnings
 from collections.abc import Mapping, Sequence
@@ -40,6 +41,26 @@ _TWO_PI = 2.0 * math.pi
 _DEGREE_LIMIT = _TWO_PI * 1.1  # |angle| above this looks like degrees
 _IRREGULAR = 0.10  # relative deviation of a time step from the median that counts as irregular
 MIN_RATE = 5.0  # [Hz] below this the log's time is almost surely not in seconds (gait logs: 50-2000 Hz)
+
+#: a time step longer than this many median steps is a hole: the log is split into segments there
+#: (docs/log-format.md, "Holes in time"); shorter irregular steps only warn
+SEGMENT_GAP_STEPS = 5.0
+#: spike detection (Hampel): half window [samples], threshold [robust sigmas], floor [fraction of the
+#: column's robust range] (docs/log-format.md, "Spikes")
+SPIKE_HALF_WINDOW = 5
+SPIKE_SIGMAS = 8.0
+SPIKE_RANGE_FLOOR = 0.1
+SPIKE_STEP_FACTOR = 5.0
+#: a column with more outlier rows than this fraction is refused (a broken sensor, not a glitch)
+SPIKE_MAX_FRACTION = 0.01
+
+#: unit names accepted by a units declaration, and their factor to SI (``"g"``: the model's gravity)
+UNIT_FACTORS: dict[str, float] = {
+    "rad": 1.0, "deg": math.pi / 180.0, "m": 1.0, "cm": 1e-2, "mm": 1e-3, "s": 1.0, "ms": 1e-3,
+    "rad/s": 1.0, "deg/s": math.pi / 180.0, "rad/s2": 1.0, "rad/s^2": 1.0, "deg/s2": math.pi / 180.0,
+    "deg/s^2": math.pi / 180.0, "m/s2": 1.0, "m/s^2": 1.0, "g": 9.81, "N": 1.0, "Nm": 1.0, "N.m": 1.0,
+    "1": 1.0, "": 1.0,
+}  # fmt: skip
 _PANDAS_MAJOR = int(pd.__version__.split(".")[0])
 
 
@@ -231,26 +252,142 @@ def _read_parquet(path: Path) -> pd.DataFrame:
     return coerce_numeric(df, path=where)
 
 
-def read_log(path: str | Path) -> pd.DataFrame:
+def parse_units(spec: str | Mapping[str, str] | None) -> dict[str, str]:
+    """A units declaration as ``{column or group: unit}``: ``"q=deg,base.x=mm"`` or a mapping.
+
+    A key is a column (``base.x``) or a group prefix without its dot (``q`` for every ``q.*``
+    column, ``imu.acc`` for ``imu.acc_*``); a unit is a key of :data:`UNIT_FACTORS`.
+
+    Raises:
+        InputError: a malformed item or an unknown unit.
+    """
+    from castigliano.errors import InputError
+
+    if spec is None:
+        return {}
+    if isinstance(spec, str):
+        items: dict[str, str] = {}
+        for part in (p.strip() for p in spec.split(",")):
+            if not part:
+                continue
+            key, sep, unit = part.partition("=")
+            if not sep or not key.strip():
+                raise InputError(f"a units item is column=unit (e.g. q=deg,base.x=mm), got {part!r}", parameter="units")
+            items[key.strip()] = unit.strip()
+    elif isinstance(spec, Mapping):
+        items = {str(k).strip(): str(v).strip() for k, v in spec.items()}
+    else:
+        raise InputError(f"must be 'column=unit,...' or a mapping, got {type(spec).__name__}", parameter="units")
+    for key, unit in items.items():
+        if unit not in UNIT_FACTORS:
+            raise InputError(
+                f"unknown unit {unit!r} for {key!r}; known: {', '.join(u for u in UNIT_FACTORS if u)}",
+                parameter="units",
+            )
+    return items
+
+
+def _unit_targets(key: str, columns: Sequence[str]) -> list[str]:
+    if key in columns:
+        return [key]
+    return [c for c in columns if c.startswith(key + ".") or c.startswith(key + "_")]
+
+
+def apply_units(df: pd.DataFrame, units: str | Mapping[str, str] | None, *, gravity: float = 9.81) -> pd.DataFrame:
+    """``df`` with the declared columns converted to SI (``parse_units``); the declaration is
+    recorded in ``df.attrs["units"]`` and a note in ``df.attrs["notes"]``. Only schema (numeric)
+    columns are converted; ``contact.*`` flags never are.
+
+    Raises:
+        InputError: a bad declaration, or a key that matches no column of the log.
+    """
+    from castigliano.errors import InputError
+
+    decl = parse_units(units)
+    if not decl:
+        return df
+    out = df.copy()
+    out.attrs = dict(df.attrs)
+    cols = [str(c) for c in out.columns]
+    done: dict[str, str] = dict(out.attrs.get("units", {}))
+    for key, unit in decl.items():
+        targets = [c for c in _unit_targets(key, cols) if is_numeric_column(c) and not c.startswith("contact.")]
+        if not targets:
+            raise InputError(f"the units declaration names {key!r}, which matches no numeric column of the log",
+                             parameter="units")  # fmt: skip
+        factor = gravity if unit == "g" else UNIT_FACTORS[unit]
+        for c in targets:
+            if c in done and done[c] != unit:
+                raise InputError(f"column {c!r} declared in {done[c]!r} and in {unit!r}", parameter="units")
+            if c not in done:
+                out[c] = _to_float(out[c], c, None) * factor
+                done[c] = unit
+    out.attrs["units"] = done
+    converted = sorted({u for u in done.values() if u not in ("rad", "m", "s", "rad/s", "m/s2", "m/s^2", "N", "1", "")})
+    out.attrs["notes"] = [*out.attrs.get("notes", []), f"declared units converted to SI: {_units_text(done)}"] if (
+        converted) else list(out.attrs.get("notes", []))  # fmt: skip
+    return out
+
+
+def _units_text(done: Mapping[str, str]) -> str:
+    by_unit: dict[str, list[str]] = {}
+    for c, u in done.items():
+        by_unit.setdefault(u, []).append(c)
+    return "; ".join(f"{u}: {', '.join(cs[:4])}{' ...' if len(cs) > 4 else ''}" for u, cs in by_unit.items())
+
+
+def _parquet_units(path: Path) -> dict[str, str]:
+    """Units declared in the Parquet schema's field metadata (key ``unit``)."""
+    import pyarrow.parquet as pq
+
+    out: dict[str, str] = {}
+    for f in pq.read_schema(path):
+        meta = f.metadata or {}
+        unit = meta.get(b"unit", meta.get(b"units"))
+        if unit is not None:
+            out[str(f.name).strip()] = unit.decode("utf-8", "replace").strip()
+    return out
+
+
+def read_log(path: str | Path, *, units: str | Mapping[str, str] | None = None, gravity: float = 9.81) -> pd.DataFrame:
     """Read a log table (CSV, gzipped CSV or Parquet, chosen by the file name's ending).
 
     Schema columns (``time``, ``q.*``, ``base.*``, ... see :data:`NUMERIC_PREFIXES`) come back as
     float64, other columns as read. Missing entries (empty, ``nan``, ``NA``) are NaN; whether
     they are acceptable is :func:`validate_log`'s business.
 
+    Units: a declaration ``units`` (``"q=deg,base.x=mm"``, :func:`parse_units`) and, for
+    Parquet, the field metadata ``unit`` of each column (e.g. ``unit=deg``) are converted to SI
+    on read (:func:`apply_units`, ``gravity`` for ``g``); the argument wins over the metadata.
+
     Raises:
         LogError: unreadable file, unknown extension, empty or duplicated column names,
             non-numeric value in a schema column (its row and value), no data rows.
+        InputError: a bad units declaration.
     """
     p = Path(path)
     kind = _format(p)
     if not p.is_file():
         raise LogError("no such file" if not p.exists() else "not a file", path=str(p))
+    decl = parse_units(units)  # refuse a bad declaration before reading
     df = _read_parquet(p) if kind == "parquet" else _read_csv(p, compressed=kind == "csv.gz")
     if len(df.columns) == 0:
         raise LogError("empty log: no columns", path=str(p))
     if len(df) == 0:
         raise LogError("empty log: no data rows", path=str(p))
+    if kind == "parquet":
+        try:
+            meta = {c: u for c, u in _parquet_units(p).items() if c in df.columns and c not in decl}
+        except Exception:  # pragma: no cover - the schema was read above
+            meta = {}
+        bad = {c: u for c, u in meta.items() if u not in UNIT_FACTORS}
+        if bad:
+            c, u = next(iter(bad.items()))
+            raise LogError(f"unknown unit {u!r} in the Parquet field metadata; known: "
+                           + ", ".join(k for k in UNIT_FACTORS if k), column=c, path=str(p))  # fmt: skip
+        decl = {**meta, **decl}
+    if decl:
+        df = apply_units(df, decl, gravity=gravity)
     return df
 
 
@@ -419,6 +556,10 @@ class LogInfo:
         extra_columns: columns outside the schema (carried through untouched).
         warnings: human-readable warnings.
         schema: the model's :class:`LogSchema`.
+        segments: ``(start, stop)`` row ranges between holes in time (a step longer than
+            :data:`SEGMENT_GAP_STEPS` median steps); one segment without holes.
+        spikes: isolated outliers found in used columns, ``{column: rows}``; those rows are in
+            ``gap_rows`` too (bridged like NaN, not estimated).
     """
 
     n_rows: int
@@ -432,6 +573,20 @@ class LogInfo:
     extra_columns: tuple[str, ...]
     warnings: list[str]
     schema: LogSchema = field(repr=False)
+    segments: tuple[tuple[int, int], ...] = ()
+    spikes: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        if not self.segments:
+            self.segments = ((0, self.n_rows),)
+
+    @property
+    def spike_rows(self) -> np.ndarray:
+        """``(n_rows,)`` bool, rows where some used column had an isolated outlier (bridged)."""
+        out = np.zeros(self.n_rows, dtype=bool)
+        for rows in self.spikes.values():
+            out[rows] = True
+        return out
 
     @property
     def has_velocities(self) -> bool:
@@ -491,6 +646,52 @@ def _column_values(df: pd.DataFrame, name: str) -> np.ndarray:
     if s.dtype == np.float64:
         return s.to_numpy()
     return _to_float(s, name, None)
+
+
+def segments_of(time: np.ndarray, step: float) -> tuple[tuple[int, int], ...]:
+    """``(start, stop)`` row ranges of ``time`` between steps longer than
+    :data:`SEGMENT_GAP_STEPS` ``step`` (a hole in time: the filters restart after it)."""
+    cuts = np.flatnonzero(np.diff(time) > SEGMENT_GAP_STEPS * step) + 1
+    bounds = [0, *cuts.tolist(), time.size]
+    return tuple((int(a), int(b)) for a, b in itertools.pairwise(bounds))
+
+
+#: the column groups checked for spikes (positions and their measured derivatives; the IMU's impact
+#: peaks and the 0/1 contact flags are signals, not outliers)
+SPIKE_PREFIXES = ("q.", "qd.", "qdd.", "motor.", "base.")
+
+
+def outlier_rows(x: np.ndarray, *, half_window: int = SPIKE_HALF_WINDOW, sigmas: float = SPIKE_SIGMAS,
+                 range_floor: float = SPIKE_RANGE_FLOOR) -> np.ndarray:  # fmt: skip
+    """Hampel outliers of ``x`` (1-D, NaN allowed: not flagged): ``(S,)`` bool.
+
+    ``m_i`` the median and ``s_i = 1.4826 MAD`` of the ``2 h + 1`` samples centred on ``i``
+    (reflected at the ends); ``i`` is an outlier when ``|x_i - m_i| > sigmas * s_i + floor``,
+    ``floor = range_floor * (P99 - P1)`` of the column, at least ``1e-3`` (the robust range is
+    what a genuine motion moves; the absolute floor keeps quantised, nearly constant columns,
+    whose local MAD is 0, from flagging one encoder count), and at least
+    :data:`SPIKE_STEP_FACTOR` times the median ``|x_{j+1} - x_j|`` over the window (a motion
+    sampled coarsely, e.g. 2 Hz at 10 Hz, turns by more than its steps' MAD at a peak)."""
+    S = x.size
+    out = np.zeros(S, dtype=bool)
+    finite = np.isfinite(x)
+    if S < 2 * half_window + 1 or finite.sum() < 2 * half_window + 1:
+        return out
+    y = x.copy()
+    if not finite.all():
+        good = np.flatnonzero(finite)
+        y[~finite] = np.interp(np.flatnonzero(~finite), good, x[good])
+    pad = np.concatenate([y[half_window:0:-1], y, y[-2 : -half_window - 2 : -1]])
+    win = np.lib.stride_tricks.sliding_window_view(pad, 2 * half_window + 1)
+    med = np.median(win, axis=1)
+    mad = 1.4826 * np.median(np.abs(win - med[:, None]), axis=1)
+    lo, hi = np.percentile(y, [1.0, 99.0])
+    floor = max(range_floor * (hi - lo), 1e-3)
+    # a coarsely sampled motion moves much between samples: the local median step sets a floor too
+    dpad = np.abs(np.diff(pad))
+    step = np.median(np.lib.stride_tricks.sliding_window_view(dpad, 2 * half_window), axis=1)[: y.size]
+    out = finite & (np.abs(y - med) > sigmas * mad + np.maximum(floor, SPIKE_STEP_FACTOR * step))
+    return out
 
 
 def validate_log(df: pd.DataFrame, model: RobotModel, *, max_nan_gap: int = DEFAULT_MAX_NAN_GAP) -> LogInfo:
@@ -582,7 +783,15 @@ def validate_log(df: pd.DataFrame, model: RobotModel, *, max_nan_gap: int = DEFA
             f"(is it in milliseconds?); castigliano needs at least {MIN_RATE:g} Hz",
             column="time",
         )
-    dev = np.abs(dt - step) > _IRREGULAR * step
+    segments = segments_of(t, step)
+    if len(segments) > 1:
+        holes = ", ".join(f"{float(t[a - 1])!r}-{float(t[a])!r} s (before row {a})" for a, _ in segments[1:4])
+        more = f" and {len(segments) - 4} more" if len(segments) > 4 else ""
+        warn.append(
+            f"{len(segments) - 1} hole(s) in time longer than {SEGMENT_GAP_STEPS:g} median steps: {holes}{more}; "
+            f"the log is processed as {len(segments)} segments (filters restart, edge rows flagged)"
+        )
+    dev = (np.abs(dt - step) > _IRREGULAR * step) & (dt <= SEGMENT_GAP_STEPS * step)
     irregular = bool(dev.any())
     if irregular:
         first = int(np.flatnonzero(dev)[0])
@@ -622,6 +831,13 @@ def validate_log(df: pd.DataFrame, model: RobotModel, *, max_nan_gap: int = DEFA
             )
         gaps.extend((c, int(s), int(k)) for s, k in zip(starts, lengths))
         gap_rows |= nan
+    spikes = _find_spikes(values, segments, max_nan_gap)
+    for c, rows in spikes.items():
+        gap_rows[rows] = True
+        warn.append(
+            f"column {c!r}: {rows.size} isolated outlier(s) (first: row {int(rows[0])}, "
+            f"value {values[c][rows[0]]:.6g}) bridged like a NaN gap and not estimated"
+        )
     if gaps:
         warn.append(
             f"{int(gap_rows.sum())} row(s) with short NaN gaps (first: column {gaps[0][0]!r}, "
@@ -633,6 +849,9 @@ def validate_log(df: pd.DataFrame, model: RobotModel, *, max_nan_gap: int = DEFA
         if c not in present:
             continue
         x = values[c] if c in values else _column_values(df, c)
+        if c in spikes:  # isolated outliers are bridged, not read as the column's unit
+            x = x.copy()
+            x[spikes[c]] = np.nan
         if not np.isfinite(x).any():
             continue
         amax = float(np.nanmax(np.abs(x)))
@@ -679,7 +898,48 @@ def validate_log(df: pd.DataFrame, model: RobotModel, *, max_nan_gap: int = DEFA
         extra_columns=extra,
         warnings=warn,
         schema=schema,
+        segments=segments,
+        spikes=spikes,
     )
+
+
+def _find_spikes(
+    values: Mapping[str, np.ndarray], segments: Sequence[tuple[int, int]], max_nan_gap: int
+) -> dict[str, np.ndarray]:
+    """Isolated outliers per used column (:func:`outlier_rows` per segment). A run of more than
+    ``max_nan_gap`` outlier rows, or outliers in more than :data:`SPIKE_MAX_FRACTION` of the rows,
+    is a broken column: LogError naming the column and the rows."""
+    out: dict[str, np.ndarray] = {}
+    quat = SPATIAL_POSE[3:]
+    flip = None
+    if all(c in values for c in quat):  # q and -q are one rotation: make the signs continuous first
+        qv = np.nan_to_num(np.stack([values[c] for c in quat], axis=1))
+        flip = np.cumsum(np.concatenate(([False], np.einsum("ij,ij->i", qv[1:], qv[:-1]) < 0))) % 2 == 1
+    for c, x in values.items():
+        if not c.startswith(SPIKE_PREFIXES):
+            continue
+        if flip is not None and c in quat:
+            x = np.where(flip, -x, x)
+        bad = np.zeros(x.size, dtype=bool)
+        for a, b in segments:
+            bad[a:b] = outlier_rows(x[a:b])
+        if not bad.any():
+            continue
+        starts, lengths = _runs(bad)
+        n_bad = int(bad.sum())
+        if n_bad > max(1.0, SPIKE_MAX_FRACTION * x.size) or (lengths > max_nan_gap).any():
+            shown = ", ".join(_span(int(s), int(k)) for s, k in zip(starts[:5], lengths[:5]))
+            more = f" and {starts.size - 5} more runs" if starts.size > 5 else ""
+            raise LogError(
+                f"{n_bad} of {x.size} rows are outliers (Hampel, {SPIKE_SIGMAS:g} robust sigmas over "
+                f"{2 * SPIKE_HALF_WINDOW + 1} samples): {shown}{more}; more than isolated glitches "
+                f"(runs of at most {max_nan_gap} rows, at most {SPIKE_MAX_FRACTION:.0%} of the rows) is a broken "
+                "sensor or a wrong unit",
+                column=c,
+                row=int(starts[0]),
+            )
+        out[c] = np.flatnonzero(bad)
+    return out
 
 
 def _check_imu(values: Mapping[str, np.ndarray], schema: LogSchema, rate: float, gravity: float) -> None:
@@ -739,13 +999,19 @@ def column(df: pd.DataFrame, name: str) -> np.ndarray:
 __all__ = [
     "DEFAULT_MAX_NAN_GAP",
     "NUMERIC_PREFIXES",
+    "SEGMENT_GAP_STEPS",
     "SUPPORTED_EXTENSIONS",
+    "UNIT_FACTORS",
     "LogInfo",
     "LogSchema",
+    "apply_units",
     "coerce_numeric",
     "column",
     "is_numeric_column",
+    "outlier_rows",
+    "parse_units",
     "read_log",
+    "segments_of",
     "validate_log",
     "write_table",
 ]

@@ -164,7 +164,9 @@ class RowFlag(IntFlag):
 
     FILLED = 1  #: a used column had a (short) NaN gap here, bridged by interpolation: not estimated
     NO_CONTACT = 2  #: no contact: nothing to estimate
-    EDGE = 4  #: within 1/cutoff s (or half a Savitzky–Golay window) of the log's ends: edge effects
+    EDGE = 4  #: within 1/cutoff s (or half a Savitzky–Golay window) of the log's or a segment's ends: edge effects
+    SPIKE = 8  #: an isolated outlier in a used column, bridged like a NaN gap (FILLED too): not estimated
+    SHORT_SEGMENT = 16  #: in a segment between holes in time too short to differentiate: not estimated
 
 
 @dataclass
@@ -813,6 +815,107 @@ def _check_gyro_gain(w_gyro: FloatArray, w_diff: FloatArray, base: str) -> None:
             )
 
 
+# -- unit consistency -------------------------------------------------------------------------------
+
+#: a measured column whose least-squares gain on the same quantity derived from other columns lies
+#: outside ``[1 / UNIT_GAIN_LIMIT, UNIT_GAIN_LIMIT]`` (or is negative) is in the wrong unit or sign:
+#: deg for rad gives 57.3, mm for m 1000 (docs/log-format.md, "Units")
+UNIT_GAIN_LIMIT = 5.0
+
+
+def unit_gain(measured: FloatArray, reference: FloatArray) -> float:
+    """Least-squares gain ``g`` of ``measured ~ g reference`` (1-D, finite rows)."""
+    ok = np.isfinite(measured) & np.isfinite(reference)
+    d, x = reference[ok], measured[ok]
+    return float(d @ x / (d @ d))
+
+
+def _check_unit_gain(
+    measured: FloatArray,
+    reference: FloatArray,
+    names: list[str],
+    what: str,
+    min_rms: float,
+    unit: str = "rad",
+    *,
+    min_corr: float = 0.0,
+) -> None:
+    """Refuse a column ``measured[:, k]`` whose :func:`unit_gain` on ``reference[:, k]`` is off
+    by more than :data:`UNIT_GAIN_LIMIT`, where the reference moves enough to tell (rms above
+    ``min_rms``: a standing log cannot tell deg/s from rad/s this way). ``min_corr > 0``: only a
+    gain too large, and only when the two correlate by at least ``min_corr`` (a wrong unit of a
+    consistent signal, not a log whose kinematics disagree)."""
+    for k, name in enumerate(names):
+        ref = reference[:, k]
+        if not np.isfinite(ref).any() or np.sqrt(np.nanmean(ref**2)) < min_rms:
+            continue
+        gain = unit_gain(measured[:, k], ref)
+        if min_corr > 0:
+            ok = np.isfinite(measured[:, k]) & np.isfinite(ref)
+            x, d = measured[ok, k], ref[ok]
+            corr = float(x @ d / np.sqrt((x @ x) * (d @ d))) if (x @ x) > 0 else 0.0
+            if gain <= UNIT_GAIN_LIMIT or corr < min_corr:
+                continue
+        if not (1.0 / UNIT_GAIN_LIMIT <= gain <= UNIT_GAIN_LIMIT):
+            hint = {"rad": "in degrees? multiply by pi/180 (or declare the unit, --units)",
+                    "m": "in millimetres? multiply by 1e-3 (or declare the unit, --units)"}[unit]  # fmt: skip
+            why = hint if gain > UNIT_GAIN_LIMIT else "sign flipped, wrong column, or a wrong unit?"
+            raise LogError(f"is {gain:.4g} times {what}: {why}", column=name)
+
+
+def _check_stance_consistency(model: RobotModel, J: FloatArray, pitch: FloatArray, C: np.ndarray,
+                              base_xz: FloatArray | None) -> None:  # fmt: skip
+    """Units of the planar base columns from the stance foot, which holds still on the ground:
+    while the lowest foot in contact stays the same, ``pitch + phi_foot(q)`` and
+    ``base + R(pitch) r_foot(q)`` stay constant, so the changes of ``base.pitch`` (``base.x``,
+    ``base.z``) must follow ``-phi`` (``-R r``) with gain ~1 (deg: 57.3, mm: 1000). Needs soles
+    for the pitch (a point foot turns). Without motion (rms below 5 mrad, 2 mm) it cannot tell;
+    the ground under the lowest foot must then lie within 10 leg lengths of ``z = 0``."""
+    from castigliano.odometry import feet_in_base
+
+    S = J.shape[0]
+    if S < 3 or not C.any():
+        return
+    step = max(1, S // 4000)  # kinematics on at most ~4000 rows
+    rows = np.arange(0, S, step)
+    feet = feet_in_base(model, J[rows])
+    Cr = C[rows]
+    world = feet.in_world_axes(pitch[rows])  # (n, k, 2)
+    z = np.where(Cr, world[..., 1], np.inf)
+    low = np.argmin(z, axis=1)
+    has = Cr.any(axis=1)
+    # runs of the same lowest foot in contact: deviations from each run's mean
+    run_id = np.cumsum(np.concatenate(([True], (low[1:] != low[:-1]) | (has[1:] != has[:-1]))))
+
+    def centred(x: FloatArray) -> FloatArray:
+        sums = np.bincount(run_id, weights=x, minlength=run_id.max() + 1)
+        counts = np.bincount(run_id, minlength=run_id.max() + 1)
+        return (x - (sums / np.maximum(counts, 1))[run_id])[has]
+
+    i = np.arange(rows.size)
+    if all(c.sole is not None for c in model.contacts):
+        phi = centred(feet.pitch[i, low])
+        if np.sqrt(np.mean(phi**2)) > 5e-3:
+            _check_unit_gain(centred(pitch[rows])[:, None], -phi[:, None], ["base.pitch"],
+                             "the pitch change the stance foot's kinematics imply", 0.0, min_corr=0.8)  # fmt: skip
+    if base_xz is None:
+        return
+    r = world[i, low]  # (n, 2) base to stance foot, world axes
+    for k, name in enumerate(("base.x", "base.z")):
+        ref = -centred(r[:, k])
+        if np.sqrt(np.mean(ref**2)) > 2e-3:
+            _check_unit_gain(centred(base_xz[rows, k])[:, None], ref[:, None], [name],
+                             "the base motion the stance foot's kinematics imply", 0.0, unit="m", min_corr=0.8)  # fmt: skip
+    leg = float(np.median(np.linalg.norm(r[has], axis=1)))
+    ground = float(np.median((base_xz[rows, 1] + r[:, 1])[has]))
+    if leg > 0 and abs(ground) > 10.0 * leg:
+        raise LogError(
+            f"puts the ground under the stance foot at z = {ground:.4g} m, {abs(ground) / leg:.3g} leg lengths from 0: "
+            "in millimetres? multiply by 1e-3 (or declare the unit, --units base.z=mm)",
+            column="base.z",
+        )
+
+
 # -- prepare -------------------------------------------------------------------------------------
 
 
@@ -854,6 +957,11 @@ def prepare(
 ) -> Signals:
     """States, contacts and row validity for every row of a log (``docs/signals.md``).
 
+    A log with holes in time (``LogInfo.segments``) is processed segment by segment: every
+    filter, derivative and the odometry restart after a hole, each segment's end rows are
+    ``EDGE``, and a segment too short to differentiate is ``SHORT_SEGMENT`` (not estimated).
+    Isolated outliers (``LogInfo.spikes``) are bridged like NaN gaps (``SPIKE | FILLED``).
+
     Args:
         df: the log table (:func:`castigliano.io.read_log`).
         model: its robot model.
@@ -879,6 +987,114 @@ def prepare(
         info = validate_log(df, model, max_nan_gap=opts.max_nan_gap)
     elif info.n_rows != len(df) or info.schema.base != model.base:
         raise InputError("info does not describe this log and model (call validate_log on it)", parameter="info")
+    if info.spikes:  # isolated outliers: bridged like NaN gaps
+        df = df.copy()
+        for c, rows in info.spikes.items():
+            x = column(df, c).copy()
+            x[rows] = np.nan
+            df[c] = x
+    if len(info.segments) > 1:
+        return _prepare_segments(df, model, opts, info, unencoded_positions, anchors)
+    sig = _prepare_one(df, model, opts, info, unencoded_positions, anchors)
+    if info.spikes:
+        sig.flags[info.spike_rows] |= np.uint8(RowFlag.SPIKE)
+    return sig
+
+
+def _sub_info(info: LogInfo, a: int, b: int) -> LogInfo:
+    """The :class:`LogInfo` of rows ``a:b`` of a log without holes in time."""
+    gaps = [(c, s - a, k) for c, s, k in info.gaps if a <= s < b]
+    return replace(info, n_rows=b - a, gaps=gaps, gap_rows=info.gap_rows[a:b].copy(), warnings=[],
+                   segments=((0, b - a),), spikes={})  # fmt: skip
+
+
+def _prepare_segments(
+    df: pd.DataFrame,
+    model: RobotModel,
+    opts: SignalOptions,
+    info: LogInfo,
+    unencoded_positions: FloatArray | None,
+    anchors: Anchors | None,
+) -> Signals:
+    """:func:`prepare` of each segment between holes in time, put back together (nothing is
+    filtered, differentiated or anchored across a hole). Anchors are concatenated per segment
+    (a handover row ``h`` of segment ``[a, b)`` is stored as ``a + h``)."""
+    S = info.n_rows
+    need = max(opts.sg_polyorder + 2, 2 * (sg_window(info.rate, opts.sg_window_s, opts.sg_polyorder) // 2) + 1)
+    if unencoded_positions is not None:
+        unencoded_positions = _as_float(unencoded_positions, "unencoded_positions")
+        if unencoded_positions.ndim != 2 or unencoded_positions.shape[0] != S:
+            raise InputError(f"must have {S} rows, got shape {unencoded_positions.shape}",
+                             parameter="unencoded_positions")  # fmt: skip
+    t = column(df, "time")
+    parts: list[tuple[int, int, Signals | None]] = []
+    for a, b in info.segments:
+        if b - a < need:
+            parts.append((a, b, None))
+            continue
+        sub = df.iloc[a:b].reset_index(drop=True)
+        sub.attrs = {}
+        sub_anchors = None
+        if anchors is not None:
+            inside = (anchors.handover_rows > a) & (anchors.handover_rows < b)
+            sub_anchors = Anchors(anchors.anchor[a:b].copy(), anchors.handover_rows[inside] - a,
+                                  anchors.reference_rows[inside] - a)  # fmt: skip
+        qu = None if unencoded_positions is None else unencoded_positions[a:b]
+        parts.append((a, b, _prepare_one(sub, model, opts, _sub_info(info, a, b), qu, sub_anchors)))
+    done = [p for _, _, p in parts if p is not None]
+    if not done:
+        raise LogError(
+            f"every segment between the holes in time is shorter than {need} rows: nothing can be differentiated",
+            column="time",
+        )
+    ref = done[0]
+    Q = np.full((S, model.nq), np.nan)
+    QD = np.full((S, model.nv), np.nan)
+    QDD = np.full((S, model.nv), np.nan)
+    C = np.zeros((S, len(model.contacts)), dtype=bool)
+    flags = np.zeros(S, dtype=np.uint8)
+    valid = np.zeros(S, dtype=bool)
+    measured = None if ref.measured_deflection is None else np.full((S, ref.measured_deflection.shape[1]), np.nan)
+    anchor = np.zeros(S, dtype=np.int64)
+    hand: list[np.ndarray] = []
+    refs: list[np.ndarray] = []
+    notes = list(info.warnings)
+    short = 0
+    for a, b, p in parts:
+        if p is None:
+            flags[a:b] = np.uint8(RowFlag.SHORT_SEGMENT | RowFlag.EDGE)
+            short += b - a
+            continue
+        Q[a:b], QD[a:b], QDD[a:b], C[a:b] = p.Q, p.QD, p.QDD, p.contacts
+        flags[a:b], valid[a:b] = p.flags, p.valid
+        if measured is not None and p.measured_deflection is not None:
+            measured[a:b] = p.measured_deflection
+        if p.anchors is not None:
+            anchor[a:b] = p.anchors.anchor
+            hand.append(p.anchors.handover_rows + a)
+            refs.append(p.anchors.reference_rows + a)
+        notes += [n for n in p.notes if n not in notes]
+    if short:
+        notes.append(f"{short} row(s) in segments shorter than {need} rows between holes in time: not estimated")
+    if info.spikes:
+        flags[info.spike_rows] |= np.uint8(RowFlag.SPIKE)
+    anchors_out = None
+    if ref.anchors is not None:
+        cat = (lambda xs: np.concatenate(xs) if xs else np.empty(0, dtype=np.int64))  # noqa: E731
+        anchors_out = Anchors(anchor, cat(hand), cat(refs))
+    return Signals(t.copy(), Q, QD, QDD, C, valid, flags, ref.rate, dict(ref.sources), notes, info, anchors_out,
+                   measured)  # fmt: skip
+
+
+def _prepare_one(
+    df: pd.DataFrame,
+    model: RobotModel,
+    opts: SignalOptions,
+    info: LogInfo,
+    unencoded_positions: FloatArray | None,
+    anchors: Anchors | None,
+) -> Signals:
+    """:func:`prepare` of a log (or segment) without holes in time."""
     schema = info.schema
     S = info.n_rows
     need = opts.sg_polyorder + 2
@@ -944,6 +1160,7 @@ def prepare(
         sources["velocities"] = "measured"
         vel = np.stack([_filled(df, f"qd.{j}", t) for j in schema.encoder_joints], axis=1)
         enc = [schema.joints.index(j) for j in schema.encoder_joints]
+        _check_unit_gain(vel, JD[:, enc], [f"qd.{j}" for j in schema.encoder_joints], "the derivative of q", 0.05)
         JD[:, enc] = filtered(vel) if opts.filter_measured else vel
         if not info.has_accelerations:
             JDD[:, enc] = differentiate(_smooth(vel, rate, opts), order=1, **diff)
@@ -953,6 +1170,7 @@ def prepare(
         sources["accelerations"] = "measured"
         acc = np.stack([_filled(df, f"qdd.{j}", t) for j in schema.encoder_joints], axis=1)
         enc = [schema.joints.index(j) for j in schema.encoder_joints]
+        _check_unit_gain(acc, JDD[:, enc], [f"qdd.{j}" for j in schema.encoder_joints], "the 2nd derivative of q", 0.5)
         JDD[:, enc] = filtered(acc) if opts.filter_measured else acc
     else:
         sources["accelerations"] = "differentiated"
@@ -981,6 +1199,11 @@ def prepare(
             hysteresis_m=opts.contact_hysteresis_m,
             min_duration_s=opts.contact_min_duration_s,
         )
+
+    if model.base == "planar":
+        xz_log = (np.stack([_filled(df, "base.x", t), _filled(df, "base.z", t)], axis=1)
+                  if info.has_base_position else None)  # fmt: skip
+        _check_stance_consistency(model, J, base_pose[:, 2], C, None if xz_log is None else _smooth(xz_log, rate, opts))
 
     if smoother and model.base == "planar":
         base_pose[:, 2] = pitch  # the raw pitch: smoothed once, with its derivatives, below
