@@ -119,3 +119,87 @@ def test_a_quoted_boolean_in_a_model_file_is_refused(tmp_path) -> None:  # type:
     with pytest.raises(cg.ModelError) as exc:
         cg.load_model(path)
     assert "encoder" in str(exc.value.parameter) and "no quotes" in str(exc.value)
+
+
+# -- issue 8: segments, spikes, units, leftovers ------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def weight_shift(model: cg.RobotModel):  # type: ignore[no-untyped-def]
+    from castigliano.reliability import base_log
+
+    return base_log(model)
+
+
+def test_a_hole_in_time_splits_the_log(model: cg.RobotModel, weight_shift) -> None:  # type: ignore[no-untyped-def]
+    from castigliano.pipeline import estimate_log
+    from castigliano.signals import RowFlag
+
+    whole = estimate_log(weight_shift, model, "energy").table
+    cut = weight_shift.drop(index=range(200, 230)).reset_index(drop=True)
+    run = estimate_log(cut, model, "energy")
+    assert run.signals.info.segments == ((0, 200), (200, 370))
+    flags = run.table["signal_flags"].to_numpy()
+    assert flags[199] & RowFlag.EDGE and flags[200] & RowFlag.EDGE and len(run.table) == len(cut)
+    # far from the cut each segment gives what the whole log gives (nothing bridged across)
+    a = whole["energy.left.Fz"].to_numpy()[:100]
+    b = run.table["energy.left.Fz"].to_numpy()[:100]
+    assert np.abs(a - b)[~(flags[:100] & RowFlag.EDGE).astype(bool)].max() < 1e-6 * model.weight
+
+
+def test_an_isolated_spike_is_bridged_and_a_broken_column_refused(model: cg.RobotModel, weight_shift) -> None:  # type: ignore[no-untyped-def]
+    from castigliano.pipeline import estimate_log
+
+    df = weight_shift.copy()
+    df.loc[150, "q.left_knee"] = 1e12
+    run = estimate_log(df, model, "energy")
+    assert not run.table["energy.ok"][150] and run.table["energy.ok"].drop(index=150).all()
+    assert run.signals.info.spikes["q.left_knee"].tolist() == [150]
+    df.loc[100:300:10, "q.left_knee"] = 5.0  # 21 glitches: 5 % of the rows
+    with pytest.raises(cg.LogError, match="outliers") as exc:
+        estimate_log(df, model, "energy")
+    assert exc.value.column == "q.left_knee"
+
+
+def test_units_are_checked_and_declared(model: cg.RobotModel, weight_shift, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from castigliano.io import read_log
+    from castigliano.pipeline import estimate_log
+
+    deg = weight_shift.copy()
+    deg["base.pitch"] = np.degrees(deg["base.pitch"])  # 1.7-4 "rad": range cannot tell
+    with pytest.raises(cg.LogError, match="degrees") as exc:
+        estimate_log(deg, model, "energy")
+    assert exc.value.column == "base.pitch"
+    mm = weight_shift.copy()
+    mm["base.x"] *= 1000.0
+    with pytest.raises(cg.LogError, match="millimetres"):
+        estimate_log(mm, model, "energy")
+    table = pa.Table.from_pandas(deg, preserve_index=False)
+    i = table.schema.get_field_index("base.pitch")
+    table = table.set_column(i, table.schema.field(i).with_metadata({"unit": "deg"}), table.column(i))
+    pq.write_table(table, tmp_path / "deg.parquet")
+    back = read_log(tmp_path / "deg.parquet")
+    assert np.allclose(back["base.pitch"], weight_shift["base.pitch"])
+    assert np.allclose(read_log(tmp_path / "deg.parquet", units="base.pitch=rad")["base.pitch"], deg["base.pitch"])
+    with pytest.raises(cg.InputError, match="unknown unit"):
+        read_log(tmp_path / "deg.parquet", units="q=furlong")
+
+
+def test_estimate_table_is_not_suggested_as_a_log(model: cg.RobotModel, weight_shift) -> None:  # type: ignore[no-untyped-def]
+    from castigliano.io import validate_log
+    from castigliano.pipeline import estimate_log
+
+    table = estimate_log(weight_shift, model, "energy").table
+    with pytest.raises(cg.LogError, match="estimate table") as exc:
+        validate_log(table, model)
+    assert "energy.tau.left_hip" not in str(exc.value)
+
+
+def test_cop_beyond_the_margin_is_an_error(model: cg.RobotModel, state) -> None:  # type: ignore[no-untyped-def]
+    q, qd, qdd = state
+    est = cg.EnergyEstimator(model).estimate(q, qd, qdd, contacts=["left", "right"])
+    assert est.ok and not est.status & cg.Status.COP_BEYOND_MARGIN
+    assert cg.Status.COP_BEYOND_MARGIN & cg.Status.failures() and not cg.Status.COP_OUTSIDE_SOLE & cg.Status.failures()

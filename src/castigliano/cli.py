@@ -103,6 +103,12 @@ def estimate(
     ),
     cutoff: float | None = typer.Option(None, help="low-pass cutoff of the encoder signals [Hz] (default: see docs)"),
     force: bool = typer.Option(False, "--force", help="allow the output to overwrite the input log"),
+    units: str | None = typer.Option(
+        None,
+        "--units",
+        help="units of log columns not in SI, converted on read, e.g. q=deg,base.x=mm,qd=deg/s "
+        "(a column or a group; Parquet field metadata unit=... works too; docs/log-format.md)",
+    ),
     odometry: bool = typer.Option(
         True,
         "--odometry/--no-odometry",
@@ -123,7 +129,7 @@ def estimate(
     if not force and output.exists() and log.exists() and output.resolve() == log.resolve():
         raise LogError("the output is the input log: it would be overwritten (pass --force to allow)", path=str(output))
     m = load_model(model)
-    df = read_log(log)
+    df = read_log(log, units=units, gravity=m.gravity)
     meths = parse_methods(method)
     opts = SignalOptions() if cutoff is None else SignalOptions(cutoff_hz=cutoff)
     if cutoff is not None and "time" in df.columns and len(df) > 1:

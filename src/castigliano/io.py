@@ -54,6 +54,9 @@ SPIKE_STEP_FACTOR = 5.0
 #: a column with more outlier rows than this fraction is refused (a broken sensor, not a glitch)
 SPIKE_MAX_FRACTION = 0.01
 
+#: first name parts of the columns an estimate table adds (they are never suggested as a log column)
+ESTIMATE_PREFIXES = ("energy", "energy_linear", "energy_exact", "pinv", "fused", "nlp")
+
 #: unit names accepted by a units declaration, and their factor to SI (``"g"``: the model's gravity)
 UNIT_FACTORS: dict[str, float] = {
     "rad": 1.0, "deg": math.pi / 180.0, "m": 1.0, "cm": 1e-2, "mm": 1e-3, "s": 1.0, "ms": 1e-3,
@@ -721,16 +724,24 @@ def validate_log(df: pd.DataFrame, model: RobotModel, *, max_nan_gap: int = DEFA
 
     missing = [c for c in schema.required if c not in present]
     if missing:
-        candidates = [c for c in columns if c not in schema.known_columns]
+        outputs = [c for c in columns if c == "signal_flags" or c.split(".", 1)[0] in ESTIMATE_PREFIXES]
+        candidates = [c for c in columns if c not in schema.known_columns and c not in outputs]
         parts = []
         for m in missing:
             tail = m.split(".", 1)[-1]
             close = [c for c in candidates if c == tail or c.endswith("." + tail)]
             close = close or difflib.get_close_matches(m, candidates, n=1, cutoff=0.7)
             parts.append(f"{m} (close match in the log: {close[0]!r})" if close else m)
+        table = (
+            "; this looks like an estimate table written by `castigliano estimate` (its columns "
+            f"{', '.join(outputs[:2])}, ...), not a log"
+            if outputs
+            else ""
+        )
         raise LogError(
             f"missing required column(s) for model {model.name!r} ({len(missing)} of {len(schema.required)}): "
-            + ", ".join(parts),
+            + ", ".join(parts)
+            + table,
             column=missing[0],
         )
     n = len(df)

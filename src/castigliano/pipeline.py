@@ -114,7 +114,7 @@ def estimate_table(
             res = est.estimate_batch(
                 signals.Q[idx], signals.QD[idx], signals.QDD[idx], contacts=signals.contacts[idx], progress=cb, **extra
             )
-        cols.update(_method_columns(model, m, res, idx, S))
+        cols.update(_method_columns(model, m, res, idx, S, signals.quasi_static))
         if res is not None and point is None:
             point = np.full((S, len(model.contacts), 3), np.nan)
             point[idx] = res.contact_point
@@ -172,7 +172,15 @@ def scored_rows(table: pd.DataFrame) -> np.ndarray:
     return keep
 
 
-def _method_columns(model: RobotModel, m: str, res: Estimate | None, idx: np.ndarray, S: int) -> dict[str, Any]:
+#: in a quasi-static row (:attr:`Signals.quasi_static`) the contacts' total vertical force must be the
+#: weight within this fraction, else WEIGHT_MISMATCH (an error): measured qd/qdd or IMU columns that
+#: disagree with the positions (a unit, a bias), or a wrong mass
+WEIGHT_TOLERANCE = 0.10
+
+
+def _method_columns(
+    model: RobotModel, m: str, res: Estimate | None, idx: np.ndarray, S: int, quasi_static: np.ndarray | None = None
+) -> dict[str, Any]:
     def full(values: np.ndarray | None) -> np.ndarray:
         out = np.full(S, np.nan)
         if values is not None:
@@ -205,6 +213,12 @@ def _method_columns(model: RobotModel, m: str, res: Estimate | None, idx: np.nda
     if res is not None:
         status[idx] = res.status
         ok[idx] = res.ok
+        if quasi_static is not None:  # the weight check (docs/design.md §3, WEIGHT_MISMATCH)
+            fz = sum(cols[f"{m}.{c}.Fz"] for c in model.contact_names)
+            off = quasi_static & (np.abs(fz - model.weight) > WEIGHT_TOLERANCE * model.weight)
+            off &= (status & int(Status.NO_CONTACT | Status.BAD_INPUT)) == 0
+            status[off] |= int(Status.WEIGHT_MISMATCH)
+            ok[off] = False
     cols[f"{m}.status"] = status
     cols[f"{m}.ok"] = ok
     return cols

@@ -34,12 +34,15 @@ class Status(IntFlag):
     BAD_INPUT = F.BAD_INPUT  #: the dynamics terms were not finite: no estimate (NaN)
     MEASUREMENT_MISMATCH = F.MEASUREMENT_MISMATCH  #: fused: measured deflections disagree with the model (chi2)
     IMPLAUSIBLE_WRENCH = F.IMPLAUSIBLE_WRENCH  #: a contact force above 20 body weights (or not finite)
+    COP_BEYOND_MARGIN = F.COP_BEYOND_MARGIN  #: a centre of pressure outside its sole by more than 10 % of its size
+    WEIGHT_MISMATCH = F.WEIGHT_MISMATCH  #: a quasi-static row whose total vertical force is not the weight
 
     @classmethod
     def failures(cls) -> Status:
         """Flags that mean the numbers should not be trusted (``ok`` is false): the solve failed, the
         input was bad, or the result is not physical — a deflection outside its law's declared range,
-        a contact pulling on the ground, a contact force above 20 body weights."""
+        a contact pulling on the ground, a contact force above 20 body weights, a centre of pressure
+        beyond the sole's margin, a quasi-static row that does not carry the weight."""
         return (
             cls.BASE_UNBALANCED
             | cls.MAX_ITER
@@ -48,6 +51,8 @@ class Status(IntFlag):
             | cls.OUT_OF_RANGE
             | cls.TENSILE_CONTACT
             | cls.IMPLAUSIBLE_WRENCH
+            | cls.COP_BEYOND_MARGIN
+            | cls.WEIGHT_MISMATCH
         )
 
     @classmethod

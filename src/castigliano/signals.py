@@ -194,6 +194,10 @@ class Signals:
             ``motor.<joint>`` columns, low-passed like the positions, in ``model.element_names``
             order, NaN for elements without a motor column (``None``: the log has none). The
             fused estimator's measurements.
+        quasi_static: ``(S,)`` bool, rows whose motion, differentiated from the positions alone
+            (not the ``qd``/``qdd``/IMU columns), is slow: every velocity below
+            :data:`QUASI_STATIC_SPEED` and acceleration below :data:`QUASI_STATIC_ACCELERATION`
+            (the pipeline's weight check, ``Status.WEIGHT_MISMATCH``).
     """
 
     time: FloatArray
@@ -209,6 +213,7 @@ class Signals:
     info: LogInfo | None = field(default=None, repr=False)
     anchors: Anchors | None = field(default=None, repr=False)
     measured_deflection: FloatArray | None = field(default=None, repr=False)
+    quasi_static: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def n_samples(self) -> int:
@@ -815,6 +820,17 @@ def _check_gyro_gain(w_gyro: FloatArray, w_diff: FloatArray, base: str) -> None:
             )
 
 
+#: quasi-static rows (:attr:`Signals.quasi_static`): every joint and base velocity below this
+#: [rad/s, m/s] and acceleration below the next [rad/s^2, m/s^2], from the positions alone; then the
+#: centre of mass accelerates by well under 5 % of g and the contacts carry the weight within 10 %
+QUASI_STATIC_SPEED = 0.05
+QUASI_STATIC_ACCELERATION = 0.2
+
+
+def _slow(v: FloatArray, a: FloatArray) -> np.ndarray:
+    return (np.abs(v) < QUASI_STATIC_SPEED).all(axis=1) & (np.abs(a) < QUASI_STATIC_ACCELERATION).all(axis=1)
+
+
 # -- unit consistency -------------------------------------------------------------------------------
 
 #: a measured column whose least-squares gain on the same quantity derived from other columns lies
@@ -904,8 +920,9 @@ def _check_stance_consistency(model: RobotModel, J: FloatArray, pitch: FloatArra
     for k, name in enumerate(("base.x", "base.z")):
         ref = -centred(r[:, k])
         if np.sqrt(np.mean(ref**2)) > 2e-3:
-            _check_unit_gain(centred(base_xz[rows, k])[:, None], ref[:, None], [name],
-                             "the base motion the stance foot's kinematics imply", 0.0, unit="m", min_corr=0.8)  # fmt: skip
+            what = "the base motion the stance foot's kinematics imply"
+            _check_unit_gain(centred(base_xz[rows, k])[:, None], ref[:, None], [name], what, 0.0, unit="m",
+                             min_corr=0.8)  # fmt: skip
     leg = float(np.median(np.linalg.norm(r[has], axis=1)))
     ground = float(np.median((base_xz[rows, 1] + r[:, 1])[has]))
     if leg > 0 and abs(ground) > 10.0 * leg:
@@ -1055,6 +1072,7 @@ def _prepare_segments(
     flags = np.zeros(S, dtype=np.uint8)
     valid = np.zeros(S, dtype=bool)
     measured = None if ref.measured_deflection is None else np.full((S, ref.measured_deflection.shape[1]), np.nan)
+    quasi = np.zeros(S, dtype=bool)
     anchor = np.zeros(S, dtype=np.int64)
     hand: list[np.ndarray] = []
     refs: list[np.ndarray] = []
@@ -1067,6 +1085,8 @@ def _prepare_segments(
             continue
         Q[a:b], QD[a:b], QDD[a:b], C[a:b] = p.Q, p.QD, p.QDD, p.contacts
         flags[a:b], valid[a:b] = p.flags, p.valid
+        if p.quasi_static is not None:
+            quasi[a:b] = p.quasi_static
         if measured is not None and p.measured_deflection is not None:
             measured[a:b] = p.measured_deflection
         if p.anchors is not None:
@@ -1083,7 +1103,7 @@ def _prepare_segments(
         cat = (lambda xs: np.concatenate(xs) if xs else np.empty(0, dtype=np.int64))  # noqa: E731
         anchors_out = Anchors(anchor, cat(hand), cat(refs))
     return Signals(t.copy(), Q, QD, QDD, C, valid, flags, ref.rate, dict(ref.sources), notes, info, anchors_out,
-                   measured)  # fmt: skip
+                   measured, quasi)  # fmt: skip
 
 
 def _prepare_one(
@@ -1152,6 +1172,7 @@ def _prepare_one(
     JDD = np.zeros((S, nj))
     if cols:
         J[:, cols], JD[:, cols], JDD[:, cols] = derivatives(Jraw[:, cols], rate, opts)
+    quasi_static = _slow(JD, JDD)  # from the positions, before any measured column replaces them
 
     def filtered(x: FloatArray) -> FloatArray:  # the option filter_measured
         return differentiate(x, order=0, **diff) if smoother else _smooth(x, rate, opts)
@@ -1234,6 +1255,7 @@ def _prepare_one(
 
     if smoother and model.base == "planar":  # base positions smoothed once, by the same smoother
         base_pose = differentiate(base_pose, order=0, **diff)
+    quasi_static &= _slow(base_v, base_a)
     Q = configurations(model, base_pose, J)
     nb = model.n_base
     QD = np.empty((S, model.nv))
@@ -1278,7 +1300,7 @@ def _prepare_one(
         missing = [e.joint for e in model.elements if e.encoder and f"motor.{e.joint}" not in motor_cols]
         if missing:
             notes.append(f"motor encoders missing for {', '.join(missing)}: those springs are not measured")
-    return Signals(t.copy(), Q, QD, QDD, C, valid, flags, rate, sources, notes, info, anchors, measured)
+    return Signals(t.copy(), Q, QD, QDD, C, valid, flags, rate, sources, notes, info, anchors, measured, quasi_static)
 
 
 __all__ = [

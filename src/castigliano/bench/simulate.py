@@ -475,8 +475,16 @@ def simulate(
                 _servo(qm_full, qmd_full, cmd_full, sea_el, w_servo, dt)
         # falls
         if not np.all(np.isfinite(d.qpos)) or abs(d.qpos[1] - z_nominal) > 0.25 or abs(d.qpos[2]) > 0.6:
+            slow = (
+                f" at the control rate {rate:g} Hz: the posture loop is tuned for ~1 kHz and goes unstable at low "
+                "rates (below ~200 Hz); use a higher --rate"
+                if rate < 1000.0
+                else ""
+            )
             raise BenchError(
-                f"the robot fell: base z = {d.qpos[1]:.3f} m, pitch = {d.qpos[2]:.3f} rad", scenario=sc.name, time=t
+                f"the robot fell: base z = {d.qpos[1]:.3f} m, pitch = {d.qpos[2]:.3f} rad{slow}",
+                scenario=sc.name,
+                time=t,
             )
         if progress is not None and t >= next_report:
             progress(t / T_total)

@@ -44,6 +44,7 @@ from castigliano._flags import (
     BAD_INPUT,
     BASE_UNBALANCED,
     CONVERGED,
+    COP_BEYOND_MARGIN,
     COP_OUTSIDE_SOLE,
     DETERMINATE,
     IMPLAUSIBLE_WRENCH,
@@ -97,6 +98,9 @@ UNBALANCED_RTOL = 1e-9
 UNBALANCED_ATOL = 1e-12
 #: [m] a centre of pressure this close to a sole edge counts as inside (round-off of the test)
 SOLE_EDGE_TOL = 1e-12
+#: a centre of pressure farther outside its sole than this fraction of the sole's size (largest
+#: distance between two vertices) is COP_BEYOND_MARGIN, an error (docs/design.md §3)
+COP_MARGIN_REL = 0.10
 
 
 @njit(cache=True)
@@ -1450,7 +1454,37 @@ def _contact_sample(
             if not _inside_polygon(lx, ly, sole_vertices[c], n_sole_vertices[c]):
                 cop_inside_sole[c] = False
                 flags |= COP_OUTSIDE_SOLE
+                if _polygon_distance(lx, ly, sole_vertices[c], n_sole_vertices[c]) > COP_MARGIN_REL * _polygon_size(
+                    sole_vertices[c], n_sole_vertices[c]
+                ):
+                    flags |= COP_BEYOND_MARGIN
     return flags
+
+
+@njit(cache=True)
+def _polygon_distance(x, y, poly, n):  # pragma: no cover - compiled
+    """Distance from ``(x, y)`` to the boundary of a polygon (to its nearest edge)."""
+    best = np.inf
+    for i in range(n):
+        x1 = poly[i, 0]
+        y1 = poly[i, 1]
+        ex = poly[(i + 1) % n, 0] - x1
+        ey = poly[(i + 1) % n, 1] - y1
+        L2 = ex * ex + ey * ey
+        u = 0.0 if L2 == 0.0 else min(1.0, max(0.0, ((x - x1) * ex + (y - y1) * ey) / L2))
+        d = np.sqrt((x - x1 - u * ex) ** 2 + (y - y1 - u * ey) ** 2)
+        best = min(best, d)
+    return best
+
+
+@njit(cache=True)
+def _polygon_size(poly, n):  # pragma: no cover - compiled
+    """The largest distance between two vertices of a polygon."""
+    size = 0.0
+    for i in range(n):
+        for j in range(i + 1, n):
+            size = max(size, np.sqrt((poly[i, 0] - poly[j, 0]) ** 2 + (poly[i, 1] - poly[j, 1]) ** 2))
+    return size
 
 
 @njit(cache=True)

@@ -300,35 +300,42 @@ class Estimator:
         int_params[K.IP_N_BASE] = t.n_base
         use_start = single and self.warm_start and prev is not None and bool((prev == active[0]).all())
         int_params[K.IP_USE_START] = use_start
-        K.solve_batch(
-            t.jacobian,
-            t.tau,
-            self._pidx,
-            active,
-            self._wscale,
-            self._eidx,
-            self._laws,
-            self._deflection_range,
-            int_params,
-            self._float_params,
-            self._start if single else self._start.copy(),
-            self._no_configuration if configuration is None else configuration,
-            self._tree,
-            self._contact_frames,
-            self._wrench_rows,
-            self._gap_state if single else self._gap_state.copy(),
-            self._measured,
-            self._measurement_model,
-            t.contact_position,
-            t.contact_rotation,
-            self._soles,
-            self._nsole,
-            self._layout.offsets,
-            values,
-            counts,
-            cop,
-            cop_inside_sole,
-        )
+        try:
+            K.solve_batch(
+                t.jacobian,
+                t.tau,
+                self._pidx,
+                active,
+                self._wscale,
+                self._eidx,
+                self._laws,
+                self._deflection_range,
+                int_params,
+                self._float_params,
+                self._start if single else self._start.copy(),
+                self._no_configuration if configuration is None else configuration,
+                self._tree,
+                self._contact_frames,
+                self._wrench_rows,
+                self._gap_state if single else self._gap_state.copy(),
+                self._measured,
+                self._measurement_model,
+                t.contact_position,
+                t.contact_rotation,
+                self._soles,
+                self._nsole,
+                self._layout.offsets,
+                values,
+                counts,
+                cop,
+                cop_inside_sole,
+            )
+        except np.linalg.LinAlgError as exc:  # finite terms that overflow inside the solve (absurd model numbers)
+            raise ModelError(
+                f"the solve overflowed ({exc}): the model's masses, inertias or stiffnesses are out of any "
+                f"physical range (weight {self.model.weight:.6g} N)",
+                parameter="model",
+            ) from None
         self.geometry_iterations = int(counts[:, K.OUT_GEOMETRY_ITERATIONS].max()) if S else 0
         if single:  # one-sample views, no leading axis
             values, counts, cop, cop_inside_sole = values[0], counts[0], cop[0], cop_inside_sole[0]
