@@ -213,7 +213,7 @@ def _method_columns(
     if res is not None:
         status[idx] = res.status
         ok[idx] = res.ok
-        if quasi_static is not None:  # the weight check (docs/design.md §3, WEIGHT_MISMATCH)
+        if quasi_static is not None and quasi_static.shape == (S,):  # the weight check (design.md §3)
             fz = sum(cols[f"{m}.{c}.Fz"] for c in model.contact_names)
             off = quasi_static & (np.abs(fz - model.weight) > WEIGHT_TOLERANCE * model.weight)
             off &= (status & int(Status.NO_CONTACT | Status.BAD_INPUT)) == 0
