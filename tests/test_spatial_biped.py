@@ -196,7 +196,9 @@ def test_agrees_with_nlp_on_random_double_stance_states(tmp_path):
             qd, qdd = rng.normal(0.0, 0.3, model.nv), rng.normal(0.0, 1.0, model.nv)
         e = energy.estimate(q, qd, qdd)
         n = nlp.estimate(q, qd, qdd)
-        assert e.status & cg.Status.CONVERGED and e.ok, (i, e.status_text())
+        # random accelerations can put a CoP beyond its sole's margin: an error flag of the result, not of the solve
+        failed = int(e.status) & int(cg.Status.failures()) & ~int(cg.Status.COP_BEYOND_MARGIN)
+        assert e.status & cg.Status.CONVERGED and not failed, (i, e.status_text())
         assert n.status & cg.Status.CONVERGED, (i, n.status_text())
         assert e.null_space_dim == 6 and n.null_space_dim == 6
         assert not e.status & cg.Status.OUT_OF_RANGE  # the NLP uses the raw cubic: stay in range
@@ -308,9 +310,10 @@ def test_single_support_is_determinate(tmp_path):
     # standing on the left foot in the symmetric pose: the CoP leaves the sole (it would fall)
     q = stance_configuration(model, knee=0.6)
     e = est.estimate(q, qd, qdd, contacts=["left"])
-    assert cg.Status(int(e.status)) == cg.Status.DETERMINATE | cg.Status.COP_OUTSIDE_SOLE
+    # far beyond the sole's 10 % margin: an error (issue 8)
+    assert cg.Status(int(e.status)) == cg.Status.DETERMINATE | cg.Status.COP_OUTSIDE_SOLE | cg.Status.COP_BEYOND_MARGIN
     assert e.component("left", "Fz") == pytest.approx(W, rel=1e-9)
-    assert not e.cop_inside_sole[0]
+    assert not e.cop_inside_sole[0] and not e.ok
 
 
 # -- batch -----------------------------------------------------------------------------------
