@@ -119,6 +119,16 @@ class _FootState:
     # re-target ramp after a touchdown: from (x, z) at time t0 to (target_x, 0) over `ramp` s
     ramp_from: tuple[float, float] | None = None
     ramp_t0: float = 0.0
+    # landing offset of the leg's IK base (base_f - base_cmd at the touchdown), faded over `fade` s
+    delta: np.ndarray | None = None
+    delta_t0: float = 0.0
+    fade: float = 0.0
+
+    def delta_weight(self, t: float) -> float:
+        """Weight of ``delta`` at time ``t`` [s]: 1 -> 0 over ``fade`` (C2), 1 for ``fade = inf``."""
+        if self.delta is None or self.fade <= 0:
+            return 0.0
+        return 1.0 - smoothstep((t - self.delta_t0) / self.fade) if math.isfinite(self.fade) else 1.0
 
     def target(self, t: float, ramp: float, dz: float) -> tuple[float, float]:
         """IK target of the sole point ``(x, z)`` at time ``t`` [s]; ``dz``: scheduled height [m]."""
@@ -165,6 +175,11 @@ class Controller:
             IK pose when the lift started; ``w``: the fraction of the swing plate's load at the
             lift start that has gone, 1 in the air, ramped to 0 over ``reload_time`` after the
             touchdown); see ``castigliano.bench.simulate._hanging_deflections``.
+        measured: weight-transfer feed-forward of ``transfer="measured"`` cycles (any stance)
+            ``(q_sea, pitch, swing, s, air, d0, loading) -> motor offsets`` [rad]: the spring loads blend
+            from ``law(d0)`` (``d0``: the controller's IK pose minus its link encoders when the
+            unload starts) to the single-support loads at ``s = 1``, the link pose held; see
+            ``castigliano.bench.simulate._measured_transfer``.
     """
 
     geometry: exo2d.Exo2dGeometry
@@ -174,6 +189,7 @@ class Controller:
     gains: PostureGains = field(default_factory=PostureGains)
     transfer: Callable[[np.ndarray, float, str, float, float], np.ndarray] | None = None
     hang: Callable[[np.ndarray, float, str, float, float, np.ndarray], np.ndarray] | None = None
+    measured: Callable[[np.ndarray, float, str, float, float, np.ndarray, bool], np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         self.feet = {c: _FootState(float(x)) for c, x in self.scenario.sole_x.items()}
@@ -209,6 +225,9 @@ class Controller:
         self._d0: dict[int, np.ndarray] = {}  # cycle -> self._defl when its lift started
         self._fz0: dict[int, float] = {}  # cycle -> swing plate Fz when its lift started
         self._plate_fz: Mapping[str, float] = {}
+        self._du: dict[int, np.ndarray] = {}  # cycle -> self._defl when its unload started
+        self._iu: dict[int, np.ndarray] = {}  # cycle -> integrator when its unload started
+        self._irw: dict[int, tuple[np.ndarray, float]] = {}  # cycle -> (integrator to take back, done)
 
     # -- kinematics ----------------------------------------------------------------------
     def motor_pose(self, base_ref: Mapping[str, np.ndarray], sole: Mapping[str, tuple[float, float]]) -> np.ndarray:
@@ -294,6 +313,16 @@ class Controller:
             return k, c, "approach", 1.0, c.clearance - c.approach_speed * u, 1.0
         return None
 
+    def _stride(self, k: int, c: StepCycle, tau: float) -> float:
+        """Forward progress of the swing foot's target [m] before its touchdown: ``stride`` times a
+        C2 ramp from 30 % into ``lift`` to 70 % into ``lower`` (the foot is off the plate by
+        then and not yet down again); 0 once the foot has landed (its target is re-measured)."""
+        if not c.stride or k in self._touchdown:
+            return 0.0
+        t0 = c.start + c.unload + 0.3 * c.lift
+        t1 = c.start + c.unload + c.lift + c.hold + 0.7 * c.lower
+        return c.stride * smoothstep((tau - t0) / (t1 - t0))
+
     # -- one tick ------------------------------------------------------------------------
     def update(self, t: float, q_link: np.ndarray, pitch: float, plate_fz: Mapping[str, float]) -> ControlOutput:
         """One control tick at time ``t`` [s] from the link encoders (SEA order) [rad], the IMU
@@ -315,12 +344,15 @@ class Controller:
                 # touchdown: re-measure where the foot landed, from the stance foot's kinematics
                 # (x; z is the plate's, a flat floor), and ramp the IK target there
                 x_old, _ = foot.target(t, self.gains.retarget_time, dz)
+                x_old += self._stride(k, c, tau)
                 base = self.measure_base(q_link, pitch)
                 dx, _, _ = self._leg_offset(c.swing, pitch, q_link)
                 foot.ramp_from = (x_old, dz)
                 foot.ramp_t0 = t
                 foot.target_x = float(base[0] + dx)
                 foot.contact = True
+                if c.landing_fade > 0 and self._base_f is not None:
+                    foot.delta, foot.delta_t0, foot.fade = self._base_f - self.base_cmd, t, c.landing_fade
                 self._touched.add(k)
                 self._touchdown[k] = tau
                 self.events.append((t, "touchdown", c.swing))
@@ -347,23 +379,38 @@ class Controller:
         v_des = (des - self._des_prev) / self.dt
         self._kin_prev, self._des_prev = kin, des
         e = des - base
+        if cyc is not None and cyc[1].rewind:
+            k, c = cyc[0], cyc[1]
+            self._iu.setdefault(k, self._integ.copy())
+            if k in self._touchdown:
+                back, done = self._irw.setdefault(k, (self._integ - self._iu[k], 0.0))
+                r = smoothstep((tau - self._touchdown[k]) / c.load) if c.load > 0 else 1.0
+                self._integ = self._integ - (r - done) * back
+                self._irw[k] = (back, r)
         self._integ = np.clip(
             self._integ + e * self.dt, -self._lim / np.maximum(self._ki, 1e-12), self._lim / np.maximum(self._ki, 1e-12)
         )
         corr = np.clip(self._kp * e + self._ki * self._integ + self._kd * (v_des - self._vel), -self._lim, self._lim)
         self.base_cmd = des + corr
         refs = {side: self.base_cmd for side in self.sides}
+        for side, f in self.feet.items():
+            wd = f.delta_weight(t)
+            if wd > 0.0:
+                refs[side] = self.base_cmd + wd * f.delta
         soles = {side: f.target(t, self.gains.retarget_time, 0.0) for side, f in self.feet.items()}
         phase = "settle" if tau < 0 else "double"
-        ff_side, ff_weight, ff_air, ff_prestress = None, 0.0, 0.0, True
+        ff_side, ff_weight, ff_air, ff_prestress, ff_measured = None, 0.0, 0.0, True, False
         if cyc is not None:
             k, c, seg, s, dz, air = cyc
+            if seg == "load" and c.prestress and c.transfer == "measured":
+                air = s  # the landed leg's IK returns to base_cmd as its offsets fade
             use_ff = self.transfer is not None and self.gains.feedforward
             if c.prestress and not use_ff:  # no model: unload by dropping the swing leg's share of the correction
                 refs[c.swing] = (1.0 - s) * self.base_cmd + s * des
             else:  # foot placement in the world: follow the measured posture error in the air
-                refs[c.swing] = (1.0 - air) * self.base_cmd + air * self._base_f
-            soles[c.swing] = self.feet[c.swing].target(t, self.gains.retarget_time, dz)
+                refs[c.swing] = (1.0 - air) * refs[c.swing] + air * self._base_f
+            sx, sz = self.feet[c.swing].target(t, self.gains.retarget_time, dz)
+            soles[c.swing] = (sx + self._stride(k, c, tau), sz)
             other = next(side for side in self.sides if side != c.swing)
             if not self.feet[c.swing].contact:
                 phase = f"single_{other}"
@@ -372,6 +419,7 @@ class Controller:
             else:
                 phase = f"loading_{c.swing}"
             ff_side, ff_weight, ff_air, ff_prestress = c.swing, s, air, c.prestress
+            ff_measured = c.transfer == "measured"
         q_ref = self.motor_pose(refs, soles)
         if self._q_prev is None:
             self._q_prev, self._ref_prev = q_link.copy(), q_ref
@@ -381,6 +429,16 @@ class Controller:
         q_motor = q_ref - self.gains.joint_damping * (self._qd - qd_ref)
         if ff_side is None or not self.gains.feedforward:
             pass
+        elif ff_prestress and ff_measured:
+            if self.measured is None:
+                raise BenchError("controller: a 'measured' transfer needs a model", scenario=sc.name)
+            assert cyc is not None
+            k = cyc[0]
+            if k not in self._du:
+                self._du[k] = self._defl.copy()  # the spring deflections when the unload starts
+            if ff_weight > 0.0 or ff_air > 0.0:
+                loading = cyc[2] == "load"
+                q_motor = q_motor + self.measured(q_link, pitch, ff_side, ff_weight, ff_air, self._du[k], loading)
         elif ff_prestress:
             if ff_weight > 0.0 and self.transfer is not None:
                 # the static load moves from the swing leg to the stance leg through the springs
@@ -402,6 +460,6 @@ class Controller:
                 if ff_air > 0.0 or w > 0.0:
                     # single support: the swing leg holds itself, the stance leg takes the body
                     q_motor = q_motor + self.hang(q_link, pitch, ff_side, ff_air, w, self._d0[k])
-        if self.hang is not None:
+        if self.hang is not None or self.measured is not None:
             self._defl = q_ref - q_link
         return ControlOutput(q_motor, phase, {s: f.contact for s, f in self.feet.items()}, base, self.base_cmd.copy())

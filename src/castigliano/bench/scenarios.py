@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import MappingProxyType
 
 AXES = ("x", "z", "pitch")
@@ -76,6 +76,21 @@ class StepCycle:
             transfer (``s = 1``).
         prestress: unload with the weight-transfer feed-forward (motor pose not compatible in
             double stance) instead of by the ``shift`` alone.
+        transfer: the weight-transfer feed-forward of a ``prestress=True`` cycle: ``"split"``
+            (feet side by side: each leg carries a share ``beta`` of the single-support wrench,
+            ``beta = 1/2`` in double stance) or ``"measured"`` (any stance: the spring loads blend
+            from those the controller measures when the unload starts, ``law(d0)``, to the
+            single-support loads; see :mod:`castigliano.bench.controller`).
+        stride: the swing foot's target moves this far forward [m] while it is in the air (over
+            ``lift``, ``hold`` and ``lower``, C2); it lands ``stride`` ahead of where it lifted.
+        landing_fade: in the air the swing leg's IK uses the measured base; at the touchdown the
+            controller keeps the difference ``base_f - base_cmd`` on that leg's IK base and fades
+            it out over this time [s] (C2; ``inf``: kept until that foot lifts again) instead of
+            over the 0.1 s re-target ramp (``0``, the default).
+        rewind: over ``load`` (C2), take back what the posture loop's integrator gathered from
+            the start of ``unload`` to the touchdown (it compensated the single-support
+            feed-forward's mismatch, which fades with it; kept, it drives the body back as the
+            landed foot loads).
     """
 
     swing: str
@@ -91,6 +106,16 @@ class StepCycle:
     overshoot: float = 0.01
     shift: tuple[float, float, float] = (0.0, 0.0, 0.0)
     prestress: bool = True
+    transfer: str = "split"
+    stride: float = 0.0
+    landing_fade: float = 0.0
+    rewind: bool = False
+
+    def __post_init__(self) -> None:
+        if self.transfer not in ("split", "measured"):
+            from castigliano.errors import InputError
+
+            raise InputError(f"must be 'split' or 'measured', got {self.transfer!r}", parameter="transfer")
 
     @property
     def approach(self) -> float:
@@ -126,6 +151,14 @@ class Scenario:
         max_drift, max_tilt: the bench's slip guard for this scenario [m, rad]: a foot that moves
             more than this on its plate while in contact ends the run with a ``BenchError``
             (``simulate()`` arguments override it).
+        path: pelvis progression, knots ``(motion time [s], x offset [m])`` added to ``base_desired``'s
+            x: constant before the first knot and after the last, C2 (``smoothstep``) between
+            consecutive knots (a walk moves the pelvis forward step by step). Empty: none.
+        plates: ``{contact: (x_min, x_max)}`` [m]: long force plates, one per foot lane (an
+            instrumented walkway), centred on the foot's y, spanning ``x_min .. x_max``. Empty:
+            one 0.6 m plate centred under each foot at the start (the default bench).
+        friction: enable the joints' bearing friction (``simulate(friction=)``: the default
+            :class:`~castigliano.bench.simulate.JointFriction`).
     """
 
     name: str
@@ -139,10 +172,26 @@ class Scenario:
     ramp: float = 2.0
     max_drift: float = 1e-3
     max_tilt: float = 5e-3
+    path: tuple[tuple[float, float], ...] = ()
+    plates: Mapping[str, tuple[float, float]] = field(default_factory=lambda: MappingProxyType({}))
+    friction: bool = False
+
+    def path_x(self, tau: float) -> float:
+        """Pelvis progression at motion time ``tau`` [s] (``path``) [m]."""
+        if not self.path:
+            return 0.0
+        if tau <= self.path[0][0]:
+            return self.path[0][1]
+        for (t0, x0), (t1, x1) in zip(self.path, self.path[1:]):
+            if tau < t1:
+                return x0 + (x1 - x0) * smoothstep((tau - t0) / (t1 - t0)) if t1 > t0 else x1
+        return self.path[-1][1]
 
     def base_desired(self, tau: float) -> tuple[float, float, float]:
         """Desired pelvis pose ``(x, z, pitch)`` at motion time ``tau`` [s] (nominal before 0)."""
         out = list(self.nominal)
+        if self.path:
+            out[0] += self.path_x(max(tau, 0.0))
         if tau <= 0 or not self.waves:
             return out[0], out[1], out[2]
         env = smoothstep(tau / self.ramp) if self.ramp > 0 else 1.0
@@ -167,6 +216,74 @@ _CONFIG2 = {"left": -0.15, "right": 0.15}
 _STEP_TIMING = {"unload": 2.5, "hold": 0.5, "load": 2.0, "prestress": False}
 _STEP_FRONT = {**_STEP_TIMING, "shift": (0.185, 0.0, 0.0)}  # the rear (left) foot lifts
 _STEP_REAR = {**_STEP_TIMING, "shift": (-0.165, 0.0, 0.0)}  # the front (right) foot lifts
+
+# `step`, front-foot lift: the COM over the rear (left) foot by a smaller pelvis shift, the weight
+# moved by motor pre-stress from the measured loads to single support (docs/bench.md)
+_STEP_BACK = {"unload": 2.0, "hold": 0.5, "load": 1.5, "prestress": True, "transfer": "measured"}
+_STEP_REAR_LIFT = {**_STEP_BACK, "shift": (-0.13, 0.0, 0.0)}  # the front (right) foot lifts
+
+
+def walk_scenario(
+    steps: int = 4,
+    step_length: float = 0.25,
+    *,
+    com_ahead: float = 0.02,
+    unload: float = 1.2,
+    lift: float = 0.5,
+    hold: float = 0.4,
+    lower: float = 0.6,
+    load: float = 1.0,
+    gap: float = 0.4,
+    arrive: float = 0.5,
+    prestress: bool = True,
+    landing_fade: float = 0.0,
+    rewind: bool = True,
+    name: str = "walk",
+) -> Scenario:
+    """A forward walk on a walkway (one long force plate per foot lane).
+
+    The feet start ``step_length`` apart (left behind). Step ``k`` swings the rear foot forward
+    by ``2 step_length`` over the stance foot: the pelvis arrives ``com_ahead`` ahead of the
+    stance sole point at the fraction ``arrive`` of ``unload``, and over ``unload`` the weight
+    moves to the stance foot by motor pre-stress
+    (``transfer="measured"``); the foot lifts, travels in the air, touches down softly and is
+    reloaded (``load``). The pelvis moves on to the next stance foot from just after the
+    touchdown until the end of the next unload. After the last step it comes to rest midway
+    between the feet. Legs alternate: left, right, left, ...
+    """
+    sole = {"left": -0.5 * step_length, "right": 0.5 * step_length}
+    x = dict(sole)
+    cycles, path = [], [(0.0, 0.0)]
+    t = 1.0
+    for k in range(steps):
+        swing = ("left", "right")[k % 2]
+        stance = ("right", "left")[k % 2]
+        c = StepCycle(swing, t, unload=unload, lift=lift, hold=hold, lower=lower, load=load,
+                      prestress=prestress, transfer="measured", stride=2 * step_length,
+                      landing_fade=landing_fade, rewind=rewind)  # fmt: skip
+        cycles.append(c)
+        path.append((t + arrive * unload, x[stance] + com_ahead))
+        x[swing] += 2 * step_length
+        touchdown = t + unload + lift + hold + lower + 0.5 * c.approach
+        path.append((touchdown + 0.2, x[stance] + com_ahead))
+        t = c.end + gap
+    end = path[-1][0] + 2.0
+    path.append((end, 0.5 * (x["left"] + x["right"])))
+    lo = min(sole.values()) - 0.25
+    hi = max(x.values()) + 0.35
+    return Scenario(
+        name,
+        f"walkway (one long plate per foot lane); {steps} steps forward of {step_length:g} m, alternating legs "
+        "(left first), weight moved by motor pre-stress, swing foot lands 2 x step length ahead",
+        sole,
+        (0.0, 0.87, 0.05),
+        steps=tuple(cycles),
+        duration=end + 0.5,
+        path=tuple(path),
+        plates=MappingProxyType({"left": (lo, hi), "right": (lo, hi)}),
+        friction=True,
+    )
+
 
 SCENARIOS: Mapping[str, Scenario] = MappingProxyType(
     {
@@ -202,15 +319,18 @@ SCENARIOS: Mapping[str, Scenario] = MappingProxyType(
                 (0.0, 0.87, 0.05),
                 steps=(
                     StepCycle("left", 1.0, **_STEP_FRONT),
-                    StepCycle("left", 7.9, **_STEP_FRONT),
-                    StepCycle("left", 14.8, **_STEP_FRONT),
+                    StepCycle("right", 8.2, **_STEP_REAR_LIFT),
+                    StepCycle("left", 14.4, **_STEP_FRONT),
+                    StepCycle("right", 21.6, **_STEP_REAR_LIFT),
                 ),
-                duration=22.0,
+                duration=28.0,
                 # the landings of this scenario still slip ~1-2 mm and rock 6-11 mrad
                 # (docs/bench.md, known limitations): guard at 5 mm / 20 mrad, reported per run
                 max_drift=5e-3,
                 max_tilt=2e-2,
+                friction=True,
             ),
+            walk_scenario(),
             Scenario(
                 "step_prestress",
                 "feet side by side (limit case): one foot unloads by motor pre-stress, lifts 4 cm, holds, "
@@ -242,4 +362,4 @@ def get_scenario(scenario: str | Scenario) -> Scenario:
         raise BenchError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}") from None
 
 
-__all__ = ["AXES", "SCENARIOS", "Scenario", "StepCycle", "Wave", "get_scenario", "smoothstep"]
+__all__ = ["AXES", "SCENARIOS", "Scenario", "StepCycle", "Wave", "get_scenario", "smoothstep", "walk_scenario"]

@@ -8,8 +8,13 @@ Physics per step (timestep ``ContactSettings.timestep``, control and logging at 
 * pelvis slide: ``qfrc_applied[j] = f_e(a) + c_e da/dt``, ``a = -q_j``;
 * ``c_e = 2 zeta sqrt(k_e I_e)``: structural damping, ``zeta`` of critical w.r.t. the tangent
   stiffness at zero load ``k_e`` and the joint's own inertia ``I_e = M_jj`` (Pinocchio CRBA at the
-  initial pose). ``true.tau.<joint>`` is the total load the joint receives (spring + damper);
-  ``true.damp.<joint>`` is the damper share.
+  initial pose);
+* optional link-side bearing friction (:class:`JointFriction`) on the SEA joints:
+  ``f_fric = -(F_c tanh(qd_j / v_s) + b qd_j)`` on the joint's own (relative) velocity.
+
+``true.tau.<joint>`` is the total load the joint receives (spring + damper + friction);
+``true.damp.<joint>`` is the damper share and ``true.fric.<joint>`` the friction share, so
+``true.tau - true.damp - true.fric = law(true.defl)``.
 
 Wrenches at the contact point ``p`` (the sole frame), world axes, ON the foot:
 
@@ -35,8 +40,9 @@ from __future__ import annotations
 
 import math
 import time as _time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -73,18 +79,63 @@ def _servo(qm, qmd, cmd, sea, w, dt):  # pragma: no cover
 
 @njit(cache=True)
 def _spring_forces(
-    qpos, qvel, qm, qmd, qadr, vadr, damp, brake, X, C, Y, NK, AS, qfrc, defl, elastic, damper
+    qpos, qvel, qm, qmd, qadr, vadr, damp, brake, X, C, Y, NK, AS, qfrc, defl, elastic, damper, fc, fv, vs, fric
 ):  # pragma: no cover
     """Loads of all compliant elements: ``a = qm - q``, ``l = f(a) + c (qmd - qd)``; plus a
-    settling brake ``-b qd`` on the joint (zero after settling)."""
+    settling brake ``-b qd`` on the joint (zero after settling) and, where ``fc`` or ``fv`` is
+    non-zero, the bearing friction ``-(fc tanh(qd / vs) + fv qd)``."""
     for e in range(qadr.size):
         a = qm[e] - qpos[qadr[e]]
-        ad = qmd[e] - qvel[vadr[e]]
+        qd = qvel[vadr[e]]
+        ad = qmd[e] - qd
         f = law_load(X, C, Y, NK, AS, e, a)
         defl[e] = a
         elastic[e] = f
-        damper[e] = damp[e] * ad - brake[e] * qvel[vadr[e]]
-        qfrc[vadr[e]] = f + damper[e]
+        damper[e] = damp[e] * ad - brake[e] * qd
+        if fc[e] != 0.0 or fv[e] != 0.0:
+            fric[e] = -(fc[e] * math.tanh(qd / vs) + fv[e] * qd)
+            qfrc[vadr[e]] = f + damper[e] + fric[e]
+        else:
+            fric[e] = 0.0
+            qfrc[vadr[e]] = f + damper[e]
+
+
+@dataclass(frozen=True)
+class JointFriction:
+    """Link-side bearing friction of the SEA joints (docs/bench.md, "Joint friction"):
+
+        f_fric = -(F_c tanh(qd / v_s) + b qd)
+
+    on the joint's relative angular velocity ``qd`` [rad/s]: a Coulomb term smoothed by ``tanh``
+    over the velocity scale ``v_s`` plus a viscous term. The motor side's (gearbox) friction is
+    not modelled: the motor is an ideal position source, and what it loses never reaches the
+    link. Joints are matched by the end of their name (``<side>_hip`` -> ``"hip"``); SEA joints of
+    another kind take ``"default"``; the compliant pelvis slides (structural, no bearing) none.
+
+    Attributes:
+        coulomb: ``F_c`` per joint kind [N m].
+        viscous: ``b`` per joint kind [N m s/rad].
+        velocity_scale: ``v_s`` [rad/s].
+    """
+
+    coulomb: Mapping[str, float] = field(
+        default_factory=lambda: MappingProxyType({"hip": 0.4, "knee": 0.4, "ankle": 0.25, "default": 0.3})
+    )
+    viscous: Mapping[str, float] = field(
+        default_factory=lambda: MappingProxyType({"hip": 0.03, "knee": 0.03, "ankle": 0.02, "default": 0.03})
+    )
+    velocity_scale: float = 0.01
+
+    def parameters(self, joint: str) -> tuple[float, float]:
+        """``(F_c [N m], b [N m s/rad])`` of an SEA joint by its name."""
+        kind = next((k for k in self.coulomb if k != "default" and joint.endswith(f"_{k}")), "default")
+        return float(self.coulomb.get(kind, 0.0)), float(self.viscous.get(kind, 0.0))
+
+    def load(self, joint: str, velocity: np.ndarray) -> np.ndarray:
+        """The friction load on ``joint`` at the relative velocity ``velocity`` [rad/s] [N m]."""
+        fc, fv = self.parameters(joint)
+        v = np.asarray(velocity, dtype=float)
+        return -(fc * np.tanh(v / self.velocity_scale) + fv * v)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -105,6 +156,7 @@ class SanityReport:
         max_deflection: max |deflection| per compliant element [rad | m].
         law_residual: max |elastic load - law(true deflection)| over all elements [N m | N].
         damper_share: max |damper load| / peak |total load| per element [-].
+        friction_share: max |friction load| / peak |total load| per element with friction [-].
         settle_time: settling duration [s].
         wall_time: wall-clock time of the simulation [s].
         sim_time: simulated time [s].
@@ -125,6 +177,7 @@ class SanityReport:
     wall_time: float
     sim_time: float
     notes: list[str] = field(default_factory=list)
+    friction_share: dict[str, float] = field(default_factory=dict)
 
     def __str__(self) -> str:
         rows = [
@@ -142,6 +195,7 @@ class SanityReport:
             rows.append((f"max deflection {k} [{unit}]", f"{v * s:.3f}"))
         rows.append(("max |spring load - law(defl)|", f"{self.law_residual:.2e}"))
         rows += [(f"damper share {k} [%]", f"{100 * v:.2f}") for k, v in self.damper_share.items()]
+        rows += [(f"friction share {k} [%]", f"{100 * v:.2f}") for k, v in self.friction_share.items()]
         rows.append(("simulated / wall time [s]", f"{self.sim_time:.1f} / {self.wall_time:.1f}"))
         w = max(len(r[0]) for r in rows)
         out = [f"{a:<{w}}  {b:>12}" for a, b in rows]
@@ -240,6 +294,7 @@ def simulate(
     settings: ContactSettings | None = None,
     gains: PostureGains | None = None,
     damping: float = 0.03,
+    friction: JointFriction | bool | None = None,
     settle_damping: float = 0.5,
     servo_bandwidth: float = 0.0,
     max_drift: float | None = None,
@@ -262,6 +317,8 @@ def simulate(
         settings: MuJoCo contact/solver settings.
         gains: posture loop gains.
         damping: structural damping ratio ``zeta`` of every compliant element [-].
+        friction: link-side bearing friction of the SEA joints: a :class:`JointFriction`,
+            ``True`` (the defaults), ``False`` (none); ``None``: the scenario's ``friction`` flag.
         settle_damping: damping ratio of a settling brake on every compliant joint
             (``-b qd``), ramped out over the second half of the settle.
         servo_bandwidth: motor servo bandwidth [Hz]: the motor angle follows the command as a
@@ -307,11 +364,17 @@ def simulate(
         gains,
         transfer=_transfer_deflections(model, seas),
         hang=_hanging_deflections(model, seas),
+        measured=_measured_transfer(model, seas),
     )
     # initial state: link = motor = undeflected IK pose, feet flat on the plates
     qm0 = ctrl.initial_motor_pose()
     q0 = model.configuration(base=sc.nominal, joints=dict(zip(seas, qm0)))
     plates = plates_under_feet(model, q0)
+    for c, (x0, x1) in sc.plates.items():  # long plates: one per foot lane (a walkway)
+        if c not in plates or not (np.isfinite(x0) and np.isfinite(x1) and x1 > x0):
+            raise BenchError(f"bad long plate {c!r}: ({x0}, {x1})", scenario=sc.name)
+        p = plates[c]
+        plates[c] = PlateSpec(center=(0.5 * (x0 + x1), p.center[1]), size=(x1 - x0, *p.size[1:]), mass=p.mass)
     if len(sensors.imu_position) != 3 or not np.all(np.isfinite(sensors.imu_position)):
         raise InputError(
             f"SensorModel.imu_position must be 3 finite numbers [m], got {sensors.imu_position!r}",
@@ -340,6 +403,22 @@ def simulate(
     inert = np.array([Mq[v, v] for v in vadr])
     c_struct = 2.0 * damping * np.sqrt(k_tan * inert)
     c_settle = 2.0 * settle_damping * np.sqrt(k_tan * inert)
+    if friction is None:
+        friction = sc.friction
+    if friction is True:
+        friction = JointFriction()
+    fc_el, fv_el = np.zeros(len(els)), np.zeros(len(els))
+    if isinstance(friction, JointFriction):
+        if not (np.isfinite(friction.velocity_scale) and friction.velocity_scale > 0):
+            raise InputError(f"must be > 0 rad/s, got {friction.velocity_scale}", parameter="friction")
+        for n, e in enumerate(els):
+            if e.encoder:
+                fc_el[n], fv_el[n] = friction.parameters(e.joint)
+        if not (
+            np.all(np.isfinite(fc_el)) and np.all(fc_el >= 0) and np.all(np.isfinite(fv_el)) and np.all(fv_el >= 0)
+        ):
+            raise InputError("friction parameters must be finite and >= 0", parameter="friction")
+    v_scale = friction.velocity_scale if isinstance(friction, JointFriction) else 1.0
     # MuJoCo handles
     foot_geom = {c: m.geom(f"{c}_foot").id for c in contacts}
     geom_foot = {v: k for k, v in foot_geom.items()}
@@ -369,6 +448,7 @@ def simulate(
     defl = np.zeros(ne)
     elastic = np.zeros(ne)
     damper = np.zeros(ne)
+    fric = np.zeros(ne)
     damp = c_struct
     brake = c_settle.copy()
     X, Cc, Y, NK, AS = lt.X, lt.C, lt.Y, lt.NK, lt.AS
@@ -398,6 +478,7 @@ def simulate(
     D_defl = np.zeros((N, ne))
     D_el = np.zeros((N, ne))
     D_damp = np.zeros((N, ne))
+    D_fric = np.zeros((N, ne))
     plate_fz_meas = {c: 0.0 for c in contacts}
     f6 = np.zeros(6)
     link_q = np.zeros(len(seas))
@@ -410,8 +491,9 @@ def simulate(
     def apply_springs(brake: np.ndarray) -> None:
         """The laws (and damping) as joint forces in ``qfrc_applied``; fills defl/elastic/damper."""
         _spring_forces(
-            qpos, qvel, qm_full, qmd_full, qadr, vadr, damp, brake, X, Cc, Y, NK, AS, qfrc, defl, elastic, damper
-        )
+            qpos, qvel, qm_full, qmd_full, qadr, vadr, damp, brake, X, Cc, Y, NK, AS, qfrc, defl, elastic, damper,
+            fc_el, fv_el, v_scale, fric,
+        )  # fmt: skip
 
     for k in range(N):
         t = k / rate
@@ -439,6 +521,7 @@ def simulate(
         D_defl[k] = defl
         D_el[k] = elastic
         D_damp[k] = damper
+        D_fric[k] = fric
         mujoco.mj_step2(m, d)  # forces below belong to the state t_q[k]
         if servo_bandwidth > 0:
             _servo(qm_full, qmd_full, cmd_full, sea_el, w_servo, dt)
@@ -521,11 +604,15 @@ def simulate(
         for n, comp in enumerate(("Fx", "Fz", "My")):
             cols[f"true.{c}.{comp}"] = true_w[:, i, n]
     for n, e in enumerate(els):
-        cols[f"true.tau.{e.joint}"] = D_el[:, n] + D_damp[:, n]
+        cols[f"true.tau.{e.joint}"] = (
+            D_el[:, n] + D_damp[:, n] + D_fric[:, n] if fc_el[n] or fv_el[n] else D_el[:, n] + D_damp[:, n]
+        )
     for n, e in enumerate(els):
         cols[f"true.defl.{e.joint}"] = D_defl[:, n]
     for n, e in enumerate(els):
         cols[f"true.damp.{e.joint}"] = D_damp[:, n]
+    for n, e in enumerate(els):
+        cols[f"true.fric.{e.joint}"] = D_fric[:, n]
     for i, c in enumerate(contacts):
         cols[f"true.contact.{c}"] = true_contact[:, i].astype(np.int8)
     cols["phase"] = phase_arr
@@ -571,6 +658,11 @@ def simulate(
     for n, e in enumerate(els):
         tot = np.abs(D_el[settled, n] + D_damp[settled, n])
         share[e.joint] = float(np.max(np.abs(D_damp[settled, n])) / max(float(tot.max()), 1e-12))
+    fshare = {}
+    for n, e in enumerate(els):
+        if fc_el[n] or fv_el[n]:
+            tot = np.abs(D_el[settled, n] + D_damp[settled, n] + D_fric[settled, n])
+            fshare[e.joint] = float(np.max(np.abs(D_fric[settled, n])) / max(float(tot.max()), 1e-12))
     sanity = SanityReport(
         weight=weight,
         fz_sum_mean=float(dev[dbl].mean()) if dbl.any() else math.nan,
@@ -583,6 +675,7 @@ def simulate(
         max_deflection=maxdef,
         law_residual=law_res,
         damper_share=share,
+        friction_share=fshare,
         settle_time=sc.settle,
         wall_time=wall,
         sim_time=T_total,
@@ -623,6 +716,9 @@ class _LegStatics:
         law = {e.joint: e.law for e in model.elements}
         self.laws = {c: [law[seas[i]] for i in v] for c, v in self.leg.items()}
         self.frame = {c.name: c.frame_id for c in model.contacts}
+
+    def law(self, c: str, defl: np.ndarray) -> np.ndarray:
+        return np.array([float(lw.load(x)) for lw, x in zip(self.laws[c], defl)])
 
     def law_inv(self, c: str, tau: np.ndarray) -> np.ndarray:
         return np.array([float(lw.deflection(x)) for lw, x in zip(self.laws[c], tau)])
@@ -701,6 +797,50 @@ def _hanging_deflections(
                 out[st.leg[c]] = air * st.law_inv(c, g_leg)
             else:
                 out[st.leg[c]] = w * (st.law_inv(c, g_leg - support) - d0[st.leg[c]])
+        return out
+
+    return fn
+
+
+def _measured_transfer(
+    model: RobotModel, seas: list[str]
+) -> Callable[[np.ndarray, float, str, float, float, np.ndarray, bool], np.ndarray]:
+    """The weight-transfer feed-forward of ``transfer="measured"`` cycles, for any stance:
+    ``(q_sea, pitch, swing, s, air, d0, loading) -> offsets`` [rad], SEA order.
+
+    ``d0`` [rad] are the springs' deflections when the unload starts (the controller's IK pose
+    minus its link encoders), so ``law(d0)`` are the loads the legs then carry, whatever split
+    the compliances set. The target at ``s = 1`` is single support on the stance foot ``A``:
+    the stance leg carries ``g_leg - (J_A^T F_A)_leg`` with ``F_A = (S_b J_A^T)^-1 S_b g`` and the
+    swing leg hangs, ``g_leg`` (see :class:`_LegStatics`). The loads blend linearly,
+    ``tau(s) = (1 - s) law(d0) + s tau_1`` (both ends balance the same gravity with contact
+    wrenches, so does every blend: the swing foot's wrench falls linearly to zero), and the
+    motor offsets are ``law^-1(tau(s)) - d0``: the link pose stays where it was while the load
+    moves. In the air (weight ``air``) the swing leg's IK follows the measured base and its
+    offset becomes ``law^-1(tau(s)) - (1 - air) d0`` (link at the IK pose). Zero at ``s = 0,
+    air = 0``. After the touchdown (``loading``) the swing leg's IK blends from the measured base
+    back to ``base_cmd`` with ``air = s`` (set by the controller) and the offsets fade out in
+    deflection space, ``s (law^-1(tau_1) - d0_stance)`` and ``s law^-1(g_leg)`` on the landed leg
+    (``d0`` belongs to where that foot stood before), continuous at the touchdown; at ``s = 0``
+    the motor pose is the compatible IK pose of the new stance. This is how an SEA controller
+    shifts weight: by pre-stressing the motors, which the link kinematics do not show."""
+    st = _LegStatics(model, seas)
+    out = np.zeros(len(seas))
+
+    def fn(
+        q_sea: np.ndarray, pitch: float, swing: str, s: float, air: float, d0: np.ndarray, loading: bool
+    ) -> np.ndarray:
+        out[:] = 0.0
+        for c, (g_leg, support) in st.loads(q_sea, pitch).items():
+            d = d0[st.leg[c]]
+            if c == swing:
+                target, ref = g_leg, (0.0 if loading else 1.0 - air)
+            else:
+                target, ref = g_leg - support, 1.0
+            if loading:  # the single-support offsets fade out: the landed foot takes its share
+                out[st.leg[c]] = s * (st.law_inv(c, target) - ref * d)
+            else:
+                out[st.leg[c]] = st.law_inv(c, (1.0 - s) * st.law(c, d) + s * target) - ref * d
         return out
 
     return fn
