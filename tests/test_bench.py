@@ -172,7 +172,7 @@ def test_log_columns_match_schema(still_run: bench.BenchRun, model: cg.RobotMode
     expected |= {f"contact.{c}" for c in model.contact_names} | {f"true.contact.{c}" for c in model.contact_names}
     expected |= {f"{g}.{c}.{k}" for g in ("meas", "true") for c in model.contact_names for k in ("Fx", "Fz", "My")}
     expected |= {f"true.q.{j}" for j in model.joint_names} | {f"true.base.{k}" for k in ("x", "z", "pitch")}
-    expected |= {f"true.{g}.{e}" for g in ("tau", "defl", "damp") for e in model.element_names}
+    expected |= {f"true.{g}.{e}" for g in ("tau", "defl", "damp", "fric") for e in model.element_names}
     expected |= {f"{g}imu.{k}" for g in ("", "true.") for k in ("acc_x", "acc_z", "gyro_y")}
     assert set(still_run.log.columns) == expected
     assert not any(c.startswith("q.") and "pelvis" in c for c in still_run.log.columns)  # no encoder there
@@ -260,7 +260,12 @@ def compatible_step_run(model: cg.RobotModel) -> bench.BenchRun:
 def test_step_scenarios_are_registered() -> None:
     step, pre = bench.SCENARIOS["step"], bench.SCENARIOS["step_prestress"]
     assert step.sole_x["left"] < step.sole_x["right"]  # a step stance
-    assert all(not c.prestress and any(c.shift) for c in step.steps)
+    assert all(any(c.shift) for c in step.steps)
+    rear = [c for c in step.steps if c.swing == "left"]  # the rear foot: COM shift, compatible pose
+    front = [c for c in step.steps if c.swing == "right"]  # the front foot: shift + measured pre-stress
+    assert rear and front and all(not c.prestress for c in rear)
+    assert all(c.prestress and c.transfer == "measured" and c.shift[0] < 0 for c in front)
+    assert [c.swing for c in step.steps] == ["left", "right"] * (len(step.steps) // 2)  # alternating
     assert pre.sole_x["left"] == pre.sole_x["right"]  # feet side by side: the limit case
     assert all(c.prestress for c in pre.steps)
 

@@ -15,9 +15,17 @@ See ``docs/bench.md``.
 from castigliano.bench.check import GROUPS, TruthCheck, phase_groups, true_state, truth_check
 from castigliano.bench.controller import Controller, PostureGains
 from castigliano.bench.mjcf import ContactSettings, FootBox, PlateSpec, build_mjcf, foot_boxes, plates_under_feet
-from castigliano.bench.scenarios import SCENARIOS, Scenario, StepCycle, Wave, get_scenario
+from castigliano.bench.scenarios import SCENARIOS, Scenario, StepCycle, Wave, get_scenario, walk_scenario
 from castigliano.bench.sensors import SensorModel
-from castigliano.bench.simulate import BenchRun, SanityReport, contact_wrenches, import_mujoco, plate_wrench, simulate
+from castigliano.bench.simulate import (
+    BenchRun,
+    JointFriction,
+    SanityReport,
+    contact_wrenches,
+    import_mujoco,
+    plate_wrench,
+    simulate,
+)
 
 __all__ = [
     "GROUPS",
@@ -26,6 +34,7 @@ __all__ = [
     "ContactSettings",
     "Controller",
     "FootBox",
+    "JointFriction",
     "PlateSpec",
     "PostureGains",
     "SanityReport",
@@ -45,4 +54,5 @@ __all__ = [
     "simulate",
     "true_state",
     "truth_check",
+    "walk_scenario",
 ]

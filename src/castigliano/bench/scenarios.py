@@ -227,16 +227,16 @@ def walk_scenario(
     steps: int = 4,
     step_length: float = 0.25,
     *,
-    com_ahead: float = 0.02,
-    unload: float = 1.2,
+    com_ahead: float = 0.05,
+    unload: float = 2.5,
     lift: float = 0.5,
     hold: float = 0.4,
     lower: float = 0.6,
-    load: float = 1.0,
+    load: float = 2.0,
     gap: float = 0.4,
-    arrive: float = 0.5,
-    prestress: bool = True,
-    landing_fade: float = 0.0,
+    arrive: float = 1.0,
+    prestress: bool = False,
+    landing_fade: float = 2.0,
     rewind: bool = True,
     name: str = "walk",
 ) -> Scenario:
@@ -282,6 +282,10 @@ def walk_scenario(
         path=tuple(path),
         plates=MappingProxyType({"left": (lo, hi), "right": (lo, hi)}),
         friction=True,
+        # the landings still rock: measured drift 7-8 mm, tilt 90-120 mrad (docs/bench.md, known
+        # limitations); the scenario's own guard, reported per run
+        max_drift=1.5e-2,
+        max_tilt=0.2,
     )
 
 
@@ -314,7 +318,8 @@ SCENARIOS: Mapping[str, Scenario] = MappingProxyType(
             Scenario(
                 "step",
                 "step stance; the COM moves over the front foot, the rear foot lifts 4 cm, holds, lands "
-                "softly, reloads as the COM moves back; three times (the front-foot lift is not stable yet)",
+                "softly, reloads as the COM moves back; then the front foot lifts with the COM over the rear foot "
+                "and the weight moved by motor pre-stress; rear, front, rear, front",
                 _CONFIG2,
                 (0.0, 0.87, 0.05),
                 steps=(
@@ -327,7 +332,8 @@ SCENARIOS: Mapping[str, Scenario] = MappingProxyType(
                 # the landings of this scenario still slip ~1-2 mm and rock 6-11 mrad
                 # (docs/bench.md, known limitations): guard at 5 mm / 20 mrad, reported per run
                 max_drift=5e-3,
-                max_tilt=2e-2,
+                # the front landings (measured-pre-stress cycles) rock 21 mrad: 25 mrad guard
+                max_tilt=2.5e-2,
                 friction=True,
             ),
             walk_scenario(),
