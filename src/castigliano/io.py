@@ -377,6 +377,7 @@ class LogSchema:
                 *(f"true.tau.{e}" for e in elements),
                 *(f"true.defl.{e}" for e in elements),
                 *(f"true.damp.{e}" for e in elements),
+                *(f"true.fric.{e}" for e in elements),
                 *(f"true.contact.{c}" for c in contacts),
                 "phase",
             ),
