@@ -46,6 +46,13 @@ _REVOLUTE = (
 _PRISMATIC = ("JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned")
 
 
+ContactKind = Literal["flat", "point", "line"]
+CONTACT_KINDS: tuple[str, ...] = ("flat", "point", "line")
+#: default friction coefficient of a contact [-]: dry rubber or a shoe sole on a floor is ~0.6-1.0; the
+#: bound is enforced only when violated, so the default errs high (it must not invent slip constraints)
+FRICTION = 1.0
+
+
 @dataclass(frozen=True)
 class Contact:
     """A foot (or any body) that can touch the environment.
@@ -55,12 +62,20 @@ class Contact:
         frame: Pinocchio frame whose origin is the contact point where the wrench is expressed.
         frame_id: its index in the Pinocchio model.
         sole: sole polygon ``(n, 2)`` [m] in the contact frame's x-y plane, or ``None``.
+        kind: ``"flat"`` (full wrench: 6D spatial, ``Fx, Fz, My`` planar), ``"point"`` (a force, no
+            moment about the contact point) or ``"line"`` (no moment about the line's axis; planar:
+            the same as a point, ``My = 0``).
+        axis: ``(3,)`` unit direction of a line contact in the contact frame (default ``y``).
+        friction: friction coefficient ``mu`` of the friction pyramid ``|F_t| <= mu F_z`` [-].
     """
 
     name: str
     frame: str
     frame_id: int
     sole: np.ndarray | None = field(default=None, repr=False)
+    kind: ContactKind = "flat"
+    axis: np.ndarray = field(default_factory=lambda: np.array([0.0, 1.0, 0.0]), repr=False)
+    friction: float = FRICTION
 
 
 #: default encoder counts of an SEA joint [rad]: a 17-bit link-side encoder, and a 14-bit motor-side
@@ -114,7 +129,7 @@ class RobotModel:
         name: str,
         pin_model: pin.Model,
         base: BaseKind,
-        contacts: Sequence[tuple[str, str, np.ndarray | None]],
+        contacts: Sequence[tuple[Any, ...] | Contact],
         compliance: Sequence[CompliantElement],
         *,
         passive: Sequence[str] = (),
@@ -155,7 +170,11 @@ class RobotModel:
         # contacts
         cts = []
         seen: set[str] = set()
-        for cname, frame, sole in contacts:
+        for spec_c in contacts:
+            if isinstance(spec_c, Contact):
+                spec_c = (spec_c.name, spec_c.frame, spec_c.sole, spec_c.kind, spec_c.axis, spec_c.friction)
+            cname, frame, sole = spec_c[:3]
+            kind, axis, friction = (*spec_c[3:], *("flat", None, FRICTION)[len(spec_c) - 3 :])
             if cname in seen:
                 raise ModelError(f"duplicate contact name {cname!r}", parameter="contact", value=cname)
             seen.add(cname)
@@ -163,7 +182,7 @@ class RobotModel:
                 raise UnknownNameError(
                     frame, "frame", [f.name for f in pin_model.frames], parameter=f"contact.{cname}.frame"
                 )
-            cts.append(Contact(cname, frame, pin_model.getFrameId(frame), sole))
+            cts.append(_contact(cname, frame, pin_model.getFrameId(frame), sole, kind, axis, friction, base))
         if not cts:
             raise ModelError("a model needs at least one contact", parameter="contact")
         self.contacts: tuple[Contact, ...] = tuple(cts)
@@ -220,7 +239,7 @@ class RobotModel:
             self.name,
             self.pin,
             self.base,
-            [(c.name, c.frame, c.sole) for c in self.contacts],
+            list(self.contacts),
             elements,
             passive=self.passive,
             length_scale=self.length_scale,
@@ -351,6 +370,49 @@ class RobotModel:
 
     def __repr__(self) -> str:
         return f"RobotModel({self.name!r}, base={self.base!r}, nv={self.nv}, contacts={self.contact_names})"
+
+
+def _contact(
+    name: str,
+    frame: str,
+    frame_id: int,
+    sole: np.ndarray | None,
+    kind: str,
+    axis: Any,
+    friction: Any,
+    base: str,
+) -> Contact:
+    """A checked :class:`Contact` (``ModelError`` naming ``contact.<name>.<key>``)."""
+    path = f"contact.{name}"
+    if kind not in CONTACT_KINDS:
+        raise ModelError(
+            f"unknown contact kind {kind!r}; use 'flat', 'point' or 'line'", parameter=f"{path}.kind", value=kind
+        )
+    if kind == "point" and sole is not None:
+        raise ModelError("a point contact has no sole (its centre of pressure is the point)", parameter=f"{path}.sole")
+    if axis is None:
+        axis = np.array([0.0, 1.0, 0.0])
+    elif kind != "line":
+        raise ModelError("only a line contact has an axis", parameter=f"{path}.axis", value=axis)
+    try:
+        ax = np.asarray(axis, dtype=float).reshape(3)
+    except (TypeError, ValueError):
+        raise ModelError("must be a direction [x, y, z]", parameter=f"{path}.axis", value=axis) from None
+    norm = float(np.linalg.norm(ax))
+    if not (np.all(np.isfinite(ax)) and norm > 0):
+        raise ModelError("must be a finite non-zero direction [x, y, z]", parameter=f"{path}.axis", value=axis)
+    ax = ax / norm
+    if kind == "line" and base == "planar" and abs(ax[1]) < 1.0 - 1e-9:
+        raise ModelError(
+            "a planar line contact rolls about the plane's normal: its axis must be y ([0, 1, 0])",
+            parameter=f"{path}.axis",
+            value=axis,
+        )
+    if isinstance(friction, bool) or not isinstance(friction, int | float | np.floating):
+        raise ModelError(f"must be a number, got {friction!r}", parameter=f"{path}.friction", value=friction)
+    if not (np.isfinite(friction) and friction > 0):
+        raise ModelError(f"must be a finite number > 0, got {friction}", parameter=f"{path}.friction", value=friction)
+    return Contact(name, frame, frame_id, sole, kind, ax, float(friction))  # type: ignore[arg-type]
 
 
 def planar_root_joint() -> pin.JointModel:

@@ -17,6 +17,9 @@ Format (documented in full in ``docs/model-file.md``)::
     frame = "l_sole"            # a frame of the URDF (link or fixed joint)
     point = [0.0, 0.0, -0.02]   # optional offset in that frame [m]: where the wrench is expressed
     sole = [[-0.1, -0.05], [0.1, -0.05], [0.1, 0.05], [-0.1, 0.05]]   # optional [m]
+    kind = "flat"               # optional: "flat" (full wrench), "point" (force only), "line" (no moment about axis)
+    axis = [0.0, 1.0, 0.0]      # line contacts: the line's direction in the contact frame (default y)
+    friction = 1.0              # optional: friction coefficient of |F_t| <= mu F_z
 
     [[compliance]]
     joint = "l_knee"
@@ -47,6 +50,7 @@ from castigliano.errors import ModelError
 from castigliano.imu import mount_from_spec
 from castigliano.laws import ComplianceLaw, CubicLaw, LinearLaw, TabulatedLaw
 from castigliano.model import (
+    FRICTION,
     LAW_SIGMA,
     LINK_RESOLUTION,
     MOTOR_RESOLUTION,
@@ -123,7 +127,7 @@ def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, so
         raise ModelError("at least one [[contact]] table is needed", parameter="contact")
     for i, c in enumerate(raw_contacts):
         path = f"contact[{i}]"
-        P.check_keys(c, {"name", "frame", "point", "sole"}, path)
+        P.check_keys(c, {"name", "frame", "point", "sole", "kind", "axis", "friction"}, path)
         cname = P.string(c, "name", path)
         path = f"contact.{cname}"
         frame = P.string(c, "frame", path)
@@ -142,7 +146,10 @@ def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, so
                 raise ModelError("must be a list of [x, y] points", parameter=f"{path}.sole", value=c["sole"]) from None
             if sole.ndim != 2 or sole.shape[1] != 2 or sole.shape[0] < 3 or not np.all(np.isfinite(sole)):
                 raise ModelError("must be at least 3 finite [x, y] points", parameter=f"{path}.sole", value=c["sole"])
-        contacts.append((cname, frame, sole))
+        kind = P.string(c, "kind", path) if "kind" in c else "flat"
+        axis = P.vector(c, "axis", path, 3) if "axis" in c else None
+        friction = P.number(c, "friction", path, default=FRICTION, positive=True)
+        contacts.append((cname, frame, sole, kind, axis, friction))
 
     elements = []
     raw = spec.get("compliance", [])

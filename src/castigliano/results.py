@@ -34,6 +34,7 @@ class Status(IntFlag):
     BAD_INPUT = F.BAD_INPUT  #: the dynamics terms were not finite: no estimate (NaN)
     MEASUREMENT_MISMATCH = F.MEASUREMENT_MISMATCH  #: fused: measured deflections disagree with the model (chi2)
     IMPLAUSIBLE_WRENCH = F.IMPLAUSIBLE_WRENCH  #: a contact force above 20 body weights (or not finite)
+    CONSTRAINED = F.CONSTRAINED  #: a contact inequality (Fz >= 0, friction, CoP in the sole) is active
 
     @classmethod
     def failures(cls) -> Status:

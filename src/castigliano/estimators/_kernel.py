@@ -43,6 +43,7 @@ from numba import njit
 from castigliano._flags import (
     BAD_INPUT,
     BASE_UNBALANCED,
+    CONSTRAINED,
     CONVERGED,
     COP_OUTSIDE_SOLE,
     DETERMINATE,
@@ -97,6 +98,25 @@ UNBALANCED_RTOL = 1e-9
 UNBALANCED_ATOL = 1e-12
 #: [m] a centre of pressure this close to a sole edge counts as inside (round-off of the test)
 SOLE_EDGE_TOL = 1e-12
+
+# -- contact kinds and inequality constraints (docs/design.md §6) ---------------------------------
+KIND_FLAT = 0  #: full wrench
+KIND_POINT = 1  #: a force: the moment components are not unknowns (exactly 0)
+KIND_LINE = 2  #: spatial: no moment about the line's axis (an exact row); planar lines are points
+#: columns of the per-contact model array ``contact_model (k, CM_N)``
+CM_KIND = 0
+CM_FRICTION = 1
+CM_AXIS = 2  #: 2, 3, 4: the line's unit axis in the contact frame
+CM_N_HULL = 5  #: vertices of the sole's convex hull (counter-clockwise, ``sole_hull``); < 3: no CoP constraint
+CM_N = 6
+#: an inequality is violated when its unit row times ``w_hat`` exceeds this fraction of the weight [N]:
+#: far above round-off of the solve, far below any physical force
+VIOLATION_TOL_REL = 1e-9
+#: solves of the active-set loop per sample (each adds or drops one constraint; 1-3 in practice)
+CONSTRAINT_MAX_SOLVES = 16
+#: internal return bit of solve_sample: the inequality rows are dependent on the exact rows (the base
+#: rows force the violation); never in an output status
+_ROWS_DEPENDENT = 1 << 40
 
 
 @njit(cache=True)
@@ -587,6 +607,8 @@ def solve_sample(
     prestress_sigma,
     fusion_out,
     load_floor,
+    rows,
+    n_ineq,
 ):  # pragma: no cover - compiled
     """Solve one sample (steps 1-4 of the module docstring).
 
@@ -617,13 +639,18 @@ def solve_sample(
         load_floor: [N, N m] spring loads below this are round-off (FP_LOAD_FLOOR): compatibility
             has nothing to decide and the sample converges (the relative residuals would be noise
             over noise, e.g. a quadruped whose clamped feet take the weight).
+        rows: ``(n_c, m_w)`` extra exact rows ``rows w_hat = 0`` (line contacts, active
+            inequalities; docs/design.md §6), appended to the known rows; ``(0, m_w)``: none.
+        n_ineq: how many of them (the last ones) are inequalities: if the rows together are
+            rank-deficient the call returns ``_ROWS_DEPENDENT`` at once (the caller drops the last).
 
     Returns (status, iterations, compatibility residual, equilibrium residual, null-space dim,
     unresolved dim).
     """
     knots, coef, load_at_knots, strain_energy_at_knots, n_pieces, anchor_offset = laws
     n_p = passive_index.shape[0]
-    n_r = n_base + n_p
+    n_c = rows.shape[0]
+    n_r = n_base + n_p + n_c
     m = element_index.shape[0]
     n_j = tau_dyn.shape[0] - n_base
     p = cols.shape[0]
@@ -631,17 +658,23 @@ def solve_sample(
     # -- 1. known rows: particular solution and null space -------------------------------
     Ah = np.empty((n_r, p))
     b = np.empty(n_r)
-    for i in range(n_r):
+    for i in range(n_r - n_c):
         row = i if i < n_base else n_base + passive_index[i - n_base]
         b[i] = tau_dyn[row]
         for j in range(p):
             Ah[i, j] = jacobian[cols[j], row] * wrench_scale[cols[j]]
+    for i in range(n_c):  # extra exact rows, already in scaled units
+        b[n_r - n_c + i] = 0.0
+        for j in range(p):
+            Ah[n_r - n_c + i, j] = rows[i, cols[j]]
     wp = np.zeros(p)
     rank = n_r
     ok = False
     N = np.empty((p, 0))
     if p >= n_r and n_r > 0:
         ok, N = _householder_nullspace(Ah, b, rank_tol, wp)
+    if not ok and n_ineq > 0:  # an inequality the exact rows cannot take (they force the violation)
+        return _ROWS_DEPENDENT, 0, 0.0, 0.0, 0, 0
     if not ok:
         for j in range(p):
             wp[j] = 0.0
@@ -845,7 +878,8 @@ IP_MX = 8  #: index of Mx, -1 if the wrench has none (planar)
 IP_GEOMETRY_EXACT = 9  #: 1: exact compatibility (closure fixed point, docs/design.md (G1)-(G3)); 0: linearized
 IP_GEOMETRY_MAX_ITER = 10  #: cap of the closure fixed-point iterations per sample
 IP_KINEMATICS = 11  #: 1: fill the contact Jacobians and poses from ``configuration`` first (streaming)
-N_INT_PARAMS = 12
+IP_CONSTRAINTS = 12  #: 1: enforce the contact inequalities when violated (active set, docs/design.md §6)
+N_INT_PARAMS = 13
 FP_TOL = 0  #: tolerance on the compatibility residual
 FP_RANK_TOL = 1  #: relative threshold of the rank decisions
 FP_MIN_NORMAL_FORCE = 2  #: [N] below this Fz a contact has no centre of pressure
@@ -853,7 +887,8 @@ FP_GEOMETRY_TOL = 3  #: [m, rad] the closure fixed point stops when the gap chan
 FP_PRESTRESS_SIGMA = 4  #: [m] scale of the compatibility prior of the fused solve (F3)
 FP_LOAD_FLOOR = 5  #: [N, N m] spring loads below this are round-off (LOAD_FLOOR_REL x the weight)
 FP_MAX_FORCE = 6  #: [N] a contact force above this is implausible (IMPLAUSIBLE_FORCE_REL x the weight)
-N_FLOAT_PARAMS = 7
+FP_VIOLATION_TOL = 7  #: [N] a contact inequality is violated beyond this (VIOLATION_TOL_REL x the weight)
+N_FLOAT_PARAMS = 8
 
 
 def kernel_parameters(
@@ -877,6 +912,8 @@ def kernel_parameters(
     prestress_sigma: float = 1e-3,
     load_floor: float = 0.0,
     max_force: float = np.inf,
+    constraints: bool = False,
+    violation_tol: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(int_params, float_params)`` of :func:`solve_batch` (the ``IP_*`` and ``FP_*`` entries)."""
     ints = np.zeros(N_INT_PARAMS, dtype=np.int64)
@@ -892,6 +929,7 @@ def kernel_parameters(
     ints[IP_GEOMETRY_EXACT] = geometry_exact
     ints[IP_GEOMETRY_MAX_ITER] = geometry_max_iter
     ints[IP_KINEMATICS] = kinematics
+    ints[IP_CONSTRAINTS] = constraints
     floats = np.zeros(N_FLOAT_PARAMS)
     floats[FP_TOL] = tol
     floats[FP_RANK_TOL] = rank_tol
@@ -900,6 +938,7 @@ def kernel_parameters(
     floats[FP_PRESTRESS_SIGMA] = prestress_sigma
     floats[FP_LOAD_FLOOR] = load_floor
     floats[FP_MAX_FORCE] = max_force
+    floats[FP_VIOLATION_TOL] = violation_tol
     return ints, floats
 
 
@@ -1025,6 +1064,250 @@ def active_columns(active, dim):  # pragma: no cover - compiled
 
 
 
+# -- contact kinds and the active set of contact inequalities (docs/design.md §6) ------------------
+@njit(cache=True)
+def kept_columns(active, dim, contact_model):  # pragma: no cover - compiled
+    """Wrench components (rows of the stacked contact Jacobian) that are unknowns: those of the
+    active contacts, without the moments of point contacts (they are exactly 0)."""
+    n_force = 2 if dim == 3 else 3
+    n = 0
+    for c in range(active.shape[0]):
+        if active[c]:
+            n += n_force if contact_model[c, CM_KIND] == KIND_POINT else dim
+    cols = np.empty(n, dtype=np.int64)
+    k = 0
+    for c in range(active.shape[0]):
+        if active[c]:
+            nd = n_force if contact_model[c, CM_KIND] == KIND_POINT else dim
+            for d in range(nd):
+                cols[k] = c * dim + d
+                k += 1
+    return cols
+
+
+@njit(cache=True)
+def _kind_rows(active, dim, contact_model, rotation_contact_to_world, out):  # pragma: no cover - compiled
+    """The exact rows of the contact kinds into ``out`` (scaled units): a spatial line contact's
+    moment about its axis ``(R_c axis) . M = 0``. Returns their number."""
+    n = 0
+    if dim != 6:
+        return 0
+    for c in range(active.shape[0]):
+        if active[c] and contact_model[c, CM_KIND] == KIND_LINE:
+            out[n, :] = 0.0
+            for i in range(3):
+                s_ = 0.0
+                for j in range(3):
+                    s_ += rotation_contact_to_world[c, i, j] * contact_model[c, CM_AXIS + j]
+                out[n, c * dim + 3 + i] = s_
+            n += 1
+    return n
+
+
+@njit(cache=True)
+def _candidate_rows(
+    active, dim, i_fz, i_my, i_mx, contact_model, rotation_contact_to_world, sole_hull, wrench_scale, cand, block
+):  # pragma: no cover - compiled
+    """The contact inequalities ``g . w_hat <= 0`` of the active contacts, unit rows in scaled
+    units, into ``cand``: per contact the unilateral ``-Fz <= 0`` (``block[i] = contact``: when
+    active the whole contact is released, all its components 0), the friction pyramid ``+-F_t -
+    mu Fz <= 0`` along the world x (and y) axes (``block = -1``), and for a sole the CoP in its
+    convex hull, one row per edge ``v1 -> v2`` (counter-clockwise): ``Fz cross(v2 - v1, cop - v1)
+    >= 0`` with the CoP offset in the contact frame ``(R^T (-My, Mx))_xy / Fz``, linear in
+    ``(Fz, Mx, My)``. Returns their number."""
+    n_force = 2 if dim == 3 else 3
+    n = 0
+    for c in range(active.shape[0]):
+        if not active[c]:
+            continue
+        o = c * dim
+        cand[n, :] = 0.0
+        cand[n, o + i_fz] = -1.0
+        block[n] = c
+        n += 1
+        mu = contact_model[c, CM_FRICTION]
+        nrm = np.sqrt(1.0 + mu * mu)
+        for d in range(n_force):
+            if d == i_fz:
+                continue
+            for sgn in (1.0, -1.0):
+                cand[n, :] = 0.0
+                cand[n, o + d] = sgn / nrm
+                cand[n, o + i_fz] = -mu / nrm
+                block[n] = -1
+                n += 1
+        nh = int(contact_model[c, CM_N_HULL])
+        if contact_model[c, CM_KIND] == KIND_POINT or nh < 3:
+            continue
+        R = rotation_contact_to_world[c]
+        ls = wrench_scale[o + i_my]
+        for e in range(nh):
+            x1 = sole_hull[c, e, 0]
+            y1 = sole_hull[c, e, 1]
+            ex = sole_hull[c, (e + 1) % nh, 0] - x1
+            ey = sole_hull[c, (e + 1) % nh, 1] - y1
+            g_fz = ex * y1 - ey * x1  # g = -(ex (Ly - y1 Fz) - ey (Lx - x1 Fz)), L = Fz * local CoP offset
+            g_my = (ex * R[0, 1] - ey * R[0, 0]) * ls
+            g_mx = -(ex * R[1, 1] - ey * R[1, 0]) * ls if i_mx >= 0 else 0.0
+            nrm = np.sqrt(g_fz * g_fz + g_my * g_my + g_mx * g_mx)
+            if not nrm > 0.0:
+                continue
+            cand[n, :] = 0.0
+            cand[n, o + i_fz] = g_fz / nrm
+            cand[n, o + i_my] = g_my / nrm
+            if i_mx >= 0:
+                cand[n, o + i_mx] = g_mx / nrm
+            block[n] = -1
+            n += 1
+    return n
+
+
+@njit(cache=True)
+def _violation(row, wrench, wrench_scale):  # pragma: no cover - compiled
+    s_ = 0.0
+    for j in range(row.shape[0]):
+        if row[j] != 0.0:
+            s_ += row[j] * wrench[j] / wrench_scale[j]
+    return s_
+
+
+@njit(cache=True)
+def _assemble_rows(rows_eq, n_eq, cand, block, in_set, n_cand, dim, contact_model, out):  # pragma: no cover
+    """Exact rows of a working set into ``out``: the kind rows, then per active inequality its row
+    (a released contact: a unit row per unknown component). Returns (rows, inequality rows)."""
+    n_force = 2 if dim == 3 else 3
+    n = 0
+    for r in range(n_eq):
+        out[n, :] = rows_eq[r]
+        n += 1
+    for i in range(n_cand):
+        if not in_set[i]:
+            continue
+        c = block[i]
+        if c >= 0:
+            nd = n_force if contact_model[c, CM_KIND] == KIND_POINT else dim
+            for d in range(nd):
+                out[n, :] = 0.0
+                out[n, c * dim + d] = 1.0
+                n += 1
+        else:
+            out[n, :] = cand[i]
+            n += 1
+    return n, n - n_eq
+
+
+@njit(cache=True)
+def _save_outputs(src, dst):  # pragma: no cover - compiled
+    for i in range(len(src)):
+        dst[i][:] = src[i]
+
+
+@njit(cache=True)
+def _solve_constrained(
+    jacobian, tau_dyn, n_base, passive_index, cols, wrench_scale, element_index, laws, deflection_range, method,
+    tol, max_iter, rank_tol, wrench_start, deflection_start, use_start, closure_gap, gap_work, wrench_out,
+    joint_torque_out, spring_load_out, deflection_out, energy_out, fusion_in, prestress_sigma, fusion_out,
+    load_floor, rows_eq, n_eq, cand, block, n_cand, constrain, viol_tol, dim, contact_model, rows_out, in_set,
+):  # pragma: no cover - compiled
+    """:func:`solve_sample` with the exact rows of the contact kinds, and the contact inequalities
+    by a primal active set (docs/design.md §6): solve; while an inequality is violated (by more than
+    ``viol_tol`` [N]), make the most violated one an exact row (unilateral ones first) and re-solve;
+    after each addition, drop an earlier constraint if the solution without it satisfies it (its
+    multiplier has the wrong sign: exact for a convex energy). An inequality the exact rows cannot take
+    (they force the violation) is left out (then TENSILE_CONTACT / COP_OUTSIDE_SOLE report it). The
+    exact rows of the result are left in ``rows_out``. Returns solve_sample's tuple and the number of
+    rows; ``CONSTRAINED`` in the status when an inequality is active."""
+    n_rows = n_eq
+    for r in range(n_eq):
+        rows_out[r, :] = rows_eq[r]
+    res = solve_sample(
+        jacobian, tau_dyn, n_base, passive_index, cols, wrench_scale, element_index, laws, deflection_range,
+        method, tol, max_iter, rank_tol, wrench_start, deflection_start, use_start, closure_gap, gap_work,
+        wrench_out, joint_torque_out, spring_load_out, deflection_out, energy_out, fusion_in, prestress_sigma,
+        fusion_out, load_floor, rows_out[:n_eq], 0,
+    )  # fmt: skip
+    if not constrain or n_cand == 0:
+        return res, n_rows
+    # feasible (the common case): nothing else runs
+    worst = -1
+    for i in range(n_cand):
+        if _violation(cand[i], wrench_out, wrench_scale) > viol_tol:
+            worst = i
+            break
+    if worst < 0:
+        return res, n_rows
+    wrench_std_out, load_std_out, stats_out = fusion_out
+    outs = (wrench_out, joint_torque_out, spring_load_out, deflection_out, energy_out, wrench_std_out,
+            load_std_out, stats_out)  # fmt: skip
+    saved = (wrench_out.copy(), joint_torque_out.copy(), spring_load_out.copy(), deflection_out.copy(),
+             energy_out.copy(), wrench_std_out.copy(), load_std_out.copy(), stats_out.copy())  # fmt: skip
+    blocked = np.zeros(n_cand, dtype=np.bool_)
+    in_set[:n_cand] = False
+    iters = res[1]
+    solves = 1
+    while solves < CONSTRAINT_MAX_SOLVES:
+        best = -1
+        best_v = viol_tol
+        unilateral = False
+        for i in range(n_cand):
+            if in_set[i] or blocked[i]:
+                continue
+            v = _violation(cand[i], wrench_out, wrench_scale)
+            if not v > viol_tol:
+                continue
+            if block[i] >= 0:
+                if not unilateral or v > best_v:
+                    best, best_v, unilateral = i, v, True
+            elif not unilateral and v > best_v:
+                best, best_v = i, v
+        if best < 0:
+            break
+        _save_outputs(outs, saved)
+        saved_res = res
+        in_set[best] = True
+        n_rows, n_in = _assemble_rows(rows_eq, n_eq, cand, block, in_set, n_cand, dim, contact_model, rows_out)
+        res = solve_sample(
+            jacobian, tau_dyn, n_base, passive_index, cols, wrench_scale, element_index, laws, deflection_range,
+            method, tol, max_iter, rank_tol, wrench_start, deflection_start, use_start, closure_gap, gap_work,
+            wrench_out, joint_torque_out, spring_load_out, deflection_out, energy_out, fusion_in, prestress_sigma,
+            fusion_out, load_floor, rows_out[:n_rows], n_in,
+        )  # fmt: skip
+        solves += 1
+        if res[0] & _ROWS_DEPENDENT:  # the exact rows force this violation: leave it (flagged later)
+            in_set[best] = False
+            blocked[best] = True
+            _save_outputs(saved, outs)
+            res = saved_res
+            continue
+        iters += res[1]
+        # drop test: an earlier constraint that the solution without it satisfies has the wrong sign
+        for j in range(n_cand):
+            if j == best or not in_set[j] or solves >= CONSTRAINT_MAX_SOLVES:
+                continue
+            _save_outputs(outs, saved)
+            saved_res = res
+            in_set[j] = False
+            n_rows, n_in = _assemble_rows(rows_eq, n_eq, cand, block, in_set, n_cand, dim, contact_model, rows_out)
+            res = solve_sample(
+                jacobian, tau_dyn, n_base, passive_index, cols, wrench_scale, element_index, laws,
+                deflection_range, method, tol, max_iter, rank_tol, wrench_start, deflection_start, use_start,
+                closure_gap, gap_work, wrench_out, joint_torque_out, spring_load_out, deflection_out, energy_out,
+                fusion_in, prestress_sigma, fusion_out, load_floor, rows_out[:n_rows], n_in,
+            )  # fmt: skip
+            solves += 1
+            if not res[0] & _ROWS_DEPENDENT and not _violation(cand[j], wrench_out, wrench_scale) > viol_tol:
+                iters += res[1]
+                break  # dropped; the outer loop checks the rest again
+            in_set[j] = True
+            _save_outputs(saved, outs)
+            res = saved_res
+    n_rows, n_in = _assemble_rows(rows_eq, n_eq, cand, block, in_set, n_cand, dim, contact_model, rows_out)
+    status = res[0]
+    if n_in > 0:
+        status |= CONSTRAINED
+    return (status, iters, res[2], res[3], res[4], res[5]), n_rows
+
+
 @njit(cache=True)
 def _closure_gap(
     jacobian,
@@ -1042,6 +1325,8 @@ def _closure_gap(
     wrench_rows,
     gap_out,
     work,
+    rows,
+    wrench_scale,
 ):  # pragma: no cover - compiled
     """The next closure gap of exact geometry, ``c' = J u - r(u)`` (docs/design.md (G3)).
 
@@ -1052,6 +1337,10 @@ def _closure_gap(
     rows ``wrench_rows`` of ``[dp; log3(R_m R^T)]``). Writes ``gap_out`` on the active
     components ``cols`` (0 elsewhere) and returns ``max |c' - c|`` over them.
     ``work = (u (nv,), normal (n_f, n_f), rhs (n_f,), step (n_f,), disp (k, 6), q_work (nq,), oMi)``.
+
+    With extra exact rows ``rows (n_c, m_w)`` (line contacts, active inequalities: §6) the contacts
+    are free along what those rows release: ``d`` solves ``P S (J_free d - (c - J_c a)) = 0`` in the
+    least-squares sense, ``P`` the projector on the null space of the rows (in scaled units).
     """
     u, normal, rhs, step, disp, q_work, oMi = work
     nv = jacobian.shape[1]
@@ -1063,6 +1352,15 @@ def _closure_gap(
         u[v] = 0.0
     for e in range(m):
         u[n_base + element_index[e]] = deflection[e]
+    if rows.shape[0] > 0:
+        if not _released_step(jacobian, cols, n_base, passive_index, gap, u, rows, wrench_scale, step):
+            return np.inf
+        for i in range(n_f):
+            u[i if i < n_base else n_base + passive_index[i - n_base]] = step[i]
+        return _gap_update(
+            tree, configuration, u, contact_frames, contact_position, rotation_contact_to_world, disp, q_work, oMi,
+            jacobian, cols, dim, wrench_rows, gap, gap_out,
+        )  # fmt: skip
     # normal equations of J_free d = c - J u (J_free: a few well-scaled columns, full rank in contact)
     for i in range(n_f):
         ci = i if i < n_base else n_base + passive_index[i - n_base]
@@ -1084,6 +1382,52 @@ def _closure_gap(
         return np.inf  # the free coordinates cannot move the contacts: no closure step
     for i in range(n_f):
         u[i if i < n_base else n_base + passive_index[i - n_base]] = step[i]
+    return _gap_update(
+        tree, configuration, u, contact_frames, contact_position, rotation_contact_to_world, disp, q_work, oMi,
+        jacobian, cols, dim, wrench_rows, gap, gap_out,
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def _released_step(jacobian, cols, n_base, passive_index, gap, u, rows, wrench_scale, step):  # pragma: no cover
+    """Free displacements ``d`` of :func:`_closure_gap` with released contact directions: the
+    least-squares solution of ``P S J_free d = P S (c - J u)`` (``u`` holds the deflections)."""
+    p = cols.shape[0]
+    n_f = n_base + passive_index.shape[0]
+    nv = jacobian.shape[1]
+    n_c = rows.shape[0]
+    Cp = np.empty((n_c, p))
+    for r in range(n_c):
+        for j in range(p):
+            Cp[r, j] = rows[r, cols[j]]
+    P = np.eye(p) - np.linalg.pinv(Cp) @ Cp
+    M = np.empty((p, n_f))
+    y = np.empty(p)
+    for j in range(p):
+        sc = wrench_scale[cols[j]]
+        r_ = gap[cols[j]]
+        for v in range(nv):
+            r_ -= jacobian[cols[j], v] * u[v]
+        y[j] = sc * r_
+        for i in range(n_f):
+            ci = i if i < n_base else n_base + passive_index[i - n_base]
+            M[j, i] = sc * jacobian[cols[j], ci]
+    M = P @ M
+    y = P @ y
+    sol = np.linalg.lstsq(M, y)[0]
+    for i in range(n_f):
+        step[i] = sol[i]
+    return np.all(np.isfinite(sol))
+
+
+@njit(cache=True)
+def _gap_update(
+    tree, configuration, u, contact_frames, contact_position, rotation_contact_to_world, disp, q_work, oMi,
+    jacobian, cols, dim, wrench_rows, gap, gap_out,
+):  # pragma: no cover - compiled
+    """``gap_out = J u - r(u)`` on the active components; returns ``max |gap_out - gap|``."""
+    nv = jacobian.shape[1]
+    p = cols.shape[0]
     contact_displacement(
         tree, configuration, u, contact_frames, contact_position, rotation_contact_to_world, disp, q_work, oMi
     )
@@ -1125,6 +1469,8 @@ def solve_batch(
     rotation_contact_to_world,
     sole_vertices,
     n_sole_vertices,
+    contact_model,
+    sole_hull,
     offsets,
     values,
     counts,
@@ -1159,6 +1505,9 @@ def solve_batch(
         contact_position: ``(S, k, 3)`` [m]; rotation_contact_to_world: ``(S, k, 3, 3)``.
         sole_vertices: ``(k, n_max, 2)`` [m] sole polygons in the contact frames, the first
             ``n_sole_vertices (k,)`` of each (fewer than 3: no sole test).
+        contact_model: ``(k, CM_N)`` per contact: kind (``KIND_*``), friction coefficient, line
+            axis in the contact frame (3), vertices of the sole's convex hull; sole_hull:
+            ``(k, n_max, 2)`` [m] that hull, counter-clockwise (the CoP constraint, §6).
         offsets: :attr:`OutputLayout.offsets` of ``values``.
         values: ``(S, n_values)`` float outputs, written as :class:`OutputLayout` says.
         counts: ``(S, N_INT_OUTPUTS)`` int outputs (``OUT_*`` columns).
@@ -1202,6 +1551,21 @@ def solve_batch(
     kinematics = int_params[IP_KINEMATICS] != 0
     geometry_max_iter = int_params[IP_GEOMETRY_MAX_ITER]
     geometry_tol = float_params[FP_GEOMETRY_TOL]
+    constrain = int_params[IP_CONSTRAINTS] != 0 and method != METHOD_PINV
+    viol_tol = float_params[FP_VIOLATION_TOL]
+    k_c = active.shape[1]
+    n_cand_max = k_c * (5 + sole_hull.shape[1])
+    rows_eq = np.zeros((k_c, mw))
+    cand = np.zeros((n_cand_max, mw))
+    block = np.full(n_cand_max, -1, dtype=np.int64)
+    in_set = np.zeros(n_cand_max, dtype=np.bool_)
+    rows_out = np.zeros((k_c + k_c * dim + n_cand_max, mw))
+    free_w = np.empty(mw)
+    free_a = np.empty(m)
+    free_gap = np.empty(mw)
+    i_fz = int_params[IP_FZ]
+    i_my = int_params[IP_MY]
+    i_mx = int_params[IP_MX]
     nogap = np.empty(0)
     gap_work = np.zeros(mw)
     after_bad = False
@@ -1220,7 +1584,7 @@ def solve_batch(
         np.empty((tree[0].shape[0], 3, 4)),
     )
     for i in range(S):
-        cols = active_columns(active[i], dim)
+        cols = kept_columns(active[i], dim, contact_model)
         if i == 0:
             use_start = int_params[IP_USE_START] != 0
         else:
@@ -1275,75 +1639,130 @@ def solve_batch(
                 else:
                     gap[j] = 2.0 * gap_last[j] - gap_before[j]
         geometry_iterations = 0
-        settled = not exact
-        while True:
-            status, iterations, compat_res, equilibrium_res, n_null, n_unresolved = solve_sample(
-                jacobian[i],
-                tau_dyn[i],
-                n_base,
-                passive_index,
-                cols,
-                wrench_scale,
-                element_index,
-                laws,
-                deflection_range,
-                method,
-                tol,
-                max_iter,
-                rank_tol,
-                prev_w,
-                prev_a,
-                use_start,
-                gap if exact else nogap,
-                gap_work,
-                wrench,
-                row[o_torque : o_torque + nj],
-                row[o_load : o_load + m],
-                deflection,
-                row[o_energy : o_energy + m],
-                (measured_deflection[i] if has_measurements else no_measurement, variance_encoder, law_sigma),
-                prestress_sigma,
-                (row[o_wstd : o_wstd + mw], row[o_lstd : o_lstd + m], row[o_chi2 : o_chi2 + 2]),
-                load_floor,
-            )
-            if settled:
+        n_eq = _kind_rows(active[i], dim, contact_model, rotation_contact_to_world[i], rows_eq)
+        n_cand = 0
+        if constrain:
+            n_cand = _candidate_rows(
+                active[i], dim, i_fz, i_my, i_mx, contact_model, rotation_contact_to_world[i], sole_hull,
+                wrench_scale, cand, block,
+            )  # fmt: skip
+        n_rows = 0
+        sample_gap = gap if exact else nogap
+        sample_measured = measured_deflection[i] if has_measurements else no_measurement
+        fusion_in = (sample_measured, variance_encoder, law_sigma)
+        fusion_out = (row[o_wstd : o_wstd + mw], row[o_lstd : o_lstd + m], row[o_chi2 : o_chi2 + 2])
+        constrained_pass = False
+        have_free = False
+        free_geometry = 0
+        while True:  # pass 1: unconstrained; pass 2 only if it violates a contact inequality
+            settled = not exact
+            while True:
+                (status, iterations, compat_res, equilibrium_res, n_null, n_unresolved), n_rows = _solve_constrained(
+                    jacobian[i],
+                    tau_dyn[i],
+                    n_base,
+                    passive_index,
+                    cols,
+                    wrench_scale,
+                    element_index,
+                    laws,
+                    deflection_range,
+                    method,
+                    tol,
+                    max_iter,
+                    rank_tol,
+                    prev_w,
+                    prev_a,
+                    use_start,
+                    sample_gap,
+                    gap_work,
+                    wrench,
+                    row[o_torque : o_torque + nj],
+                    row[o_load : o_load + m],
+                    deflection,
+                    row[o_energy : o_energy + m],
+                    fusion_in,
+                    prestress_sigma,
+                    fusion_out,
+                    load_floor,
+                    rows_eq,
+                    n_eq,
+                    cand,
+                    block,
+                    n_cand,
+                    constrained_pass,
+                    viol_tol,
+                    dim,
+                    contact_model,
+                    rows_out,
+                    in_set,
+                )
+                if settled:
+                    break
+                if n_null == 0 or not np.isfinite(deflection).all():  # determinate: nothing to close
+                    break
+                if geometry_iterations == geometry_max_iter:  # solved once more with the last gap
+                    status = (status & ~CONVERGED) | MAX_ITER
+                    break
+                change = _closure_gap(
+                    jacobian[i],
+                    cols,
+                    n_base,
+                    passive_index,
+                    element_index,
+                    deflection,
+                    gap,
+                    configuration[i],
+                    tree,
+                    contact_frames,
+                    contact_position[i],
+                    rotation_contact_to_world[i],
+                    wrench_rows,
+                    gap_next,
+                    closure_work,
+                    rows_out[:n_rows],
+                    wrench_scale,
+                )
+                geometry_iterations += 1
+                if not np.isfinite(change):
+                    status = (status & ~CONVERGED) | MAX_ITER
+                    break
+                gap[:] = gap_next
+                settled = change <= geometry_tol
+                if settled:  # the outputs of this solve close the chain to the tolerance
+                    break
+                prev_w[:] = wrench  # the next solve starts from this iterate
+                prev_a[:] = deflection
+                use_start = True
+            if constrained_pass or n_cand == 0:
                 break
-            if n_null == 0 or not np.isfinite(deflection).all():  # determinate: nothing to close
+            violated = False
+            for r in range(n_cand):
+                if _violation(cand[r], wrench, wrench_scale) > viol_tol:
+                    violated = True
+                    break
+            if not violated:
                 break
-            if geometry_iterations == geometry_max_iter:  # solved once more with the last gap
-                status = (status & ~CONVERGED) | MAX_ITER
-                break
-            change = _closure_gap(
-                jacobian[i],
-                cols,
-                n_base,
-                passive_index,
-                element_index,
-                deflection,
-                gap,
-                configuration[i],
-                tree,
-                contact_frames,
-                contact_position[i],
-                rotation_contact_to_world[i],
-                wrench_rows,
-                gap_next,
-                closure_work,
-            )
-            geometry_iterations += 1
-            if not np.isfinite(change):
-                status = (status & ~CONVERGED) | MAX_ITER
-                break
-            gap[:] = gap_next
-            settled = change <= geometry_tol
-            if settled:  # the outputs of this solve close the chain to the tolerance
-                break
-            prev_w[:] = wrench  # the next solve starts from this iterate
+            # the unconstrained track carries the warm start and the gap history: feasible samples
+            # after a constrained one are computed exactly as without constraints
+            free_w[:] = wrench
+            free_a[:] = deflection
+            free_gap[:] = gap
+            free_geometry = geometry_iterations
+            geometry_iterations = 0
+            have_free = True
+            constrained_pass = True
+            prev_w[:] = wrench
             prev_a[:] = deflection
             use_start = True
-        counts[i, OUT_GEOMETRY_ITERATIONS] = geometry_iterations
+        counts[i, OUT_GEOMETRY_ITERATIONS] = geometry_iterations + free_geometry
+        if have_free:
+            gap[:] = free_gap
+            geometry_iterations_history = free_geometry
+        else:
+            geometry_iterations_history = geometry_iterations
         if exact:
-            if geometry_iterations > 0:
+            if geometry_iterations_history > 0:
                 gap_before[:] = gap_last
                 gap_last[:] = gap
             else:  # nothing closed (determinate): no history to extrapolate
@@ -1376,8 +1795,12 @@ def solve_batch(
         counts[i, OUT_UNRESOLVED_DIM] = n_unresolved
         row[o_compat] = compat_res
         row[o_equilibrium] = equilibrium_res
-        prev_w[:] = wrench
-        prev_a[:] = deflection
+        if have_free:
+            prev_w[:] = free_w
+            prev_a[:] = free_a
+        else:
+            prev_w[:] = wrench
+            prev_a[:] = deflection
     start[:mw] = prev_w  # the start point of the next call (streaming)
     start[mw : mw + m] = prev_a
     gap_state[0] = gap_last

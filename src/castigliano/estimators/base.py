@@ -41,6 +41,11 @@ class Estimator:
         min_normal_force: [N] below this vertical force a contact has no centre of pressure.
         warm_start: start Newton from the previous sample's solution (streaming, and batches
             in time order) when the contact set is unchanged.
+        constraints: enforce the contact inequalities — unilateral ``Fz >= 0``, the friction pyramid
+            ``|F_t| <= mu Fz``, the CoP inside the sole's convex hull — where the unconstrained
+            estimate violates them (an active set, docs/design.md §6; flag ``CONSTRAINED``); samples
+            that satisfy them are not changed at all. ``False``: report violations only (the flags
+            ``TENSILE_CONTACT``, ``COP_OUTSIDE_SOLE``). The pseudo-inverse never enforces them.
     """
 
     method: ClassVar[str] = ""
@@ -56,7 +61,10 @@ class Estimator:
         rank_tol: float = 1e-9,
         min_normal_force: float = 1.0,
         warm_start: bool = True,
+        constraints: bool = True,
     ):
+        if not isinstance(constraints, bool | np.bool_):
+            raise InputError(f"must be True or False, got {constraints!r}", parameter="constraints")
         for name, v in (("tol", tol), ("rank_tol", rank_tol), ("min_normal_force", min_normal_force)):
             if isinstance(v, bool) or not isinstance(v, int | float | np.floating):
                 raise InputError(f"must be a number, got {v!r}", parameter=name)
@@ -71,6 +79,7 @@ class Estimator:
         self.rank_tol = float(rank_tol)
         self.min_normal_force = float(min_normal_force)
         self.warm_start = bool(warm_start)
+        self.constraints = bool(constraints)
         self.dynamics = Dynamics(model)
         k = len(model.contacts)
         self._k = k
@@ -127,6 +136,8 @@ class Estimator:
             prestress_sigma=getattr(self, "prestress_sigma", 1e-3),
             load_floor=K.LOAD_FLOOR_REL * model.weight,
             max_force=K.IMPLAUSIBLE_FORCE_REL * model.weight,
+            constraints=self.constraints and self._code != K.METHOD_PINV,
+            violation_tol=K.VIOLATION_TOL_REL * model.weight,
         )
         nmax = max([c.sole.shape[0] for c in model.contacts if c.sole is not None] + [1])
         self._soles = np.zeros((k, nmax, 2))
@@ -135,6 +146,7 @@ class Estimator:
             if c.sole is not None:
                 self._soles[i, : c.sole.shape[0]] = c.sole
                 self._nsole[i] = c.sole.shape[0]
+        self._contact_model, self._sole_hull = contact_arrays(model)
 
     # -- public API ------------------------------------------------------------------------
     def reset(self) -> None:
@@ -323,6 +335,8 @@ class Estimator:
             t.contact_rotation,
             self._soles,
             self._nsole,
+            self._contact_model,
+            self._sole_hull,
             self._layout.offsets,
             values,
             counts,
@@ -407,6 +421,8 @@ class Stream:
             self._rot,
             e._soles,
             e._nsole,
+            e._contact_model,
+            e._sole_hull,
             e._layout.offsets,
             self._values,
             self._counts,
@@ -649,6 +665,49 @@ class FusedEstimator(EnergyEstimator):
             return super().solve(terms, active)
         finally:
             self._measured = np.empty((0, self._eidx.size))
+
+
+def contact_arrays(model: RobotModel) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel's per-contact arrays: ``contact_model (k, K.CM_N)`` (kind code, friction, line axis,
+    hull size) and ``sole_hull (k, n_max, 2)``, each sole's convex hull counter-clockwise (the CCW
+    hull of a convex sole is the sole). A planar line contact is a point (``My = 0``)."""
+    k = len(model.contacts)
+    hulls = [_convex_hull(c.sole) if c.sole is not None else np.zeros((0, 2)) for c in model.contacts]
+    hull = np.zeros((k, max([h.shape[0] for h in hulls] + [1]), 2))
+    cm = np.zeros((k, K.CM_N))
+    for i, (c, h) in enumerate(zip(model.contacts, hulls, strict=True)):
+        kind = {"flat": K.KIND_FLAT, "point": K.KIND_POINT, "line": K.KIND_LINE}[c.kind]
+        if kind == K.KIND_LINE and model.base == "planar":
+            kind = K.KIND_POINT
+        cm[i, K.CM_KIND] = kind
+        cm[i, K.CM_FRICTION] = c.friction
+        cm[i, K.CM_AXIS : K.CM_AXIS + 3] = c.axis
+        cm[i, K.CM_N_HULL] = h.shape[0]
+        hull[i, : h.shape[0]] = h
+    return cm, hull
+
+
+def _convex_hull(points: np.ndarray) -> np.ndarray:
+    """Counter-clockwise convex hull of 2D points (Andrew's monotone chain), collinear points dropped."""
+    pts = sorted({(float(x), float(y)) for x, y in np.asarray(points, dtype=float)})
+    if len(pts) < 3:
+        return np.zeros((0, 2))
+
+    def cross(o: tuple[float, float], a: tuple[float, float], b: tuple[float, float]) -> float:
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower: list[tuple[float, float]] = []
+    upper: list[tuple[float, float]] = []
+    for pt in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], pt) <= 0:
+            lower.pop()
+        lower.append(pt)
+    for pt in reversed(pts):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], pt) <= 0:
+            upper.pop()
+        upper.append(pt)
+    hull = np.array(lower[:-1] + upper[:-1])
+    return hull if hull.shape[0] >= 3 else np.zeros((0, 2))
 
 
 def _flags(x: object, name: str) -> np.ndarray:
