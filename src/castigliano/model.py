@@ -172,7 +172,8 @@ class RobotModel:
         seen: set[str] = set()
         for spec_c in contacts:
             if isinstance(spec_c, Contact):
-                spec_c = (spec_c.name, spec_c.frame, spec_c.sole, spec_c.kind, spec_c.axis, spec_c.friction)
+                axis = spec_c.axis if spec_c.kind == "line" else None
+                spec_c = (spec_c.name, spec_c.frame, spec_c.sole, spec_c.kind, axis, spec_c.friction)
             cname, frame, sole = spec_c[:3]
             kind, axis, friction = (*spec_c[3:], *("flat", None, FRICTION)[len(spec_c) - 3 :])
             if cname in seen:
