@@ -16,7 +16,7 @@ from castigliano.exo2d import weight_shift
 from castigliano.laws import LinearLaw
 from castigliano.modelfile import model_from_spec
 from conftest import random_stances, stance_q
-from quadruped import LEGS, standing_configuration, write_quadruped
+from quadruped import standing_configuration, write_quadruped
 from tolerances import EXACT, SOLVER
 
 Status = cg.Status
@@ -221,7 +221,7 @@ def _qp_reference(m: cg.RobotModel, q, qd, qdd, active) -> tuple[np.ndarray, flo
     return sol.x, float(sol.fun)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), accel=st.floats(0.5, 15.0))
 def test_active_set_equals_an_independent_constrained_solve(model, seed, accel) -> None:
     m = _linear_exo(model)
@@ -259,7 +259,7 @@ def _kkt_multipliers(m, est, q, qd, qdd, r) -> np.ndarray:
     A = Jw[:, :3].T
     G = Jw[:, 3 + est._eidx]
     grad = G @ r.deflection  # = -dPsi/dw_hat
-    M = np.vstack([A] + [np.array(rows)] if rows else [A])
+    M = np.vstack([A, np.array(rows)] if rows else [A])
     mu, *_ = np.linalg.lstsq(M.T, grad, rcond=None)
     resid = np.abs(M.T @ mu - grad).max() / max(np.abs(grad).max(), 1e-300)
     return mu[3:], resid  # multipliers of g . w_hat <= 0: grad Psi + A^T nu + C^T lambda = 0, grad Psi = -G a

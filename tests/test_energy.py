@@ -18,6 +18,16 @@ from castigliano.modelfile import model_from_spec
 from conftest import random_stances, stance_q
 from tolerances import EXACT, NLP, SOLVER, rel_err
 
+
+@pytest.fixture(autouse=True)
+def _unconstrained(monkeypatch: pytest.MonkeyPatch) -> None:
+    """These tests check the unconstrained solve (docs/design.md §2) on random states, many of which
+    pull on a foot: contact inequalities are off here (tested in test_contacts.py)."""
+    from castigliano.estimators.base import Estimator
+
+    monkeypatch.setitem(Estimator.__init__.__kwdefaults__, "constraints", False)
+
+
 Z = None  # zero velocity placeholder, set per model
 
 

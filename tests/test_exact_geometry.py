@@ -20,6 +20,16 @@ from conftest import random_stances, stance_q
 from tolerances import SOLVER, rel_err
 
 
+@pytest.fixture(autouse=True)
+def _unconstrained(monkeypatch: pytest.MonkeyPatch) -> None:
+    """These tests check the unconstrained solve (docs/design.md §2) on random states, many of which
+    pull on a foot: contact inequalities are off here (tested in test_contacts.py)."""
+    from castigliano.estimators.base import Estimator
+
+    monkeypatch.setitem(Estimator.__init__.__kwdefaults__, "constraints", False)
+
+
+
 def closure_error(model: cg.RobotModel, q: np.ndarray, est: cg.Estimate) -> float:
     """max over contacts of the best rigid-base closure error [m, rad] of the motor-side pose."""
     nb = model.n_base

@@ -18,6 +18,16 @@ import castigliano as cg
 from biped import LEG_JOINTS, SIDES, sole_placements, stance_configuration, stance_motion, write_biped
 from castigliano.laws import CubicLaw, LinearLaw
 
+
+@pytest.fixture(autouse=True)
+def _unconstrained(monkeypatch: pytest.MonkeyPatch) -> None:
+    """These tests check the unconstrained solve (docs/design.md §2) on random states, many of which
+    pull on a foot: contact inequalities are off here (tested in test_contacts.py)."""
+    from castigliano.estimators.base import Estimator
+
+    monkeypatch.setitem(Estimator.__init__.__kwdefaults__, "constraints", False)
+
+
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 MIRROR_WRENCH = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])  # (Fx, Fy, Fz, Mx, My, Mz) under y -> -y
 #: sign of each leg joint's angle under the mirror image: axes along x or z flip, along y stay

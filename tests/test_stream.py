@@ -10,6 +10,16 @@ from castigliano.exo2d import weight_shift
 from tolerances import SOLVER, rel_err
 
 
+@pytest.fixture(autouse=True)
+def _unconstrained(monkeypatch: pytest.MonkeyPatch) -> None:
+    """These tests check the unconstrained solve (docs/design.md §2) on random states, many of which
+    pull on a foot: contact inequalities are off here (tested in test_contacts.py)."""
+    from castigliano.estimators.base import Estimator
+
+    monkeypatch.setitem(Estimator.__init__.__kwdefaults__, "constraints", False)
+
+
+
 def test_stream_matches_batch_and_reuses_its_result(model: cg.RobotModel) -> None:
     _, Q, QD, QDD = weight_shift(model, duration=0.5, rate=200.0)
     est = cg.EnergyEstimator(model)
