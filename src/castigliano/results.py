@@ -37,6 +37,7 @@ class Status(IntFlag):
     CONTACT_MISMATCH = F.CONTACT_MISMATCH  #: the contact flags contradict the evidence (pipeline, contacts="check")
     COP_BEYOND_MARGIN = F.COP_BEYOND_MARGIN  #: a centre of pressure outside its sole by more than 10 % of its size
     WEIGHT_MISMATCH = F.WEIGHT_MISMATCH  #: a quasi-static row whose total vertical force is not the weight
+    CONSTRAINED = F.CONSTRAINED  #: a contact inequality (Fz >= 0, friction, CoP in the sole) is active
 
     @classmethod
     def failures(cls) -> Status:
