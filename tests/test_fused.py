@@ -52,7 +52,10 @@ def test_noise_free_measurements_of_every_sea_give_the_torque_determined_split(m
     fused._measurement_model[1][:] = 0.0  # exact laws
     est = fused.solve(linear.dynamics(q, z, z), measured_deflection=meas)
     assert np.abs(est.wrench - pinv.wrench).max() < 1e-6 * np.abs(pinv.wrench).max()
-    assert float(est.chi2) < 1e-6  # the measurements are met
+    seas = sea_mask(model)
+    assert np.abs(est.deflection[seas] - meas[seas]).max() < 1e-9  # the measurements are met
+    # chi2 also holds the priors' rows (F3, F7): here the pre-stressed split's closure at sigma_c = 1 m
+    assert float(est.chi2) < 0.1
     energy = linear.estimate(q, z, z)
     assert np.abs(energy.wrench - pinv.wrench).max() > 10.0  # and they are far from the energy split
 

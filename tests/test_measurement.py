@@ -99,7 +99,7 @@ def test_the_running_dynamics_variance_streams_like_its_batch_and_does_not_absor
     truth = cg.EnergyEstimator(model).estimate_batch(Q, QD, QDD)
     seas = sea_mask(model)
     meas = np.where(seas, truth.deflection, np.nan)
-    noisy = QDD + np.random.default_rng(2).normal(0, 0.3, QDD.shape)
+    noisy = QDD + np.random.default_rng(2).normal(0, 0.05, QDD.shape)
     est = cg.FusedEstimator(model)
     batch = est.estimate_batch(Q, QD, noisy, measured_deflection=meas)
     stream = est.stream()
@@ -109,4 +109,6 @@ def test_the_running_dynamics_variance_streams_like_its_batch_and_does_not_absor
     biased = meas.copy()
     biased[:, 1] += 0.02  # a knee encoder 20 mrad off, every sample: a bias, not noise
     bad = est.estimate_batch(Q, QD, noisy, measured_deflection=biased)
-    assert (bad.status[5:] & cg.Status.MEASUREMENT_MISMATCH).all()
+    assert (bad.status & cg.Status.MEASUREMENT_MISMATCH).all()
+    ok = est.estimate_batch(Q, QD, noisy, measured_deflection=meas)
+    assert not (ok.status & cg.Status.MEASUREMENT_MISMATCH).any()

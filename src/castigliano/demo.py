@@ -296,6 +296,63 @@ def phase_group_table(estimates: pd.DataFrame, log: pd.DataFrame, model: RobotMo
     return pd.DataFrame(rows)
 
 
+def walking_figures(estimates: pd.DataFrame, log: pd.DataFrame, model: RobotModel) -> pd.DataFrame | None:
+    """The issue-7 figures of a run with contact changes, per method: the worst foot's Fz RMSE
+    [% BW] against the plates over the whole run, within ±50 ms of a contact change and in single
+    stance; the worst joint's torque RMSE [% of its peak] against the springs' true loads
+    (``true.tau``; hips included); and, for methods with a std (fused), the share of the true
+    errors inside the 2σ band, of the contact forces (``true.<c>.Fz``, in contact) and of the SEA
+    torques. ``None`` for a run that stays in double stance."""
+    from castigliano.bench import phase_groups
+    from castigliano.pipeline import scored_rows
+
+    groups = phase_groups(log, model.contact_names)
+    near, single = groups["contact change +/-50 ms"], groups["single stance"]
+    if not (single.any() or near.any()):
+        return None
+    rows = scored_rows(estimates)
+    seas = [e.joint for e in model.elements if e.encoder]
+    methods = [m for m in METHODS if f"{m}.ok" in estimates.columns]
+
+    def rmse(est: np.ndarray, ref: np.ndarray, sel: np.ndarray) -> float:
+        ok = sel & np.isfinite(est) & np.isfinite(ref)
+        return float(np.sqrt(np.mean((est[ok] - ref[ok]) ** 2))) if ok.any() else float("nan")
+
+    def col(name: str) -> np.ndarray:
+        return estimates[name].to_numpy(dtype=float) if name in estimates.columns else np.full(len(estimates), np.nan)
+
+    out = []
+    for m in methods:
+        r: dict[str, Any] = {"method": m}
+        for label, sel in (("whole run", rows), ("+/-50 ms", rows & near), ("single stance", rows & single)):
+            r[f"Fz {label} [% BW]"] = max(
+                100.0 * rmse(col(f"{m}.{c}.Fz"), col(f"meas.{c}.Fz"), sel) / model.weight for c in model.contact_names
+            )
+        worst, joint = -1.0, ""
+        for j in seas:
+            true = col(f"true.tau.{j}")
+            peak = float(np.nanmax(np.abs(true[rows]))) if rows.any() else float("nan")
+            e = 100.0 * rmse(col(f"{m}.tau.{j}"), true, rows) / peak
+            if e > worst:
+                worst, joint = e, j
+        r["torque worst [% peak]"], r["worst joint"] = worst, joint
+        inside, total = 0, 0
+        for c in model.contact_names:
+            err = col(f"{m}.{c}.Fz") - col(f"true.{c}.Fz")
+            std = col(f"{m}.{c}.Fz_std")
+            ok = rows & np.isfinite(err) & np.isfinite(std) & (col(f"true.contact.{c}") > 0)
+            inside, total = inside + int(np.sum(np.abs(err[ok]) <= 2 * std[ok])), total + int(ok.sum())
+        r["Fz in 2σ [%]"] = 100.0 * inside / total if total else float("nan")
+        inside, total = 0, 0
+        for j in seas:
+            err, std = col(f"{m}.tau.{j}") - col(f"true.tau.{j}"), col(f"{m}.tau_std.{j}")
+            ok = rows & np.isfinite(err) & np.isfinite(std)
+            inside, total = inside + int(np.sum(np.abs(err[ok]) <= 2 * std[ok])), total + int(ok.sum())
+        r["torque in 2σ [%]"] = 100.0 * inside / total if total else float("nan")
+        out.append(r)
+    return pd.DataFrame(out)
+
+
 def sensitivity_outputs(res: Any, out: Path) -> str:
     """Write the sensitivity table (CSV) and its plot (energy method; each perturbation's panel
     starts at the unperturbed baseline, size 0); return the headline as text."""
@@ -382,6 +439,17 @@ def run_main_job(
             sections.append((f"{sc}: errors per phase group", f"<pre>{html.escape(text)}</pre>"))
             groups.insert(0, "scenario", sc)
             groups.to_csv(out / f"{sc}-phases.csv", index=False)
+        walking = walking_figures(est.table, run.log, m)
+        if walking is not None:
+            text = walking.to_string(index=False, float_format=lambda x: f"{x:.2f}")
+            con.print(
+                f"\n[bold]{sc}: walking figures[/bold] (Fz against the plates, torques against the springs' "
+                "true loads; 2σ: share of the true errors inside the band)"
+            )
+            con.print(text, markup=False, highlight=False)
+            sections.append((f"{sc}: walking figures", f"<pre>{html.escape(text)}</pre>"))
+            walking.insert(0, "scenario", sc)
+            walking.to_csv(out / f"{sc}-walking.csv", index=False)
     pd.concat(metrics, ignore_index=True).to_csv(out / "metrics.csv", index=False)
     if sensitivity and "config2" in logs:
         con.print("\n[bold]sensitivity[/bold] (config2, a deliberately wrong model)")

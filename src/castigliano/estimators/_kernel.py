@@ -390,11 +390,14 @@ def _measurement_variance(laws, e, measured, variance_encoder, law_sigma):  # pr
 
 @njit(cache=True)
 def _fused_residuals(l0, B, z, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, r, Jr, a, cinv):  # pragma: no cover
-    """Weighted residuals ``r`` (m + n_z,) and their Jacobian ``Jr`` (m + n_z, n_z) at ``z``:
-    rows ``e`` the measured deflections (F2), 0 where ``measured[e]`` is NaN; rows ``m + k`` the
-    compatibility prior (F3). Fills ``a``, ``cinv = 1 / f'(a)``. Returns the cost ``|r|^2``."""
+    """Weighted residuals ``r`` (m + n_x,) and their Jacobian ``Jr`` (m + n_x, n_x) at ``z`` (n_x,),
+    the loads ``l = l0 - B z``: rows ``e`` the measured deflections (F2), 0 where ``measured[e]`` is
+    NaN; rows ``m + k``, ``k < n_c = gap.shape[0]``, the compatibility prior (F3) along the first
+    ``n_c`` columns of ``B`` (the split); rows ``m + k``, ``k >= n_c``, the unit prior ``z_k`` of
+    the base-row corrections (F7). Fills ``a``, ``cinv = 1 / f'(a)``. Returns the cost ``|r|^2``."""
     knots, coef, load_at_knots, _strain_energy_at_knots, n_pieces, anchor_offset = laws
     m, n_z = B.shape
+    n_c = gap.shape[0]
     for e in range(m):
         le = l0[e]
         for k in range(n_z):
@@ -415,7 +418,7 @@ def _fused_residuals(l0, B, z, laws, measured, variance_encoder, law_sigma, pres
     cost = 0.0
     for e in range(m):
         cost += r[e] * r[e]
-    for k in range(n_z):
+    for k in range(n_c):
         s_ = -gap[k]
         for e in range(m):
             s_ += B[e, k] * a[e]
@@ -426,6 +429,11 @@ def _fused_residuals(l0, B, z, laws, measured, variance_encoder, law_sigma, pres
             for e in range(m):
                 h -= B[e, k] * cinv[e] * B[e, j]
             Jr[m + k, j] = h / prestress_sigma
+    for k in range(n_c, n_z):
+        r[m + k] = z[k]
+        cost += z[k] * z[k]
+        for j in range(n_z):
+            Jr[m + k, j] = 1.0 if j == k else 0.0
     return cost
 
 
@@ -515,10 +523,12 @@ def _fused_gauss_newton(l0, B, z, laws, measured, variance_encoder, law_sigma, p
 @njit(cache=True)
 def _fused_outputs(
     wp, N, B, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load, deflection,
-    wrench_std_out, load_std_out, stats_out, N_unresolved,
+    wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2,
 ):  # pragma: no cover - compiled
-    """Standard deviations of the wrench components (F5) and spring loads, and the measurement
-    chi-square ``stats_out = (chi2, dof)`` at the final deflections; returns MEASUREMENT_MISMATCH
+    """Standard deviations of the wrench components (F5) and spring loads, and the
+    chi-square ``stats_out = (chi2, dof)`` of the measurements at the final deflections plus the
+    priors' part of the cost ``prior_chi2`` (as many prior rows as unknowns: dof = the number of
+    measurements); returns MEASUREMENT_MISMATCH
     when chi2 exceeds its 99.9 % quantile (Wilson-Hilferty) or is not finite. Components that an
     unresolved direction ``N_unresolved (p, n_u)`` moves (RANK_DEFICIENT) get an infinite std."""
     p = cols.shape[0]
@@ -540,7 +550,7 @@ def _fused_outputs(
             for q in range(n_z):
                 v += B[e, k] * cov[k, q] * B[e, q]
         load_std_out[e] = np.sqrt(max(v, 0.0))
-    chi2 = 0.0
+    chi2 = prior_chi2
     dof = 0
     for e in range(m):
         if np.isnan(measured[e]):
@@ -557,6 +567,33 @@ def _fused_outputs(
         if chi2 > dof * (1.0 - h + CHI2_Z * np.sqrt(h)) ** 3:
             return MEASUREMENT_MISMATCH
     return 0
+
+
+@njit(cache=True)
+def _any_finite(x):  # pragma: no cover - compiled
+    for v in x:
+        if np.isfinite(v):
+            return True
+    return False
+
+
+@njit(cache=True)
+def _base_row_inverse(Ah, n_base, rank_tol, P):  # pragma: no cover - compiled
+    """``P (p, n_base)``: the minimum-norm wrench change (scaled) that moves base row ``i`` of the
+    known rows ``Ah w = b`` by one unit and the other known rows not at all (the columns of
+    ``Ah^+`` of the base rows). False when the known rows are rank deficient."""
+    n_r, p = Ah.shape
+    e_i = np.zeros(n_r)
+    col = np.empty(p)
+    for i in range(n_base):
+        e_i[:] = 0.0
+        e_i[i] = 1.0
+        ok, _ = _householder_nullspace(Ah, e_i, rank_tol, col)
+        if not ok:
+            return False
+        for j in range(p):
+            P[j, i] = col[j]
+    return True
 
 
 #: rows of the fused estimator's per-sample measurement array ``(S, N_MEAS_ROWS, m)`` (solve_batch)
@@ -812,22 +849,56 @@ def solve_sample(
             iters += it2
             if residual > tol and _max_abs(l0) > load_floor and not st & LINE_SEARCH_FAILED:
                 status |= MAX_ITER
-    cov = np.zeros((n_z, n_z))
     fused_ok = True
-    if method == METHOD_FUSED and n_z > 0:  # from the energy solution: fuse the measured deflections
-        measured, variance_encoder, law_sigma, _, _, _, _ = fusion_in
-        fused_ok, it3, _ = _fused_gauss_newton(
-            l0, B, z, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, cov
-        )
-        iters += it3
-        have_a = False
+    Nx = N  # the wrench's directions of the fused unknowns: the split, then the base corrections (F7)
+    x = z
+    Bx = B
+    if method == METHOD_FUSED:
+        measured, variance_encoder, law_sigma, _, _, _, _, base_sigma, base_correction = fusion_in
+        base_correction[:] = np.nan
+        n_b = 0
+        if base_sigma.shape[0] > 0 and n_base > 0 and p > 0 and _any_finite(measured):
+            P = np.empty((p, n_base))
+            if _base_row_inverse(Ah, n_base, rank_tol, P):
+                n_b = n_base
+        if n_z > 0 or n_b > 0:  # from the energy solution: fuse the measured deflections
+            Nx = np.empty((p, n_z + n_b))
+            Bx = np.empty((m, n_z + n_b))
+            x = np.zeros(n_z + n_b)
+            for k in range(n_z):
+                x[k] = z[k]
+                for j in range(p):
+                    Nx[j, k] = N[j, k]
+                for e in range(m):
+                    Bx[e, k] = B[e, k]
+            for i in range(n_b):  # a correction d_i of base row i, in units of its prior std
+                for j in range(p):
+                    Nx[j, n_z + i] = P[j, i] * base_sigma[i]
+                for e in range(m):
+                    s_ = 0.0
+                    for j in range(p):
+                        s_ += jacobian[cols[j], n_base + element_index[e]] * wrench_scale[cols[j]] * Nx[j, n_z + i]
+                    Bx[e, n_z + i] = s_  # l = l0 - Bx x, as for the split
+            cov = np.zeros((n_z + n_b, n_z + n_b))
+            fused_ok, it3, _ = _fused_gauss_newton(
+                l0, Bx, x, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, cov
+            )
+            iters += it3
+            have_a = False
+            for i in range(n_b):
+                base_correction[0, i] = x[n_z + i] * base_sigma[i]
+                base_correction[1, i] = cov[n_z + i, n_z + i] * base_sigma[i] * base_sigma[i]
+        else:
+            cov = np.zeros((0, 0))
+    else:
+        cov = np.zeros((n_z, n_z))
     # -- 4. outputs in SI units ---------------------------------------------------------
     for i in range(wrench_out.shape[0]):
         wrench_out[i] = 0.0
     for j in range(p):
         s_ = wp[j]
-        for k in range(n_z):
-            s_ += N[j, k] * z[k]
+        for k in range(x.shape[0]):
+            s_ += Nx[j, k] * x[k]
         wrench_out[cols[j]] = s_ * wrench_scale[cols[j]]
     for i in range(n_j):
         s_ = tau_dyn[n_base + i]
@@ -858,10 +929,21 @@ def solve_sample(
             status |= MAX_ITER
     wrench_std_out, load_std_out, stats_out = fusion_out
     if method == METHOD_FUSED:
-        measured, variance_encoder, law_sigma, dynamics_variance, measured_load, load_variance, innovation = fusion_in
+        measured, variance_encoder, law_sigma, dynamics_variance, measured_load, load_variance, innovation, _, _ = (
+            fusion_in
+        )
+        prior_chi2 = 0.0  # the priors' rows of the fused cost at the solution (F3, F7)
+        for k in range(n_z, x.shape[0]):
+            prior_chi2 += x[k] * x[k]
+        if x.shape[0] > 0:
+            for k in range(n_z):
+                s_ = -gap[k]
+                for e in range(m):
+                    s_ += B[e, k] * deflection_out[e]
+                prior_chi2 += (s_ / prestress_sigma) ** 2
         status |= _fused_outputs(
-            wp, N, B, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load_out,
-            deflection_out, wrench_std_out, load_std_out, stats_out, N_unresolved,
+            wp, Nx, Bx, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load_out,
+            deflection_out, wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2,
         )  # fmt: skip
         status |= _fuse_loads(
             laws, deflection_range, element_index, dynamics_variance, measured_load, load_variance,
@@ -874,6 +956,8 @@ def solve_sample(
                 status |= CONVERGED
             elif not status & (MAX_ITER | LINE_SEARCH_FAILED):
                 status |= MAX_ITER
+        elif x.shape[0] > 0 and not fused_ok:  # the base corrections alone (determinate split)
+            status |= MAX_ITER
     else:
         wrench_std_out[:] = np.nan
         load_std_out[:] = np.nan
@@ -894,7 +978,8 @@ IP_MX = 8  #: index of Mx, -1 if the wrench has none (planar)
 IP_GEOMETRY_EXACT = 9  #: 1: exact compatibility (closure fixed point, docs/design.md (G1)-(G3)); 0: linearized
 IP_GEOMETRY_MAX_ITER = 10  #: cap of the closure fixed-point iterations per sample
 IP_KINEMATICS = 11  #: 1: fill the contact Jacobians and poses from ``configuration`` first (streaming)
-N_INT_PARAMS = 12
+IP_SOFT_BASE = 12  #: 1: METHOD_FUSED corrects the base rows within their learned std (F7)
+N_INT_PARAMS = 13
 FP_TOL = 0  #: tolerance on the compatibility residual
 FP_RANK_TOL = 1  #: relative threshold of the rank decisions
 FP_MIN_NORMAL_FORCE = 2  #: [N] below this Fz a contact has no centre of pressure
@@ -903,7 +988,8 @@ FP_PRESTRESS_SIGMA = 4  #: [m] scale of the compatibility prior of the fused sol
 FP_LOAD_FLOOR = 5  #: [N, N m] spring loads below this are round-off (LOAD_FLOOR_REL x the weight)
 FP_MAX_FORCE = 6  #: [N] a contact force above this is implausible (IMPLAUSIBLE_FORCE_REL x the weight)
 FP_DYNAMICS_ALPHA = 7  #: [-] per-sample weight of the running innovation variance of the fused loads (F6)
-N_FLOAT_PARAMS = 8
+FP_BASE_SIGMA_FLOOR = 8  #: [N, N m] floor of the base rows' prior std (F7)
+N_FLOAT_PARAMS = 9
 
 
 def kernel_parameters(
@@ -928,6 +1014,8 @@ def kernel_parameters(
     load_floor: float = 0.0,
     max_force: float = np.inf,
     dynamics_alpha: float = 0.005,
+    soft_base: bool = False,
+    base_sigma_floor: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(int_params, float_params)`` of :func:`solve_batch` (the ``IP_*`` and ``FP_*`` entries)."""
     ints = np.zeros(N_INT_PARAMS, dtype=np.int64)
@@ -943,6 +1031,7 @@ def kernel_parameters(
     ints[IP_GEOMETRY_EXACT] = geometry_exact
     ints[IP_GEOMETRY_MAX_ITER] = geometry_max_iter
     ints[IP_KINEMATICS] = kinematics
+    ints[IP_SOFT_BASE] = soft_base
     floats = np.zeros(N_FLOAT_PARAMS)
     floats[FP_TOL] = tol
     floats[FP_RANK_TOL] = rank_tol
@@ -952,6 +1041,7 @@ def kernel_parameters(
     floats[FP_LOAD_FLOOR] = load_floor
     floats[FP_MAX_FORCE] = max_force
     floats[FP_DYNAMICS_ALPHA] = dynamics_alpha
+    floats[FP_BASE_SIGMA_FLOOR] = base_sigma_floor
     return ints, floats
 
 
@@ -1241,9 +1331,11 @@ def solve_batch(
             the joint rows' dynamics variance and the full-bandwidth deflections (F6);
             ``(0, N_MEAS_ROWS, m)``: none. measurement_model: ``(2, m)`` the encoder variance
             [rad² | m²] and the laws' relative load uncertainty [-]. dynamics_state: ``(m,)`` the
-            running mean [N m | N] and variance about it [N² m² | N²] of the measured loads'
-            innovations (F6), NaN before the first, ``(2, m)``; the variance is used where
-            ``MEAS_DYNAMICS_VARIANCE`` is NaN; overwritten (streaming).
+            running statistics, ``(2, m + n_base)``, overwritten (streaming): columns
+            ``< m`` the mean [N m | N] and variance about it of the measured loads' innovations
+            (F6; NaN before the first; the variance is used where ``MEAS_DYNAMICS_VARIANCE`` is
+            NaN); columns ``m + r`` the last correction of base row ``r`` and its prior variance (F7;
+            fixed: learning it let a biased encoder's error pass into the base rows).
         gap_state: ``(2, m_w)`` closure gaps of the last two samples (exact geometry; row 1 NaN
             when unknown): a warm-started sample starts its fixed point from their linear
             extrapolation ``2 c_{t-1} - c_{t-2}`` (or ``c_{t-1}``); overwritten (streaming).
@@ -1291,6 +1383,11 @@ def solve_batch(
     measured_load = np.full(element_index.shape[0], np.nan)
     innovation = np.full(element_index.shape[0], np.nan)
     alpha = float_params[FP_DYNAMICS_ALPHA]
+    soft_base = int_params[IP_SOFT_BASE] != 0 and has_measurements
+    base_floor = float_params[FP_BASE_SIGMA_FLOOR]
+    base_sigma = np.zeros(n_base if soft_base else 0)
+    no_base = np.zeros(0)
+    base_correction = np.full((2, n_base), np.nan)
     S = jacobian.shape[0]
     mw = jacobian.shape[1]
     nj = tau_dyn.shape[1] - n_base
@@ -1330,6 +1427,8 @@ def solve_batch(
         after_bad = False
         if has_measurements:
             innovation[:] = np.nan
+            for r in range(base_sigma.shape[0]):  # the base rows' prior std (F7), floored
+                base_sigma[r] = np.sqrt(max(dynamics_state[1, m + r], base_floor * base_floor))
             _sample_variances(
                 laws, measured_deflection[i], variance_encoder, law_sigma, dynamics_state,
                 variance_sample, load_variance, dynamics_variance, measured_load,
@@ -1415,10 +1514,12 @@ def solve_batch(
                         measured_load,
                         load_variance,
                         innovation,
+                        base_sigma,
+                        base_correction,
                     )
                     if has_measurements
                     else (no_measurement, variance_encoder, law_sigma, no_dynamics, no_measurement, load_variance,
-                          innovation)
+                          innovation, no_base, base_correction)
                 ),
                 prestress_sigma,
                 (row[o_wstd : o_wstd + mw], row[o_lstd : o_lstd + m], row[o_chi2 : o_chi2 + 2]),
@@ -1472,6 +1573,8 @@ def solve_batch(
                     d = r - dynamics_state[0, e]
                     dynamics_state[0, e] += alpha * d
                     dynamics_state[1, e] = (1.0 - alpha) * (dynamics_state[1, e] + alpha * d * d)
+            for r in range(base_sigma.shape[0]):  # the last base-row correction and its variance (F7)
+                dynamics_state[0, m + r] = base_correction[0, r]
         if exact:
             if geometry_iterations > 0:
                 gap_before[:] = gap_last

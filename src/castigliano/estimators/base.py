@@ -127,6 +127,8 @@ class Estimator:
             geometry_tol=getattr(self, "geometry_tol", 1e-9),
             prestress_sigma=getattr(self, "prestress_sigma", 1e-3),
             dynamics_alpha=1.0 / getattr(self, "dynamics_window", 200.0),
+            soft_base=getattr(self, "soft_base", False),
+            base_sigma_floor=BASE_SIGMA_FLOOR_REL * model.weight,
             load_floor=K.LOAD_FLOOR_REL * model.weight,
             max_force=K.IMPLAUSIBLE_FORCE_REL * model.weight,
         )
@@ -162,6 +164,21 @@ class Estimator:
         if self._stream is None:
             self._stream = Stream(self)
         return self._stream.step(q, qd, qdd, contacts).copy()
+
+    def _initial_dynamics_state(self) -> np.ndarray:
+        """The kernel's running statistics before the first sample: NaN for the loads' innovations
+        (F6), the prior variance of each base row (F7: ``base_sigma``, moment rows times the
+        model's length scale)."""
+        m, nb = self._eidx.size, self.model.n_base
+        state = np.full((2, m + nb), np.nan)
+        sigma = getattr(self, "base_sigma", None)
+        if sigma is None:
+            sigma = BASE_SIGMA_REL * self.model.weight
+        n_force = 2 if self.model.base == "planar" else 3
+        scale = np.where(np.arange(nb) < n_force, 1.0, self.model.length_scale)
+        state[0, m:] = 0.0
+        state[1, m:] = (sigma * scale) ** 2
+        return state
 
     def stream(self) -> Stream:
         """A real-time stepper: one sample per :meth:`Stream.step`, warm-started, preallocated
@@ -321,7 +338,7 @@ class Estimator:
             self._gap_state if single else self._gap_state.copy(),
             self._measured,
             self._measurement_model,
-            np.full((2, self._eidx.size), np.nan),  # a batch starts its running innovation statistics afresh (F6)
+            self._initial_dynamics_state(),  # a batch starts its running statistics afresh (F6, F7)
             t.contact_position,
             t.contact_rotation,
             self._soles,
@@ -363,7 +380,7 @@ class Stream:
         k, dim, nv = e._k, e._dim, m.nv
         self._q = np.empty((1, m.nq))  # read by exact geometry
         self._measured = np.full((1 if e._code == K.METHOD_FUSED else 0, K.N_MEAS_ROWS, e._eidx.size), np.nan)
-        self._dynamics_state = np.full((2, e._eidx.size), np.nan)  # running innovation mean, variance (F6)
+        self._dynamics_state = e._initial_dynamics_state()  # running statistics (F6, F7)
         self._velocity_index = e.model.n_base + e.model.element_indices  # q̇ of each element (friction)
         self._gap_state = np.full((2, k * dim), np.nan)
         self._tau = np.empty((1, nv))
@@ -426,7 +443,7 @@ class Stream:
     def reset(self) -> None:
         """Forget the warm start (and the fused loads' running innovation variance)."""
         self._have_prev = False
-        self._dynamics_state[:] = np.nan
+        self._dynamics_state[:] = self.estimator._initial_dynamics_state()
 
     @property
     def geometry_iterations(self) -> int:
@@ -611,6 +628,8 @@ class FusedEstimator(EnergyEstimator):
         fuse_loads: bool = True,
         dynamics_sigma: float | Mapping[str, float] | None = None,
         dynamics_window: float = 200.0,
+        soft_base: bool = True,
+        base_sigma: float | None = None,
         **options: Any,
     ):
         if isinstance(prestress_sigma, bool) or not (
@@ -621,6 +640,13 @@ class FusedEstimator(EnergyEstimator):
         if not isinstance(fuse_loads, bool):
             raise InputError(f"must be True or False, got {fuse_loads!r}", parameter="fuse_loads")
         self.fuse_loads = fuse_loads
+        if not isinstance(soft_base, bool):
+            raise InputError(f"must be True or False, got {soft_base!r}", parameter="soft_base")
+        self.soft_base = soft_base
+        if base_sigma is not None:
+            self.base_sigma = _std(base_sigma, "base_sigma")
+            if not self.base_sigma > 0:
+                raise InputError("must be > 0 [N]", parameter="base_sigma")
         if isinstance(dynamics_window, bool) or not (
             isinstance(dynamics_window, int | float) and np.isfinite(dynamics_window) and dynamics_window >= 1
         ):
@@ -808,6 +834,11 @@ def _measured_deflection(model: RobotModel, x: object, n: int | None) -> np.ndar
         raise InputError("inf value", parameter="measured_deflection", sample=int(idx[0]) if n is not None else None)
     return np.ascontiguousarray(arr)
 
+
+#: (F7) initial prior std of the base rows' dynamics [N, and N m per metre of length scale], x the weight
+BASE_SIGMA_REL = 0.01
+#: (F7) floor of that std, x the weight
+BASE_SIGMA_FLOOR_REL = 1e-4
 
 ESTIMATORS: dict[str, type[Estimator]] = {"pinv": PinvEstimator, "energy": EnergyEstimator, "fused": FusedEstimator}
 #: every name :func:`make_estimator` takes
