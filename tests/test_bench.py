@@ -144,7 +144,7 @@ def test_plates_sum_to_weight_at_rest(still_run: bench.BenchRun, model: cg.Robot
 def test_springs_follow_their_law(still_run: bench.BenchRun, model: cg.RobotModel) -> None:
     log = still_run.log
     for e in model.elements:
-        elastic = log[f"true.tau.{e.joint}"] - log[f"true.damp.{e.joint}"]
+        elastic = log[f"true.tau.{e.joint}"] - log[f"true.damp.{e.joint}"] - log[f"true.fric.{e.joint}"]
         assert rel_err(elastic, e.law.load(log[f"true.defl.{e.joint}"].to_numpy())) < 1e3 * EXACT
     assert still_run.sanity.law_residual < 1e-9
     # SEA deflection = motor - link; passive slides: a = -q

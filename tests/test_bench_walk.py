@@ -56,7 +56,7 @@ def test_walk_scenario_arguments() -> None:
 def test_default_scenarios_use_one_plate_per_foot() -> None:
     for name in ("config1", "config2", "dynamic", "step", "step_prestress"):
         assert not bench.SCENARIOS[name].plates and not bench.SCENARIOS[name].path, name
-        assert bench.SCENARIOS[name].friction == (name == "step"), name
+        assert bench.SCENARIOS[name].friction, name  # one machine: the bearings have friction everywhere
 
 
 def test_joint_friction_model() -> None:
@@ -102,12 +102,13 @@ def test_friction_is_in_the_truth_columns(friction_run: bench.BenchRun, model: c
     assert "friction share" in str(friction_run.sanity)
 
 
-def test_no_friction_by_default(model: cg.RobotModel) -> None:
+def test_friction_can_be_switched_off(model: cg.RobotModel) -> None:
     sc = bench.Scenario("still-short", "test", {"left": 0.0, "right": 0.0}, (0.03, 0.87, 0.05), duration=0.1,
-                        settle=0.5)  # fmt: skip
+                        settle=0.5, friction=False)  # fmt: skip
     run = bench.simulate(model, sc)
     assert not run.log.filter(like="true.fric.").to_numpy().any()
     assert not run.sanity.friction_share
+    assert bench.simulate(model, sc, friction=True).log.filter(like="true.fric.").to_numpy().any()
     with pytest.raises(cg.InputError):
         bench.simulate(model, sc, friction=JointFriction(velocity_scale=0.0))
 

@@ -14,6 +14,26 @@ from tolerances import SOLVER
 
 
 @pytest.fixture(scope="module")
+def model() -> cg.RobotModel:
+    """exo2d without its SEA losses (damping, friction: tests/test_measurement.py), so that the
+    energy solution's deflections are what the encoders of its springs would read."""
+    from castigliano.modelfile import model_from_spec
+
+    base = cg.load_model("exo2d")
+    losses = ("damping", "friction", "viscous")
+    return model_from_spec(
+        {**base.spec, "compliance": [{k: v for k, v in c.items() if k not in losses} for c in base.spec["compliance"]]}
+    )
+
+
+@pytest.fixture(scope="module")
+def geometry(model):  # the session fixture would ask for the session's model
+    from castigliano import exo2d
+
+    return exo2d.geometry(model.spec["exo2d"])
+
+
+@pytest.fixture(scope="module")
 def states(model):
     _, Q, QD, QDD = (x[:20] for x in weight_shift(model, duration=4.0, rate=1000.0))
     return Q, QD, QDD

@@ -23,11 +23,13 @@ def _unconstrained(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(Estimator.__init__.__kwdefaults__, "constraints", False)
 
 
-def lossy(model: cg.RobotModel, damping: float = 2.0, friction: float = 0.5) -> cg.RobotModel:
+def lossy(
+    model: cg.RobotModel, damping: float = 2.0, friction: float = 0.5, viscous: float = 0.3
+) -> cg.RobotModel:
     spec = {**model.spec, "compliance": [dict(c) for c in model.spec["compliance"]]}
     for c in spec["compliance"]:
         if c.get("encoder", True):
-            c["damping"], c["friction"] = damping, friction
+            c["damping"], c["friction"], c["viscous"] = damping, friction, viscous
     return model_from_spec(spec)
 
 
@@ -48,18 +50,25 @@ def test_the_equivalent_deflection_carries_the_whole_joint_load(model, a, rate, 
     A = np.full((1, n), a)
     a_eq, extra = equivalent_deflection(m, A, np.full((1, n), rate), np.full((1, n), velocity))
     for k, e in enumerate(m.elements):
-        want = e.law.load(a) + e.damping * rate - e.friction * np.tanh(velocity / e.friction_velocity)
+        th = np.tanh(velocity / e.friction_velocity)
+        want = e.law.load(a) + e.damping * rate - e.friction * th - e.viscous * velocity
         assert e.law.load(a_eq[0, k]) == pytest.approx(want, rel=SOLVER, abs=SOLVER)
-        s = np.tanh(velocity / e.friction_velocity) ** 2
-        var = (DAMPING_SIGMA * e.damping * rate) ** 2 + (1 - s) * e.friction**2 / 3 + s * (FRICTION_SIGMA * e.friction) ** 2
+        s = th**2
+        var = (
+            (DAMPING_SIGMA * e.damping * rate) ** 2
+            + (DAMPING_SIGMA * e.viscous * velocity) ** 2
+            + (1 - s) * e.friction**2 / 3
+            + s * (FRICTION_SIGMA * e.friction) ** 2
+        )
         assert extra[0, k] == pytest.approx(var / float(e.law.stiffness(a_eq[0, k])) ** 2, rel=1e-9, abs=0.0)
 
 
 def test_without_losses_the_measurements_are_unchanged(model):
     a = np.random.default_rng(0).normal(0, 0.05, (5, len(model.elements)))
     a[0, 2] = np.nan
+    losses = ("damping", "friction", "viscous")
     bare = model_from_spec(
-        {**model.spec, "compliance": [{k: v for k, v in c.items() if k != "damping"} for c in model.spec["compliance"]]}
+        {**model.spec, "compliance": [{k: v for k, v in c.items() if k not in losses} for c in model.spec["compliance"]]}
     )
     a_eq, extra = equivalent_deflection(bare, a, a, a)
     assert np.array_equal(a_eq, a, equal_nan=True) and not extra.any()
@@ -69,14 +78,16 @@ def test_without_losses_the_measurements_are_unchanged(model):
 
 def test_model_file_keys_are_checked(model):
     spec = {**model.spec, "compliance": [dict(c) for c in model.spec["compliance"]]}
-    spec["compliance"][0]["damping"] = -1.0
-    with pytest.raises(cg.ModelError) as exc:
-        model_from_spec(spec)
-    assert exc.value.parameter == "compliance.left_hip.damping"
-    spec["compliance"][0]["damping"] = "1.0"
-    with pytest.raises(cg.ModelError):
-        model_from_spec(spec)
-    assert [e.damping for e in model.elements if e.joint.endswith("hip")] == [1.9, 1.9]
+    for key in ("damping", "friction", "viscous"):
+        bad = {**spec, "compliance": [dict(c) for c in spec["compliance"]]}
+        bad["compliance"][0][key] = -1.0
+        with pytest.raises(cg.ModelError) as exc:
+            model_from_spec(bad)
+        assert exc.value.parameter == f"compliance.left_hip.{key}"
+        bad["compliance"][0][key] = "1.0"
+        with pytest.raises(cg.ModelError):
+            model_from_spec(bad)
+    assert [(e.viscous, e.friction) for e in model.elements if e.joint.endswith("hip")] == [(1.94, 0.4)] * 2
 
 
 def test_fused_loads_follow_a_precise_measurement_and_not_noisy_dynamics(model):

@@ -296,13 +296,28 @@ def phase_group_table(estimates: pd.DataFrame, log: pd.DataFrame, model: RobotMo
     return pd.DataFrame(rows)
 
 
-def walking_figures(estimates: pd.DataFrame, log: pd.DataFrame, model: RobotModel) -> pd.DataFrame | None:
+#: a reference sample that departs from its 5-sample running median by more than this x the weight
+#: is a one-sample contact spike (MuJoCo contact chatter while a foot rolls or lands; docs/bench.md)
+SPIKE_REL = 0.04
+
+
+def despike(x: np.ndarray, threshold: float) -> np.ndarray:
+    """``x`` with the samples farther than ``threshold`` from their centred 5-sample running median
+    replaced by that median (isolated spikes; everything else unchanged)."""
+    med = pd.Series(x).rolling(5, center=True, min_periods=1).median().to_numpy()
+    return np.where(np.abs(x - med) > threshold, med, x)
+
+
+def walking_figures(
+    estimates: pd.DataFrame, log: pd.DataFrame, model: RobotModel, *, despiked: bool = False
+) -> pd.DataFrame | None:
     """The issue-7 figures of a run with contact changes, per method: the worst foot's Fz RMSE
     [% BW] against the plates over the whole run, within ±50 ms of a contact change and in single
     stance; the worst joint's torque RMSE [% of its peak] against the springs' true loads
     (``true.tau``; hips included); and, for methods with a std (fused), the share of the true
     errors inside the 2σ band, of the contact forces (``true.<c>.Fz``, in contact) and of the SEA
-    torques. ``None`` for a run that stays in double stance."""
+    torques. ``despiked``: the plates' and true contact forces without their one-sample spikes
+    (:func:`despike`, ``SPIKE_REL``). ``None`` for a run that stays in double stance."""
     from castigliano.bench import phase_groups
     from castigliano.pipeline import scored_rows
 
@@ -311,6 +326,12 @@ def walking_figures(estimates: pd.DataFrame, log: pd.DataFrame, model: RobotMode
     if not (single.any() or near.any()):
         return None
     rows = scored_rows(estimates)
+    if despiked:
+        estimates = estimates.copy()
+        for c in model.contact_names:
+            for ref in (f"meas.{c}.Fz", f"true.{c}.Fz"):
+                if ref in estimates.columns:
+                    estimates[ref] = despike(estimates[ref].to_numpy(dtype=float), SPIKE_REL * model.weight)
     seas = [e.joint for e in model.elements if e.encoder]
     methods = [m for m in METHODS if f"{m}.ok" in estimates.columns]
 
@@ -372,7 +393,7 @@ def sensitivity_outputs(res: Any, out: Path) -> str:
 
 def run_main_job(
     out: Path,
-    scenarios: Sequence[str] = ("config1", "config2", "dynamic", "step"),
+    scenarios: Sequence[str] = ("config1", "config2", "dynamic", "step", "walk"),
     *,
     model: str | RobotModel = "exo2d",
     duration: float | None = None,
@@ -441,6 +462,11 @@ def run_main_job(
             groups.to_csv(out / f"{sc}-phases.csv", index=False)
         walking = walking_figures(est.table, run.log, m)
         if walking is not None:
+            clean = walking_figures(est.table, run.log, m, despiked=True)
+            assert clean is not None
+            walking.insert(1, "reference", "raw")
+            clean.insert(1, "reference", "despiked")
+            walking = pd.concat([walking, clean], ignore_index=True)
             text = walking.to_string(index=False, float_format=lambda x: f"{x:.2f}")
             con.print(
                 f"\n[bold]{sc}: walking figures[/bold] (Fz against the plates, torques against the springs' "

@@ -105,7 +105,9 @@ class CompliantElement:
         damping: [N m s/rad | N s/m] viscous damping ``c`` in parallel with the spring, on the
             deflection rate: the SEA's joint load is ``f(a) + c ȧ − F tanh(q̇ / v)`` (docs/design.md (F2)).
         friction: [N m | N] Coulomb friction level ``F`` of the joint's bearing, opposing the link's
-            motion ``q̇``; friction_velocity: [rad/s | m/s] its smoothing scale ``v``.
+            motion ``q̇``; friction_velocity: [rad/s | m/s] its smoothing scale ``v``; viscous:
+            [N m s/rad | N s/m] the bearing's viscous friction ``b``, also on ``q̇``: the joint load
+            is ``f(a) + c ȧ − F tanh(q̇ / v) − b q̇``.
     """
 
     joint: str
@@ -119,6 +121,7 @@ class CompliantElement:
     damping: float = 0.0
     friction: float = 0.0
     friction_velocity: float = FRICTION_VELOCITY
+    viscous: float = 0.0
 
     @property
     def measurement_variance(self) -> float:

@@ -172,6 +172,7 @@ def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, so
                 damping=P.number(c, "damping", path, default=0.0, nonnegative=True),
                 friction=P.number(c, "friction", path, default=0.0, nonnegative=True),
                 friction_velocity=P.number(c, "friction_velocity", path, default=FRICTION_VELOCITY, positive=True),
+                viscous=P.number(c, "viscous", path, default=0.0, nonnegative=True),
             )
         )
     return RobotModel(
@@ -192,7 +193,7 @@ def law_from_spec(c: Mapping[str, Any], path: str) -> ComplianceLaw:
     kind = P.string(c, "law", path)
     common = {
         "joint", "law", "encoder", "source", "link_resolution", "motor_resolution", "sigma",
-        "damping", "friction", "friction_velocity",
+        "damping", "friction", "friction_velocity", "viscous",
     }
     if kind == "linear":
         P.check_keys(c, common | {"stiffness", "preload"}, path)

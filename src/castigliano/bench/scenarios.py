@@ -157,7 +157,7 @@ class Scenario:
         plates: ``{contact: (x_min, x_max)}`` [m]: long force plates, one per foot lane (an
             instrumented walkway), centred on the foot's y, spanning ``x_min .. x_max``. Empty:
             one 0.6 m plate centred under each foot at the start (the default bench).
-        friction: enable the joints' bearing friction (``simulate(friction=)``: the default
+        friction: the joints' bearing friction, on by default (``simulate(friction=)``: the default
             :class:`~castigliano.bench.simulate.JointFriction`).
     """
 
@@ -173,8 +173,8 @@ class Scenario:
     max_drift: float = 1e-3
     max_tilt: float = 5e-3
     path: tuple[tuple[float, float], ...] = ()
-    plates: Mapping[str, tuple[float, float]] = field(default_factory=lambda: MappingProxyType({}))
-    friction: bool = False
+    plates: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    friction: bool = True
 
     def path_x(self, tau: float) -> float:
         """Pelvis progression at motion time ``tau`` [s] (``path``) [m]."""
@@ -280,7 +280,7 @@ def walk_scenario(
         steps=tuple(cycles),
         duration=end + 0.5,
         path=tuple(path),
-        plates=MappingProxyType({"left": (lo, hi), "right": (lo, hi)}),
+        plates={"left": (lo, hi), "right": (lo, hi)},
         friction=True,
         # the landings still rock: measured drift 7-8 mm, tilt 90-120 mrad (docs/bench.md, known
         # limitations); the scenario's own guard, reported per run

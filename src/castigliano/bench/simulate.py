@@ -42,7 +42,6 @@ import math
 import time as _time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -119,10 +118,10 @@ class JointFriction:
     """
 
     coulomb: Mapping[str, float] = field(
-        default_factory=lambda: MappingProxyType({"hip": 0.4, "knee": 0.4, "ankle": 0.25, "default": 0.3})
+        default_factory=lambda: {"hip": 0.4, "knee": 0.4, "ankle": 0.25, "default": 0.3}
     )
     viscous: Mapping[str, float] = field(
-        default_factory=lambda: MappingProxyType({"hip": 0.03, "knee": 0.03, "ankle": 0.02, "default": 0.03})
+        default_factory=lambda: {"hip": 0.03, "knee": 0.03, "ankle": 0.02, "default": 0.03}
     )
     velocity_scale: float = 0.01
 
