@@ -45,6 +45,7 @@ LOG_CORRUPTIONS = (
     "shape:nan_column",
     "flags:bad_value",
     "flags:text",
+    "flags:off_loaded",
     "time:swap",
     "time:duplicate",
     "time:nan",
@@ -92,7 +93,34 @@ def base_log(model: RobotModel, *, n: int = 400, rate: float = 200.0, seed: int 
     cols.update({f"q.{k}": v + 2e-5 * rng.standard_normal(n) for k, v in ang.items()})
     cols.update({"base.pitch": pitch, "base.x": px, "base.z": pz})
     cols.update({f"contact.{c}": np.ones(n) for c in model.contact_names})
+    cols.update(_motor_columns(model, t, px, pz, pitch, ang, rng))
     return pd.DataFrame(cols)
+
+
+def _motor_columns(
+    model: RobotModel,
+    t: np.ndarray,
+    px: np.ndarray,
+    pz: np.ndarray,
+    pitch: np.ndarray,
+    ang: dict[str, np.ndarray],
+    rng: np.random.Generator,
+) -> dict[str, np.ndarray]:
+    """``motor.<joint>`` = link angle + the spring deflection of the (noise-free) energy solution:
+    what the SEAs' motor encoders read on this motion (the contact-flag checks weigh the loads)."""
+    from castigliano.estimators import EnergyEstimator
+
+    Q = np.array([model.configuration(base=[px[i], pz[i], pitch[i]], joints={k: v[i] for k, v in ang.items()})
+                  for i in range(t.size)])  # fmt: skip
+    dt = float(t[1] - t[0])
+    QD = np.gradient(Q, dt, axis=0)
+    QDD = np.gradient(QD, dt, axis=0)
+    est = EnergyEstimator(model).estimate_batch(Q, QD, QDD)
+    out = {}
+    for k, e in enumerate(model.elements):
+        if e.encoder and e.joint in ang:
+            out[f"motor.{e.joint}"] = ang[e.joint] + est.deflection[:, k] + 2e-6 * rng.standard_normal(t.size)
+    return out
 
 
 def _q_columns(df: pd.DataFrame) -> list[str]:
@@ -169,6 +197,14 @@ def log_case(base: pd.DataFrame, kind: str, rng: np.random.Generator) -> Case:
         df[col] = df[col].astype(object)
         df.loc[inner, col] = "yes"
         label = f"{kind} {col} row {inner}"
+    elif kind == "flags:off_loaded":  # a loaded foot flagged off for 0.3 s: its load would go to the other foot
+        col = str(rng.choice([c for c in df.columns if c.startswith("contact.")]))
+        rate = 1.0 / float(np.median(np.diff(df["time"])))
+        k = int(round(0.3 * rate))
+        start = int(rng.integers(20, n - 20 - k))
+        rows = np.arange(start, start + k)
+        df.loc[rows, col] = 0.0
+        label = f"{kind} {col} rows {start}-{start + k - 1}"
     elif kind == "time:swap":
         t = df["time"].to_numpy().copy()
         t[inner], t[inner + 1] = t[inner + 1], t[inner]

@@ -189,7 +189,8 @@ class Estimator:
         n_force = 2 if self.model.base == "planar" else 3
         scale = np.where(np.arange(nb) < n_force, 1.0, self.model.length_scale)
         state[0, m:] = 0.0
-        state[1, m:] = (sigma * scale) ** 2
+        with np.errstate(over="ignore"):  # an absurd model weight: refused later by the solve
+            state[1, m:] = (sigma * scale) ** 2
         return state
 
     def stream(self) -> Stream:
