@@ -132,3 +132,23 @@ def test_the_running_dynamics_variance_streams_like_its_batch_and_does_not_absor
     assert (bad.status & cg.Status.MEASUREMENT_MISMATCH).all()
     ok = est.estimate_batch(Q, QD, noisy, measured_deflection=meas)
     assert not (ok.status & cg.Status.MEASUREMENT_MISMATCH).any()
+
+
+def test_the_base_rows_loosen_near_a_contact_change(model):
+    """(F7) The base rows' prior std is ``impact_scale`` times larger within ``impact_window``
+    samples of a change of the contact set (both sides in a batch, after it in a stream)."""
+    est = cg.FusedEstimator(model, impact_window=2, impact_scale=10.0)
+    active = np.ones((10, 2), dtype=bool)
+    active[5:, 0] = False  # the left foot lifts at sample 5
+    assert est._base_scale(active).tolist() == [1, 1, 1, 10, 10, 10, 10, 10, 1, 1]
+    assert cg.FusedEstimator(model, soft_base=False)._base_scale(active).size == 0
+    assert cg.EnergyEstimator(model)._base_scale(active).size == 0
+    stream = est.stream()
+    Q, QD, QDD = random_stances(model, 1, seed=5)
+    seen = []
+    for i in range(10):
+        stream.step(Q[0], QD[0], QDD[0], contacts=active[i])
+        seen.append(float(stream._base_scale1[0]))
+    assert seen == [1, 1, 1, 1, 1, 10, 10, 10, 1, 1]
+    with pytest.raises(cg.InputError):
+        cg.FusedEstimator(model, impact_scale=0.5)

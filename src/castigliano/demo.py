@@ -345,8 +345,8 @@ def walking_figures(
     out = []
     for m in methods:
         r: dict[str, Any] = {"method": m}
-        for label, sel in (("whole run", rows), ("+/-50 ms", rows & near), ("single stance", rows & single)):
-            r[f"Fz {label} [% BW]"] = max(
+        for label, sel in (("all", rows), ("±50ms", rows & near), ("single", rows & single)):
+            r[f"Fz {label}"] = max(
                 100.0 * rmse(col(f"{m}.{c}.Fz"), col(f"meas.{c}.Fz"), sel) / model.weight for c in model.contact_names
             )
         worst, joint = -1.0, ""
@@ -356,20 +356,20 @@ def walking_figures(
             e = 100.0 * rmse(col(f"{m}.tau.{j}"), true, rows) / peak
             if e > worst:
                 worst, joint = e, j
-        r["torque worst [% peak]"], r["worst joint"] = worst, joint
+        r["τ worst"], r["joint"] = worst, joint
         inside, total = 0, 0
         for c in model.contact_names:
             err = col(f"{m}.{c}.Fz") - col(f"true.{c}.Fz")
             std = col(f"{m}.{c}.Fz_std")
             ok = rows & np.isfinite(err) & np.isfinite(std) & (col(f"true.contact.{c}") > 0)
             inside, total = inside + int(np.sum(np.abs(err[ok]) <= 2 * std[ok])), total + int(ok.sum())
-        r["Fz in 2σ [%]"] = 100.0 * inside / total if total else float("nan")
+        r["Fz in 2σ"] = 100.0 * inside / total if total else float("nan")
         inside, total = 0, 0
         for j in seas:
             err, std = col(f"{m}.tau.{j}") - col(f"true.tau.{j}"), col(f"{m}.tau_std.{j}")
             ok = rows & np.isfinite(err) & np.isfinite(std)
             inside, total = inside + int(np.sum(np.abs(err[ok]) <= 2 * std[ok])), total + int(ok.sum())
-        r["torque in 2σ [%]"] = 100.0 * inside / total if total else float("nan")
+        r["τ in 2σ"] = 100.0 * inside / total if total else float("nan")
         out.append(r)
     return pd.DataFrame(out)
 
@@ -460,7 +460,7 @@ def run_main_job(
             sections.append((f"{sc}: errors per phase group", f"<pre>{html.escape(text)}</pre>"))
             groups.insert(0, "scenario", sc)
             groups.to_csv(out / f"{sc}-phases.csv", index=False)
-        walking = walking_figures(est.table, run.log, m)
+        walking = walking_figures(est.table, run.log, m)  # the issue-7 figures
         if walking is not None:
             clean = walking_figures(est.table, run.log, m, despiked=True)
             assert clean is not None
@@ -469,8 +469,9 @@ def run_main_job(
             walking = pd.concat([walking, clean], ignore_index=True)
             text = walking.to_string(index=False, float_format=lambda x: f"{x:.2f}")
             con.print(
-                f"\n[bold]{sc}: walking figures[/bold] (Fz against the plates, torques against the springs' "
-                "true loads; 2σ: share of the true errors inside the band)"
+                f"\n[bold]{sc}: walking figures[/bold] (Fz RMSE [% BW] against the plates, raw and despiked; "
+                "τ RMSE [% of the joint's peak] against the springs' true loads; in 2σ [%]: the true errors "
+                "inside the 2σ band)"
             )
             con.print(text, markup=False, highlight=False)
             sections.append((f"{sc}: walking figures", f"<pre>{html.escape(text)}</pre>"))

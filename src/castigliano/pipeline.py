@@ -29,6 +29,8 @@ METHODS = ("energy", "pinv")
 CONTACT_POLICIES = ("trust", "check", "detect")
 COPIED_PREFIXES = ("meas.", "true.")
 COPIED_COLUMNS = ("time", "phase")
+#: [s] the fused estimator's base rows are looser this close to a contact change (docs/design.md (F7))
+IMPACT_WINDOW_S = 0.1
 
 
 @dataclass
@@ -108,18 +110,18 @@ def estimate_table(
     point: np.ndarray | None = None  # contact points in the world [m], from the kinematics
     for m in methods:
         res: Estimate | None = (estimates or {}).get(m)
-        est = make_estimator(m, model, **dict(estimator_options or {})) if res is None else None
+        options = dict(estimator_options or {})
+        if m == "fused":  # (F7) the impact window is 0.1 s of this log's samples
+            options.setdefault("impact_window", max(1.0, round(IMPACT_WINDOW_S * signals.rate)))
+        est = make_estimator(m, model, **options) if res is None else None
         if est is not None and idx.size:
             cb = (lambda n, m=m: progress(m, n)) if progress else None
             extra: dict[str, Any] = {}
-            if isinstance(est, FusedEstimator) and signals.measured_deflection is not None:
-                extra["measured_deflection"] = signals.measured_deflection[idx]
-                if signals.measured_deflection_rate is not None:
-                    extra["measured_deflection_rate"] = signals.measured_deflection_rate[idx]
-                if signals.full_band_deflection is not None:
-                    extra["full_band_deflection"] = signals.full_band_deflection[idx]
-                if signals.full_band_deflection_rate is not None:
-                    extra["full_band_deflection_rate"] = signals.full_band_deflection_rate[idx]
+            if isinstance(est, FusedEstimator) and signals.full_band_deflection is not None:
+                # the split from the deflections at full bandwidth (docs/design.md (F7): with the
+                # base rows soft, the SEAs are the faster and more precise sensor)
+                extra["measured_deflection"] = signals.full_band_deflection[idx]
+                extra["measured_deflection_rate"] = signals.full_band_deflection_rate[idx]
             res = est.estimate_batch(
                 signals.Q[idx], signals.QD[idx], signals.QDD[idx], contacts=signals.contacts[idx], progress=cb, **extra
             )

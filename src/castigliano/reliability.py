@@ -200,7 +200,7 @@ def log_case(base: pd.DataFrame, kind: str, rng: np.random.Generator) -> Case:
     elif kind == "flags:off_loaded":  # a loaded foot flagged off for 0.3 s: its load would go to the other foot
         col = str(rng.choice([c for c in df.columns if c.startswith("contact.")]))
         rate = 1.0 / float(np.median(np.diff(df["time"])))
-        k = int(round(0.3 * rate))
+        k = round(0.3 * rate)
         start = int(rng.integers(20, n - 20 - k))
         rows = np.arange(start, start + k)
         df.loc[rows, col] = 0.0

@@ -1644,6 +1644,7 @@ def solve_batch(
     measured_deflection,
     measurement_model,
     dynamics_state,
+    base_scale,
     contact_position,
     rotation_contact_to_world,
     sole_vertices,
@@ -1686,6 +1687,8 @@ def solve_batch(
             (F6; NaN before the first; the variance is used where ``MEAS_DYNAMICS_VARIANCE`` is
             NaN); columns ``m + r`` the last correction of base row ``r`` and its prior variance (F7;
             fixed: learning it let a biased encoder's error pass into the base rows).
+            base_scale: ``(S,)`` factor of the base rows' prior std per sample (F7: larger near
+            a contact change), ``(0,)``: 1.
         gap_state: ``(2, m_w)`` closure gaps of the last two samples (exact geometry; row 1 NaN
             when unknown): a warm-started sample starts its fixed point from their linear
             extrapolation ``2 c_{t-1} - c_{t-2}`` (or ``c_{t-1}``); overwritten (streaming).
@@ -1797,6 +1800,8 @@ def solve_batch(
             innovation[:] = np.nan
             for r in range(base_sigma.shape[0]):  # the base rows' prior std (F7), floored
                 base_sigma[r] = np.sqrt(max(dynamics_state[1, m + r], base_floor * base_floor))
+                if base_scale.shape[0] > 0:  # near a contact change: impacts the filtered kinematics smear
+                    base_sigma[r] *= base_scale[i]
             _sample_variances(
                 laws, measured_deflection[i], variance_encoder, law_sigma, dynamics_state,
                 variance_sample, load_variance, dynamics_variance, measured_load,

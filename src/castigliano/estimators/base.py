@@ -28,6 +28,14 @@ from castigliano.results import Estimate, EstimateLabels
 
 ContactSpec = Sequence[str] | Mapping[str, object] | np.ndarray | None
 
+#: (F7) initial prior std of the base rows' dynamics [N, and N m per metre of length scale], x the weight
+BASE_SIGMA_REL = 0.01
+#: (F7) floor of that std, x the weight
+BASE_SIGMA_FLOOR_REL = 1e-4
+#: (F7) factor of that std within ``impact_window`` samples of a contact change
+IMPACT_SCALE = 10.0
+
+
 
 class Estimator:
     """Base class. Subclasses set :attr:`method` and may override :meth:`_solve`.
@@ -176,6 +184,21 @@ class Estimator:
         if self._stream is None:
             self._stream = Stream(self)
         return self._stream.step(q, qd, qdd, contacts).copy()
+
+    def _base_scale(self, active: np.ndarray) -> np.ndarray:
+        """(F7) The base rows' prior std factor per sample: ``impact_scale`` within
+        ``impact_window`` samples (before or after) of a change of the contact set, else 1;
+        empty for the other methods."""
+        if self._code != K.METHOD_FUSED or not getattr(self, "soft_base", False):
+            return np.empty(0)
+        S = active.shape[0]
+        out = np.ones(S)
+        if S > 1:
+            change = np.flatnonzero((active[1:] != active[:-1]).any(axis=1)) + 1
+            w = int(self.impact_window)
+            for k in change:
+                out[max(0, k - w) : min(S, k + w + 1)] = self.impact_scale
+        return out
 
     def _initial_dynamics_state(self) -> np.ndarray:
         """The kernel's running statistics before the first sample: NaN for the loads' innovations
@@ -353,6 +376,7 @@ class Estimator:
                 self._measured,
                 self._measurement_model,
                 self._initial_dynamics_state(),  # a batch starts its running statistics afresh (F6, F7)
+            self._base_scale(active),
                 t.contact_position,
                 t.contact_rotation,
                 self._soles,
@@ -403,6 +427,8 @@ class Stream:
         self._q = np.empty((1, m.nq))  # read by exact geometry
         self._measured = np.full((1 if e._code == K.METHOD_FUSED else 0, K.N_MEAS_ROWS, e._eidx.size), np.nan)
         self._dynamics_state = e._initial_dynamics_state()  # running statistics (F6, F7)
+        self._base_scale1 = np.ones(1 if e._code == K.METHOD_FUSED else 0)  # (F7) near a contact change
+        self._since_change = 1 << 30  # samples since the contact set last changed
         self._velocity_index = e.model.n_base + e.model.element_indices  # q̇ of each element (friction)
         self._gap_state = np.full((2, k * dim), np.nan)
         self._tau = np.empty((1, nv))
@@ -448,6 +474,7 @@ class Stream:
             self._measured,
             e._measurement_model,
             self._dynamics_state,
+            self._base_scale1,
             self._pos,
             self._rot,
             e._soles,
@@ -526,6 +553,9 @@ class Stream:
         else:
             self._eval(q, qd, qdd, self._tau0, self._jac[0], self._pos[0], self._rot[0])
         self._int_params[K.IP_USE_START] = self._have_prev and key == self._key and e.warm_start
+        if self._base_scale1.shape[0]:  # causal: the samples after a change of the contact set
+            self._since_change = 0 if (self._have_prev and key != self._key) else self._since_change + 1
+            self._base_scale1[0] = e.impact_scale if self._since_change <= e.impact_window else 1.0
         self._key = key
         K.solve_batch(self._jac, self._tau, *self._args)
         if self._status0[0] & BAD_INPUT:
@@ -654,6 +684,8 @@ class FusedEstimator(EnergyEstimator):
         dynamics_window: float = 200.0,
         soft_base: bool = True,
         base_sigma: float | None = None,
+        impact_scale: float = IMPACT_SCALE,
+        impact_window: float = 100.0,
         **options: Any,
     ):
         if isinstance(prestress_sigma, bool) or not (
@@ -667,6 +699,10 @@ class FusedEstimator(EnergyEstimator):
         if not isinstance(soft_base, bool):
             raise InputError(f"must be True or False, got {soft_base!r}", parameter="soft_base")
         self.soft_base = soft_base
+        for name, v in (("impact_scale", impact_scale), ("impact_window", impact_window)):
+            if isinstance(v, bool) or not (isinstance(v, int | float) and np.isfinite(v) and v >= 1):
+                raise InputError(f"must be a number >= 1, got {v!r}", parameter=name)
+        self.impact_scale, self.impact_window = float(impact_scale), float(impact_window)
         if base_sigma is not None:
             self.base_sigma = _std(base_sigma, "base_sigma")
             if not self.base_sigma > 0:
@@ -901,11 +937,6 @@ def _measured_deflection(model: RobotModel, x: object, n: int | None) -> np.ndar
         raise InputError("inf value", parameter="measured_deflection", sample=int(idx[0]) if n is not None else None)
     return np.ascontiguousarray(arr)
 
-
-#: (F7) initial prior std of the base rows' dynamics [N, and N m per metre of length scale], x the weight
-BASE_SIGMA_REL = 0.01
-#: (F7) floor of that std, x the weight
-BASE_SIGMA_FLOOR_REL = 1e-4
 
 ESTIMATORS: dict[str, type[Estimator]] = {"pinv": PinvEstimator, "energy": EnergyEstimator, "fused": FusedEstimator}
 #: every name :func:`make_estimator` takes
