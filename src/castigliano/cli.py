@@ -37,7 +37,7 @@ def _root() -> None:
 @app.command()
 def demo(
     out: Path = typer.Option(Path("out"), "--output", "-o", help="output directory of logs, estimates and report"),
-    scenarios: str = typer.Option("config1,config2,dynamic,step", help="comma-separated bench scenarios"),
+    scenarios: str = typer.Option("config1,config2,dynamic,step,walk", help="comma-separated bench scenarios"),
     duration: float | None = typer.Option(None, help="override each scenario's duration [s]"),
     seed: int = typer.Option(0, help="seed of the sensor noise"),
     model: str = typer.Option("exo2d", help=MODEL_HELP),
