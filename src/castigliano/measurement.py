@@ -27,7 +27,9 @@ variance is 0: the fused estimator is unchanged.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
+from castigliano._piecewise import law_deflection, law_load, law_stiffness
 from castigliano.model import RobotModel
 
 #: relative uncertainty of a declared damping coefficient [-]
@@ -39,6 +41,52 @@ FRICTION_SIGMA = 0.25
 def has_losses(model: RobotModel) -> bool:
     """Whether any element declares damping or friction (else the measurements need no correction)."""
     return any(e.damping > 0 or e.friction > 0 or e.viscous > 0 for e in model.elements)
+
+
+def loss_table(model: RobotModel) -> np.ndarray:
+    """``(m, 4)`` per element: ``damping, friction, friction_velocity, viscous`` (the compiled
+    :func:`equivalent_into` reads it)."""
+    return np.array(
+        [[e.damping, e.friction, e.friction_velocity, e.viscous] for e in model.elements], dtype=float
+    ).reshape(len(model.elements), 4)
+
+
+@njit(cache=True)
+def equivalent_into(laws, losses, a, rate, velocity, out_a, out_var):  # pragma: no cover - compiled
+    """The compiled core of :func:`equivalent_deflection` on ``(S, m)`` arrays; ``rate`` or
+    ``velocity`` with 0 rows: ignored. NaN deflections stay NaN (extra variance 0)."""
+    knots, coef, load_at_knots, _, n_pieces, anchor_offset = laws
+    S, m = a.shape
+    has_rate = rate.shape[0] > 0
+    has_vel = velocity.shape[0] > 0
+    for i in range(S):
+        for e in range(m):
+            ae = a[i, e]
+            c, fc, vs, b = losses[e, 0], losses[e, 1], losses[e, 2], losses[e, 3]
+            if not np.isfinite(ae) or (c == 0.0 and fc == 0.0 and b == 0.0):
+                out_a[i, e] = ae
+                out_var[i, e] = 0.0
+                continue
+            load = law_load(knots, coef, load_at_knots, n_pieces, anchor_offset, e, ae)
+            var = 0.0
+            if c > 0.0 and has_rate and np.isfinite(rate[i, e]):
+                d = c * rate[i, e]
+                load += d
+                var += (DAMPING_SIGMA * d) ** 2
+            if has_vel and np.isfinite(velocity[i, e]):
+                v = velocity[i, e]
+                if b > 0.0:
+                    load -= b * v
+                    var += (DAMPING_SIGMA * b * v) ** 2
+                if fc > 0.0:
+                    th = np.tanh(v / vs)
+                    load -= fc * th
+                    sq = th * th
+                    var += (1.0 - sq) * fc * fc / 3.0 + sq * (FRICTION_SIGMA * fc) ** 2
+            aq = law_deflection(knots, coef, load_at_knots, n_pieces, anchor_offset, e, load)
+            k = law_stiffness(knots, coef, load_at_knots, n_pieces, anchor_offset, e, aq)
+            out_a[i, e] = aq
+            out_var[i, e] = var / (k * k)
 
 
 def equivalent_deflection(
@@ -59,38 +107,19 @@ def equivalent_deflection(
     Returns:
         ``a_eq`` [rad | m] and the variance [rad² | m²] to add to the encoders' (module docstring).
     """
-    a = np.asarray(deflection, dtype=float)
-    extra = np.zeros_like(a)
-    if not has_losses(model):
-        return a, extra
-    load = np.empty_like(a)
-    load_var = np.zeros_like(a)
-    for k, e in enumerate(model.elements):
-        load[:, k] = e.law.load(a[:, k])
-        if e.damping > 0 and deflection_rate is not None:
-            damper = e.damping * np.nan_to_num(deflection_rate[:, k])
-            load[:, k] += damper
-            load_var[:, k] += (DAMPING_SIGMA * damper) ** 2
-        if e.viscous > 0 and joint_velocity is not None:
-            bearing = e.viscous * joint_velocity[:, k]
-            load[:, k] -= bearing
-            load_var[:, k] += (DAMPING_SIGMA * bearing) ** 2
-        if e.friction > 0 and joint_velocity is not None:
-            th = np.tanh(joint_velocity[:, k] / e.friction_velocity)
-            load[:, k] -= e.friction * th
-            s = th * th
-            load_var[:, k] += (1.0 - s) * e.friction**2 / 3.0 + s * (FRICTION_SIGMA * e.friction) ** 2
-    a_eq = np.empty_like(a)
-    for k, e in enumerate(model.elements):
-        if e.damping == 0 and e.friction == 0 and e.viscous == 0:
-            a_eq[:, k] = a[:, k]
-            continue
-        a_eq[:, k] = e.law.deflection(load[:, k])
-        extra[:, k] = load_var[:, k] / e.law.stiffness(a_eq[:, k]) ** 2
-    nan = np.isnan(a)
-    a_eq[nan] = np.nan
-    extra[nan] = 0.0
-    return a_eq, extra
+    a = np.ascontiguousarray(deflection, dtype=float)
+    none = np.empty((0, a.shape[1]))
+    out_a, out_var = np.empty_like(a), np.empty_like(a)
+    equivalent_into(
+        model.laws.kernel_args(),
+        loss_table(model),
+        a,
+        none if deflection_rate is None else np.ascontiguousarray(deflection_rate, dtype=float),
+        none if joint_velocity is None else np.ascontiguousarray(joint_velocity, dtype=float),
+        out_a,
+        out_var,
+    )
+    return out_a, out_var
 
 
-__all__ = ["DAMPING_SIGMA", "FRICTION_SIGMA", "equivalent_deflection", "has_losses"]
+__all__ = ["DAMPING_SIGMA", "FRICTION_SIGMA", "equivalent_deflection", "equivalent_into", "has_losses", "loss_table"]

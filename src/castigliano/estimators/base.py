@@ -22,7 +22,7 @@ from castigliano.dynamics import Dynamics, DynamicsTerms, check_state
 from castigliano.errors import InputError, ModelError, UnknownNameError
 from castigliano.estimators import _kernel as K
 from castigliano.kinematics import KinematicTree
-from castigliano.measurement import equivalent_deflection, has_losses
+from castigliano.measurement import equivalent_into, has_losses, loss_table
 from castigliano.model import RobotModel
 from castigliano.results import Estimate, EstimateLabels
 
@@ -722,6 +722,8 @@ class FusedEstimator(EnergyEstimator):
         super().__init__(model, **options)
         self.method = "fused"
         self._losses = has_losses(model)  # dampers or friction declared: correct the measurements
+        self._losses_table = loss_table(model)
+        self._no_rows = np.empty((0, len(model.elements)))
         self._labels = EstimateLabels.for_model(model, "fused")
 
     def estimate(
@@ -819,8 +821,13 @@ class FusedEstimator(EnergyEstimator):
 
         a, r = rows(deflection), rows(rate)
         assert a is not None
-        out = np.empty((a.shape[0], K.N_MEAS_ROWS, a.shape[1]))
-        out[:, K.MEAS_DEFLECTION], out[:, K.MEAS_VARIANCE] = equivalent_deflection(self.model, a, r, velocity)
+        S, m = a.shape
+        out = np.empty((S, K.N_MEAS_ROWS, m))
+        none = self._no_rows
+        vel = none if velocity is None else np.ascontiguousarray(velocity, dtype=float)
+        work = np.empty((S, m))
+        equivalent_into(self._laws, self._losses_table, a, none if r is None else r, vel, work, out[:, K.MEAS_VARIANCE])
+        out[:, K.MEAS_DEFLECTION] = work
         out[:, K.MEAS_DYNAMICS_VARIANCE] = self._dynamics_variance
         if not self.fuse_loads:
             out[:, K.MEAS_FULL_BAND] = np.nan
@@ -830,7 +837,9 @@ class FusedEstimator(EnergyEstimator):
             fb = rows(full_band)
             assert fb is not None
             fr = rows(full_band_rate)
-            out[:, K.MEAS_FULL_BAND] = equivalent_deflection(self.model, fb, r if fr is None else fr, velocity)[0]
+            rr = r if fr is None else fr
+            equivalent_into(self._laws, self._losses_table, fb, none if rr is None else rr, vel, work, np.empty((S, m)))
+            out[:, K.MEAS_FULL_BAND] = work
         return out
 
 
