@@ -338,3 +338,30 @@ def test_bench_log_unchanged_where_feasible() -> None:
             a, b = on[c].to_numpy()[~con], off[c].to_numpy()[~con]
             if c != f"{meth}.status":
                 assert np.array_equal(a, b, equal_nan=True), c
+
+
+def test_fused_on_one_point_foot_keeps_its_base_rows(quadrupeds) -> None:
+    """A spatial robot on one point foot has more known rows (6 base rows) than unknowns (3): no
+    base-row correction (F7) exists there (the pseudo-inverse columns need as many unknowns as
+    rows; an unchecked QR read past its arrays before), so the fused estimate is the soft-base-free
+    one, finite, whatever ``soft_base``."""
+    m = quadrupeds["point"]
+    q = standing_configuration(m)
+    z = np.zeros(m.nv)
+    active = np.zeros(len(m.contacts), dtype=bool)
+    active[0] = True
+    energy = cg.EnergyEstimator(m, constraints=False).estimate(q, z, z, contacts=active)
+    meas = np.where([e.encoder for e in m.elements], energy.deflection + 1e-4, np.nan)
+    soft = cg.FusedEstimator(m, constraints=False).estimate(q, z, z, contacts=active, measured_deflection=meas)
+    hard = cg.FusedEstimator(m, constraints=False, soft_base=False).estimate(
+        q, z, z, contacts=active, measured_deflection=meas
+    )
+    assert np.all(np.isfinite(soft.wrench)) and np.array_equal(soft.wrench, hard.wrench)
+
+
+def test_the_null_space_qr_refuses_more_rows_than_unknowns() -> None:
+    from castigliano.estimators import _kernel as K
+
+    Ah = np.arange(6.0).reshape(3, 2) + np.eye(3, 2)
+    ok, N = K._householder_nullspace.py_func(Ah, np.ones(3), 1e-12, np.empty(2))
+    assert not ok and N.shape == (2, 0)

@@ -198,8 +198,8 @@ class Signals:
         anchors: the stance anchors of a base rebuilt from the feet (``None`` otherwise).
         measured_deflection: ``(S, m)`` SEA deflections ``a = motor − q`` [rad | m] from the
             ``motor.<joint>`` columns, low-passed like the positions, in ``model.element_names``
-            order, NaN for elements without a motor column (``None``: the log has none). The
-            fused estimator's measurements.
+            order, NaN for elements without a motor column (``None``: the log has none); the
+            log pipeline's fused estimator reads the unfiltered ones (``full_band_deflection``).
         measured_deflection_rate: ``(S, m)`` their rates ``ȧ`` [rad/s | m/s] by the derivative
             filter of the positions (the SEA dampers' load, docs/design.md (F2)).
         full_band_deflection: ``(S, m)`` the deflections ``motor − q`` unfiltered (gaps bridged):

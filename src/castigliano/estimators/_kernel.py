@@ -223,6 +223,8 @@ def _householder_nullspace(Ah, b, rank_tol, wp):  # pragma: no cover - compiled
     returns the orthonormal null-space basis (p x (p - n_r)), or an empty (p x 0) array with
     ``ok = False`` when a pivot is below ``rank_tol`` (the caller then uses the SVD)."""
     n_r, p = Ah.shape
+    if p < n_r:  # more rows than unknowns: no null space, and the QR below needs p >= n_r
+        return False, np.empty((p, 0))
     R = np.ascontiguousarray(Ah.T)  # (p, n_r), reduced in place to R
     Q = np.eye(p)
     v = np.empty(p)
@@ -715,7 +717,9 @@ def solve_sample(
         wrench_out ``(m_w,)`` [N, N m], joint_torque_out ``(n_j,)``, spring_load_out ``(m,)``,
             deflection_out ``(m,)``, energy_out ``(m,)`` [J]: outputs in SI units, overwritten.
         fusion_in: ``(measured, variance, law_sigma, dynamics_variance, measured_load,
-            load_variance)``, each ``(m,)``, of METHOD_FUSED: the measured deflections [rad | m]
+            load_variance, innovation, base_sigma, base_correction)`` of METHOD_FUSED: the first
+            seven ``(m,)``, then ``(n_base,)`` and ``(2, n_base)`` (F7; ``innovation`` and
+            ``base_correction`` are written): the measured deflections [rad | m]
             (NaN: not measured), their variance (encoders, losses), the laws' relative load
             uncertainty (F2); the joint rows' dynamics variance and
             the full-bandwidth measured loads with their variance (F6); prestress_sigma [m]: the
@@ -894,7 +898,10 @@ def solve_sample(
         measured, variance_encoder, law_sigma, _, _, _, _, base_sigma, base_correction = fusion_in
         base_correction[:] = np.nan
         n_b = 0
-        if base_sigma.shape[0] > 0 and n_base > 0 and p > 0 and _any_finite(measured):
+        # the base-row columns of the known rows' pseudo-inverse: only for full-rank rows with at
+        # least as many unknowns (an overdetermined sample, e.g. one point foot of a spatial robot,
+        # has no such columns: its base rows stay as the least squares left them)
+        if base_sigma.shape[0] > 0 and n_base > 0 and rank == n_r and p >= n_r and _any_finite(measured):
             P = np.empty((p, n_base))
             if _base_row_inverse(Ah, n_base, rank_tol, P):
                 n_b = n_base
@@ -982,10 +989,6 @@ def solve_sample(
             wp, Nx, Bx, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load_out,
             deflection_out, wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2,
         )  # fmt: skip
-        status |= _fuse_loads(
-            laws, deflection_range, element_index, dynamics_variance, measured_load, load_variance,
-            spring_load_out, joint_torque_out, deflection_out, energy_out, load_std_out, innovation,
-        )  # fmt: skip
         if n_z > 0:
             g = np.empty(n_z)
             residual = _compat_residual(B, deflection_out, g, gap)  # what the measurements left of (F3)
@@ -995,6 +998,10 @@ def solve_sample(
                 status |= MAX_ITER
         elif x.shape[0] > 0 and not fused_ok:  # the base corrections alone (determinate split)
             status |= MAX_ITER
+        status |= _fuse_loads(
+            laws, deflection_range, element_index, dynamics_variance, measured_load, load_variance,
+            spring_load_out, joint_torque_out, deflection_out, energy_out, load_std_out, innovation,
+        )  # fmt: skip
     else:
         wrench_std_out[:] = np.nan
         load_std_out[:] = np.nan
@@ -1681,7 +1688,7 @@ def solve_batch(
             per-sample variance on top of the encoders' (damping, friction: docs/design.md (F2)),
             the joint rows' dynamics variance and the full-bandwidth deflections (F6);
             ``(0, N_MEAS_ROWS, m)``: none. measurement_model: ``(2, m)`` the encoder variance
-            [rad² | m²] and the laws' relative load uncertainty [-]. dynamics_state: ``(m,)`` the
+            [rad² | m²] and the laws' relative load uncertainty [-]. dynamics_state: the
             running statistics, ``(2, m + n_base)``, overwritten (streaming): columns
             ``< m`` the mean [N m | N] and variance about it of the measured loads' innovations
             (F6; NaN before the first; the variance is used where ``MEAS_DYNAMICS_VARIANCE`` is

@@ -429,6 +429,7 @@ class Stream:
         self._dynamics_state = e._initial_dynamics_state()  # running statistics (F6, F7)
         self._base_scale1 = np.ones(1 if e._code == K.METHOD_FUSED else 0)  # (F7) near a contact change
         self._since_change = 1 << 30  # samples since the contact set last changed
+        self._stepped = False  # a step has run since the stream began or was reset
         self._velocity_index = e.model.n_base + e.model.element_indices  # q̇ of each element (friction)
         self._gap_state = np.full((2, k * dim), np.nan)
         self._tau = np.empty((1, nv))
@@ -495,6 +496,8 @@ class Stream:
         """Forget the warm start (and the fused loads' running innovation variance)."""
         self._have_prev = False
         self._dynamics_state[:] = self.estimator._initial_dynamics_state()
+        self._since_change = 1 << 30
+        self._stepped = False
 
     @property
     def geometry_iterations(self) -> int:
@@ -554,7 +557,8 @@ class Stream:
             self._eval(q, qd, qdd, self._tau0, self._jac[0], self._pos[0], self._rot[0])
         self._int_params[K.IP_USE_START] = self._have_prev and key == self._key and e.warm_start
         if self._base_scale1.shape[0]:  # causal: the samples after a change of the contact set
-            self._since_change = 0 if (self._have_prev and key != self._key) else self._since_change + 1
+            self._since_change = 0 if (self._stepped and key != self._key) else self._since_change + 1
+            self._stepped = True
             self._base_scale1[0] = e.impact_scale if self._since_change <= e.impact_window else 1.0
         self._key = key
         K.solve_batch(self._jac, self._tau, *self._args)
