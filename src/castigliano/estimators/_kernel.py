@@ -896,6 +896,13 @@ def solve_sample(
     Bx = B
     if method == METHOD_FUSED:
         measured, variance_encoder, law_sigma, _, _, _, _, base_sigma, base_correction = fusion_in
+        # the previous solve's base corrections (the last sample, or this sample's last closure
+        # iteration): with the warm start they start this Gauss-Newton, as its wrench does
+        warm_d = use_start
+        for i in range(base_correction.shape[1]):
+            if not np.isfinite(base_correction[0, i]):
+                warm_d = False
+        d_prev = base_correction[0].copy()
         base_correction[:] = np.nan
         n_b = 0
         # the base-row columns of the known rows' pseudo-inverse: only for full-rank rows with at
@@ -923,6 +930,18 @@ def solve_sample(
                     for j in range(p):
                         s_ += jacobian[cols[j], n_base + element_index[e]] * wrench_scale[cols[j]] * Nx[j, n_z + i]
                     Bx[e, n_z + i] = s_  # l = l0 - Bx x, as for the split
+            if use_start:  # warm start: the previous fused solution, projected on this sample's unknowns
+                if warm_d and n_b > 0:
+                    for i in range(n_b):
+                        x[n_z + i] = d_prev[i] / base_sigma[i]
+                for k in range(n_z):  # N orthonormal: z = N^T (w_prev - w_p - P sigma_b d)
+                    s_ = 0.0
+                    for j in range(p):
+                        r_ = wrench_start[cols[j]] / wrench_scale[cols[j]] - wp[j]
+                        for i in range(n_b):
+                            r_ -= Nx[j, n_z + i] * x[n_z + i]
+                        s_ += N[j, k] * r_
+                    x[k] = s_
             cov = np.zeros((n_z + n_b, n_z + n_b))
             fused_ok, it3, _ = _fused_gauss_newton(
                 l0, Bx, x, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, cov
