@@ -549,12 +549,13 @@ def _fused_gauss_newton(l0, B, z, laws, measured, variance_encoder, law_sigma, p
 @njit(cache=True)
 def _fused_outputs(
     wp, N, B, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load, deflection,
-    wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2,
+    wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2, dynamics_variance,
 ):  # pragma: no cover - compiled
     """Standard deviations of the wrench components (F5) and spring loads, and the
-    chi-square ``stats_out = (chi2, dof)`` of the measurements at the final deflections plus the
-    priors' part of the cost ``prior_chi2`` (as many prior rows as unknowns: dof = the number of
-    measurements); returns MEASUREMENT_MISMATCH
+    chi-square ``stats_out = (chi2, dof)`` of the measurements at the final deflections (each
+    normalized by its variance plus its joint row's ``dynamics_variance`` in deflection units, F6)
+    plus the priors' part of the cost ``prior_chi2`` (as many prior rows as unknowns: dof = the
+    number of measurements); returns MEASUREMENT_MISMATCH
     when chi2 exceeds its 99.9 % quantile (Wilson-Hilferty) or is not finite. Components that an
     unresolved direction ``N_unresolved (p, n_u)`` moves (RANK_DEFICIENT) get an infinite std."""
     p = cols.shape[0]
@@ -582,7 +583,11 @@ def _fused_outputs(
         if np.isnan(measured[e]):
             continue
         d = deflection[e] - measured[e]
-        chi2 += d * d / _measurement_variance(laws, e, measured[e], variance_encoder[e], law_sigma[e])
+        v = _measurement_variance(laws, e, measured[e], variance_encoder[e], law_sigma[e])
+        if dynamics_variance[e] > 0.0:  # the innovation also carries the joint row's dynamics error (F6)
+            fp = law_stiffness(laws[0], laws[1], laws[2], laws[4], laws[5], e, measured[e])
+            v += dynamics_variance[e] / (fp * fp)
+        chi2 += d * d / v
         dof += 1
     stats_out[0] = chi2
     stats_out[1] = dof
@@ -1006,7 +1011,7 @@ def solve_sample(
                 prior_chi2 += (s_ / prestress_sigma) ** 2
         status |= _fused_outputs(
             wp, Nx, Bx, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load_out,
-            deflection_out, wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2,
+            deflection_out, wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2, dynamics_variance,
         )  # fmt: skip
         if n_z > 0:
             g = np.empty(n_z)
