@@ -238,9 +238,6 @@ def test_active_set_equals_an_independent_constrained_solve(model, seed, accel) 
     w_ref, f_ref = _qp_reference(m, Q[0], QD[0], QDD[0], [True, True])
     if np.isnan(f_ref):
         return  # no feasible point (friction cannot hold the base rows' horizontal force)
-    free = cg.EnergyEstimator(m, geometry="linear", tol=1e-12, constraints=False).estimate_batch(Q, QD, QDD)[0]
-    if np.any((free.wrench[:, 1] < 0) & (w_ref.reshape(-1, 3)[:, 1] > 1e-6 * m.weight)):
-        return  # a contact the free solution pulls on, which the optimum keeps: the known limit below
     w = r.wrench.ravel()
     f = 0.5 * np.sum(r.spring_load**2 / np.array([e.law.k for e in m.elements]))
     assert f <= f_ref * (1 + 1e-9) + 1e-9  # the active-set point is at least as good ...
@@ -250,12 +247,11 @@ def test_active_set_equals_an_independent_constrained_solve(model, seed, accel) 
     assert np.all(np.abs(r.wrench[:, 0]) <= r.wrench[:, 1] * 1.0 + 1e-9 * m.weight)
 
 
-@pytest.mark.xfail(strict=True, reason="known limit of the greedy active set (docs/design.md §6): a released contact "
-                   "is never re-admitted with its friction rows active")
 def test_a_contact_the_free_solution_pulls_on_may_be_needed_by_the_optimum(model) -> None:
-    """The free solution pulls on the right foot (Fz = -4 N) and the active set releases it; the
-    constrained optimum keeps it at Fz = 25 N with its friction at the limit (|Fx| = mu Fz), at a
-    quarter of the energy (hypothesis found it: seed 4513, accel 6)."""
+    """The free solution pulls on the right foot (Fz = -4 N) and violates its friction far more;
+    releasing the foot first (the rule before) ended at a feasible point of 4x the energy, while
+    the constrained optimum keeps it at Fz = 25 N with its friction at the limit (|Fx| = mu Fz):
+    the most violated row goes first (hypothesis found the state: seed 4513, accel 6)."""
     m = _linear_exo(model)
     Q, QD, QDD = random_stances(m, 1, seed=4513)
     rng = np.random.default_rng(4513)
@@ -336,7 +332,11 @@ def test_streaming_equals_batch_with_constraints(model, method) -> None:
 @pytest.mark.slow
 def test_bench_log_unchanged_where_feasible() -> None:
     """config2 (bench log): every row that violates no contact inequality is bit-identical with and
-    without constraints (the unconstrained track carries the warm start and the closure gap)."""
+    without constraints (the unconstrained track carries the warm start and the closure gap) — for
+    the energy methods; the fused estimator's running statistics (F6) and Gauss-Newton warm start
+    remember the constrained samples, so its feasible rows' wrenches agree to 1e-8 of the weight,
+    and its joint loads and stds (F6) follow the learned dynamics variance (which a constrained
+    sample's innovations move for about the window, 200 samples)."""
     import pandas as pd
 
     from castigliano.pipeline import estimate_log
@@ -355,7 +355,12 @@ def test_bench_log_unchanged_where_feasible() -> None:
         con = (on[f"{meth}.status"].to_numpy() & int(Status.CONSTRAINED)) != 0
         for c in (c for c in on.columns if c.startswith(f"{meth}.") and on[c].dtype.kind in "fiub"):
             a, b = on[c].to_numpy()[~con], off[c].to_numpy()[~con]
-            if c != f"{meth}.status":
+            if c == f"{meth}.status":
+                continue
+            if meth == "fused":  # the wrench; the loads and stds (F6) follow the learned statistics
+                if c.split(".")[-1] in m.wrench_components:
+                    assert np.nanmax(np.abs(a - b)) <= 1e-8 * m.weight, c
+            else:
                 assert np.array_equal(a, b, equal_nan=True), c
 
 

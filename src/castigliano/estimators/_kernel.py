@@ -1388,7 +1388,7 @@ def _solve_constrained(
 ):  # pragma: no cover - compiled
     """:func:`solve_sample` with the exact rows of the contact kinds, and the contact inequalities
     by a primal active set (docs/design.md §6): solve; while an inequality is violated (by more than
-    ``viol_tol`` [N]), make the most violated one an exact row (unilateral ones first) and re-solve;
+    ``viol_tol`` [N]), make the most violated one an exact row and re-solve;
     after each addition, drop an earlier constraint if the solution without it satisfies it (its
     multiplier has the wrong sign: exact for a convex energy). An inequality the exact rows cannot take
     (they force the violation) is left out (then TENSILE_CONTACT / COP_OUTSIDE_SOLE report it). The
@@ -1425,17 +1425,13 @@ def _solve_constrained(
     while solves < CONSTRAINT_MAX_SOLVES:
         best = -1
         best_v = viol_tol
-        unilateral = False
         for i in range(n_cand):
             if in_set[i] or blocked[i]:
                 continue
             v = _violation(cand[i], wrench_out, wrench_scale)
             if not v > viol_tol:
                 continue
-            if block[i] >= 0:
-                if not unilateral or v > best_v:
-                    best, best_v, unilateral = i, v, True
-            elif not unilateral and v > best_v:
+            if v > best_v:  # the most violated row first (a release first missed optima: design.md §6)
                 best, best_v = i, v
         if best < 0:
             break
