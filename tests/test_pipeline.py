@@ -164,3 +164,19 @@ def test_the_summary_counts_rows_per_flag(model: cg.RobotModel) -> None:
     t.loc[3, "energy.ok"] = False
     text = run.summary()
     assert "errors: TENSILE_CONTACT 1" in text and "1 not ok" in text
+
+
+def test_estimator_options_go_to_the_methods_that_take_them(model: cg.RobotModel) -> None:
+    """``estimator_options`` is shared by the methods: each estimator gets the options it takes
+    (``prestress_sigma`` reaches ``fused`` and not the energy odometry driver); an option that no
+    requested method takes is refused by name, not a TypeError from deep inside."""
+    log = weight_shift_log(model)
+    run = estimate_log(log, model, ("energy", "fused"), estimator_options={"prestress_sigma": 0.5, "tol": 1e-10})
+    assert run.table["fused.ok"].all() and run.table["energy.ok"].all()
+    for bad, methods in (({"bogus": 1}, ("energy", "fused")), ({"prestress_sigma": 0.5}, ("energy", "pinv"))):
+        with pytest.raises(cg.InputError) as exc:
+            estimate_log(log, model, methods, estimator_options=bad)
+        assert exc.value.parameter == next(iter(bad))
+    with pytest.raises(cg.InputError) as exc:
+        cg.make_estimator("energy", model, prestress_sigma=1.0)
+    assert exc.value.parameter == "prestress_sigma"

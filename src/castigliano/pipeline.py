@@ -65,6 +65,28 @@ class EstimateRun:
 _WARNINGS = (Status.COP_OUTSIDE_SOLE, Status.MEASUREMENT_MISMATCH, Status.RANK_DEFICIENT)
 
 
+def method_options(method: str, options: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The estimator options (``estimate_log(estimator_options=)``, shared by all methods) that
+    ``method``'s estimator takes (e.g. ``prestress_sigma`` goes to ``fused`` only)."""
+    from castigliano.estimators.base import estimator_option_names
+
+    known = estimator_option_names(method)
+    return {k: v for k, v in (options or {}).items() if k in known}
+
+
+def check_options(methods: Sequence[str], options: Mapping[str, Any] | None) -> None:
+    """An option that none of ``methods`` takes is refused (:class:`InputError` naming it)."""
+    from castigliano.estimators.base import estimator_option_names
+
+    taken = set().union(*(estimator_option_names(m) for m in methods)) if methods else set()
+    for k in options or {}:
+        if k not in taken:
+            raise InputError(
+                f"no estimator of {', '.join(methods)} takes the option {k!r} ({', '.join(sorted(taken))})",
+                parameter=k,
+            )
+
+
 def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:
     """``"energy"`` (exact geometry), ``"energy_linear"``, ``"energy_exact"`` (= energy, under its
     old name), ``"pinv"``, ``"nlp"``, ``"all"`` (= energy, pinv) or a comma-separated list /
@@ -110,7 +132,7 @@ def estimate_table(
     point: np.ndarray | None = None  # contact points in the world [m], from the kinematics
     for m in methods:
         res: Estimate | None = (estimates or {}).get(m)
-        options = dict(estimator_options or {})
+        options = method_options(m, estimator_options)
         if m == "fused":  # (F7) the impact window is 0.1 s of this log's samples
             options.setdefault("impact_window", max(1.0, round(IMPACT_WINDOW_S * signals.rate)))
         est = make_estimator(m, model, **options) if res is None else None
@@ -263,6 +285,7 @@ def estimate_log(
     from castigliano.io import validate_log
 
     meths = parse_methods(methods)
+    check_options(meths, estimator_options)
     if contacts not in CONTACT_POLICIES:
         raise InputError(f"must be one of {', '.join(CONTACT_POLICIES)}, got {contacts!r}", parameter="contacts")
     opts = options or SignalOptions()
@@ -281,7 +304,12 @@ def estimate_log(
         driver = next((m for m in meths if m.startswith("energy")), "energy")
         cb = (lambda k, n: progress(f"odometry pass {k} ({driver})", n)) if progress else None
         sig, report, last = deflection_consistent_signals(
-            log, model, make_estimator(driver, model, **dict(estimator_options or {})), opts, info, progress=cb
+            log,
+            model,
+            make_estimator(driver, model, **method_options(driver, estimator_options)),
+            opts,
+            info,
+            progress=cb,
         )
         if report.converged and last is not None and driver in meths:
             done[driver] = last  # made on the final signals: no second pass for the driver

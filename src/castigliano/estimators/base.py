@@ -956,11 +956,44 @@ ESTIMATORS: dict[str, type[Estimator]] = {"pinv": PinvEstimator, "energy": Energ
 METHOD_NAMES = ("energy", "energy_linear", "energy_exact", "fused", "pinv", "nlp")
 
 
+def estimator_option_names(method: str) -> frozenset[str]:
+    """The keyword options the estimator of ``method`` takes (its constructors' parameters)."""
+    import inspect
+
+    if method == "nlp":
+        from castigliano.estimators.nlp import NlpEstimator
+
+        classes: tuple[type, ...] = NlpEstimator.__mro__
+    elif method in ("energy_exact", "energy_linear"):
+        classes = EnergyEstimator.__mro__
+    elif method in ESTIMATORS:
+        classes = ESTIMATORS[method].__mro__
+    else:
+        raise InputError(f"unknown method {method!r}; use {', '.join(METHOD_NAMES)}", parameter="method")
+    names: set[str] = set()
+    for cls in classes:
+        init = cls.__dict__.get("__init__")
+        if init is None:
+            continue
+        for p in inspect.signature(init).parameters.values():
+            if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD) and p.name not in ("self", "model"):
+                names.add(p.name)
+    if method in ("energy_exact", "energy_linear"):
+        names.discard("geometry")
+    return frozenset(names)
+
+
 def make_estimator(method: str, model: RobotModel, **options: object) -> Estimator:
     """An estimator by name: ``"energy"`` (exact geometry, the default), ``"energy_linear"``
     (linearized compatibility), ``"energy_exact"`` (exact geometry under that name, for scripts
     that asked for it before it became the default), ``"pinv"`` or ``"nlp"`` (needs the ``nlp``
     extra)."""
+    known = estimator_option_names(method)
+    for name in options:
+        if name not in known and not (name == "geometry" and method in ("energy_exact", "energy_linear")):
+            raise InputError(
+                f"unknown option {name!r} for method {method!r}; it takes {', '.join(sorted(known))}", parameter=name
+            )
     if method == "nlp":
         from castigliano.estimators.nlp import NlpEstimator
 
