@@ -152,3 +152,13 @@ def test_the_base_rows_loosen_near_a_contact_change(model):
     assert seen == [1, 1, 1, 1, 1, 10, 10, 10, 1, 1]
     with pytest.raises(cg.InputError):
         cg.FusedEstimator(model, impact_scale=0.5)
+
+
+def test_the_joint_velocities_for_friction_are_checked(model):
+    Q, QD, QDD = random_stances(model, 3, seed=6)
+    est = cg.FusedEstimator(model)
+    terms = est.dynamics.batch(Q, QD, QDD)
+    meas = np.zeros((3, len(model.elements)))
+    with pytest.raises(cg.InputError) as exc:
+        est.solve(terms, measured_deflection=meas, joint_velocity=np.zeros((3, 2)))
+    assert exc.value.parameter == "joint_velocity"

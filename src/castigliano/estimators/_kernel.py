@@ -723,8 +723,9 @@ def solve_sample(
             deflection_out ``(m,)``, energy_out ``(m,)`` [J]: outputs in SI units, overwritten.
         fusion_in: ``(measured, variance, law_sigma, dynamics_variance, measured_load,
             load_variance, innovation, base_sigma, base_correction)`` of METHOD_FUSED: the first
-            seven ``(m,)``, then ``(n_base,)`` and ``(2, n_base)`` (F7; ``innovation`` and
-            ``base_correction`` are written): the measured deflections [rad | m]
+            seven ``(m,)``, then ``(n_base,)`` twice (F7: the base rows' prior std, and their
+            corrections [N, N m] — read as the warm start, NaN: none, and written; ``innovation``
+            is written too): the measured deflections [rad | m]
             (NaN: not measured), their variance (encoders, losses), the laws' relative load
             uncertainty (F2); the joint rows' dynamics variance and
             the full-bandwidth measured loads with their variance (F6); prestress_sigma [m]: the
@@ -904,10 +905,10 @@ def solve_sample(
         # the previous solve's base corrections (the last sample, or this sample's last closure
         # iteration): with the warm start they start this Gauss-Newton, as its wrench does
         warm_d = use_start
-        for i in range(base_correction.shape[1]):
-            if not np.isfinite(base_correction[0, i]):
+        for i in range(base_correction.shape[0]):
+            if not np.isfinite(base_correction[i]):
                 warm_d = False
-        d_prev = base_correction[0].copy()
+        d_prev = base_correction.copy()
         base_correction[:] = np.nan
         n_b = 0
         # the base-row columns of the known rows' pseudo-inverse: only for full-rank rows with at
@@ -954,8 +955,7 @@ def solve_sample(
             iters += it3
             have_a = False
             for i in range(n_b):
-                base_correction[0, i] = x[n_z + i] * base_sigma[i]
-                base_correction[1, i] = cov[n_z + i, n_z + i] * base_sigma[i] * base_sigma[i]
+                base_correction[i] = x[n_z + i] * base_sigma[i]
         else:
             cov = np.zeros((0, 0))
     else:
@@ -1712,8 +1712,9 @@ def solve_batch(
             running statistics, ``(2, m + n_base)``, overwritten (streaming): columns
             ``< m`` the mean [N m | N] and variance about it of the measured loads' innovations
             (F6; NaN before the first; the variance is used where ``MEAS_DYNAMICS_VARIANCE`` is
-            NaN); columns ``m + r`` the last correction of base row ``r`` and its prior variance (F7;
-            fixed: learning it let a biased encoder's error pass into the base rows).
+            NaN); columns ``m + r`` the last correction of base row ``r`` (the next solve's warm
+            start; NaN: none) and its prior variance (F7; fixed: learning it let a biased
+            encoder's error pass into the base rows).
             base_scale: ``(S,)`` factor of the base rows' prior std per sample (F7: larger near
             a contact change), ``(0,)``: 1.
         gap_state: ``(2, m_w)`` closure gaps of the last two samples (exact geometry; row 1 NaN
@@ -1770,7 +1771,8 @@ def solve_batch(
     base_floor = float_params[FP_BASE_SIGMA_FLOOR]
     base_sigma = np.zeros(n_base if soft_base else 0)
     no_base = np.zeros(0)
-    base_correction = np.full((2, n_base), np.nan)
+    base_correction = dynamics_state[0, element_index.shape[0] : element_index.shape[0] + n_base]
+    # ^ a view: the stream carries the warm start of the base corrections (F7)
     S = jacobian.shape[0]
     mw = jacobian.shape[1]
     nj = tau_dyn.shape[1] - n_base
@@ -2029,8 +2031,6 @@ def solve_batch(
                     d = r - dynamics_state[0, e]
                     dynamics_state[0, e] += alpha * d
                     dynamics_state[1, e] = (1.0 - alpha) * (dynamics_state[1, e] + alpha * d * d)
-            for r in range(base_sigma.shape[0]):  # the last base-row correction and its variance (F7)
-                dynamics_state[0, m + r] = base_correction[0, r]
         if exact:
             if geometry_iterations_history > 0:
                 gap_before[:] = gap_last

@@ -211,7 +211,7 @@ class Estimator:
             sigma = BASE_SIGMA_REL * self.model.weight
         n_force = 2 if self.model.base == "planar" else 3
         scale = np.where(np.arange(nb) < n_force, 1.0, self.model.length_scale)
-        state[0, m:] = 0.0
+        # row 0 after the elements: the base rows' last corrections (none yet), row 1 their prior variance
         with np.errstate(over="ignore"):  # an absurd model weight: refused later by the solve
             state[1, m:] = (sigma * scale) ** 2
         return state
@@ -525,7 +525,7 @@ class Stream:
                 self._measured[0, K.MEAS_DEFLECTION] = np.nan
                 self._measured[0, K.MEAS_FULL_BAND] = np.nan
             else:
-                vel = np.asarray(qd, dtype=float)[self._velocity_index][None] if e._losses else None
+                vel = np.asarray(qd, dtype=float)[self._velocity_index] if e._losses else None
                 self._measured[0] = e._measurements(measured_deflection, measured_deflection_rate, vel, None)[0]
         elif measured_deflection is not None:
             raise InputError(
@@ -817,18 +817,19 @@ class FusedEstimator(EnergyEstimator):
         deflections and their extra variance (:func:`castigliano.measurement.equivalent_deflection`),
         the dynamics variance (NaN: the running estimate) and the full-band equivalent deflections."""
 
-        def rows(x: object | None) -> np.ndarray | None:
+        def rows(x: object | None, name: str = "measured_deflection") -> np.ndarray | None:
             if x is None:
                 return None
-            arr = _measured_deflection(self.model, x, n)
+            arr = _measured_deflection(self.model, x, n, name)
             return arr if arr.ndim == 2 else arr[None]
 
-        a, r = rows(deflection), rows(rate)
+        a, r = rows(deflection), rows(rate, "measured_deflection_rate")
         assert a is not None
         S, m = a.shape
         out = np.empty((S, K.N_MEAS_ROWS, m))
         none = self._no_rows
-        vel = none if velocity is None else np.ascontiguousarray(velocity, dtype=float)
+        v = rows(velocity, "joint_velocity")  # checked: equivalent_into indexes it per element
+        vel = none if v is None else v
         work = np.empty((S, m))
         equivalent_into(self._laws, self._losses_table, a, none if r is None else r, vel, work, out[:, K.MEAS_VARIANCE])
         out[:, K.MEAS_DEFLECTION] = work
@@ -838,9 +839,9 @@ class FusedEstimator(EnergyEstimator):
         elif full_band is None:
             out[:, K.MEAS_FULL_BAND] = out[:, K.MEAS_DEFLECTION]
         else:
-            fb = rows(full_band)
+            fb = rows(full_band, "full_band_deflection")
             assert fb is not None
-            fr = rows(full_band_rate)
+            fr = rows(full_band_rate, "full_band_deflection_rate")
             rr = r if fr is None else fr
             equivalent_into(self._laws, self._losses_table, fb, none if rr is None else rr, vel, work, np.empty((S, m)))
             out[:, K.MEAS_FULL_BAND] = work
@@ -928,7 +929,9 @@ def _flags(x: object, name: str) -> np.ndarray:
     return num.astype(bool)
 
 
-def _measured_deflection(model: RobotModel, x: object, n: int | None) -> np.ndarray:
+def _measured_deflection(
+    model: RobotModel, x: object, n: int | None, parameter: str = "measured_deflection"
+) -> np.ndarray:
     """Measured deflections as ``(n, m)`` float (``(m,)`` when ``n`` is None); NaN allowed (not
     measured), inf refused; an :class:`InputError` naming the parameter otherwise."""
     m = len(model.elements)
@@ -936,18 +939,18 @@ def _measured_deflection(model: RobotModel, x: object, n: int | None) -> np.ndar
         arr = np.asarray(x, dtype=float)
     except (TypeError, ValueError):
         got = type(x).__name__
-        raise InputError(f"must be an array of numbers, got {got}", parameter="measured_deflection") from None
+        raise InputError(f"must be an array of numbers, got {got}", parameter=parameter) from None
     want = (m,) if n is None else (n, m)
     if n is not None and arr.shape == (m,):
         arr = np.broadcast_to(arr, want)
     if arr.shape != want:
         raise InputError(
             f"must have shape {want} in model.element_names order (NaN: not measured), got {arr.shape}",
-            parameter="measured_deflection",
+            parameter=parameter,
         )
     if np.isinf(arr).any():
         idx = np.argwhere(np.isinf(arr))[0]
-        raise InputError("inf value", parameter="measured_deflection", sample=int(idx[0]) if n is not None else None)
+        raise InputError("inf value", parameter=parameter, sample=int(idx[0]) if n is not None else None)
     return np.ascontiguousarray(arr)
 
 
