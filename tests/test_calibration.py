@@ -191,10 +191,14 @@ def stance_log(model):  # type: ignore[no-untyped-def]
     log["contact.right"] = (phase != 0).astype(float)
     from castigliano.pipeline import estimate_log
 
+    from castigliano.measurement import loss_load
+
     run = estimate_log(log, model, ("energy",))
-    for e in model.elements:
+    # the springs carry the joint load less the bearing's losses the model declares (F2)
+    losses = loss_load(model, None, run.signals.QD[:, model.n_base + model.element_indices])
+    for k, e in enumerate(model.elements):
         if e.encoder:
-            tau = run.table[f"energy.tau.{e.joint}"].to_numpy()
+            tau = run.table[f"energy.tau.{e.joint}"].to_numpy() - losses[:, k]
             a = e.law.deflection(np.nan_to_num(tau))
             log[f"motor.{e.joint}"] = log[f"q.{e.joint}"] + a
     return log

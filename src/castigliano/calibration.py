@@ -44,6 +44,7 @@ from numpy.typing import NDArray
 from castigliano import _piecewise as pw
 from castigliano.errors import InputError, ModelError
 from castigliano.laws import ComplianceLaw, CubicLaw, LinearLaw, TabulatedLaw
+from castigliano.measurement import has_losses, loss_load
 from castigliano.model import RobotModel
 from castigliano.results import Status
 
@@ -119,7 +120,8 @@ class CalibrationData:
         element_index: their indices in ``model.elements``.
         time: ``(S,)`` [s].
         load: ``(S, m)`` ``tau_dyn`` [N m | N] from the equations of motion (the ``energy``
-            estimator's spring loads; meaningful in determinate rows only).
+            estimator's joint loads, less the losses the model declares — damping, friction:
+            docs/design.md (F2) — so that they are the springs'; meaningful in determinate rows only).
         deflection: ``(S, m)`` measured deflections ``motor - q`` [rad | m] (low-passed, NaN: none).
         determinate: ``(S,)`` the estimator solved the row without a split (``DETERMINATE`` or
             ``NO_CONTACT``), ok, and the row is scored (not the bench's settle phase, not a filter edge).
@@ -234,7 +236,11 @@ def calibration_data(
         raise InputError(f"must be a time >= 0 [s], got {guard!r}", parameter="guard")
     opts = options or SignalOptions()
     if run is None or "energy" not in run.methods:
-        run = estimate_log(log, model, ("energy",), options=opts, estimator_options=estimator_options)
+        # the log's contact flags as given: the contact check weighs the SEA loads through the very
+        # laws being calibrated (a wrong law makes every single-stance row a contact mismatch)
+        run = estimate_log(
+            log, model, ("energy",), options=opts, estimator_options=estimator_options, contacts="trust"
+        )
     sig, tab = run.signals, run.table
     if sig.measured_deflection is None:
         raise InputError(
@@ -250,6 +256,9 @@ def calibration_data(
     det = ((status & det_bits) != 0) & tab["energy.ok"].to_numpy(dtype=bool)
     det &= estimable_rows(sig) & scored_rows(tab)
     load = np.column_stack([tab[f"energy.tau.{j}"].to_numpy(dtype=float) for j in joints])
+    if has_losses(model):  # the laws are the springs': take the declared losses off the joint loads
+        velocity = sig.QD[:, model.n_base + model.element_indices]
+        load = load - loss_load(model, sig.measured_deflection_rate, velocity)[:, measured]
     A = A_all[:, measured]
     keep = guard_mask(sig.time, sig.contacts, guard)
     usable = (det & keep)[:, None] & np.isfinite(A) & np.isfinite(load)

@@ -89,6 +89,25 @@ def equivalent_into(laws, losses, a, rate, velocity, out_a, out_var):  # pragma:
             out_var[i, e] = var / (k * k)
 
 
+def loss_load(
+    model: RobotModel, deflection_rate: np.ndarray | None, joint_velocity: np.ndarray | None
+) -> np.ndarray:
+    """``(S, m)`` the losses' part of each SEA joint's load, ``c ȧ − F tanh(q̇ / v) − b q̇``
+    [N m | N] (the joint load less the spring's: module docstring); 0 where a term's input is
+    ``None`` or NaN."""
+    arrays = [x for x in (deflection_rate, joint_velocity) if x is not None]
+    if not arrays:
+        return np.zeros((0, len(model.elements)))
+    out = np.zeros(np.shape(arrays[0]))
+    for k, e in enumerate(model.elements):
+        if deflection_rate is not None and e.damping > 0:
+            out[:, k] += e.damping * np.nan_to_num(deflection_rate[:, k])
+        if joint_velocity is not None:
+            v = np.nan_to_num(joint_velocity[:, k])
+            out[:, k] -= e.friction * np.tanh(v / e.friction_velocity) + e.viscous * v
+    return out
+
+
 def equivalent_deflection(
     model: RobotModel,
     deflection: np.ndarray,
@@ -122,4 +141,12 @@ def equivalent_deflection(
     return out_a, out_var
 
 
-__all__ = ["DAMPING_SIGMA", "FRICTION_SIGMA", "equivalent_deflection", "equivalent_into", "has_losses", "loss_table"]
+__all__ = [
+    "DAMPING_SIGMA",
+    "FRICTION_SIGMA",
+    "equivalent_deflection",
+    "equivalent_into",
+    "has_losses",
+    "loss_load",
+    "loss_table",
+]
