@@ -189,9 +189,8 @@ def stance_log(model):  # type: ignore[no-untyped-def]
         log[f"q.{j}"] = Q[:, model.pin.joints[jid].idx_q]
     log["contact.left"] = (phase != 2).astype(float)
     log["contact.right"] = (phase != 0).astype(float)
-    from castigliano.pipeline import estimate_log
-
     from castigliano.measurement import loss_load
+    from castigliano.pipeline import estimate_log
 
     run = estimate_log(log, model, ("energy",))
     # the springs carry the joint load less the bearing's losses the model declares (F2)
