@@ -265,8 +265,11 @@ def test_a_contact_the_free_solution_pulls_on_may_be_needed_by_the_optimum(model
     assert f <= f_ref * (1 + 1e-9) + 1e-9
 
 
-@pytest.mark.xfail(strict=True, reason="known limit of the greedy active set (docs/design.md §6): a released contact "
-                   "is not re-admitted with its friction at the limit")
+@pytest.mark.xfail(
+    strict=True,
+    reason="known limit of the greedy active set (docs/design.md §6): a released contact is not re-admitted "
+    "with its friction at the limit",
+)
 def test_a_strongly_pulled_contact_may_still_be_needed_by_the_optimum(model) -> None:
     """The free solution pulls on the right foot by 69 N; the active set releases it (13.2 J), the
     constrained optimum keeps it at Fz = 22 N with |Fx| = mu Fz (8.7 J). Hypothesis found it
