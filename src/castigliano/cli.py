@@ -22,7 +22,7 @@ from pathlib import Path
 import typer
 
 from castigliano._progress import progress_bar as _progress
-from castigliano.errors import CastiglianoError, InputError, LogError
+from castigliano.errors import CastiglianoError, InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__, rich_markup_mode=None)
 
@@ -127,45 +127,21 @@ def estimate(
 
     Example: castigliano estimate log.parquet --model exo2d -o est.parquet --method all
     """
-    from castigliano.io import check_table_path, read_log, write_table
     from castigliano.modelfile import load_model
-    from castigliano.pipeline import estimate_log, parse_methods
+    from castigliano.pipeline import estimate_file, parse_methods
     from castigliano.signals import SignalOptions
 
-    check_table_path(output)
-    if not force and output.exists() and log.exists() and output.resolve() == log.resolve():
-        raise LogError("the output is the input log: it would be overwritten (pass --force to allow)", path=str(output))
     m = load_model(model)
-    df = read_log(log, units=units, gravity=m.gravity)
     meths = parse_methods(method)
     opts = SignalOptions() if cutoff is None else SignalOptions(cutoff_hz=cutoff)
-    if cutoff is not None and "time" in df.columns and len(df) > 1:
-        import numpy as np
-
-        dt = float(np.nanmedian(np.diff(df["time"].to_numpy(dtype=float))))
-        if dt > 0 and cutoff >= 0.5 / dt:
-            raise InputError(
-                f"--cutoff {cutoff:g} Hz is not below the log's Nyquist frequency {0.5 / dt:g} Hz "
-                "(it would turn the low-pass off)",
-                parameter="cutoff",
-            )
-    passes = 5 if odometry else 0  # the odometry fixed point's cap of passes (it usually stops earlier)
-    with _progress("estimating", len(df) * (len(meths) + passes)) as update:
-        done: dict[str, int] = {}
-
-        def progress(name: str, n: int) -> None:
-            done[name] = n
-            update(sum(done.values()))
-
-        try:
-            run = estimate_log(df, m, meths, options=opts, progress=progress, odometry=odometry, contacts=contacts)
-        except LogError as exc:  # name the file in schema errors found after reading it
-            if exc.path is not None:
-                raise
-            raise LogError(exc.detail, column=exc.column, row=exc.row, path=str(log)) from exc
-    path = write_table(run.table, output)
-    typer.echo(run.summary())
-    typer.echo(f"wrote {len(run.table)} rows to {path}")
+    with _progress("estimating", 100.0) as update:
+        res = estimate_file(
+            log, output, m, meths, options=opts, odometry=odometry, contacts=contacts, units=units,
+            progress=lambda done, total: update(100.0 * done / max(total, 1.0)), overwrite_input=force,
+            check_cutoff=cutoff is not None,
+        )
+    typer.echo(res.summary)
+    typer.echo(f"wrote {res.rows} rows to {res.output}")
 
 
 @app.command()

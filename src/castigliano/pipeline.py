@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from castigliano.errors import InputError
+from castigliano.errors import InputError, LogError
 from castigliano.estimators import FusedEstimator, make_estimator
 from castigliano.model import RobotModel
 from castigliano.odometry import OdometryReport, deflection_consistent_signals, odometry_applies
@@ -349,6 +349,87 @@ def estimate_log(
     if n_bad:
         notes.append(f"{n_bad} rows could not be estimated (bad input); they are kept with status BAD_INPUT")
     return EstimateRun(table=table, signals=sig, methods=meths, notes=notes, odometry=report, modes=cm)
+
+
+@dataclass(frozen=True)
+class FileResult:
+    """What :func:`estimate_file` did with one log file."""
+
+    log: str  #: the input path
+    output: str  #: the estimate table written
+    rows: int
+    methods: tuple[str, ...]
+    rows_ok: dict[str, int]  #: per method, rows with ``ok`` true
+    summary: str  #: :meth:`EstimateRun.summary`
+    notes: tuple[str, ...] = ()
+
+
+#: the odometry fixed point's cap of passes, for progress totals (it usually stops earlier)
+ODOMETRY_PASSES = 5
+
+
+def estimate_file(
+    log: str | Any,
+    output: str | Any,
+    model: RobotModel,
+    methods: str | Sequence[str] = METHODS,
+    *,
+    options: SignalOptions | None = None,
+    estimator_options: Mapping[str, Any] | None = None,
+    odometry: bool = True,
+    contacts: str = "check",
+    units: str | Mapping[str, str] | None = None,
+    progress: Callable[[float, float], None] | None = None,
+    overwrite_input: bool = False,
+    check_cutoff: bool = False,
+) -> FileResult:
+    """One log file to one estimate file (``castigliano estimate``): read, :func:`estimate_log`, write.
+
+    ``progress(done, total)``: work units done so far (rows times passes). ``overwrite_input``: allow
+    ``output`` to be ``log`` itself. ``check_cutoff``: refuse a low-pass cutoff at or above the
+    log's Nyquist frequency (a user's explicit choice) instead of disabling the low-pass with a note.
+    Raises :class:`LogError` naming the file for schema errors."""
+    from pathlib import Path
+
+    from castigliano.io import check_table_path, read_log, write_table
+
+    log, output = Path(log), Path(output)
+    check_table_path(output)
+    if not overwrite_input and output.exists() and log.exists() and output.resolve() == log.resolve():
+        raise LogError("the output is the input log: it would be overwritten (pass --force to allow)", path=str(output))
+    meths = parse_methods(methods)
+    df = read_log(log, units=units, gravity=model.gravity)
+    if check_cutoff and options is not None and "time" in df.columns and len(df) > 1:
+        dt = float(np.nanmedian(np.diff(df["time"].to_numpy(dtype=float))))
+        if dt > 0 and options.cutoff_hz >= 0.5 / dt:
+            raise InputError(
+                f"--cutoff {options.cutoff_hz:g} Hz is not below the log's Nyquist frequency {0.5 / dt:g} Hz "
+                "(it would turn the low-pass off)",
+                parameter="cutoff",
+            )
+    total = float(len(df) * (len(meths) + (ODOMETRY_PASSES if odometry else 0)))
+    done: dict[str, int] = {}
+
+    def step(name: str, n: int) -> None:
+        done[name] = n
+        if progress is not None:
+            progress(float(sum(done.values())), total)
+
+    try:
+        run = estimate_log(
+            df, model, meths, options=options, estimator_options=estimator_options, progress=step,
+            odometry=odometry, contacts=contacts,
+        )
+    except LogError as exc:  # name the file in schema errors found after reading it
+        if exc.path is not None:
+            raise
+        raise LogError(exc.detail, column=exc.column, row=exc.row, path=str(log)) from exc
+    path = write_table(run.table, output)
+    ok = {m: int(run.table[f"{m}.ok"].to_numpy().sum()) for m in meths}
+    return FileResult(
+        log=str(log), output=str(path), rows=len(run.table), methods=meths, rows_ok=ok,
+        summary=run.summary(), notes=tuple(run.notes),
+    )
 
 
 def _mode_counts(cm: Any) -> str:
