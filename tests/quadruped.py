@@ -73,7 +73,12 @@ def quadruped_toml(*, kind: str = "point", friction: float | None = None) -> str
         lines += [""]
     for leg in LEGS:
         for joint in JOINTS:
-            lines += ["[[compliance]]", f'joint = "{leg}_{joint}"', 'law = "linear"', f"stiffness = {SPRINGS[joint][1]}"]
+            lines += [
+                "[[compliance]]",
+                f'joint = "{leg}_{joint}"',
+                'law = "linear"',
+                f"stiffness = {SPRINGS[joint][1]}",
+            ]
             lines += [""]
     return "\n".join(lines)
 

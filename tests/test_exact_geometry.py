@@ -29,7 +29,6 @@ def _unconstrained(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(Estimator.__init__.__kwdefaults__, "constraints", False)
 
 
-
 def closure_error(model: cg.RobotModel, q: np.ndarray, est: cg.Estimate) -> float:
     """max over contacts of the best rigid-base closure error [m, rad] of the motor-side pose."""
     nb = model.n_base

@@ -302,7 +302,9 @@ def test_spatial_biped_base_from_the_imu(tmp_path):
     from biped import write_biped
 
     path = write_biped(tmp_path)
-    path.write_text(path.read_text() + '\n[imu]\nframe = "pelvis"\nposition = [0.05, -0.03, 0.12]\nrpy = [0.1, -0.2, 0.3]\n')
+    path.write_text(
+        path.read_text() + '\n[imu]\nframe = "pelvis"\nposition = [0.05, -0.03, 0.12]\nrpy = [0.1, -0.2, 0.3]\n'
+    )
     model = cg.load_model(path)
     rate = 500.0
     t = np.arange(0.0, 2.0, 1 / rate)

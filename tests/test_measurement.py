@@ -23,9 +23,7 @@ def _unconstrained(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(Estimator.__init__.__kwdefaults__, "constraints", False)
 
 
-def lossy(
-    model: cg.RobotModel, damping: float = 2.0, friction: float = 0.5, viscous: float = 0.3
-) -> cg.RobotModel:
+def lossy(model: cg.RobotModel, damping: float = 2.0, friction: float = 0.5, viscous: float = 0.3) -> cg.RobotModel:
     spec = {**model.spec, "compliance": [dict(c) for c in model.spec["compliance"]]}
     for c in spec["compliance"]:
         if c.get("encoder", True):
@@ -68,7 +66,10 @@ def test_without_losses_the_measurements_are_unchanged(model):
     a[0, 2] = np.nan
     losses = ("damping", "friction", "viscous")
     bare = model_from_spec(
-        {**model.spec, "compliance": [{k: v for k, v in c.items() if k not in losses} for c in model.spec["compliance"]]}
+        {
+            **model.spec,
+            "compliance": [{k: v for k, v in c.items() if k not in losses} for c in model.spec["compliance"]],
+        }
     )
     a_eq, extra = equivalent_deflection(bare, a, a, a)
     assert np.array_equal(a_eq, a, equal_nan=True) and not extra.any()

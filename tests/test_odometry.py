@@ -188,3 +188,62 @@ def test_stance_odometry_refuses_bad_samples_without_losing_its_state(model):
 
     with pytest.raises(cg.LogError):
         choose_anchors(np.zeros((5, 2), bool), np.zeros((5, 2)), 1e-3)
+
+
+def test_feet_in_base_compiled_equals_pinocchio(model):
+    """The compiled contact-frame kinematics (one call over the samples) against Pinocchio's
+    ``updateFramePlacement`` per sample, on random joint positions."""
+    import math
+
+    import pinocchio as pin
+
+    from castigliano.odometry import feet_in_base
+    from castigliano.signals import configurations
+
+    rng = np.random.default_rng(1)
+    J = rng.normal(0.0, 0.4, (50, len(model.joint_names)))
+    feet = feet_in_base(model, J)
+    Q = configurations(model, np.zeros((50, 3)), J)
+    d = model.pin.createData()
+    for i in range(50):
+        pin.forwardKinematics(model.pin, d, Q[i])
+        for c, contact in enumerate(model.contacts):
+            M = pin.updateFramePlacement(model.pin, d, contact.frame_id)
+            assert np.allclose(feet.position[i, c], M.translation[[0, 2]], rtol=0, atol=EXACT)
+            assert abs(feet.pitch[i, c] - math.atan2(M.rotation[0, 2], M.rotation[0, 0])) < EXACT
+
+
+def test_anchor_rule_continues_from_known_rows(model):
+    """A window of a longer log continues the anchor rule from the anchors already chosen: the
+    same anchors and handovers as one pass over the whole log, whatever the split row."""
+    from castigliano.odometry import choose_anchors
+
+    rng = np.random.default_rng(2)
+    C = np.repeat(rng.random((400, 2)) < 0.7, 25, axis=0)
+    heights = rng.normal(0.0, 2e-3, C.shape)
+    whole = choose_anchors(C, heights, 1e-3)
+    assert whole.handover_rows.size > 50
+    for p in (1, 137, 5000, 9999):
+        part = choose_anchors(C, heights, 1e-3, known=whole.anchor[:p])
+        assert np.array_equal(part.anchor, whole.anchor)
+        later = whole.handover_rows >= p
+        assert np.array_equal(part.handover_rows, whole.handover_rows[later])
+        assert np.array_equal(part.reference_rows, whole.reference_rows[later])
+
+
+def test_anchor_position_carries_the_odometry_into_a_window(model):
+    """``anchor_position`` (a window starting inside a long log) puts the base where the whole-log
+    odometry has it: the window's base equals the whole log's on every row."""
+    t, base, J, C, _ = walk(model)
+    whole, anchors = base_and_anchors(model, J, base[:, 2], C)
+    w0 = 40
+    from castigliano.odometry import Anchors, feet_in_base
+
+    keep = anchors.handover_rows > w0
+    sub = Anchors(anchors.anchor[w0:], anchors.handover_rows[keep] - w0, anchors.reference_rows[keep] - w0)
+    k = 10  # the carried row, inside the window
+    a = anchors.anchor[w0 + k]
+    r = feet_in_base(model, J[w0 + k : w0 + k + 1]).in_world_axes(base[w0 + k : w0 + k + 1, 2])[0, a]
+    pos = whole[w0 + k, :2] + r  # the anchor's world position there
+    part, _ = base_and_anchors(model, J[w0:], base[w0:, 2], C[w0:], anchors=sub, anchor_position=(k, pos))
+    assert np.max(np.abs(part - whole[w0:])) < 1e-12

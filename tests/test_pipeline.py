@@ -46,7 +46,11 @@ def test_cli_estimate_on_a_handwritten_csv(model: cg.RobotModel, tmp_path) -> No
     # (q_e = -a_e, iterated here by hand: the pipeline's odometry fixed point must agree)
     z = np.zeros(model.nv)
     ests = cg.EnergyEstimator(model)
-    slides = [(i, model.pin.joints[model.pin.getJointId(e.joint)].idx_q) for i, e in enumerate(model.elements) if not e.encoder]
+    slides = [
+        (i, model.pin.joints[model.pin.getJointId(e.joint)].idx_q)
+        for i, e in enumerate(model.elements)
+        if not e.encoder
+    ]
     qq = q.copy()
     for _ in range(8):
         direct = ests.estimate(qq, z, z)

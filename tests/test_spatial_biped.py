@@ -265,7 +265,9 @@ def test_stiffer_right_leg_carries_more_load(tmp_path):
     model = _model(tmp_path / "deep", stiffness_scale_right=2.0)
     shift = []
     for knee in (0.3, 0.6, 1.0):
-        e = cg.EnergyEstimator(model, geometry="linear").estimate(stance_configuration(model, knee=knee), *_zeros(model))
+        e = cg.EnergyEstimator(model, geometry="linear").estimate(
+            stance_configuration(model, knee=knee), *_zeros(model)
+        )
         shift.append(e.wrench[1, 2] - e.wrench[0, 2])
     assert 0 < shift[0] < shift[1] < shift[2]
 

@@ -19,7 +19,6 @@ def _unconstrained(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(Estimator.__init__.__kwdefaults__, "constraints", False)
 
 
-
 def test_stream_matches_batch_and_reuses_its_result(model: cg.RobotModel) -> None:
     _, Q, QD, QDD = weight_shift(model, duration=0.5, rate=200.0)
     est = cg.EnergyEstimator(model)

@@ -238,9 +238,7 @@ def calibration_data(
     if run is None or "energy" not in run.methods:
         # the log's contact flags as given: the contact check weighs the SEA loads through the very
         # laws being calibrated (a wrong law makes every single-stance row a contact mismatch)
-        run = estimate_log(
-            log, model, ("energy",), options=opts, estimator_options=estimator_options, contacts="trust"
-        )
+        run = estimate_log(log, model, ("energy",), options=opts, estimator_options=estimator_options, contacts="trust")
     sig, tab = run.signals, run.table
     if sig.measured_deflection is None:
         raise InputError(

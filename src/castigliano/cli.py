@@ -136,8 +136,16 @@ def estimate(
     opts = SignalOptions() if cutoff is None else SignalOptions(cutoff_hz=cutoff)
     with _progress("estimating", 100.0) as update:
         res = estimate_file(
-            log, output, m, meths, options=opts, odometry=odometry, contacts=contacts, units=units,
-            progress=lambda done, total: update(100.0 * done / max(total, 1.0)), overwrite_input=force,
+            log,
+            output,
+            m,
+            meths,
+            options=opts,
+            odometry=odometry,
+            contacts=contacts,
+            units=units,
+            progress=lambda done, total: update(100.0 * done / max(total, 1.0)),
+            overwrite_input=force,
             check_cutoff=cutoff is not None,
         )
     typer.echo(res.summary)

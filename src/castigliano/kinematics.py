@@ -273,6 +273,16 @@ class KinematicTree:
         _k.frame_placements(self.arrays, np.ascontiguousarray(q, dtype=float), idx, pos, rot, self.work())
         return pos, rot
 
+    def frame_placements_batch(
+        self, Q: np.ndarray, frames_idx: Sequence[int] | np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`frame_placements` of ``S`` configurations ``Q (S, nq)``: ``(S, k, 3)``, ``(S, k, 3, 3)``."""
+        idx = self._frames(frames_idx)
+        Q = np.ascontiguousarray(Q, dtype=float)
+        pos, rot = np.empty((Q.shape[0], idx.size, 3)), np.empty((Q.shape[0], idx.size, 3, 3))
+        _k.frame_placements_batch(self.arrays, Q, idx, pos, rot, self.work())
+        return pos, rot
+
     def frame_jacobians(
         self,
         q: np.ndarray,

@@ -89,9 +89,7 @@ def equivalent_into(laws, losses, a, rate, velocity, out_a, out_var):  # pragma:
             out_var[i, e] = var / (k * k)
 
 
-def loss_load(
-    model: RobotModel, deflection_rate: np.ndarray | None, joint_velocity: np.ndarray | None
-) -> np.ndarray:
+def loss_load(model: RobotModel, deflection_rate: np.ndarray | None, joint_velocity: np.ndarray | None) -> np.ndarray:
     """``(S, m)`` the losses' part of each SEA joint's load, ``c ȧ − F tanh(q̇ / v) − b q̇``
     [N m | N] (the joint load less the spring's: module docstring); 0 where a term's input is
     ``None`` or NaN."""

@@ -322,6 +322,17 @@ class RobotModel:
         return LawTable.pack([e.law for e in self.elements])
 
     @cached_property
+    def contact_tree(self) -> Any:
+        """The compiled :class:`~castigliano.kinematics.KinematicTree` of the contact frames (contact
+        order), or ``None`` when Pinocchio has a joint type it does not support."""
+        from castigliano.kinematics import KinematicTree
+
+        try:
+            return KinematicTree.from_robot(self)
+        except ModelError:
+            return None
+
+    @cached_property
     def total_mass(self) -> float:
         """Total mass [kg]."""
         return float(pin.computeTotalMass(self.pin))

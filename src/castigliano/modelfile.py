@@ -192,8 +192,17 @@ def law_from_spec(c: Mapping[str, Any], path: str) -> ComplianceLaw:
     """A compliance law from one ``[[compliance]]`` table."""
     kind = P.string(c, "law", path)
     common = {
-        "joint", "law", "encoder", "source", "link_resolution", "motor_resolution", "sigma",
-        "damping", "friction", "friction_velocity", "viscous",
+        "joint",
+        "law",
+        "encoder",
+        "source",
+        "link_resolution",
+        "motor_resolution",
+        "sigma",
+        "damping",
+        "friction",
+        "friction_velocity",
+        "viscous",
     }
     if kind == "linear":
         P.check_keys(c, common | {"stiffness", "preload"}, path)

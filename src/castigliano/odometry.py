@@ -42,6 +42,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pinocchio as pin
+from numba import njit
 
 from castigliano.errors import InputError, LogError
 from castigliano.model import RobotModel
@@ -86,11 +87,17 @@ class FeetInBase:
 
 
 def feet_in_base(model: RobotModel, joints: FloatArray) -> FeetInBase:
-    """Forward kinematics of the contact frames with the base at the origin (planar model)."""
+    """Forward kinematics of the contact frames with the base at the origin (planar model): one
+    compiled call over the samples (:class:`~castigliano.kinematics.KinematicTree`), Pinocchio per
+    sample for a tree it does not support."""
     from castigliano.signals import configurations
 
     S = joints.shape[0]
     Q = configurations(model, np.zeros((S, 3)), joints)
+    tree = model.contact_tree
+    if tree is not None:
+        P, R = tree.frame_placements_batch(Q)
+        return FeetInBase(P[..., [0, 2]].copy(), np.arctan2(R[..., 0, 2], R[..., 0, 0]))
     m, d = model.pin, model.pin.createData()
     fids = [c.frame_id for c in model.contacts]
     pos = np.empty((S, len(fids), 2))
@@ -107,12 +114,6 @@ def feet_in_base(model: RobotModel, joints: FloatArray) -> FeetInBase:
 
 
 # -- anchors -------------------------------------------------------------------------------------------
-
-
-def _lowest(cands: np.ndarray, heights: np.ndarray, tol: float) -> int:
-    """The lowest candidate; ties within ``tol`` go to the first in model order."""
-    h = heights[cands]
-    return int(cands[np.flatnonzero(h <= h.min() + tol)[0]])
 
 
 @dataclass(frozen=True)
@@ -137,35 +138,82 @@ class Anchors:
         return acc[seg]
 
 
-def choose_anchors(contacts: np.ndarray, heights: FloatArray, handover_m: float) -> Anchors:
+def choose_anchors(
+    contacts: np.ndarray, heights: FloatArray, handover_m: float, *, known: np.ndarray | None = None
+) -> Anchors:
     """The anchor rule of :func:`base_from_stance` (contacts ``(S, k)`` bool, contact heights
-    ``(S, k)`` relative to the base [m]). See there."""
+    ``(S, k)`` relative to the base [m]). See there.
+
+    ``known``: the anchors of the first ``p >= 1`` rows, already chosen (a window of a longer log
+    continuing the rule from row ``p``, with ``known[-1]`` as the current anchor); the handovers
+    returned are those from row ``p`` on."""
     S = contacts.shape[0]
-    any_contact = contacts.any(axis=1)
-    if not any_contact.any():
-        raise LogError("no contact in any row: no foot can anchor the base", column="contact.*")
-    t0 = int(np.flatnonzero(any_contact)[0])
-    a = _lowest(np.flatnonzero(contacts[t0]), heights[t0], handover_m)
+    C = np.ascontiguousarray(contacts, dtype=np.bool_)
+    H = np.ascontiguousarray(heights, dtype=float)
     anchor = np.empty(S, dtype=np.int64)
-    anchor[: t0 + 1] = a
-    rows: list[int] = []
-    refs: list[int] = []
-    for t in range(t0 + 1, S):
+    if known is not None and len(known):
+        p = min(len(known), S)
+        anchor[:p] = np.asarray(known[:p], dtype=np.int64)
+        start, a0 = p, int(anchor[p - 1])
+    else:
+        any_contact = C.any(axis=1)
+        if not any_contact.any():
+            raise LogError("no contact in any row: no foot can anchor the base", column="contact.*")
+        t0 = int(np.flatnonzero(any_contact)[0])
+        a0 = _lowest(np.flatnonzero(C[t0]), H[t0], float(handover_m))
+        anchor[: t0 + 1] = a0
+        start = t0 + 1
+    rows = np.empty(S, dtype=np.int64)
+    refs = np.empty(S, dtype=np.int64)
+    n = _anchor_rule(C, H, float(handover_m), start, a0, anchor, rows, refs)
+    return Anchors(anchor, rows[:n].copy(), refs[:n].copy())
+
+
+@njit(cache=True)
+def _lowest(cands, heights, tol):  # pragma: no cover - compiled
+    """The lowest candidate of ``cands`` (contact indices); ties within ``tol`` go to the first."""
+    lo = np.inf
+    for c in cands:
+        lo = min(lo, heights[c])
+    for c in cands:
+        if heights[c] <= lo + tol:
+            return c
+    return cands[0]
+
+
+@njit(cache=True)
+def _anchor_rule(C, H, tol, start, a, anchor, rows, refs):  # pragma: no cover - compiled
+    """The rule of :func:`choose_anchors` from row ``start`` with current anchor ``a``; fills
+    ``anchor[start:]`` and the handovers, returns their number."""
+    S, k = C.shape
+    n_h = 0
+    stay = np.empty(k, dtype=np.int64)
+    now = np.empty(k, dtype=np.int64)
+    for t in range(start, S):
         n = a
-        if any_contact[t]:
-            stay = np.flatnonzero(contacts[t] & contacts[t - 1])
-            if not contacts[t, a]:
-                n = _lowest(stay if stay.size else np.flatnonzero(contacts[t]), heights[t], handover_m)
-            elif stay.size > 1:
-                low = _lowest(stay, heights[t], 0.0)
-                if heights[t, low] < heights[t, a] - handover_m:
+        n_now = 0
+        n_stay = 0
+        for c in range(k):
+            if C[t, c]:
+                now[n_now] = c
+                n_now += 1
+                if C[t - 1, c]:
+                    stay[n_stay] = c
+                    n_stay += 1
+        if n_now:
+            if not C[t, a]:
+                n = _lowest(stay[:n_stay], H[t], tol) if n_stay else _lowest(now[:n_now], H[t], tol)
+            elif n_stay > 1:
+                low = _lowest(stay[:n_stay], H[t], 0.0)
+                if H[t, low] < H[t, a] - tol:
                     n = low
         if n != a:
-            rows.append(t)
-            refs.append(t - 1 if contacts[t - 1, n] else t)
+            rows[n_h] = t
+            refs[n_h] = t - 1 if C[t - 1, n] else t
+            n_h += 1
             a = n
         anchor[t] = a
-    return Anchors(anchor, np.asarray(rows, dtype=np.int64), np.asarray(refs, dtype=np.int64))
+    return n_h
 
 
 # -- the base pose -------------------------------------------------------------------------------------
@@ -183,6 +231,7 @@ def base_and_anchors(
     pitch_crossover_hz: float | None = None,
     filter_order: int = 2,
     anchors: Anchors | None = None,
+    anchor_position: tuple[int, FloatArray] | None = None,
 ) -> tuple[FloatArray, Anchors]:
     """Planar base trajectory ``(S, 3)`` = ``(x, z, pitch)`` from the stance-foot kinematics (O1-O3).
 
@@ -218,6 +267,9 @@ def base_and_anchors(
         anchors: the anchor sequence to use (from :func:`choose_anchors`), instead of choosing
             it from these kinematics (the fixed point (O4) keeps the first pass's anchors, so
             that moving the unencoded joints never moves a handover).
+        anchor_position: ``(row, (x, z))``: the anchor's world position in that row, instead of
+            ``origin`` for the first anchor (a window of a longer log carrying the odometry over;
+            the handovers move it from there on, and back before that row).
 
     Returns the base trajectory and the anchors used.
 
@@ -272,6 +324,9 @@ def base_and_anchors(
     else:
         r = r_imu
     P = o + anchors.segment_sum(r[ref, a[h]] - r[ref, old])  # (O2): the anchor's world position
+    if anchor_position is not None:
+        row, pos = anchor_position
+        P += np.asarray(pos, dtype=float) - P[int(row)]
     out = np.empty((S, 3))
     out[:, :2] = P - r[rows, a]
     out[:, 2] = pitch
@@ -444,9 +499,7 @@ def deflection_consistent_signals(
         q_u = q_u + relax * gain * step
         sig = prepare(log, model, opts, info=info, unencoded_positions=q_u, anchors=anchors)
     converged = bool(changes) and changes[-1] <= tol
-    report = OdometryReport(
-        len(changes), tuple(changes), converged, estimator.method, tuple(largest)
-    )
+    report = OdometryReport(len(changes), tuple(changes), converged, estimator.method, tuple(largest))
     return sig, report, est
 
 
@@ -586,9 +639,7 @@ class StanceOdometry:
         self._prev = (C.copy(), pos, phi, theta)
         return np.array([*(self._P - r[a]), theta])
 
-    def _handover_now(
-        self, a: int, n: int, pos: np.ndarray, phi: np.ndarray, pitch: float
-    ) -> tuple[np.ndarray, float]:
+    def _handover_now(self, a: int, n: int, pos: np.ndarray, phi: np.ndarray, pitch: float) -> tuple[np.ndarray, float]:
         theta = pitch
         if self._alpha is not None:
             theta = self._theta_foot - phi[a] + (self._offset or 0.0)

@@ -98,9 +98,7 @@ def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:
     for m in items:
         for name in METHODS if m == "all" else (m,):
             if name not in METHOD_NAMES:
-                raise InputError(
-                    f"unknown method {name!r}; use {', '.join(METHOD_NAMES)} or all", parameter="method"
-                )
+                raise InputError(f"unknown method {name!r}; use {', '.join(METHOD_NAMES)} or all", parameter="method")
             if name not in out:
                 out.append(name)
     if not out:
@@ -417,8 +415,14 @@ def estimate_file(
 
     try:
         run = estimate_log(
-            df, model, meths, options=options, estimator_options=estimator_options, progress=step,
-            odometry=odometry, contacts=contacts,
+            df,
+            model,
+            meths,
+            options=options,
+            estimator_options=estimator_options,
+            progress=step,
+            odometry=odometry,
+            contacts=contacts,
         )
     except LogError as exc:  # name the file in schema errors found after reading it
         if exc.path is not None:
@@ -427,8 +431,13 @@ def estimate_file(
     path = write_table(run.table, output)
     ok = {m: int(run.table[f"{m}.ok"].to_numpy().sum()) for m in meths}
     return FileResult(
-        log=str(log), output=str(path), rows=len(run.table), methods=meths, rows_ok=ok,
-        summary=run.summary(), notes=tuple(run.notes),
+        log=str(log),
+        output=str(path),
+        rows=len(run.table),
+        methods=meths,
+        rows_ok=ok,
+        summary=run.summary(),
+        notes=tuple(run.notes),
     )
 
 

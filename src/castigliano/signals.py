@@ -38,6 +38,7 @@ FULL_BAND_RATE_WINDOW_S = 0.011
 #: the :class:`Signals` fields of the SEA measurements (motor encoders)
 SEA_FIELDS = ("measured_deflection", "measured_deflection_rate", "full_band_deflection", "full_band_deflection_rate")
 
+
 @dataclass(frozen=True)
 class SignalOptions:
     """How :func:`prepare` turns log columns into states (defaults: see ``docs/signals.md``).
@@ -1118,7 +1119,7 @@ def _prepare_segments(
         flags[info.spike_rows] |= np.uint8(RowFlag.SPIKE)
     anchors_out = None
     if ref.anchors is not None:
-        cat = (lambda xs: np.concatenate(xs) if xs else np.empty(0, dtype=np.int64))  # noqa: E731
+        cat = lambda xs: np.concatenate(xs) if xs else np.empty(0, dtype=np.int64)  # noqa: E731
         anchors_out = Anchors(anchor, cat(hand), cat(refs))
     return Signals(t.copy(), Q, QD, QDD, C, valid, flags, ref.rate, dict(ref.sources), notes, info, anchors_out,
                    quasi_static=quasi, **sea)  # fmt: skip
@@ -1310,14 +1311,14 @@ def _prepare_one(
         measured = np.full((S, len(model.elements)), np.nan)
         measured_rate = np.full((S, len(model.elements)), np.nan)
         ks = [
-            k
-            for k, e in enumerate(model.elements)
-            if f"motor.{e.joint}" in motor_cols and f"q.{e.joint}" in df.columns
+            k for k, e in enumerate(model.elements) if f"motor.{e.joint}" in motor_cols and f"q.{e.joint}" in df.columns
         ]
         if ks:
             raw = np.column_stack(
-                [_filled(df, f"motor.{model.elements[k].joint}", t) - _filled(df, f"q.{model.elements[k].joint}", t)
-                 for k in ks]
+                [
+                    _filled(df, f"motor.{model.elements[k].joint}", t) - _filled(df, f"q.{model.elements[k].joint}", t)
+                    for k in ks
+                ]
             )
             # one bandwidth with the positions: the same smoother and derivative filter
             measured[:, ks], measured_rate[:, ks], _ = derivatives(raw, rate, opts)
@@ -1331,8 +1332,23 @@ def _prepare_one(
         if missing:
             notes.append(f"motor encoders missing for {', '.join(missing)}: those springs are not measured")
     return Signals(
-        t.copy(), Q, QD, QDD, C, valid, flags, rate, sources, notes, info, anchors, measured, measured_rate, full_band,
-        full_band_rate, quasi_static,
+        t.copy(),
+        Q,
+        QD,
+        QDD,
+        C,
+        valid,
+        flags,
+        rate,
+        sources,
+        notes,
+        info,
+        anchors,
+        measured,
+        measured_rate,
+        full_band,
+        full_band_rate,
+        quasi_static,
     )
 
 

@@ -143,6 +143,13 @@ def frame_placements(tree, q, frames_idx, pos_out, rot_out, oMi):  # pragma: no 
         _placement_into(tree, oMi, frames_idx[i], pos_out[i], rot_out[i])
 
 
+@njit(cache=True)
+def frame_placements_batch(tree, Q, frames_idx, POS, ROT, oMi):  # pragma: no cover - compiled
+    """:func:`frame_placements` over samples ``Q (S, nq)`` into ``POS (S, k, 3)``, ``ROT (S, k, 3, 3)``."""
+    for s in range(Q.shape[0]):
+        frame_placements(tree, Q[s], frames_idx, POS[s], ROT[s], oMi)
+
+
 @njit(cache=True, inline="always")
 def _placement_into(tree, oMi, f, pos, rot):  # pragma: no cover - compiled
     """``pos (3,)``, ``rot (3, 3)`` of frame ``f`` from the joint placements ``oMi``."""

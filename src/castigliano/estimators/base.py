@@ -36,7 +36,6 @@ BASE_SIGMA_FLOOR_REL = 1e-4
 IMPACT_SCALE = 10.0
 
 
-
 class Estimator:
     """Base class. Subclasses set :attr:`method` and may override :meth:`_solve`.
 
@@ -376,7 +375,7 @@ class Estimator:
                 self._measured,
                 self._measurement_model,
                 self._initial_dynamics_state(),  # a batch starts its running statistics afresh (F6, F7)
-            self._base_scale(active),
+                self._base_scale(active),
                 t.contact_position,
                 t.contact_rotation,
                 self._soles,
