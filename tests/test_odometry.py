@@ -56,7 +56,8 @@ def test_anchors_can_be_reused_and_are_checked(model):
     b1, anchors = base_and_anchors(model, J, base[:, 2], C)
     assert anchors.handover_rows.size == 1  # the left foot anchors until it lifts, then the right one
     b2, same = base_and_anchors(model, J, base[:, 2], C, anchors=anchors)
-    assert same is anchors and np.array_equal(b1, b2)
+    assert np.array_equal(same.anchor, anchors.anchor) and np.array_equal(b1, b2)
+    assert np.array_equal(same.position, anchors.position)
     with pytest.raises(cg.InputError) as exc:
         base_and_anchors(model, J[:10], base[:10, 2], C[:10], anchors=anchors)
     assert exc.value.parameter == "anchors"
@@ -237,13 +238,13 @@ def test_anchor_position_carries_the_odometry_into_a_window(model):
     t, base, J, C, _ = walk(model)
     whole, anchors = base_and_anchors(model, J, base[:, 2], C)
     w0 = 40
-    from castigliano.odometry import Anchors, feet_in_base
+    from castigliano.odometry import feet_in_base
 
-    keep = anchors.handover_rows > w0
-    sub = Anchors(anchors.anchor[w0:], anchors.handover_rows[keep] - w0, anchors.reference_rows[keep] - w0)
+    sub = anchors.window(w0, t.size)
     k = 10  # the carried row, inside the window
     a = anchors.anchor[w0 + k]
     r = feet_in_base(model, J[w0 + k : w0 + k + 1]).in_world_axes(base[w0 + k : w0 + k + 1, 2])[0, a]
     pos = whole[w0 + k, :2] + r  # the anchor's world position there
+    assert np.allclose(pos, anchors.position[w0 + k], rtol=0, atol=1e-12)
     part, _ = base_and_anchors(model, J[w0:], base[w0:, 2], C[w0:], anchors=sub, anchor_position=(k, pos))
     assert np.max(np.abs(part - whole[w0:])) < 1e-12

@@ -20,6 +20,7 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -392,6 +393,204 @@ def read_log(path: str | Path, *, units: str | Mapping[str, str] | None = None, 
     if decl:
         df = apply_units(df, decl, gravity=gravity)
     return df
+
+
+# -- logs in row windows (the chunked pipeline) -----------------------------------------------------
+
+#: rows per Parquet row group written by castigliano: a reader of windows never decodes more at once
+ROW_GROUP_ROWS = 65_536
+
+
+class LogWindows:
+    """Rows ``[a, b)`` of a Parquet log, read in increasing windows without holding the file.
+
+    The rows go through :func:`read_log`'s conversions (float64 schema columns, a named index as a
+    column, declared and Parquet-metadata units). Windows must come in order (``a`` never
+    decreases); the reader keeps the record batches from the current ``a`` on. A file written with
+    large row groups is decoded one row group at a time (pyarrow), which bounds memory by the
+    largest row group (castigliano writes :data:`ROW_GROUP_ROWS`).
+    """
+
+    def __init__(self, path: str | Path, *, units: str | Mapping[str, str] | None = None, gravity: float = 9.81,
+                 batch_rows: int = 16_384) -> None:  # fmt: skip
+        import pyarrow.parquet as pq
+
+        self.path = Path(path)
+        where = str(self.path)
+        try:
+            self._file = pq.ParquetFile(self.path, pre_buffer=False, buffer_size=1 << 20)
+            _check_names(self._file.schema_arrow.names, where)
+        except LogError:
+            raise
+        except Exception as exc:
+            raise LogError(f"cannot read the Parquet file: {type(exc).__name__}: {exc}", path=where) from exc
+        self.n_rows = int(self._file.metadata.num_rows)
+        self.columns = [str(c).strip() for c in self._file.schema_arrow.names]
+        decl = parse_units(units)
+        meta = {c: u for c, u in _parquet_units(self.path).items() if c in self.columns and c not in decl}
+        bad = {c: u for c, u in meta.items() if u not in UNIT_FACTORS}
+        if bad:
+            c, u = next(iter(bad.items()))
+            raise LogError(f"unknown unit {u!r} in the Parquet field metadata; known: "
+                           + ", ".join(k for k in UNIT_FACTORS if k), column=c, path=where)  # fmt: skip
+        self._units = {**meta, **decl}
+        self._gravity = gravity
+        self._batch_rows = batch_rows
+        self._iter = self._file.iter_batches(batch_size=batch_rows, use_threads=False)
+        self._batches: list[Any] = []  # record batches held, the first starting at row self._start
+        self._start = 0
+        self._end = 0
+
+    def column(self, name: str) -> np.ndarray:
+        """One whole column as float64 (e.g. ``time``, for the global sample rate)."""
+        import pyarrow.parquet as pq
+
+        if name not in self.columns:
+            raise LogError(f"missing required column {name!r}", column=name, path=str(self.path))
+        raw = pq.read_table(self.path, columns=[name]).column(0).to_pandas()
+        return _to_float(raw, name, str(self.path))
+
+    def read(self, a: int, b: int) -> pd.DataFrame:
+        """Rows ``a:b`` as a log table (index ``0..b-a-1``); row numbers in errors are the file's."""
+        import pyarrow as pa
+
+        if a < self._start:
+            raise ValueError(f"windows must come in order: row {a} was released")
+        while self._end < b:
+            try:
+                batch = next(self._iter)
+            except StopIteration:
+                break
+            self._batches.append(batch)
+            self._end += batch.num_rows
+        while self._batches and self._start + self._batches[0].num_rows <= a:  # release rows before a
+            self._start += self._batches.pop(0).num_rows
+        table = pa.Table.from_batches(self._batches).slice(a - self._start, b - a)
+        df = table.to_pandas()
+        if not isinstance(df.index, pd.RangeIndex):
+            named = [n for n in df.index.names if n is not None and n not in df.columns]
+            df = df.reset_index(drop=not named)
+        df.index = pd.RangeIndex(b - a)
+        try:
+            df = coerce_numeric(df, path=str(self.path))
+        except LogError as exc:  # the file's row, not the window's
+            raise LogError(exc.detail, column=exc.column, row=None if exc.row is None else exc.row + a,
+                           path=str(self.path)) from exc  # fmt: skip
+        if self._units:
+            df = apply_units(df, self._units, gravity=self._gravity)
+        return df
+
+
+class TableWriter:
+    """Write an estimate table in pieces (Parquet row groups or CSV blocks) to ``path``; the first
+    piece fixes the columns and their types. Use as a context manager."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._kind = _format(self.path)
+        self._writer: Any = None
+        self._schema: Any = None
+        self.rows = 0
+
+    def __enter__(self) -> TableWriter:
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise LogError(f"cannot create the directory: {exc}", path=str(self.path)) from exc
+        return self
+
+    def write(self, df: pd.DataFrame) -> None:
+        import pyarrow as pa
+
+        _check_names(list(df.columns), str(self.path))
+        try:
+            if self._kind == "parquet":
+                import pyarrow.parquet as pq
+
+                table = pa.Table.from_pandas(df, schema=self._schema, preserve_index=False)
+                if self._writer is None:
+                    self._schema = table.schema
+                    self._writer = pq.ParquetWriter(self.path, self._schema)
+                self._writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
+            else:
+                import pyarrow.csv as pacsv
+
+                table = pa.Table.from_pandas(df, schema=self._schema, preserve_index=False)
+                if self._writer is None:
+                    self._schema = table.schema
+                    sink = (pa.CompressedOutputStream(str(self.path), "gzip") if self._kind == "csv.gz"
+                            else pa.OSFile(str(self.path), "wb"))  # fmt: skip
+                    self._sink = sink
+                    self._writer = pacsv.CSVWriter(sink, self._schema)
+                self._writer.write_table(table)
+        except OSError as exc:
+            raise LogError(f"cannot write the file: {exc}", path=str(self.path)) from exc
+        self.rows += len(df)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            if getattr(self, "_sink", None) is not None:
+                self._sink.close()
+
+
+def csv_to_parquet(path: str | Path, out: str | Path, *, chunk_rows: int = ROW_GROUP_ROWS) -> list[str]:
+    """Convert a CSV log to Parquet in chunks (bounded memory) with :func:`read_log`'s parsing rules;
+    returns its notes. A file that does not parse is read whole by :func:`read_log`, whose error
+    names the row and column."""
+    p = Path(path)
+    kind = _format(p)
+    if not p.is_file():
+        raise LogError("no such file" if not p.exists() else "not a file", path=str(p))
+    compressed = kind == "csv.gz"
+    names = _check_names(_csv_header(p, compressed), str(p))
+    numeric = [n for n in names if is_numeric_column(n)]
+    kw: dict[str, object] = {"header": 0, "names": names, "index_col": False, "skipinitialspace": True}
+    if _PANDAS_MAJOR < 3:
+        kw["float_precision"] = "round_trip"
+    notes: list[str] = []
+    writer = None
+    rows = 0
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", pd.errors.ParserWarning)
+            dtypes = dict.fromkeys(numeric, "float64")
+            reader = pd.read_csv(p, dtype=dtypes, chunksize=chunk_rows, **kw)  # type: ignore[call-overload]
+            pending = None
+            for chunk in reader:
+                if pending is not None:
+                    writer = _write_piece(writer, pending, out)
+                    rows += len(pending)
+                pending = chunk
+            if pending is not None:
+                if not compressed and rows + len(pending) > 1 and not _ends_with_newline(p):
+                    pending = pending.iloc[:-1]
+                    notes.append(
+                        f"the last line of {p.name} has no line end: the file may have been cut inside that row, "
+                        f"which was dropped ({rows + len(pending)} rows kept)"
+                    )
+                writer = _write_piece(writer, pending, out)
+                rows += len(pending)
+    except Exception:
+        if writer is not None:
+            writer.close()
+        read_log(p)  # raises the precise LogError
+        raise
+    if writer is None:
+        raise LogError("empty log: no data rows", path=str(p))
+    writer.close()
+    return notes
+
+
+def _write_piece(writer: Any, df: pd.DataFrame, out: str | Path) -> Any:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pandas(df, preserve_index=False, schema=None if writer is None else writer.schema)
+    if writer is None:
+        writer = pq.ParquetWriter(out, table.schema)
+    writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
+    return writer
 
 
 def write_table(df: pd.DataFrame, path: str | Path) -> Path:

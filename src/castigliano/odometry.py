@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -125,11 +125,20 @@ class Anchors:
         handover_rows: ``(H,)`` rows ``t`` where the anchor changes from ``anchor[t-1]``.
         reference_rows: ``(H,)`` the row whose kinematics carry the pose over: ``t-1`` if the new
             anchor stood there, else ``t`` (it touches down as the old one lifts).
+        position: ``(S, 2)`` [m] the anchor's world ``(x, z)`` per row, as :func:`base_and_anchors`
+            put it (``None`` before); what a window of a longer log carries over.
     """
 
     anchor: np.ndarray
     handover_rows: np.ndarray
     reference_rows: np.ndarray
+    position: np.ndarray | None = None
+
+    def window(self, a: int, b: int) -> Anchors:
+        """The anchors of rows ``a:b`` (handovers strictly inside, rows relative to ``a``)."""
+        inside = (self.handover_rows > a) & (self.handover_rows < b)
+        pos = None if self.position is None else self.position[a:b].copy()
+        return Anchors(self.anchor[a:b].copy(), self.handover_rows[inside] - a, self.reference_rows[inside] - a, pos)
 
     def segment_sum(self, delta: FloatArray) -> FloatArray:
         """``(S, ...)`` running sum over the handovers up to each row of ``delta (H, ...)``."""
@@ -232,6 +241,7 @@ def base_and_anchors(
     filter_order: int = 2,
     anchors: Anchors | None = None,
     anchor_position: tuple[int, FloatArray] | None = None,
+    known_anchors: np.ndarray | None = None,
 ) -> tuple[FloatArray, Anchors]:
     """Planar base trajectory ``(S, 3)`` = ``(x, z, pitch)`` from the stance-foot kinematics (O1-O3).
 
@@ -270,6 +280,8 @@ def base_and_anchors(
         anchor_position: ``(row, (x, z))``: the anchor's world position in that row, instead of
             ``origin`` for the first anchor (a window of a longer log carrying the odometry over;
             the handovers move it from there on, and back before that row).
+        known_anchors: the anchors of the first rows, already chosen (:func:`choose_anchors`'s
+            ``known``), when ``anchors`` is not given.
 
     Returns the base trajectory and the anchors used.
 
@@ -308,7 +320,7 @@ def base_and_anchors(
     feet = feet_in_base(model, J)
     r_imu = feet.in_world_axes(pitch)
     if anchors is None:
-        anchors = choose_anchors(C, r_imu[..., 1], handover_m)
+        anchors = choose_anchors(C, r_imu[..., 1], handover_m, known=known_anchors)
     elif anchors.anchor.shape != (S,):
         raise InputError(f"anchors are for {anchors.anchor.size} rows, not {S}", parameter="anchors")
     rows = np.arange(S)
@@ -330,7 +342,7 @@ def base_and_anchors(
     out = np.empty((S, 3))
     out[:, :2] = P - r[rows, a]
     out[:, 2] = pitch
-    return out, anchors
+    return out, replace(anchors, position=P)
 
 
 def base_from_stance(

@@ -313,11 +313,50 @@ def estimate_log(
             done[driver] = last  # made on the final signals: no second pass for the driver
     else:
         sig = prepare(log, model, opts, info=info)
+    table, cm, more = finish_table(
+        log,
+        model,
+        sig,
+        meths,
+        contacts,
+        estimator_options=estimator_options,
+        progress=progress,
+        estimates=done,
+        mode_options=mode_options,
+        modes=cm,
+    )
+    notes = list(sig.notes) + policy_notes + more
+    if report is not None and report.passes > 1:
+        notes.append(str(report))
+    n_bad = int((~estimable_rows(sig)).sum())
+    if n_bad:
+        notes.append(f"{n_bad} rows could not be estimated (bad input); they are kept with status BAD_INPUT")
+    return EstimateRun(table=table, signals=sig, methods=meths, notes=notes, odometry=report, modes=cm)
+
+
+def finish_table(
+    log: pd.DataFrame,
+    model: RobotModel,
+    sig: Signals,
+    meths: tuple[str, ...],
+    contacts: str,
+    *,
+    estimator_options: Mapping[str, Any] | None = None,
+    progress: Callable[[str, int], None] | None = None,
+    estimates: Mapping[str, Estimate] | None = None,
+    mode_options: Any = None,
+    modes: Any = None,
+) -> tuple[pd.DataFrame, Any, list[str]]:
+    """The estimate table of final signals: every method, then the contact policy's check and
+    columns (``check``: :mod:`castigliano.modes` on these signals; ``detect``: ``modes`` already made).
+    Returns the table, the contact modes (or ``None``) and notes."""
     table = estimate_table(
-        model, sig, meths, source=log, estimator_options=estimator_options, progress=progress, estimates=done
+        model, sig, meths, source=log, estimator_options=estimator_options, progress=progress, estimates=estimates
     )
     table.attrs["weight"] = model.weight
     table.attrs["model"] = model.name
+    notes: list[str] = []
+    cm = modes
     if contacts == "check":
         from castigliano import modes as _modes
 
@@ -330,7 +369,7 @@ def estimate_log(
             table[f"{m}.status"] = table[f"{m}.status"].to_numpy() | mismatch
             table[f"{m}.ok"] = table[f"{m}.ok"].to_numpy() & ~bad
         if bad.any():
-            policy_notes.append(
+            notes.append(
                 f"contacts: the flags contradict the evidence in {int(bad.sum())} rows "
                 f"(first: row {int(np.argmax(bad))}); they are flagged CONTACT_MISMATCH"
             )
@@ -340,13 +379,7 @@ def estimate_log(
         from castigliano.modes import mode_labels
 
         table["contact_mode"] = mode_labels(model, sig.contacts)
-    notes = list(sig.notes) + policy_notes
-    if report is not None and report.passes > 1:
-        notes.append(str(report))
-    n_bad = int((~estimable_rows(sig)).sum())
-    if n_bad:
-        notes.append(f"{n_bad} rows could not be estimated (bad input); they are kept with status BAD_INPUT")
-    return EstimateRun(table=table, signals=sig, methods=meths, notes=notes, odometry=report, modes=cm)
+    return table, cm, notes
 
 
 @dataclass(frozen=True)
@@ -380,12 +413,16 @@ def estimate_file(
     progress: Callable[[float, float], None] | None = None,
     overwrite_input: bool = False,
     check_cutoff: bool = False,
+    chunk: bool | None = None,
 ) -> FileResult:
     """One log file to one estimate file (``castigliano estimate``): read, :func:`estimate_log`, write.
 
     ``progress(done, total)``: work units done so far (rows times passes). ``overwrite_input``: allow
     ``output`` to be ``log`` itself. ``check_cutoff``: refuse a low-pass cutoff at or above the
     log's Nyquist frequency (a user's explicit choice) instead of disabling the low-pass with a note.
+    ``chunk``: process the log in windows of bounded memory (:mod:`castigliano.chunked`); default:
+    for Parquet logs longer than :data:`castigliano.chunked.CHUNKED_ABOVE_ROWS` rows and CSV files
+    larger than :data:`CHUNKED_ABOVE_CSV_BYTES` (not with ``contacts="detect"``).
     Raises :class:`LogError` naming the file for schema errors."""
     from pathlib import Path
 
@@ -396,6 +433,23 @@ def estimate_file(
     if not overwrite_input and output.exists() and log.exists() and output.resolve() == log.resolve():
         raise LogError("the output is the input log: it would be overwritten (pass --force to allow)", path=str(output))
     meths = parse_methods(methods)
+    if chunk is None:
+        chunk = contacts != "detect" and _long_log(log)
+    if chunk:
+        from castigliano.chunked import estimate_file_chunked
+
+        return estimate_file_chunked(
+            log,
+            output,
+            model,
+            meths,
+            options=options,
+            estimator_options=estimator_options,
+            odometry=odometry,
+            contacts=contacts,
+            units=units,
+            progress=progress,
+        )
     df = read_log(log, units=units, gravity=model.gravity)
     if check_cutoff and options is not None and "time" in df.columns and len(df) > 1:
         dt = float(np.nanmedian(np.diff(df["time"].to_numpy(dtype=float))))
@@ -439,6 +493,25 @@ def estimate_file(
         summary=run.summary(),
         notes=tuple(run.notes),
     )
+
+
+#: CSV logs larger than this go through the chunked pipeline by default (about 400 000 rows of a bench log)
+CHUNKED_ABOVE_CSV_BYTES = 300_000_000
+
+
+def _long_log(path: Any) -> bool:
+    """Whether ``path`` is long enough for the chunked pipeline (:func:`estimate_file`'s default)."""
+    from castigliano.chunked import CHUNKED_ABOVE_ROWS
+
+    name = path.name.lower()
+    try:
+        if name.endswith((".parquet", ".pq")):
+            import pyarrow.parquet as pq
+
+            return int(pq.ParquetFile(path).metadata.num_rows) > CHUNKED_ABOVE_ROWS
+        return path.stat().st_size > CHUNKED_ABOVE_CSV_BYTES
+    except Exception:  # unreadable: the one-shot reader says why
+        return False
 
 
 def _mode_counts(cm: Any) -> str:

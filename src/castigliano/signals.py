@@ -235,6 +235,24 @@ class Signals:
         return int(self.time.size)
 
 
+@dataclass(frozen=True)
+class OdometryCarry:
+    """The odometry state a window of a longer log takes over from the rows before it (the chunked
+    pipeline, :mod:`castigliano.chunked`): with the base rebuilt from the stance feet, where the
+    anchor foot stands and which feet anchored the window's first rows.
+
+    Attributes:
+        row: a row of the window (relative to its start) already done by the previous window.
+        position: ``(2,)`` [m] the anchor's world ``(x, z)`` in that row.
+        known: the anchors of the window's rows ``0..row`` (:func:`~castigliano.odometry.choose_anchors`
+            continues the rule from there).
+    """
+
+    row: int
+    position: FloatArray
+    known: np.ndarray
+
+
 # -- filters ---------------------------------------------------------------------------------
 
 
@@ -986,6 +1004,7 @@ def prepare(
     *,
     unencoded_positions: FloatArray | None = None,
     anchors: Anchors | None = None,
+    carry: OdometryCarry | None = None,
 ) -> Signals:
     """States, contacts and row validity for every row of a log (``docs/signals.md``).
 
@@ -1006,6 +1025,8 @@ def prepare(
             differentiated like measured joints. Default: the log's ``q.<joint>`` if present, else 0.
         anchors: the stance anchors of a base rebuilt from the feet (``Signals.anchors`` of an
             earlier call on the same log), instead of choosing them again.
+        carry: the odometry of a window of a longer log, carried over from the rows before it
+            (:class:`OdometryCarry`, the chunked pipeline); applies to the first segment.
 
     Raises:
         LogError: the log does not follow the schema (from :func:`validate_log`), is too short
@@ -1026,8 +1047,8 @@ def prepare(
             x[rows] = np.nan
             df[c] = x
     if len(info.segments) > 1:
-        return _prepare_segments(df, model, opts, info, unencoded_positions, anchors)
-    sig = _prepare_one(df, model, opts, info, unencoded_positions, anchors)
+        return _prepare_segments(df, model, opts, info, unencoded_positions, anchors, carry)
+    sig = _prepare_one(df, model, opts, info, unencoded_positions, anchors, carry)
     if info.spikes:
         sig.flags[info.spike_rows] |= np.uint8(RowFlag.SPIKE)
     return sig
@@ -1047,6 +1068,7 @@ def _prepare_segments(
     info: LogInfo,
     unencoded_positions: FloatArray | None,
     anchors: Anchors | None,
+    carry: OdometryCarry | None = None,
 ) -> Signals:
     """:func:`prepare` of each segment between holes in time, put back together (nothing is
     filtered, differentiated or anchored across a hole). Anchors are concatenated per segment
@@ -1066,13 +1088,10 @@ def _prepare_segments(
             continue
         sub = df.iloc[a:b].reset_index(drop=True)
         sub.attrs = {}
-        sub_anchors = None
-        if anchors is not None:
-            inside = (anchors.handover_rows > a) & (anchors.handover_rows < b)
-            sub_anchors = Anchors(anchors.anchor[a:b].copy(), anchors.handover_rows[inside] - a,
-                                  anchors.reference_rows[inside] - a)  # fmt: skip
+        sub_anchors = None if anchors is None else anchors.window(a, b)
         qu = None if unencoded_positions is None else unencoded_positions[a:b]
-        parts.append((a, b, _prepare_one(sub, model, opts, _sub_info(info, a, b), qu, sub_anchors)))
+        part_carry = carry if a == 0 else None  # the carried odometry continues the first segment only
+        parts.append((a, b, _prepare_one(sub, model, opts, _sub_info(info, a, b), qu, sub_anchors, part_carry)))
     done = [p for _, _, p in parts if p is not None]
     if not done:
         raise LogError(
@@ -1092,6 +1111,7 @@ def _prepare_segments(
     }
     quasi = np.zeros(S, dtype=bool)
     anchor = np.zeros(S, dtype=np.int64)
+    position = np.full((S, 2), np.nan)
     hand: list[np.ndarray] = []
     refs: list[np.ndarray] = []
     notes = list(info.warnings)
@@ -1110,6 +1130,8 @@ def _prepare_segments(
                 arr[a:b] = getattr(p, name)
         if p.anchors is not None:
             anchor[a:b] = p.anchors.anchor
+            if p.anchors.position is not None:
+                position[a:b] = p.anchors.position
             hand.append(p.anchors.handover_rows + a)
             refs.append(p.anchors.reference_rows + a)
         notes += [n for n in p.notes if n not in notes]
@@ -1120,7 +1142,7 @@ def _prepare_segments(
     anchors_out = None
     if ref.anchors is not None:
         cat = lambda xs: np.concatenate(xs) if xs else np.empty(0, dtype=np.int64)  # noqa: E731
-        anchors_out = Anchors(anchor, cat(hand), cat(refs))
+        anchors_out = Anchors(anchor, cat(hand), cat(refs), position)
     return Signals(t.copy(), Q, QD, QDD, C, valid, flags, ref.rate, dict(ref.sources), notes, info, anchors_out,
                    quasi_static=quasi, **sea)  # fmt: skip
 
@@ -1132,6 +1154,7 @@ def _prepare_one(
     info: LogInfo,
     unencoded_positions: FloatArray | None,
     anchors: Anchors | None,
+    carry: OdometryCarry | None = None,
 ) -> Signals:
     """:func:`prepare` of a log (or segment) without holes in time."""
     schema = info.schema
@@ -1266,6 +1289,8 @@ def _prepare_one(
             base_pose, anchors = base_and_anchors(
                 model, J, pitch, C, rate=rate, pitch_crossover_hz=fuse, filter_order=opts.filter_order,
                 anchors=anchors,
+                anchor_position=None if carry is None else (carry.row, carry.position),
+                known_anchors=None if carry is None else carry.known,
             )  # fmt: skip
             if fuse is not None:
                 sources["pitch"] = f"imu below {fuse:g} Hz, stance kinematics above"

@@ -1,0 +1,137 @@
+"""The chunked pipeline (castigliano.chunked): a long log in windows gives the one-shot result.
+
+The log: two steps of exo2d (exact kinematics, true contact flags) mirrored end to end, at 100 Hz,
+with NaN gaps and a hole in time; the blocks are cut at awkward rows (a prime block length, a cut
+on a handover row, a cut one row after a NaN gap, a cut at the hole).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from castigliano.chunked import Window, estimate_file_chunked, halo_rows, plan_windows
+from castigliano.io import LogWindows
+from castigliano.pipeline import estimate_file
+from castigliano.signals import SignalOptions, prepare
+from test_signals import walk_log
+from tolerances import EXACT, SOLVER, rel_err
+
+RATE = 100.0
+
+
+@pytest.fixture(scope="module")
+def long_log(model, tmp_path_factory):  # type: ignore[no-untyped-def]
+    df, (t, base, J, C, _) = walk_log(model, rate=RATE)
+    df["contact.left"], df["contact.right"] = C[:, 0].astype(float), C[:, 1].astype(float)
+    parts = [df if k % 2 == 0 else df.iloc[::-1] for k in range(16)]  # 32 s, continuous (mirrored)
+    big = pd.concat([p.iloc[1:] if k else p for k, p in enumerate(parts)], ignore_index=True)
+    big["time"] = np.arange(len(big)) / RATE
+    big.loc[1500:, "time"] += 0.5  # a hole in time: two segments
+    big.loc[[700, 701, 2410], "q.left_knee"] = np.nan  # short NaN gaps, bridged
+    path = tmp_path_factory.mktemp("chunked") / "long.parquet"
+    big.to_parquet(path, index=False)
+    return path, big
+
+
+def _cuts_of_interest(big: pd.DataFrame) -> list[int]:
+    flags = big[["contact.left", "contact.right"]].to_numpy()
+    changes = np.flatnonzero(np.any(flags[1:] != flags[:-1], axis=1)) + 1
+    return [int(changes[3]), 702, 1500]
+
+
+def test_windows_tile_the_log():
+    ws = plan_windows(1000, 137, 50)
+    assert ws[0] == Window(0, 0, 137, 187) and ws[-1].keep_stop == 1000 and ws[-1].stop == 1000
+    kept = np.concatenate([np.arange(w.keep_start, w.keep_stop) for w in ws])
+    assert np.array_equal(kept, np.arange(1000))
+
+
+def test_windows_read_the_file_in_order(long_log):
+    path, big = long_log
+    r = LogWindows(path, batch_rows=100)
+    assert r.n_rows == len(big)
+    for a, b in ((0, 400), (300, 900), (850, 851), (2000, len(big))):
+        got = r.read(a, b)
+        assert got["q.left_hip"].to_numpy() == pytest.approx(big["q.left_hip"].to_numpy()[a:b], nan_ok=True)
+    with pytest.raises(ValueError):
+        r.read(0, 10)  # released
+
+
+def test_a_window_with_the_carried_odometry_has_the_whole_logs_signals(model, long_log):
+    """The signal stage of a window (the whole log's rate, its holes in time, the carried anchor
+    position and anchors) equals the one-shot signals on the kept rows to round-off."""
+    from castigliano.chunked import _carry, _Odometry, _window_info
+    from castigliano.io import segments_of, validate_log
+
+    path, big = long_log
+    opts = SignalOptions()
+    info = validate_log(big, model)
+    whole = prepare(big, model, opts, info=info)
+    h = halo_rows(RATE, opts)
+    t = big["time"].to_numpy()
+    segs = segments_of(t, info.dt)
+    for k0 in _cuts_of_interest(big)[:2]:
+        w = Window(max(0, k0 - h), k0, min(len(big), k0 + 300), min(len(big), k0 + 300 + h))
+        odo = _Odometry(whole.anchors.anchor.astype(np.int8), [], [])
+        odo.position, odo.position_row = whole.anchors.position[k0 - 1], k0 - 1
+        df = big.iloc[w.start : w.stop].reset_index(drop=True)
+        winfo = _window_info(df, model, opts, w, info.rate, info.dt, segs, info.irregular)
+        sig = prepare(df, model, opts, info=winfo, carry=_carry(odo, w, segs))
+        kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
+        rows = slice(w.keep_start, w.keep_stop)
+        for name in ("Q", "QD"):
+            assert rel_err(getattr(sig, name)[kept], getattr(whole, name)[rows]) < EXACT, name
+        assert np.array_equal(sig.contacts[kept], whole.contacts[rows])
+        assert np.array_equal(sig.flags[kept], whole.flags[rows])
+
+
+@pytest.mark.parametrize("contacts", ["trust", "check"])
+def test_chunked_estimates_equal_the_one_shot(model, long_log, tmp_path, contacts):
+    """Blocks of 347 rows (and cuts on a handover, after a NaN gap, at the hole): the same table as
+    the one-shot pipeline, the deflection fixed point included. Floats agree to the solver's
+    tolerance: the energy solve is warm-started from the previous row, and its converged answer
+    depends on that start at ~1e-9 (the one-shot pipeline started one row later differs as much)."""
+    path, big = long_log
+    one = estimate_file(path, tmp_path / "one.parquet", model, "energy,pinv", contacts=contacts, chunk=False)
+    a = pd.read_parquet(one.output)
+    for block in (347, 1500):
+        res = estimate_file_chunked(path, tmp_path / f"chk{block}.parquet", model, "energy,pinv", contacts=contacts,
+                                    block_rows=block)  # fmt: skip
+        b = pd.read_parquet(res.output)
+        assert list(b.columns) == list(a.columns) and len(b) == len(a)
+        for c in a.columns:
+            if c.startswith("contact.") and c.endswith(".p"):
+                continue  # the contact-mode posterior is smoothed per window: below
+            x, y = a[c].to_numpy(), b[c].to_numpy()
+            if x.dtype.kind == "f":
+                assert np.array_equal(np.isnan(x), np.isnan(y)), c
+                fin = np.isfinite(x)
+                if fin.any():
+                    assert rel_err(y[fin], x[fin]) < SOLVER, c
+            else:
+                assert np.array_equal(x, y), c
+        assert res.rows_ok == one.rows_ok
+        p = [c for c in a.columns if c.startswith("contact.") and c.endswith(".p")]
+        assert bool(p) == (contacts == "check")
+        if p:  # known difference, docs/long-logs.md: the HMM posterior of each window, not of the whole log
+            print("contact posterior, max difference", max(np.abs(a[c] - b[c]).max() for c in p))
+    assert any("odometry fixed point" in n for n in one.notes)
+
+
+def test_chunked_reads_csv_and_names_bad_rows(model, long_log, tmp_path):
+    from castigliano.errors import LogError
+
+    _, big = long_log
+    csv = tmp_path / "long.csv"
+    big.iloc[:1200].to_csv(csv, index=False)
+    res = estimate_file_chunked(csv, tmp_path / "est.csv", model, "energy", block_rows=400, contacts="trust")
+    back = pd.read_csv(res.output)
+    assert len(back) == 1200 and back["energy.ok"].all()
+    bad = big.iloc[:1200].copy()
+    bad.loc[900, "time"] = bad.loc[899, "time"]  # repeated time, in the third block
+    bad.to_parquet(tmp_path / "bad.parquet", index=False)
+    with pytest.raises(LogError) as exc:
+        estimate_file_chunked(tmp_path / "bad.parquet", tmp_path / "x.parquet", model, "energy", block_rows=400)
+    assert exc.value.row == 900 and exc.value.column == "time"
