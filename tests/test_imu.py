@@ -10,6 +10,7 @@ which the library does not use.
 from __future__ import annotations
 
 import copy
+import re
 
 import numpy as np
 import pandas as pd
@@ -17,14 +18,15 @@ import pinocchio as pin
 import pytest
 
 import castigliano as cg
-from castigliano.imu import imu_mount, relative_acceleration
+from castigliano.imu import fit_bias, imu_mount, relative_acceleration
 from castigliano.io import validate_log
 from castigliano.modelfile import model_from_spec
 from castigliano.signals import RowFlag, SignalOptions, configurations, prepare
 from test_signals import LEGS, analytic_log, walk_log
 from tolerances import EXACT, rel_err
 
-F20 = SignalOptions(cutoff_hz=20.0, use_imu=True)  # the IMU path is off by default (docs/signals.md)
+F20 = SignalOptions(cutoff_hz=20.0, use_imu=True)  # bias removal on (the default)
+RAW20 = SignalOptions(cutoff_hz=20.0, use_imu=True, imu_bias=False)  # the readings as calibrated
 G = np.array([0.0, 0.0, -9.81])
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -140,6 +142,142 @@ def test_imu_beats_differentiation_when_the_pitch_is_noisy(model):
     assert np.all(err_imu[:2] < 0.01 * err_diff[:2]), (err_imu, err_diff)
     assert err_imu[:2].max() < 0.05  # m/s^2: g x (2 mrad low-passed at 6 Hz) and the 6 Hz gain on the walk
     assert np.abs(sig.QD[inner, 2] - based[inner, 2]).max() < 1e-3
+
+
+# -- biases (I4)-(I6) ------------------------------------------------------------------------------
+
+ACC_BIAS = np.array([0.05, 0.0, -0.04])  # [m/s^2] IMU axes: the bench's std, both signs
+GYRO_BIAS = np.array([0.0, 0.003, 0.0])  # [rad/s]: 3x the bench's std
+
+
+def reported_bias(sig, sensor: str) -> np.ndarray:
+    """The bias ``sensor`` (``accelerometer`` / ``gyro``) as ``Signals.sources["imu_bias"]`` reports it."""
+    m = re.search(sensor + r" \([xyz, ]+\) = \(([^)]*)\)", sig.sources["imu_bias"])
+    assert m is not None, sig.sources["imu_bias"]
+    return np.array([float(v) for v in m.group(1).split(",")])
+
+
+def _biased(df: pd.DataFrame, acc=ACC_BIAS, gyro=GYRO_BIAS) -> pd.DataFrame:
+    out = df.copy()
+    for k, a in enumerate("xyz"):
+        if f"imu.acc_{a}" in out.columns:
+            out[f"imu.acc_{a}"] += acc[k]
+        if f"imu.gyro_{a}" in out.columns:
+            out[f"imu.gyro_{a}"] += gyro[k]
+    return out
+
+
+def test_fit_bias_is_the_weighted_mean_and_robust():
+    rng = np.random.default_rng(3)
+    S = 5000
+    y = rng.normal(0.0, 0.05, (S, 3)) + np.array([0.03, -0.02, 0.01])
+    use = rng.random(S) > 0.3
+    b, w = fit_bias(y, use, 1000.0, None, robust=False)
+    assert rel_err(b, np.broadcast_to(y[use].mean(axis=0), b.shape)) < 1e3 * EXACT  # every row: the mean
+    assert np.array_equal(w, use.astype(float))
+    # 2 % of the rows 100x off (kinks, impacts): plain least squares moves by ~0.1, Tukey's fit stays
+    bad = y.copy()
+    bad[rng.choice(S, S // 50, replace=False)] += 5.0
+    plain, _ = fit_bias(bad, use, 1000.0, None, robust=False)
+    robust, w = fit_bias(bad, use, 1000.0, None)
+    assert np.abs(plain[0] - [0.03, -0.02, 0.01]).max() > 0.05
+    assert np.abs(robust[0] - [0.03, -0.02, 0.01]).max() < 4 * 0.05 / np.sqrt(use.sum())  # 4 sigma of the mean
+    assert (w[np.abs(bad - y).max(axis=1) > 0] == 0).all()
+    # nothing usable: no bias
+    b, w = fit_bias(y, np.zeros(S, dtype=bool), 1000.0)
+    assert not b.any() and not w.any()
+
+
+def test_fit_bias_follows_a_slow_drift_with_a_time_constant():
+    """A bias drifting by 0.04 m/s^2 over 10 minutes (a warming MEMS): a constant leaves the
+    drift, the random walk with a 60 s time constant follows it within the noise's average."""
+    rate = 50.0
+    t = np.arange(0.0, 600.0, 1 / rate)
+    drift = 0.02 * np.sin(2 * np.pi * t / 1200.0)[:, None] * np.array([1.0, -1.0, 0.5])
+    y = drift + np.random.default_rng(4).normal(0.0, 0.05, (t.size, 3))
+    use = np.ones(t.size, dtype=bool)
+    const, _ = fit_bias(y, use, rate, None)
+    walk, _ = fit_bias(y, use, rate, 60.0)
+    assert np.abs(const - drift).max() > 0.01
+    inside = (t > 120.0) & (t < 480.0)  # noise averaged over ~2 x 60 s: 0.05 / sqrt(6000) ~ 7e-4 rms
+    assert np.abs(walk - drift)[inside].max() < 0.003
+    # within a time constant of the ends the smoother is one-sided: it lags by ~ slope x 60 s (6e-3)
+    assert np.abs(walk - drift).max() < 0.01
+
+
+@pytest.mark.parametrize(
+    ("position", "pitch_imu"), [((0.0, 0.0, 0.0), 0.0), ((0.12, 0.0, 0.25), 0.3)], ids=["origin", "offset"]
+)
+def test_a_known_bias_is_recovered_from_exact_readings(exo_spec, position, pitch_imu):
+    """Exact IMU readings plus a constant bias in IMU axes (a pitched, offset IMU too): the bias
+    is reported in IMU axes to 1e-5 (measured 3e-7) and the base states are those of the
+    unbiased readings; without the removal the accelerations are off by the bias."""
+    mod = _with_imu(exo_spec, position=list(position), rpy=[0.0, pitch_imu, 0.0])
+    df, (Q, QD, QDD) = analytic_log(mod)
+    for c, v in planar_base_imu(Q[:, :3], QD[:, :3], QDD[:, :3], position, pitch_imu).items():
+        df[c] = v
+    exact = prepare(df, mod, RAW20)
+    sig = prepare(_biased(df), mod, F20)
+    raw = prepare(_biased(df), mod, RAW20)
+    inner = _inner(sig)
+    assert np.abs(reported_bias(sig, "accelerometer") - ACC_BIAS[[0, 2]]).max() < 1e-5
+    assert np.abs(reported_bias(sig, "gyro") - GYRO_BIAS[1]).max() < 1e-6
+    assert any(n.startswith("IMU biases estimated") for n in sig.notes)
+    assert np.abs(sig.QDD[inner, :3] - exact.QDD[inner, :3]).max() < 1e-5
+    assert np.abs(sig.QD[inner, 2] - exact.QD[inner, 2]).max() < 1e-6
+    assert np.abs(raw.QDD[inner, :2] - exact.QDD[inner, :2]).max() > 0.5 * np.abs(ACC_BIAS).max()
+    assert np.abs(raw.QD[inner, 2] - exact.QD[inner, 2]).min() > 0.9 * GYRO_BIAS[1]
+    assert np.array_equal(sig.Q, exact.Q) and np.array_equal(sig.QD[:, :2], exact.QD[:, :2])
+
+
+def test_without_bias_the_removal_changes_nothing(model):
+    """Exact readings: the fitted biases are below 1e-6 (measured 3e-7 m/s^2, 3e-8 rad/s), the
+    accelerations move by less than 1e-6 m/s^2; the gravity sign and frames are those of the
+    readings as given (an accelerometer flipped upside down is still refused)."""
+    df = _imu_log(model)
+    sig = prepare(df, model, F20)
+    exact = prepare(df, model, RAW20)
+    assert sig.sources["base_acceleration"] == "imu" and exact.sources["imu_bias"] == "not estimated (imu_bias=False)"
+    assert np.abs(reported_bias(sig, "accelerometer")).max() < 1e-6
+    assert np.abs(reported_bias(sig, "gyro")).max() < 1e-7
+    assert np.abs(sig.QDD - exact.QDD).max() < 1e-6
+    assert np.array_equal(sig.Q, exact.Q) and np.array_equal(sig.QD[:, :2], exact.QD[:, :2])
+    flipped = df.copy()
+    flipped[["imu.acc_x", "imu.acc_z"]] *= -1.0  # a bias of -2 g would fit it: refused before any fit
+    with pytest.raises(cg.LogError, match="sign flipped"):
+        prepare(flipped, model, F20)
+
+
+def test_bias_is_recovered_on_a_walk_with_a_rebuilt_base(model):
+    """The two-step walk, base rebuilt from the stance feet (its twice-differentiated position
+    kinks by ~10 m/s^2 at the handovers), 2 mrad of pitch noise: the robust fit recovers the
+    bias to 5e-3 m/s^2 (measured 2.1e-3 in x, 1.5e-4 in z over 2 s) and the gyro's to 1e-4 rad/s."""
+    df, (t, base, J, C, _) = walk_log(model)
+    w = 2 * np.pi
+    based = np.stack([0.1 * np.pi * np.sin(np.pi * t / 2), 0.01 * w * np.cos(w * t), 0.02 * w * np.cos(w * t)], 1)
+    basedd = np.stack([0.05 * np.pi**2 * np.cos(np.pi * t / 2), -0.01 * w**2 * np.sin(w * t),
+                       -0.02 * w**2 * np.sin(w * t)], 1)  # fmt: skip
+    for c, v in planar_base_imu(base, based, basedd).items():
+        df[c] = v
+    df["contact.left"], df["contact.right"] = C[:, 0].astype(float), C[:, 1].astype(float)
+    df["base.pitch"] += np.random.default_rng(7).normal(0.0, 2e-3, len(df))
+    sig = prepare(_biased(df), model, SignalOptions(use_imu=True))
+    exact = prepare(df, model, SignalOptions(use_imu=True, imu_bias=False))
+    raw = prepare(_biased(df), model, SignalOptions(use_imu=True, imu_bias=False))
+    inner = _inner(sig)
+    assert np.abs(reported_bias(sig, "accelerometer") - ACC_BIAS[[0, 2]]).max() < 5e-3
+    assert np.abs(reported_bias(sig, "gyro") - GYRO_BIAS[1]).max() < 1e-4
+    err = np.abs(sig.QDD[inner, :2] - exact.QDD[inner, :2]).max()
+    assert err < 5e-3 and err < 0.1 * np.abs(raw.QDD[inner, :2] - exact.QDD[inner, :2]).max()
+
+
+def test_bias_options_are_checked():
+    for kw, param in (({"imu_bias": 1}, "options.imu_bias"), ({"imu_bias_time_s": 0.0}, "options.imu_bias_time_s"),
+                      ({"imu_bias_time_s": float("inf")}, "options.imu_bias_time_s")):  # fmt: skip
+        with pytest.raises(cg.InputError) as exc:
+            SignalOptions(**kw)
+        assert exc.value.parameter == param
+    assert SignalOptions(imu_bias_time_s=None).imu_bias_time_s is None
 
 
 # -- other bodies: Pinocchio's kinematics ----------------------------------------------------------
@@ -302,7 +440,9 @@ def test_spatial_biped_base_from_the_imu(tmp_path):
     from biped import write_biped
 
     path = write_biped(tmp_path)
-    path.write_text(path.read_text() + '\n[imu]\nframe = "pelvis"\nposition = [0.05, -0.03, 0.12]\nrpy = [0.1, -0.2, 0.3]\n')
+    path.write_text(
+        path.read_text() + '\n[imu]\nframe = "pelvis"\nposition = [0.05, -0.03, 0.12]\nrpy = [0.1, -0.2, 0.3]\n'
+    )
     model = cg.load_model(path)
     rate = 500.0
     t = np.arange(0.0, 2.0, 1 / rate)
@@ -343,6 +483,15 @@ def test_spatial_biped_base_from_the_imu(tmp_path):
     assert rel_err(sig.QD[inner, 3:6], w_b[inner]) < 1e-4
     assert rel_err(sig.QDD[inner, :6], true_a[inner]) < 1e-3
     assert np.array_equal(sig.QD[:, :3], ref.QD[:, :3])  # the linear velocity: the position's derivative
+    # biases on every axis (IMU axes, the IMU tilted on the pelvis): recovered, the rows unchanged
+    acc, gyro = np.array([0.04, -0.03, 0.05]), np.array([0.002, -0.001, 0.003])
+    biased = prepare(_biased(df, acc, gyro), model, F20)
+    assert np.abs(reported_bias(biased, "accelerometer") - acc).max() < 1e-5
+    assert np.abs(reported_bias(biased, "gyro") - gyro).max() < 1e-6
+    assert np.abs(biased.QDD[inner, :6] - sig.QDD[inner, :6]).max() < 1e-5
+    assert np.abs(biased.QD[inner, 3:6] - sig.QD[inner, 3:6]).max() < 1e-6
+    raw = prepare(_biased(df, acc, gyro), model, RAW20)
+    assert np.abs(raw.QDD[inner, :3] - sig.QDD[inner, :3]).max() > 0.5 * np.abs(acc).max()
     # a spatial deg/s gyro is refused
     for a in "xyz":
         df[f"imu.gyro_{a}"] = np.degrees(df[f"imu.gyro_{a}"])

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
+from numba import njit
 
 from castigliano import _params as P
 from castigliano.errors import ModelError, UnknownNameError
@@ -254,13 +255,151 @@ def base_linear_rows(base: str, a_origin: FloatArray, Q: FloatArray, QD: FloatAr
     return np.einsum("sji,sj->si", R_wb, a_origin) - np.cross(QD[:, 3:6], QD[:, 0:3])
 
 
+def base_origin_acceleration(base: str, lin_rows: FloatArray, Q: FloatArray, QD: FloatArray) -> FloatArray:
+    """``(S, 3)`` world acceleration ``a_O`` of the base origin from the linear acceleration rows
+    of ``QDD``: the inverse of :func:`base_linear_rows` (planar ``(a_x, 0, a_z)``; spatial
+    ``R (dv_b/dt + w_b x v_b)``)."""
+    if base == "planar":
+        return np.stack([lin_rows[:, 0], np.zeros(lin_rows.shape[0]), lin_rows[:, 1]], axis=1)
+    R_wb = base_rotations(base, Q)
+    return np.einsum("sij,sj->si", R_wb, lin_rows + np.cross(QD[:, 3:6], QD[:, 0:3]))
+
+
+def base_rate_world(base: str, rows: FloatArray, Q: FloatArray) -> FloatArray:
+    """``(S, 3)`` world angular velocity of the base from its angular rows of ``QD`` (planar the
+    pitch rate ``(S, 1)``, spatial body axes ``(S, 3)``): the inverse of ``_base_rate_rows``."""
+    if base == "planar":
+        return _base_vectors(base, rows)
+    return np.einsum("sij,sj->si", base_rotations(base, Q), rows)
+
+
+def base_rate_rows(base: str, omega_w: FloatArray, Q: FloatArray) -> FloatArray:
+    """The base angular rows of ``QD`` of a world angular velocity ``omega_w (S, 3)``."""
+    return _base_rate_rows(base, omega_w, base_rotations(base, Q))
+
+
+# -- bias ---------------------------------------------------------------------------------------
+
+#: Tukey biweight constant of the robust bias fit, in units of the residuals' robust scale
+#: (1.4826 x their median absolute deviation from the fit): 95 % efficiency on Gaussian residuals,
+#: rows farther than 4.685 scales (the kinematic base's kinks at anchor handovers, impacts) get
+#: no weight
+BIAS_TUKEY_C = 4.685
+#: reweighting passes of the robust fit (the first is the plain least-squares fit)
+BIAS_PASSES = 4
+
+
+@njit(cache=True)
+def _random_walk_smoother(y: np.ndarray, w: np.ndarray, q: float) -> np.ndarray:  # pragma: no cover - numba
+    """Rauch–Tung–Striebel smoother of a random walk ``b_{k+1} = b_k + n_k`` (``var n = q``, the
+    same for every column) measured as ``y_k = b_k + e_k`` with ``var e_k = 1 / w_k`` (``w_k = 0``:
+    not measured). No prior: the first measured row initialises the filter (with ``q = 0`` the
+    result is the ``w``-weighted mean in every row). Rows before the first measured one take its
+    smoothed value. Returns ``(S, m)``; NaN everywhere when no row is measured."""
+    S, m = y.shape
+    xf = np.empty((S, m))
+    P = np.empty(S)  # filtered variance (inf: nothing measured yet)
+    x = np.zeros(m)
+    p = np.inf
+    for k in range(S):
+        if p < np.inf:
+            p += q
+        if w[k] > 0.0:
+            if p == np.inf:
+                for j in range(m):
+                    x[j] = y[k, j]
+                p = 1.0 / w[k]
+            else:
+                g = p / (p + 1.0 / w[k])
+                for j in range(m):
+                    x[j] += g * (y[k, j] - x[j])
+                p = (1.0 - g) * p
+        P[k] = p
+        for j in range(m):
+            xf[k, j] = x[j]
+    xs = np.empty((S, m))
+    if P[S - 1] == np.inf:
+        xs[:] = np.nan
+        return xs
+    xs[S - 1] = xf[S - 1]
+    for k in range(S - 2, -1, -1):
+        c = 1.0 if P[k] == np.inf else P[k] / (P[k] + q)
+        for j in range(m):
+            xs[k, j] = xf[k, j] + c * (xs[k + 1, j] - xf[k, j])
+    return xs
+
+
+def fit_bias(
+    residual: FloatArray,
+    use: np.ndarray,
+    rate: float,
+    time_constant_s: float | None = None,
+    *,
+    robust: bool = True,
+) -> tuple[FloatArray, np.ndarray]:
+    """A slowly varying sensor bias ``b(t)`` from residuals ``y = b + e`` (``(S, 3)``, sensor axes;
+    ``docs/signals.md`` § IMU (I5), (I6)).
+
+    ``b`` is a random walk whose smoothing time constant is ``time_constant_s`` (the steady
+    smoother averages over about that time each side; ``None``: a constant, the weighted mean),
+    estimated by a Rauch–Tung–Striebel smoother over the rows ``use``, reweighted
+    :data:`BIAS_PASSES` times by Tukey's biweight of each row's residual norm
+    (:data:`BIAS_TUKEY_C`; ``robust=False``: plain least squares). The measurement noise scale
+    cancels (only the ratio of process to measurement noise, ``(h / time_constant_s)^2``, is
+    used). Linear in ``S``. Returns the bias ``(S, 3)`` (zeros when no row is usable) and the
+    final row weights ``(S,)``."""
+    y = np.ascontiguousarray(residual, dtype=float)
+    S = y.shape[0]
+    w = (np.asarray(use, dtype=bool) & np.isfinite(y).all(axis=1)).astype(float)
+    if not w.any():
+        return np.zeros_like(y), w
+    y = np.where(np.isfinite(y), y, 0.0)
+    q = 0.0 if time_constant_s is None else (1.0 / (rate * time_constant_s)) ** 2
+    used = w > 0
+    b = _random_walk_smoother(y, w, q)
+    for _ in range(BIAS_PASSES - 1 if robust else 0):
+        e = np.linalg.norm(y - b, axis=1)
+        scale = 1.4826 * float(np.median(e[used]))
+        if not scale > 0.0:
+            break
+        u = e / (BIAS_TUKEY_C * scale)
+        w = np.where(used & (u < 1.0), (1.0 - u**2) ** 2, 0.0)
+        if not w.any():
+            break
+        b = _random_walk_smoother(y, w, q)
+    assert b.shape == (S, y.shape[1])
+    return b, w
+
+
+def bias_summary(name: str, bias: FloatArray, base: str, unit: str) -> str:
+    """``"<name> (x, z) = (0.0123, -0.0456) m/s^2"`` (spatial: x, y, z; a varying bias: its
+    mean and the range of each axis)."""
+    axes = (0, 2) if base == "planar" else (0, 1, 2)
+    if name.startswith("gyro") and base == "planar":
+        axes = (1,)
+    label = ", ".join("xyz"[a] for a in axes)
+    mean = bias[:, axes].mean(axis=0)
+    spread = np.ptp(bias[:, axes], axis=0)
+    text = f"{name} ({label}) = ({', '.join(f'{v:.4g}' for v in mean)}) {unit}"
+    if np.any(spread > 1e-12 * np.maximum(np.abs(mean), 1e-300)):
+        text += f" (mean; range {', '.join(f'{v:.3g}' for v in spread)})"
+    return text
+
+
 __all__ = [
+    "BIAS_PASSES",
+    "BIAS_TUKEY_C",
     "GYRO_LIMIT",
     "IMU_COLUMNS",
     "ImuMount",
     "base_angular_rate",
     "base_linear_rows",
+    "base_origin_acceleration",
+    "base_rate_rows",
+    "base_rate_world",
     "base_rotations",
+    "bias_summary",
+    "fit_bias",
     "imu_mount",
     "imu_vectors",
     "imu_world",

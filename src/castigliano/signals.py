@@ -120,6 +120,8 @@ class SignalOptions:
     contact_min_duration_s: float = 0.03
     pitch_crossover_hz: float | None = 1.0
     use_imu: bool = False
+    imu_bias: bool = True
+    imu_bias_time_s: float | None = 60.0
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> InputError:
@@ -159,6 +161,10 @@ class SignalOptions:
             raise bad("pitch_crossover_hz", "must be a positive frequency [Hz] or None")
         if not isinstance(self.use_imu, bool):
             raise bad("use_imu", "must be True or False")
+        if not isinstance(self.imu_bias, bool):
+            raise bad("imu_bias", "must be True or False")
+        if self.imu_bias_time_s is not None and not positive(self.imu_bias_time_s):
+            raise bad("imu_bias_time_s", "must be a positive duration [s] or None")
         for name in ("contact_threshold_m", "contact_hysteresis_m", "contact_min_duration_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
@@ -760,7 +766,8 @@ def _imu_base(
     QDD: FloatArray,
     opts: SignalOptions,
     rate: float,
-) -> None:
+    fit_rows: np.ndarray | None = None,
+) -> str | None:
     """Overwrite the base rows of ``QD`` (angular only) and ``QDD`` (all) from the IMU columns
     (``docs/signals.md`` § IMU; the kinematics in :mod:`castigliano.imu`).
 
@@ -769,6 +776,11 @@ def _imu_base(
     the filtered orientation) is smoothed, and ``a_O = a_P - (a_P - a_O)`` (I3 / I3'). The base
     linear velocity stays the derivative of the base position (integrating the accelerometer
     would drift with its bias; the position is the reference of ``q``).
+
+    With ``opts.imu_bias`` the gyro and accelerometer biases are first estimated against the
+    base's kinematic rate and acceleration (the rows of ``QD``, ``QDD`` on entry, differentiated
+    from the base pose) over ``fit_rows`` away from the filters' edge zones, and removed (I4-I6).
+    Returns the estimated biases as text (``None``: not estimated).
 
     Raises:
         LogError: the accelerometer's specific force points down in the world (sign flipped:
@@ -779,20 +791,27 @@ def _imu_base(
         IMU_COLUMNS,
         base_angular_rate,
         base_linear_rows,
+        base_origin_acceleration,
+        base_rate_rows,
+        base_rate_world,
+        bias_summary,
+        fit_bias,
         imu_mount,
         imu_vectors,
-        point_acceleration,
+        imu_world,
         relative_acceleration,
     )
 
     base = model.base
+    S = Q.shape[0]
     mount = imu_mount(model)
     cols = {c: _filled(df, c, t) for c in IMU_COLUMNS[base]}
     f, w = imu_vectors(base, cols)
     ang = slice(2, 3) if base == "planar" else slice(3, 6)
     lin = slice(0, 2) if base == "planar" else slice(0, 3)
 
-    a_raw = point_acceleration(mount, model, Q, f)
+    R_wi = imu_world(mount, model, Q)
+    a_raw = np.einsum("sij,sj->si", R_wi, f) + np.array([0.0, 0.0, -model.gravity])  # (I1)
     up = a_raw[:, 2] + model.gravity  # (R_wi f)_z: +g on average for an accelerometer the right way up
     if np.median(up) < 0:
         axis = int(np.argmax(np.median(np.abs(f), axis=0)))
@@ -802,17 +821,48 @@ def _imu_base(
             column=f"imu.acc_{'xyz'[axis]}",
         )
 
+    def smooth0(x: FloatArray) -> FloatArray:  # the positions' low-pass (one pass of the smoother)
+        if opts.derivative == "savgol":
+            return _smooth(x, rate, opts)
+        return differentiate(x, rate, 0, method=opts.derivative, options=opts)
+
+    def in_imu_axes(v: FloatArray) -> FloatArray:
+        return np.einsum("sji,sj->si", R_wi, v)
+
+    def in_world(v: FloatArray) -> FloatArray:
+        return np.einsum("sij,sj->si", R_wi, v)
+
+    fit = opts.imu_bias
+    if fit:
+        use = np.ones(S, dtype=bool) if fit_rows is None else np.asarray(fit_rows, dtype=bool).copy()
+        half = sg_window(rate, opts.sg_window_s, opts.sg_polyorder, S) // 2
+        fc = effective_cutoff(rate, opts)
+        if fc is not None and (opts.derivative != "savgol" or fc < rate / 2):
+            half = max(half, math.ceil(rate / fc))  # the filters' edge zones (RowFlag.EDGE)
+        use[: min(half, S)] = False
+        use[max(S - half, 0) :] = False
+        w_kin = QD[:, ang].copy()  # the kinematic base rate and acceleration (I4)
+        a_kin = base_origin_acceleration(base, QDD[:, lin], Q, QD)
+
     w_rows = base_angular_rate(mount, model, Q, QD, w)
+    if fit:  # (I5) gyro: y_g = w_i - R_wi^T w_kin (w_rel cancels)
+        b_g, _ = fit_bias(smooth0(in_imu_axes(base_rate_world(base, w_rows - w_kin, Q))), use, rate,
+                          opts.imu_bias_time_s)  # fmt: skip
+        w_rows = w_rows - base_rate_rows(base, in_world(b_g), Q)
     _check_gyro_gain(w_rows, QD[:, ang], base)
     w_s, dw_s, _ = derivatives(w_rows, rate, opts)
     QD[:, ang], QDD[:, ang] = w_s, dw_s
 
-    if opts.derivative == "savgol":
-        a_P = _smooth(a_raw, rate, opts)
-    else:
-        a_P = differentiate(a_raw, rate, 0, method=opts.derivative, options=opts)
+    a_P = smooth0(a_raw)
     a_O = a_P - relative_acceleration(mount, model, Q, QD, QDD)
+    summary = None
+    if fit:  # (I6) accelerometer: y_a = R_wi^T (a_O,imu - a_O,kin)
+        b_a, _ = fit_bias(in_imu_axes(a_O - a_kin), use, rate, opts.imu_bias_time_s)
+        a_O = a_O - smooth0(in_world(b_a))  # = the same filter applied to R_wi (f - b_a) + g
+        acc, gyro = bias_summary("accelerometer", b_a, base, "m/s^2"), bias_summary("gyro", b_g, base, "rad/s")
+        summary = f"estimated from the base kinematics over {int(use.sum())} rows: {acc}, {gyro}"
     QDD[:, lin] = base_linear_rows(base, a_O, Q, QD)
+    return summary
 
 
 def _check_gyro_gain(w_gyro: FloatArray, w_diff: FloatArray, base: str) -> None:
@@ -1283,8 +1333,11 @@ def _prepare_one(
         iv = model.pin.joints[i + 2].idx_v
         QD[:, iv], QDD[:, iv] = JD[:, i], JDD[:, i]
     if info.has_imu and opts.use_imu:
-        _imu_base(df, model, t, Q, QD, QDD, opts, rate)
+        bias = _imu_base(df, model, t, Q, QD, QDD, opts, rate, C.any(axis=1) & ~info.gap_rows)
         sources["base_acceleration"] = "imu"
+        sources["imu_bias"] = "not estimated (imu_bias=False)" if bias is None else bias
+        if bias is not None:
+            notes.append(f"IMU biases {bias}")
     else:
         sources["base_acceleration"] = "differentiated"
         if info.has_imu:
