@@ -271,6 +271,15 @@ def test_bias_is_recovered_on_a_walk_with_a_rebuilt_base(model):
     assert err < 5e-3 and err < 0.1 * np.abs(raw.QDD[inner, :2] - exact.QDD[inner, :2]).max()
 
 
+def test_the_demo_says_whether_it_used_the_imu():
+    from castigliano.demo import imu_statement
+
+    assert SignalOptions().use_imu is False and SignalOptions().imu_bias is True  # docs/signals.md § IMU biases
+    assert "use_imu=False" in imu_statement() and "not from the IMU" in imu_statement()
+    assert "biases estimated from the log and removed" in imu_statement(SignalOptions(use_imu=True))
+    assert "readings as calibrated" in imu_statement(SignalOptions(use_imu=True, imu_bias=False))
+
+
 def test_bias_options_are_checked():
     for kw, param in (({"imu_bias": 1}, "options.imu_bias"), ({"imu_bias_time_s": 0.0}, "options.imu_bias_time_s"),
                       ({"imu_bias_time_s": float("inf")}, "options.imu_bias_time_s")):  # fmt: skip

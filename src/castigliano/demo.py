@@ -74,6 +74,19 @@ def simulate_scenario(
 METHODS = ("energy", "energy_linear", "fused", "pinv")
 
 
+def imu_statement(options: SignalOptions | None = None) -> str:
+    """Which base accelerations the figures use (``SignalOptions.use_imu``, docs/signals.md § IMU)."""
+    opts = options or SignalOptions()
+    if opts.use_imu:
+        removal = "biases estimated from the log and removed" if opts.imu_bias else "readings as calibrated"
+        return f"signals: base rate and accelerations from the IMU (use_imu=True, {removal})"
+    return (
+        "signals: base rate and accelerations differentiated from the base pose (link encoders, IMU pitch below "
+        "1 Hz), not from the IMU's gyro and accelerometer (use_imu=False, the default: worse in walking's double "
+        "stance and around contact changes, docs/signals.md § IMU)"
+    )
+
+
 def _scenario_job(args: tuple[dict[str, Any], str | None, str, float | None, int, tuple[str, ...]]) -> Any:
     """One scenario in a worker process: simulate, then estimate with ``methods`` (none: only
     simulate). The model is rebuilt there from its (possibly edited) model-file spec, so the
@@ -421,9 +434,10 @@ def run_main_job(
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     con.print(f"[bold]castigliano main job[/bold] — {m.describe().splitlines()[0]}")
+    con.print(imu_statement(), markup=False, highlight=False)
     estimates: dict[str, pd.DataFrame] = {}
     validations: dict[str, Any] = {}
-    sections: list[tuple[str, str]] = []
+    sections: list[tuple[str, str]] = [("signals", f"<p>{html.escape(imu_statement())}</p>")]
     rows: list[dict[str, Any]] = []
     ds_rows: list[dict[str, Any]] = []
     metrics = []

@@ -98,11 +98,18 @@ class SignalOptions:
         use_imu: when the log has every IMU column of its base kind (``imu.acc_*``, ``imu.gyro_*``),
             take the base's angular rate and acceleration from the gyro (low-passed, one
             derivative) and its linear acceleration from the accelerometer (docs/signals.md § IMU)
-            instead of differentiating the base pose twice. Off by default: measured on the
-            bench (config2, settled double stance, in band), an ideal IMU takes Fz from 0.096 to
-            0.031 % BW, but the bench's MEMS-like accelerometer bias (0.05 m/s² per axis) goes
-            straight into the total force (~2.5 N): 0.92 %. Use it with a calibrated accelerometer
-            (bias well below 0.01 m/s²), or for flights and impacts.
+            instead of differentiating the base pose twice. Off by default, measured on the bench
+            (docs/signals.md § IMU biases): with the biases removed (``imu_bias``) it matches an
+            ideal IMU and beats the kinematics in double stance (config2 in band 0.143 -> 0.112 %
+            BW) and single stance, but in walking it is worse in double stance and within 50 ms
+            of contact changes, as an ideal IMU is. Use it for standing and stepping logs, flights
+            and impacts.
+        imu_bias: with ``use_imu``, estimate the accelerometer and gyro biases (IMU axes) from the
+            log against the base's kinematic acceleration and rate (a robust random-walk smoother,
+            :func:`castigliano.imu.fit_bias`) and remove them; reported in
+            ``Signals.sources["imu_bias"]``. ``False``: the readings as calibrated.
+        imu_bias_time_s: the biases' random-walk time constant [s] (they may drift over minutes);
+            ``None``: one constant per segment between holes in time.
     """
 
     cutoff_hz: float | None = 6.0
@@ -779,7 +786,7 @@ def _imu_base(
 
     With ``opts.imu_bias`` the gyro and accelerometer biases are first estimated against the
     base's kinematic rate and acceleration (the rows of ``QD``, ``QDD`` on entry, differentiated
-    from the base pose) over ``fit_rows`` away from the filters' edge zones, and removed (I4-I6).
+    from the base pose) over ``fit_rows`` away from the filters' edge zones, and removed (I5, I6).
     Returns the estimated biases as text (``None``: not estimated).
 
     Raises:
@@ -841,7 +848,7 @@ def _imu_base(
             half = max(half, math.ceil(rate / fc))  # the filters' edge zones (RowFlag.EDGE)
         use[: min(half, S)] = False
         use[max(S - half, 0) :] = False
-        w_kin = QD[:, ang].copy()  # the kinematic base rate and acceleration (I4)
+        w_kin = QD[:, ang].copy()  # the kinematic base rate and acceleration: unbiased references
         a_kin = base_origin_acceleration(base, QDD[:, lin], Q, QD)
 
     w_rows = base_angular_rate(mount, model, Q, QD, w)
