@@ -1,0 +1,108 @@
+"""End-to-end figures of a long log (issue 9): ``castigliano estimate`` on 6 min and 1 h of 1 kHz.
+
+Run with ``make bench`` or ``.venv/bin/python benchmarks/long_log.py [--minutes 6,60] [--log LOG]``.
+
+The log is generated on the fly: a ``config2`` bench run (``castigliano simulate``, 25 s, its
+settle phase dropped) mirror-tiled to the length asked (forward, backward, forward, ...: the
+signals stay continuous; time is renumbered at 1 kHz), written as Parquet with castigliano's row
+groups. Each figure is one ``castigliano estimate --method energy`` (read, estimate, write; the
+odometry fixed point and the contact check included, i.e. the defaults) in a child process: wall
+time, rows per second and the child's peak resident memory (``getrusage``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+TARGET_HOUR_S = 30.0  # 1 h of 1 kHz log end to end
+TARGET_PEAK_MB = 1024.0  # whatever the log's length
+
+
+def tile(src: Path, out: Path, seconds: float) -> int:
+    """Mirror-tile the non-settle rows of ``src`` to ``seconds`` of log in ``out`` (streamed)."""
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from castigliano.io import ROW_GROUP_ROWS
+
+    df = pd.read_parquet(src)
+    if "phase" in df.columns:
+        df = df[df["phase"].astype(str) != "settle"].reset_index(drop=True)
+    dt = float(np.median(np.diff(df["time"].to_numpy())))
+    need = round(seconds / dt)
+    fwd, bwd = df, df.iloc[::-1].iloc[1:].reset_index(drop=True)
+    writer, done, k = None, 0, 0
+    while done < need:
+        part = fwd if k % 2 == 0 else bwd
+        if k > 1 and k % 2 == 0:
+            part = fwd.iloc[1:]
+        part = part.iloc[: need - done].copy()
+        part["time"] = (done + np.arange(len(part))) * dt
+        table = pa.Table.from_pandas(part, preserve_index=False, schema=None if writer is None else writer.schema)
+        if writer is None:
+            writer = pq.ParquetWriter(out, table.schema)
+        writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
+        done += len(part)
+        k += 1
+    assert writer is not None
+    writer.close()
+    return need
+
+
+def run(cmd: list[str]) -> tuple[float, float]:
+    """Wall time [s] and peak RSS [MB] of one child process (its own ``rusage``, ``os.wait4``)."""
+    t0 = time.perf_counter()
+    child = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
+    _, status, usage = os.wait4(child.pid, 0)
+    wall = time.perf_counter() - t0
+    child.returncode = os.waitstatus_to_exitcode(status)
+    if child.returncode:
+        raise subprocess.CalledProcessError(child.returncode, cmd)
+    return wall, usage.ru_maxrss / 1024.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--minutes", default="6,60", help="log lengths [min], comma-separated")
+    p.add_argument("--log", type=Path, default=None, help="a bench log to tile (default: simulate config2)")
+    a = p.parse_args(argv)
+    exe = str(Path(sys.executable).with_name("castigliano"))
+    print("long logs: castigliano estimate --method energy (defaults: odometry, contact check), 1 kHz")
+    with tempfile.TemporaryDirectory(prefix="castigliano-bench-") as tmp:
+        folder = Path(tmp)
+        src = a.log
+        if src is None:
+            src = folder / "config2.parquet"
+            t0 = time.perf_counter()
+            subprocess.run([exe, "simulate", "config2", "-o", str(src)], check=True, stdout=subprocess.DEVNULL)
+            print(f"simulated config2 in {time.perf_counter() - t0:.0f} s")
+        rows_line = []
+        for minutes in (float(m) for m in a.minutes.split(",")):
+            log = folder / f"log-{minutes:g}min.parquet"
+            n = tile(src, log, 60.0 * minutes)
+            wall, peak = run([exe, "estimate", str(log), "-o", str(folder / "est.parquet"), "--method", "energy"])
+            rows_line.append((minutes, n, wall, peak))
+            print(f"  {minutes:g} min ({n:,} rows): {wall:.1f} s, {n / wall:,.0f} rows/s, peak RSS {peak:,.0f} MB")
+            os.remove(log)
+        for minutes, _, wall, _ in rows_line:
+            if minutes == 60:
+                print(f"target: 1 h end to end <= {TARGET_HOUR_S:.0f} s: measured {wall:.1f} s — reached: "
+                      f"{'yes' if wall <= TARGET_HOUR_S else 'NO'}")  # fmt: skip
+        worst = max(pk for *_, pk in rows_line)
+        print(f"target: peak memory <= {TARGET_PEAK_MB:.0f} MB whatever the length: measured {worst:,.0f} MB — "
+              f"reached: {'yes' if worst <= TARGET_PEAK_MB else 'NO'}")  # fmt: skip
+        print(f"load average at the end: {os.getloadavg()[0]:.2f} (other processes disturb the timings)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
