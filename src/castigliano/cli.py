@@ -93,9 +93,20 @@ def simulate(
 
 @app.command()
 def estimate(
-    log: Path = typer.Argument(..., help="log file (.parquet, .csv or .csv.gz), schema in docs/log-format.md"),
+    logs: list[Path] = typer.Argument(
+        ...,
+        metavar="LOG...",
+        help="log file (.parquet, .csv or .csv.gz), schema in docs/log-format.md; several logs or folders: "
+        "one estimate each (docs/archive.md)",
+    ),
     model: str = typer.Option("exo2d", "--model", "-m", help=MODEL_HELP),
-    output: Path = typer.Option(..., "--output", "-o", help="estimate table (.parquet, .csv or .csv.gz)"),
+    output: Path = typer.Option(
+        ...,
+        "--output",
+        "-o",
+        help="estimate table (.parquet, .csv or .csv.gz); with several logs or a folder: the output folder "
+        "(<stem>-est.<ext> per log and summary.csv)",
+    ),
     method: str = typer.Option(
         "all",
         help="energy (exact geometry) | energy_linear (linearized compatibility) | energy_exact (= energy) | "
@@ -122,21 +133,66 @@ def estimate(
         help="contact flags: trust (as given) | check (as given, rows contradicting the evidence flagged "
         "CONTACT_MISMATCH, not ok) | detect (flags ignored: the most probable contact mode); docs/contact-modes.md",
     ),
+    workers: int | None = typer.Option(
+        None,
+        "--workers",
+        min=1,
+        help="several logs: local worker processes (default: the CPU count, at most 8; 1: in this process)",
+    ),
+    scheduler: str | None = typer.Option(
+        None,
+        "--scheduler",
+        help="several logs: run them on this Dask cluster, e.g. tcp://10.0.0.5:8786 (extra: pip install "
+        "'castigliano[dask]'; the workers must see the logs and the output folder at the same paths)",
+    ),
+    fmt: str | None = typer.Option(
+        None, "--format", help="several logs: output format parquet | csv | csv.gz (default: each input's)"
+    ),
 ) -> None:
-    """Estimate contact wrenches and spring loads for every row of a log.
+    """Estimate contact wrenches and spring loads for every row of a log, or of many logs.
+
+    Several logs or a folder (its *.parquet, *.csv, *.csv.gz) write one OUTPUT/<stem>-est.<ext>
+    each and OUTPUT/summary.csv; a file that fails is reported and skipped (exit code 1 once all
+    others are done). On local processes by default, on a Dask cluster with --scheduler.
 
     Example: castigliano estimate log.parquet --model exo2d -o est.parquet --method all
+
+    Example: castigliano estimate logs/ -o estimates/ --scheduler tcp://10.0.0.5:8786
     """
     from castigliano.modelfile import load_model
     from castigliano.pipeline import estimate_file, parse_methods
     from castigliano.signals import SignalOptions
 
+    archive = len(logs) > 1 or any(p.is_dir() for p in logs) or output.is_dir()
+    if not archive and (workers is not None or scheduler is not None or fmt is not None):
+        raise InputError(
+            "--workers, --scheduler and --format apply to several logs or a folder (one log: the output's "
+            "extension says its format)",
+            parameter="workers" if workers is not None else "scheduler" if scheduler is not None else "format",
+        )
     m = load_model(model)
     meths = parse_methods(method)
     opts = SignalOptions() if cutoff is None else SignalOptions(cutoff_hz=cutoff)
+    if archive:
+        _estimate_many(
+            logs,
+            output,
+            m,
+            meths,
+            options=opts,
+            check_cutoff=cutoff is not None,
+            odometry=odometry,
+            contacts=contacts,
+            units=units,
+            overwrite_inputs=force,
+            workers=workers,
+            scheduler=scheduler,
+            fmt=fmt,
+        )
+        return
     with _progress("estimating", 100.0) as update:
         res = estimate_file(
-            log,
+            logs[0],
             output,
             m,
             meths,
@@ -150,6 +206,21 @@ def estimate(
         )
     typer.echo(res.summary)
     typer.echo(f"wrote {res.rows} rows to {res.output}")
+
+
+def _estimate_many(logs: list[Path], output: Path, m: object, meths: tuple[str, ...], **options: object) -> None:
+    """``castigliano estimate`` on several logs or folders (castigliano.archive, docs/archive.md)."""
+    from castigliano.archive import estimate_files, expand_inputs, local_workers
+
+    files, _ = expand_inputs(logs)  # for the bar's total and label; estimate_files checks again
+    n = min(local_workers(len(files), options["workers"]), len(files))  # type: ignore[arg-type]
+    where = "on the Dask cluster" if options["scheduler"] else "in this process" if n == 1 else f"on {n} processes"
+    with _progress(f"estimating {len(files)} logs {where}", len(files)) as update:
+        res = estimate_files(logs, output, m, meths, progress=lambda done, total: update(done), **options)  # type: ignore[arg-type]
+    typer.echo(res.summary())
+    typer.echo(f"wrote {res.summary_path}")
+    if res.failures:
+        raise typer.Exit(code=1)
 
 
 @app.command()
