@@ -245,6 +245,11 @@ def plan_outputs(
     unless ``overwrite_inputs``, an output or the summary that would overwrite an input."""
     if output_dir.exists() and not output_dir.is_dir():
         raise InputError(f"{str(output_dir)!r} is a file: with several logs the output is a folder", parameter="output")
+    if not output_dir.exists() and _ending(output_dir):
+        raise InputError(
+            f"{str(output_dir)!r} is named like a log file: with several logs the output is a folder",
+            parameter="output",
+        )
     outs = [output_path(f, output_dir.absolute(), fmt) for f in files]
     by_out: dict[Path, Path] = {}
     for f, o in zip(files, outs, strict=True):

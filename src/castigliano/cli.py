@@ -210,8 +210,10 @@ def estimate(
 
 def _estimate_many(logs: list[Path], output: Path, m: object, meths: tuple[str, ...], **options: object) -> None:
     """``castigliano estimate`` on several logs or folders (castigliano.archive, docs/archive.md)."""
-    from castigliano.archive import estimate_files, expand_inputs, local_workers
+    from castigliano.archive import estimate_files, expand_inputs, import_dask, local_workers
 
+    if options["scheduler"]:
+        import_dask()  # a missing extra is said first
     files, _ = expand_inputs(logs)  # for the bar's total and label; estimate_files checks again
     n = min(local_workers(len(files), options["workers"]), len(files))  # type: ignore[arg-type]
     where = "on the Dask cluster" if options["scheduler"] else "in this process" if n == 1 else f"on {n} processes"
