@@ -334,13 +334,17 @@ def _run_local(
     # spawn, not fork: the parent may hold threads (numba, pyarrow, a progress bar)
     with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as pool:
         futures = {pool.submit(estimate_one, log, o, ref, *args): i for i, (log, o) in enumerate(tasks)}
-        for fut in as_completed(futures):
-            i = futures[fut]
-            try:
-                out[i] = fut.result()
-            except Exception as exc:  # the worker process died (memory, a crash): this file is lost, not the run
-                out[i] = _lost(*tasks[i], exc)
-            report()
+        try:
+            for fut in as_completed(futures):
+                i = futures[fut]
+                try:
+                    out[i] = fut.result()
+                except Exception as exc:  # the worker process died (memory, a crash): this file is lost, not the run
+                    out[i] = _lost(*tasks[i], exc)
+                report()
+        except BaseException:  # Ctrl-C, a failing progress callback: do not start the files still queued
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
     return out
 
 
