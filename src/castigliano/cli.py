@@ -95,7 +95,7 @@ def simulate(
 def estimate(
     logs: list[Path] = typer.Argument(
         ...,
-        metavar="LOG...",
+        metavar="LOG",
         help="log file (.parquet, .csv or .csv.gz), schema in docs/log-format.md; several logs or folders: "
         "one estimate each (docs/archive.md)",
     ),
