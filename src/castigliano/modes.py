@@ -74,6 +74,14 @@ class ModeOptions:
         deflection_cutoff_hz: [Hz] zero-phase low-pass of the measured deflections ``motor − q`` read by
             :func:`log_deflections` for the evidence (``None``: raw). Not the kinematics' 6 Hz: a
             load onset smeared over ±40 ms would move every contact change by tens of ms.
+        kinematics_cutoff_hz: [Hz] bandwidth of the signal stage's states (its zero-lag low-pass,
+            ``SignalOptions.cutoff_hz``). With ``deflection_cutoff_hz`` it sets how many samples of
+            each likelihood are independent: a low-passed signal sampled at ``fs`` carries
+            ``2 f_c / fs`` independent values per sample, and the chain weighs the kinematic and
+            the dynamic log-likelihoods by those fractions (E3; ``None``: the full band, weight 1).
+        cone_prior: the contacts' tangential forces and moments scale with their normal force,
+            which is unilateral (E1', :func:`wrench_cone`); ``False``: every component has the
+            fixed broad prior (E1).
         use_kinematics, use_dynamics: switch either likelihood off (diagnostics, tests).
     """
 
@@ -90,6 +98,8 @@ class ModeOptions:
     max_modes: int = 256
     mismatch_threshold: float = 1e-3
     deflection_cutoff_hz: float | None = 50.0
+    kinematics_cutoff_hz: float | None = 6.0
+    cone_prior: bool = True
     use_kinematics: bool = True
     use_dynamics: bool = True
 
@@ -212,6 +222,12 @@ class Observations:
         prior_var: ``(k d,)`` prior variances of the wrench components.
         rows: names of the observation rows (``base.<i>``, ``passive.<joint>``, ``sea.<joint>``).
         finite: ``(S,)`` rows whose terms are finite (the others carry no evidence).
+        normal_column: ``(k d,)`` int, for each wrench column the column of its contact's normal
+            force ``Fz``, −1 for the normal forces themselves; ``None``: every component has the
+            fixed prior ``prior_var`` (the plain Gaussian marginal, E1).
+        cone_ratio: ``(k d,)`` the prior std of each tangential force and moment per newton of its
+            contact's normal force (friction ``μ``, the sole's reach; 0: not an unknown, a point
+            contact's moments), 0 for the normal forces (E1', docs/contact-modes.md).
     """
 
     y: FloatArray
@@ -220,6 +236,8 @@ class Observations:
     prior_var: FloatArray
     rows: tuple[str, ...]
     finite: np.ndarray
+    normal_column: np.ndarray | None = None
+    cone_ratio: FloatArray | None = None
 
 
 def observations(
@@ -290,24 +308,101 @@ def observations(
     )
     prior_var = np.tile(comp_var, k)
     y[~finite] = 0.0
-    return Observations(y, H, R, prior_var, tuple(names), finite)
+    normal, ratio = wrench_cone(model) if opts.cone_prior else (None, None)
+    return Observations(y, H, R, prior_var, tuple(names), finite, normal, ratio)
+
+
+def wrench_cone(model: RobotModel) -> tuple[np.ndarray, FloatArray]:
+    """``(normal_column, cone_ratio)`` of :class:`Observations` for the model's contacts (E1').
+
+    A contact's tangential forces and moments scale with its normal force: ``|F_t| <= μ F_z``
+    (``Contact.friction``) and the centre of pressure inside the sole, ``|M| <= r F_z`` with ``r``
+    the sole's reach from the contact point (planar: the largest ``|x|`` of its corners; spatial:
+    the largest corner radius for ``Mx, My``, ``μ r`` for the torsion ``Mz``; no sole:
+    ``model.length_scale``). The prior std of each such component is its bound, ``μ F_z`` or
+    ``r F_z``: a Gaussian surrogate of the friction pyramid and the sole polygon, broad enough to
+    cover them. Point contacts carry no moment (ratio 0), nor planar line contacts (``My = 0``)."""
+    comps = model.wrench_components
+    d, k = len(comps), len(model.contacts)
+    iz = comps.index("Fz")
+    normal = np.full(k * d, -1, dtype=np.int64)
+    ratio = np.zeros(k * d)
+    planar = model.base == "planar"
+    for c, ct in enumerate(model.contacts):
+        if ct.sole is not None and len(ct.sole):
+            sole = np.asarray(ct.sole, dtype=float)
+            reach = float(np.abs(sole[:, 0]).max()) if planar else float(np.hypot(sole[:, 0], sole[:, 1]).max())
+        else:
+            reach = float(model.length_scale)
+        no_moment = ct.kind == "point" or (planar and ct.kind == "line")
+        for j, name in enumerate(comps):
+            col = c * d + j
+            if j == iz:
+                continue
+            normal[col] = c * d + iz
+            if name.startswith("F"):
+                ratio[col] = ct.friction
+            elif no_moment:
+                ratio[col] = 0.0
+            else:
+                ratio[col] = ct.friction * reach if name == "Mz" else reach
+    return normal, ratio
+
+
+def _gaussian_evidence(
+    y: FloatArray, R: FloatArray, Hm: FloatArray, pv: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``log N(y; 0, Hm diag(pv) Hmᵀ + R)`` per sample and the Gaussian posterior mean and variance
+    of each unknown, ``pv ⊙ Hmᵀ C⁻¹ y`` and ``pv − pv² diag(Hmᵀ C⁻¹ Hm)``; ``pv`` ``(c,)`` or ``(S, c)``."""
+    n_y = y.shape[1]
+    pv = np.broadcast_to(pv, (y.shape[0], Hm.shape[2]))
+    C = R + np.einsum("sik,sk,sjk->sij", Hm, pv, Hm)
+    L = np.linalg.cholesky(C)
+    z = np.linalg.solve(L, y[:, :, None])[:, :, 0]
+    G = np.linalg.solve(L, Hm)  # L⁻¹ Hm
+    logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
+    ev = -0.5 * ((z**2).sum(axis=1) + logdet + n_y * _LOG_2PI)
+    mean = pv * np.einsum("sik,si->sk", G, z)
+    var = pv - pv**2 * (G**2).sum(axis=1)
+    return ev, mean, np.maximum(var, 0.0)
+
+
+#: passes of (E1'): the normal forces' posterior under the previous pass's priors sets the cone's scale
+_CONE_PASSES = 2
 
 
 def dynamic_log_evidence(obs: Observations, modes: np.ndarray) -> FloatArray:
-    """``(S, M)``: ``log N(y; 0, H_m P_m H_mᵀ + R)`` per sample and mode (E1), by a batched
-    Cholesky; rows whose terms are not finite get 0 for every mode (no information)."""
-    S, n_y, _ = obs.H.shape
+    """``(S, M)`` log evidence of the dynamics per sample and mode, by batched Choleskys; rows whose
+    terms are not finite get 0 for every mode (no information).
+
+    Without ``obs.cone_ratio``: the Gaussian marginal ``log N(y; 0, H_m P_m H_mᵀ + R)`` (E1). With
+    it (E1'): the tangential forces and moments get the prior std ``ratio · F_z`` of their contact's
+    normal force, at its posterior second moment ``E[F_z²]`` under the previous pass (the first pass:
+    the broad prior ``P``), and each normal force is unilateral: a half-normal prior of scale
+    ``sqrt(P)``, whose evidence is the Gaussian one times ``2 Φ(μ_z / σ_z)`` (the posterior
+    probability that ``F_z >= 0``; the contacts' factors multiplied, their correlation ignored)."""
+    from scipy.special import log_ndtr
+
+    S = obs.H.shape[0]
     M, k = modes.shape
     d = obs.H.shape[2] // k
     out = np.empty((S, M))
     for i, m in enumerate(modes):
         cols = np.flatnonzero(np.repeat(m, d))
         Hm = obs.H[:, :, cols]
-        C = obs.R + np.einsum("sik,k,sjk->sij", Hm, obs.prior_var[cols], Hm)
-        L = np.linalg.cholesky(C)
-        z = np.linalg.solve(L, obs.y[:, :, None])[:, :, 0]
-        logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
-        out[:, i] = -0.5 * ((z**2).sum(axis=1) + logdet + n_y * _LOG_2PI)
+        ev, mean, var = _gaussian_evidence(obs.y, obs.R, Hm, obs.prior_var[cols])
+        if obs.cone_ratio is not None and obs.normal_column is not None and len(cols):
+            pos = {int(c): j for j, c in enumerate(cols)}
+            nrm = obs.normal_column[cols]
+            is_n = nrm < 0
+            src = np.array([pos[int(n)] if n >= 0 else j for j, n in enumerate(nrm)])
+            for _ in range(_CONE_PASSES):
+                second = mean[:, src] ** 2 + var[:, src]  # E[F_z²] of each column's contact
+                pv = np.where(is_n, obs.prior_var[cols], obs.cone_ratio[cols] ** 2 * second)
+                ev, mean, var = _gaussian_evidence(obs.y, obs.R, Hm, pv)
+            sz = np.sqrt(np.maximum(var[:, is_n], 1e-300))
+            ev = ev + (math.log(2.0) + log_ndtr(mean[:, is_n] / sz)).sum(axis=1)
+        out[:, i] = ev
     out[~obs.finite] = 0.0
     return out
 
@@ -365,6 +460,17 @@ def transition_matrix(modes: np.ndarray, switch_probability: float) -> FloatArra
     dist = (modes[:, None, :] != modes[None, :, :]).sum(axis=2)
     T = switch_probability**dist * (1.0 - switch_probability) ** (k - dist)
     return T / T.sum(axis=1, keepdims=True)
+
+
+def independent_fraction(cutoff_hz: float | None, sample_rate: float) -> float:
+    """Independent values per sample of a signal low-passed at ``cutoff_hz`` and sampled at
+    ``sample_rate``: ``min(1, 2 f_c / fs)`` (its Nyquist rate over the sample rate; ``None``: 1).
+    The weight of its log-likelihood in the chain: samples of a low-passed signal are correlated,
+    and multiplying their likelihoods as if independent counts the same information ``fs / 2 f_c``
+    times over."""
+    if cutoff_hz is None:
+        return 1.0
+    return min(1.0, 2.0 * float(cutoff_hz) / float(sample_rate))
 
 
 def switch_probability(rate_hz: float, sample_rate: float) -> float:
@@ -548,7 +654,9 @@ class ContactModes:
         ground_height: [m] the ground height used.
         observation_rows: names of the rows of (E1).
         kinematic_contact_probability: ``(S, k)`` per contact, smoothed by a two-state chain on its
-            kinematic likelihood alone (used by :func:`contact_flag_check`).
+            kinematic likelihood alone, unweighted (used by :func:`contact_flag_check`).
+        weights: the chain's weights of ``log_evidence`` and ``log_kinematic`` (their independent
+            fractions, :func:`independent_fraction`); the chain runs on their weighted sum.
     """
 
     modes: np.ndarray
@@ -563,6 +671,7 @@ class ContactModes:
     ground_height: float
     observation_rows: tuple[str, ...] = field(default=())
     kinematic_contact_probability: FloatArray | None = field(default=None, repr=False)
+    weights: tuple[float, float] = (1.0, 1.0)
 
     def probability_of(self, active: np.ndarray) -> FloatArray:
         """``(S,)`` smoothed posterior probability of the given per-row contact sets ``(S, k)`` (0 for
@@ -620,7 +729,9 @@ def contact_modes(
     kin = kinematic_log_likelihood(h, V, modes, opts, g) if opts.use_kinematics else np.zeros((S, M))
     p_switch = switch_probability(opts.switch_rate_hz, float(rate))
     T = transition_matrix(modes, p_switch)
-    filt, post = forward_backward(ev + kin, T)
+    w_dyn = independent_fraction(opts.deflection_cutoff_hz, float(rate))
+    w_kin = independent_fraction(opts.kinematics_cutoff_hz, float(rate))
+    filt, post = forward_backward(w_dyn * ev + w_kin * kin, T)
     k = len(model.contacts)
     kin_p = np.full((S, k), 0.5)
     if opts.use_kinematics:
@@ -644,6 +755,7 @@ def contact_modes(
         ground_height=float(g),
         observation_rows=rows,
         kinematic_contact_probability=kin_p,
+        weights=(w_dyn, w_kin),
     )
 
 
@@ -658,6 +770,7 @@ __all__ = [
     "dynamic_log_evidence",
     "enumerate_modes",
     "forward_backward",
+    "independent_fraction",
     "kinematic_log_likelihood",
     "log_deflections",
     "mode_index",
@@ -665,4 +778,5 @@ __all__ = [
     "observations",
     "switch_probability",
     "transition_matrix",
+    "wrench_cone",
 ]
