@@ -62,6 +62,80 @@ def test_evidence_equals_the_integral_over_the_unknown_wrench() -> None:
     assert abs(ev - math.log(val)) < FD
 
 
+def test_unilateral_evidence_equals_the_half_normal_integral() -> None:
+    """(E1') for one contact with a normal force only: p(y | m) = ∫_0^∞ N(y; H f, R) 2 N(f; 0, P) df,
+    by quadrature; a contact the data would have pull (f < 0) loses against the Gaussian marginal."""
+    H = np.array([[[1.3], [-0.4]], [[-1.3], [0.4]]])
+    R = np.tile(np.array([[0.7, 0.2], [0.2, 0.5]]), (2, 1, 1))
+    y = np.array([[2.0, -0.3], [2.0, -0.3]])  # the second sample needs f < 0
+    pv = np.array([2.5])
+    obs = MD.Observations(y, H, R, pv, ("r0", "r1"), np.ones(2, dtype=bool), np.array([-1]), np.array([0.0]))
+    ev = MD.dynamic_log_evidence(obs, np.array([[True]]))[:, 0]
+    gauss = MD.dynamic_log_evidence(_obs(y, H, R, pv), np.array([[True]]))[:, 0]
+    for s in range(2):
+
+        def integrand(f: float, s: int = s) -> float:
+            return float(
+                multivariate_normal(H[s, :, 0] * f, R[s]).pdf(y[s])
+                * 2.0
+                * math.exp(-0.5 * f * f / pv[0])
+                / math.sqrt(2 * math.pi * pv[0])
+            )
+
+        val, _ = integrate.quad(integrand, 0.0, 40.0, epsabs=1e-16, epsrel=1e-12)
+        assert abs(ev[s] - math.log(val)) < FD
+    assert ev[0] > gauss[0] and ev[1] < gauss[1] - 1.0
+
+
+def test_wrench_cone_from_friction_and_sole(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Tangential forces scale with μ, moments with the sole's reach; point contacts carry no moment."""
+    from quadruped import write_quadruped
+
+    model = cg.load_model("exo2d")
+    normal, ratio = MD.wrench_cone(model)
+    comps = model.wrench_components  # Fx, Fz, My
+    for c, ct in enumerate(model.contacts):
+        base = c * len(comps)
+        assert normal[base + comps.index("Fz")] == -1 and (normal[base : base + len(comps)] != -1).sum() == 2
+        assert ratio[base + comps.index("Fx")] == ct.friction
+        assert abs(ratio[base + comps.index("My")] - np.abs(np.asarray(ct.sole)[:, 0]).max()) < EXACT
+    quad = cg.load_model(write_quadruped(tmp_path, kind="point", friction=0.6))
+    normal, ratio = MD.wrench_cone(quad)
+    comps = quad.wrench_components
+    for j, name in enumerate(comps):
+        r = ratio[j :: len(comps)]
+        assert np.all(r == (0.6 if name in ("Fx", "Fy") else 0.0))
+
+
+def test_likelihood_weights_count_independent_samples() -> None:
+    assert MD.independent_fraction(50.0, 1000.0) == pytest.approx(0.1)
+    assert MD.independent_fraction(6.0, 1000.0) == pytest.approx(0.012)
+    assert MD.independent_fraction(600.0, 1000.0) == 1.0 and MD.independent_fraction(None, 1000.0) == 1.0
+    with pytest.raises(cg.InputError):
+        MD.ModeOptions(kinematics_cutoff_hz=0.0)
+
+
+@pytest.mark.parametrize("lifted", [None, 0])
+def test_quadruped_modes(tmp_path, lifted) -> None:  # type: ignore[no-untyped-def]
+    """A spatial quadruped on point feet (16 modes): the SEA loads of a split on all four feet, or on
+    three with one foot resting unloaded on the ground, give that mode."""
+    from quadruped import standing_configuration, write_quadruped
+
+    model = cg.load_model(write_quadruped(tmp_path, kind="point"))
+    q = standing_configuration(model)
+    z = np.zeros(model.nv)
+    names = list(model.contact_names)
+    on = [n for i, n in enumerate(names) if i != lifted]
+    est = cg.EnergyEstimator(model).estimate(q, z, z, contacts=on)
+    defl = np.array([e.law.deflection(est.spring_load[i]) for i, e in enumerate(model.elements)], dtype=float)
+    S = 50
+    cm = MD.contact_modes(model, np.tile(q, (S, 1)), np.zeros((S, model.nv)), np.zeros((S, model.nv)), 1000.0,
+                          np.tile(defl, (S, 1)))  # fmt: skip
+    assert cm.modes.shape == (16, 4) and np.allclose(cm.posterior.sum(axis=1), 1.0)
+    want = np.array([n in on for n in names])
+    assert (cm.active == want).all(), cm.labels[int(cm.map_mode[0])]
+
+
 def _brute_force(loglik: np.ndarray, T: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     S, M = loglik.shape
     lik = np.exp(loglik)

@@ -126,11 +126,12 @@ class ModeOptions:
             raise InputError(
                 f"must be a finite height [m] or None, got {self.ground_height!r}", parameter="ground_height"
             )
-        fc = self.deflection_cutoff_hz
-        if fc is not None and (
-            isinstance(fc, bool) or not isinstance(fc, int | float) or not (math.isfinite(fc) and fc > 0)
-        ):
-            raise InputError(f"must be a frequency > 0 [Hz] or None, got {fc!r}", parameter="deflection_cutoff_hz")
+        for name in ("deflection_cutoff_hz", "kinematics_cutoff_hz"):
+            fc = getattr(self, name)
+            if fc is not None and (
+                isinstance(fc, bool) or not isinstance(fc, int | float) or not (math.isfinite(fc) and fc > 0)
+            ):
+                raise InputError(f"must be a frequency > 0 [Hz] or None, got {fc!r}", parameter=name)
         if isinstance(self.max_modes, bool) or not isinstance(self.max_modes, int) or self.max_modes < 2:
             raise InputError(f"must be an integer >= 2, got {self.max_modes!r}", parameter="max_modes")
         t = self.mismatch_threshold
