@@ -102,8 +102,6 @@ def test_chunked_estimates_equal_the_one_shot(model, long_log, tmp_path, contact
         b = pd.read_parquet(res.output)
         assert list(b.columns) == list(a.columns) and len(b) == len(a)
         for c in a.columns:
-            if c.startswith("contact.") and c.endswith(".p"):
-                continue  # the contact-mode posterior is smoothed per window: below
             x, y = a[c].to_numpy(), b[c].to_numpy()
             if x.dtype.kind == "f":
                 assert np.array_equal(np.isnan(x), np.isnan(y)), c
@@ -113,10 +111,7 @@ def test_chunked_estimates_equal_the_one_shot(model, long_log, tmp_path, contact
             else:
                 assert np.array_equal(x, y), c
         assert res.rows_ok == one.rows_ok
-        p = [c for c in a.columns if c.startswith("contact.") and c.endswith(".p")]
-        assert bool(p) == (contacts == "check")
-        if p:  # known difference, docs/long-logs.md: the HMM posterior of each window, not of the whole log
-            print("contact posterior, max difference", max(np.abs(a[c] - b[c]).max() for c in p))
+        assert any(c.endswith(".p") for c in a.columns) == (contacts == "check")
     assert any("odometry fixed point" in n for n in one.notes)
 
 
@@ -127,8 +122,11 @@ def test_chunked_reads_csv_and_names_bad_rows(model, long_log, tmp_path):
     csv = tmp_path / "long.csv"
     big.iloc[:1200].to_csv(csv, index=False)
     res = estimate_file_chunked(csv, tmp_path / "est.csv", model, "energy", block_rows=400, contacts="trust")
-    back = pd.read_csv(res.output)
-    assert len(back) == 1200 and back["energy.ok"].all()
+    one = estimate_file(csv, tmp_path / "one.csv", model, "energy", contacts="trust", chunk=False)
+    back, ref = pd.read_csv(res.output), pd.read_csv(one.output)
+    assert len(back) == 1200 and res.rows_ok == one.rows_ok
+    x, y = back["energy.left.Fz"].to_numpy(), ref["energy.left.Fz"].to_numpy()
+    assert np.array_equal(np.isnan(x), np.isnan(y)) and rel_err(x[np.isfinite(y)], y[np.isfinite(y)]) < SOLVER
     bad = big.iloc[:1200].copy()
     bad.loc[900, "time"] = bad.loc[899, "time"]  # repeated time, in the third block
     bad.to_parquet(tmp_path / "bad.parquet", index=False)

@@ -313,3 +313,30 @@ def test_check_flags_contradicting_rows(model: cg.RobotModel, short_step: pd.Dat
     assert "contact_mode" not in trust.columns and not (trust["energy.status"] & int(Status.CONTACT_MISMATCH)).any()
     with pytest.raises(cg.InputError):
         estimate_log(log, model, "energy", contacts="maybe", odometry=False)
+
+
+def test_the_smoother_in_blocks_equals_the_whole_log():
+    """Forward over blocks carrying the last alpha, backward over them in reverse carrying the
+    first beta: the same filtered and smoothed probabilities as one forward-backward pass."""
+    from castigliano.modes import _backward_block, _forward_block, _likelihoods, forward_backward, posterior
+
+    rng = np.random.default_rng(3)
+    M, S = 4, 1000
+    ll = rng.normal(0.0, 3.0, (S, M))
+    ll[200:260, :] = -np.inf  # rows where every mode is impossible
+    ll[500] = np.nan
+    T = np.full((M, M), 0.01) + np.eye(M) * (1 - 0.01 * M)
+    filt, post = forward_backward(ll, T)
+    L = _likelihoods(np.where(np.isnan(ll), 0.0, ll))
+    cuts = [0, 1, 137, 199, 200, 261, 500, 501, 999, S]
+    alpha = np.empty((S, M))
+    prev, first = np.full(M, 1.0 / M), True
+    for a, b in itertools.pairwise(cuts):
+        alpha[a:b] = _forward_block(L[a:b], T, prev, first)
+        prev, first = alpha[b - 1].copy(), False
+    beta = np.empty((S, M))
+    for a, b in reversed(list(itertools.pairwise(cuts))):
+        nxt = min(b, S - 1)
+        beta[a:b] = _backward_block(L[a:b], T, L[nxt], beta[nxt] if b < S else np.ones(M), b == S)
+    assert np.array_equal(alpha, filt)
+    assert np.array_equal(posterior(alpha, beta), post)

@@ -354,29 +354,38 @@ def estimate_file_chunked(
             report = OdometryReport(len(changes), tuple(changes), bool(changes) and changes[-1] <= tol,
                                     estimator.method, tuple(largest))  # fmt: skip
 
-        # -- the final sweep: every method, the contact check, the table block by block ------------
+        # -- the final sweep: every method, the table block by block ------------------------------
         rows_ok = dict.fromkeys(meths, 0)
         n_bad = 0
         summary_counts: dict[str, np.ndarray] = {}
-        with TableWriter(output) as out:
+        check = contacts == "check"
+        modes_state = _ModesState(folder, model, S) if check else None
+        staged = folder / "table.parquet"  # the check adds its columns in a last pass
+        with TableWriter(staged if check else output) as out:
             for w, df, info, nxt in sweep():
                 qu = q_u.read(w.start, w.stop) if q_u is not None and changes else None
                 anchors = _window_anchors(odo, w) if iterate else None
                 carry = _carry(odo, w, segments)
                 sig = prepare(df, model, opts, info=info, unencoded_positions=qu, anchors=anchors, carry=carry)
                 _record_odometry(odo, sig, w, None if nxt is None else nxt.keep_start, first_sweep=not iterate)
-                table, _, more = finish_table(df, model, sig, meths, contacts, estimator_options=estimator_options)
+                table, _, more = finish_table(df, model, sig, meths, "trust", estimator_options=estimator_options)
                 kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
                 part = table.iloc[kept].reset_index(drop=True)
+                if modes_state is not None:
+                    modes_state.add(df, sig, w, part)
                 out.write(part)
-                for m in meths:
-                    rows_ok[m] += int(part[f"{m}.ok"].to_numpy().sum())
-                    st = part[f"{m}.status"].to_numpy().astype(np.int64)
-                    bits = np.array([int(((st & (1 << b)) != 0).sum()) for b in range(32)])
-                    summary_counts[m] = summary_counts.get(m, 0) + bits
+                if not check:
+                    _count(part, meths, rows_ok, summary_counts)
                 n_bad += int((~estimable_rows(sig)[kept]).sum())
                 _add_notes(window_notes, sig.notes + more, w)
                 tick(len(meths) * (w.keep_stop - w.keep_start))
+        if modes_state is not None:
+            bad_rows, first_bad = modes_state.finish(rate, staged, output, meths, rows_ok, summary_counts)
+            if bad_rows:
+                window_notes.append(
+                    f"contacts: the flags contradict the evidence in {bad_rows} rows "
+                    f"(first: row {first_bad}); they are flagged CONTACT_MISMATCH"
+                )
         if len(window_notes) > MAX_WINDOW_NOTES:
             window_notes = [*window_notes[:MAX_WINDOW_NOTES], f"... and {len(window_notes) - MAX_WINDOW_NOTES} more"]
         notes += window_notes
@@ -389,6 +398,154 @@ def estimate_file_chunked(
         summary = _summary(S, meths, rows_ok, summary_counts, notes)
         return FileResult(log=str(log), output=str(output), rows=S, methods=meths, rows_ok=rows_ok, summary=summary,
                           notes=tuple(notes))  # fmt: skip
+
+
+def _count(part: Any, meths: Sequence[str], rows_ok: dict[str, int], counts: dict[str, Any]) -> None:
+    """Add a block's rows ok and status bits to the summary's counts."""
+    for m in meths:
+        rows_ok[m] += int(part[f"{m}.ok"].to_numpy().sum())
+        st = part[f"{m}.status"].to_numpy().astype(np.int64)
+        bits = np.array([int(((st & (1 << b)) != 0).sum()) for b in range(32)])
+        counts[m] = counts.get(m, 0) + bits
+
+
+class _ModesState:
+    """The ``check`` contact policy over blocks, exactly as :func:`castigliano.modes.contact_modes`
+    on the whole log: the per-row terms of each block's kept rows go to files; then the ground
+    height, a forward sweep, a backward sweep (carrying the HMM's alpha and beta across blocks), and
+    a last pass that adds the probabilities and the flag check to the staged table."""
+
+    def __init__(self, folder: Path, model: RobotModel, n_rows: int) -> None:
+        from castigliano.modes import ModeOptions, enumerate_modes
+
+        self.model, self.S, self.folder = model, n_rows, folder
+        self.opts = ModeOptions()
+        self.modes = enumerate_modes(len(model.contacts), self.opts.max_modes)
+        k, M = len(model.contacts), self.modes.shape[0]
+        self.n_lin = sum(1 for c in model.wrench_components if c.startswith("F"))
+        self.ev = _RowState(folder, "ev", n_rows, M)
+        self.h = _RowState(folder, "h", n_rows, k)
+        self.V = _RowState(folder, "V", n_rows, k * self.n_lin)
+        self.flags = _RowState(folder, "flags", n_rows, k)
+
+    def add(self, df: Any, sig: Signals, w: Window, part: Any) -> None:
+        """The kept rows' evidence and contact kinematics, and their ``contact_mode`` column."""
+        from castigliano.modes import log_deflections, mode_labels, mode_terms
+
+        kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
+        defl = log_deflections(df, self.model, sig.rate, self.opts.deflection_cutoff_hz)
+        mt = mode_terms(self.model, sig.Q[kept], sig.QD[kept], sig.QDD[kept],
+                        None if defl is None else defl[kept], self.opts)  # fmt: skip
+        self.ev.write(w.keep_start, mt.log_evidence)
+        self.h.write(w.keep_start, mt.height)
+        self.V.write(w.keep_start, mt.velocity.reshape(mt.velocity.shape[0], -1))
+        self.flags.write(w.keep_start, sig.contacts[kept].astype(float))
+        part["contact_mode"] = mode_labels(self.model, sig.contacts[kept])
+
+    def finish(self, rate: float, staged: Path, output: Path, meths: Sequence[str], rows_ok: dict[str, int],
+               counts: dict[str, Any]) -> tuple[int, int]:  # fmt: skip
+        """The smoothing sweeps and the last pass; returns the rows flagged and the first of them."""
+        import pyarrow.parquet as pq
+
+        from castigliano.io import TableWriter
+        from castigliano.modes import (
+            _backward_block,
+            _forward_block,
+            _likelihoods,
+            flag_contradictions,
+            independent_fraction,
+            kinematic_log_likelihood,
+            posterior,
+            switch_probability,
+            transition_matrix,
+        )
+        from castigliano.results import Status
+
+        o, modes, S, k = self.opts, self.modes, self.S, len(self.model.contacts)
+        lows = np.concatenate([np.where(np.isfinite(h).any(axis=1), np.nanmin(np.where(np.isfinite(h), h, np.inf),
+                                        axis=1), np.nan) for _, h in self.h.blocks()])  # fmt: skip
+        lows[~np.isfinite(lows)] = np.nan
+        g = o.ground_height if o.ground_height is not None else (
+            float(np.nanmedian(lows)) if np.isfinite(lows).any() else 0.0)  # fmt: skip
+        del lows
+        p_switch = switch_probability(o.switch_rate_hz, float(rate))
+        T = transition_matrix(modes, p_switch)
+        two = np.array([[False], [True]])
+        T2 = transition_matrix(two, p_switch)
+        w_dyn = independent_fraction(o.deflection_cutoff_hz, float(rate))
+        w_kin = independent_fraction(o.kinematics_cutoff_hz, float(rate))
+        M = modes.shape[0]
+        chains = [(M, T)] + [(2, T2)] * (k if o.use_kinematics else 0)  # the modes, then each contact's kinematics
+        width = sum(m for m, _ in chains)
+        L = _RowState(self.folder, "lik", S, width)
+        A = _RowState(self.folder, "alpha", S, width)
+        prev = [np.full(m, 1.0 / m) for m, _ in chains]
+        first = True
+        for a, ev in self.ev.blocks():
+            b = a + ev.shape[0]
+            h, V = self.h.read(a, b), self.V.read(a, b).reshape(b - a, k, self.n_lin)
+            kin = kinematic_log_likelihood(h, V, modes, o, g) if o.use_kinematics else np.zeros_like(ev)
+            lls = [w_dyn * ev + w_kin * kin]
+            if o.use_kinematics:
+                lls += [kinematic_log_likelihood(h[:, c : c + 1], V[:, c : c + 1], two, o, g) for c in range(k)]
+            lik = [_likelihoods(np.ascontiguousarray(np.where(np.isnan(x), 0.0, x))) for x in lls]
+            alpha = [_forward_block(li, Tc, p, first) for li, (_, Tc), p in zip(lik, chains, prev, strict=True)]
+            L.write(a, np.concatenate(lik, axis=1))
+            A.write(a, np.concatenate(alpha, axis=1))
+            prev = [al[-1].copy() for al in alpha]
+            first = False
+        P = _RowState(self.folder, "post", S, width)
+        starts = range(0, S, 1 << 18)  # the blocks of _RowState.blocks()
+        nxt_lik = nxt_beta = None
+        for a in reversed(starts):
+            b = min(a + (1 << 18), S)
+            lik_all, alpha_all = L.read(a, b), A.read(a, b)
+            betas, o0 = [], 0
+            for c, (m, Tc) in enumerate(chains):
+                li = np.ascontiguousarray(lik_all[:, o0 : o0 + m])
+                ln = nxt_lik[c] if nxt_lik is not None else np.ones(m)
+                bn = nxt_beta[c] if nxt_beta is not None else np.ones(m)
+                betas.append(_backward_block(li, Tc, ln, bn, b == S))
+                o0 += m
+            post = []
+            o0 = 0
+            for (m, _), be in zip(chains, betas, strict=True):
+                post.append(posterior(np.ascontiguousarray(alpha_all[:, o0 : o0 + m]), be))
+                o0 += m
+            P.write(a, np.concatenate(post, axis=1))
+            o0, nxt_lik, nxt_beta = 0, [], []
+            for (m, _), be in zip(chains, betas, strict=True):
+                nxt_lik.append(lik_all[0, o0 : o0 + m].copy())
+                nxt_beta.append(be[0].copy())
+                o0 += m
+        flagged, first_bad = 0, -1
+        names = self.model.contact_names
+        with TableWriter(output) as out:
+            row = 0
+            for batch in pq.ParquetFile(staged).iter_batches(batch_size=1 << 16, use_threads=False):
+                part = batch.to_pandas()
+                n = len(part)
+                post = P.read(row, row + n)
+                pm = post[:, :M]
+                kin_p = post[:, M + 1 :: 2] if o.use_kinematics else np.full((n, k), 0.5)
+                flags = self.flags.read(row, row + n) > 0.5
+                bad, _ = flag_contradictions(modes, pm, kin_p, flags, o.mismatch_threshold)
+                mismatch = np.where(bad, int(Status.CONTACT_MISMATCH), 0)
+                for m in meths:
+                    part[f"{m}.status"] = part[f"{m}.status"].to_numpy() | mismatch
+                    part[f"{m}.ok"] = part[f"{m}.ok"].to_numpy() & ~bad
+                cp = pm @ modes.astype(float)
+                labels = part.pop("contact_mode")
+                for c, name in enumerate(names):
+                    part[f"contact.{name}.p"] = cp[:, c]
+                part["contact_mode"] = labels
+                if bad.any() and first_bad < 0:
+                    first_bad = row + int(np.argmax(bad))
+                flagged += int(bad.sum())
+                _count(part, meths, rows_ok, counts)
+                out.write(part)
+                row += n
+        return flagged, first_bad
 
 
 #: notes of the windows kept in the result (the first ones; the rest are counted)

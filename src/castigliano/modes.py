@@ -541,6 +541,99 @@ def _forward_backward(loglik: np.ndarray, T: np.ndarray, prior: np.ndarray) -> t
     return alpha, post
 
 
+@njit(cache=True)
+def _likelihoods(loglik: np.ndarray) -> np.ndarray:  # pragma: no cover - numba
+    """``exp(loglik - row max)`` (1 for a row without a finite value), as in :func:`_forward_backward`."""
+    S, M = loglik.shape
+    lik = np.empty((S, M))
+    for t in range(S):
+        mx = -np.inf
+        for j in range(M):
+            if loglik[t, j] > mx:
+                mx = loglik[t, j]
+        for j in range(M):
+            lik[t, j] = math.exp(loglik[t, j] - mx) if np.isfinite(mx) else 1.0
+    return lik
+
+
+@njit(cache=True)
+def _forward_block(lik: np.ndarray, T: np.ndarray, prev: np.ndarray, first: bool) -> np.ndarray:  # pragma: no cover
+    """The forward recursion of :func:`_forward_backward` over one block of rows, continuing from the
+    previous block's last ``alpha`` (``first``: ``prev`` is the prior of the log's first row)."""
+    S, M = lik.shape
+    alpha = np.empty((S, M))
+    pred = prev.copy()
+    last = prev
+    for t in range(S):
+        if t > 0 or not first:
+            src = alpha[t - 1] if t > 0 else last
+            for j in range(M):
+                s = 0.0
+                for i in range(M):
+                    s += src[i] * T[i, j]
+                pred[j] = s
+        tot = 0.0
+        for j in range(M):
+            alpha[t, j] = pred[j] * lik[t, j]
+            tot += alpha[t, j]
+        if not (tot > 0.0):
+            tot = 0.0
+            for j in range(M):
+                alpha[t, j] = pred[j]
+                tot += pred[j]
+        for j in range(M):
+            alpha[t, j] /= tot
+    return alpha
+
+
+@njit(cache=True)
+def _backward_block(lik: np.ndarray, T: np.ndarray, lik_next: np.ndarray, beta_next: np.ndarray,
+                    last: bool) -> np.ndarray:  # pragma: no cover - numba  # fmt: skip
+    """The backward recursion of :func:`_forward_backward` over one block, from the next block's
+    first row (``lik_next``, ``beta_next``; ``last``: this block ends the log)."""
+    S, M = lik.shape
+    beta = np.empty((S, M))
+    for t in range(S - 1, -1, -1):
+        if t == S - 1 and last:
+            for j in range(M):
+                beta[t, j] = 1.0
+            continue
+        ln = lik[t + 1] if t < S - 1 else lik_next
+        bn = beta[t + 1] if t < S - 1 else beta_next
+        tot = 0.0
+        for i in range(M):
+            s = 0.0
+            for j in range(M):
+                s += T[i, j] * ln[j] * bn[j]
+            beta[t, i] = s
+            tot += s
+        if not (tot > 0.0):
+            for i in range(M):
+                beta[t, i] = 1.0
+            tot = M
+        for i in range(M):
+            beta[t, i] /= tot
+    return beta
+
+
+@njit(cache=True)
+def posterior(alpha: np.ndarray, beta: np.ndarray) -> np.ndarray:  # pragma: no cover - numba
+    """The smoothed probabilities ``∝ α ⊙ β`` (rows without mass keep ``α``), as in :func:`forward_backward`."""
+    S, M = alpha.shape
+    post = alpha * beta
+    for t in range(S):
+        tot = 0.0
+        for j in range(M):
+            tot += post[t, j]
+        if tot > 0.0:
+            for j in range(M):
+                post[t, j] /= tot
+        else:
+            for j in range(M):
+                post[t, j] = alpha[t, j]
+    return post
+
+
 def forward_backward(
     loglik: FloatArray, T: FloatArray, prior: FloatArray | None = None
 ) -> tuple[FloatArray, FloatArray]:
@@ -631,10 +724,17 @@ def contact_flag_check(cm: ContactModes, flags: np.ndarray, threshold: float) ->
     contradicted (``True``) when that mass is below ``threshold`` — a flagged-off contact carries
     load, or the flagged set cannot balance the base — or when a flagged contact is off the ground
     by its own kinematics (its smoothed kinematic probability of contact below ``threshold``)."""
+    return flag_contradictions(cm.modes, cm.posterior, cm.kinematic_contact_probability, flags, threshold)
+
+
+def flag_contradictions(modes: np.ndarray, posterior: FloatArray, kinematic_probability: FloatArray,
+                        flags: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """:func:`contact_flag_check` on its arrays (row by row: ``posterior (S, M)``,
+    ``kinematic_probability (S, k)``, ``flags (S, k)``)."""
     flags = np.asarray(flags, dtype=bool)
-    allowed = ~(cm.modes[None, :, :] & ~flags[:, None, :]).any(axis=2)  # (S, M): mode ⊆ flags
-    mass = (cm.posterior * allowed).sum(axis=1)
-    off_ground = (flags & (cm.kinematic_contact_probability < threshold)).any(axis=1)
+    allowed = ~(modes[None, :, :] & ~flags[:, None, :]).any(axis=2)  # (S, M): mode ⊆ flags
+    mass = (posterior * allowed).sum(axis=1)
+    off_ground = (flags & (kinematic_probability < threshold)).any(axis=1)
     return (mass < threshold) | off_ground, mass
 
 
@@ -705,29 +805,94 @@ def contact_modes(
             f"need Q (S, {model.nq}), QD and QDD (S, {model.nv}); got {Q.shape}, {QD.shape}, {QDD.shape}",
             parameter="Q",
         )
+    return modes_from_terms(model, mode_terms(model, Q, QD, QDD, measured_deflection, opts), rate, opts)
+
+
+#: rows per batch of :func:`mode_terms` (its observation arrays take ~5 kB per row)
+TERMS_BATCH_ROWS = 8192
+
+
+@dataclass(frozen=True)
+class ModeTerms:
+    """The per-row ingredients of :func:`contact_modes` (each row's depend on that row only).
+
+    Attributes:
+        modes: ``(M, k)`` the enumerated modes.
+        log_evidence: ``(S, M)`` dynamics' log evidence (E1) (zeros when switched off or not finite).
+        height: ``(S, k)`` [m] contact heights (NaN where the state is not finite).
+        velocity: ``(S, k, n_lin)`` [m/s] contact point velocities.
+        rows: names of the observation rows.
+    """
+
+    modes: np.ndarray
+    log_evidence: FloatArray
+    height: FloatArray
+    velocity: FloatArray
+    rows: tuple[str, ...]
+
+
+def mode_terms(
+    model: RobotModel,
+    Q: FloatArray,
+    QD: FloatArray,
+    QDD: FloatArray,
+    measured_deflection: FloatArray | None = None,
+    options: ModeOptions | None = None,
+) -> ModeTerms:
+    """The evidence and contact kinematics of each row, in batches of :data:`TERMS_BATCH_ROWS`
+    rows (bounded memory; the result does not depend on the batching)."""
+    opts = options or ModeOptions()
     modes = enumerate_modes(len(model.contacts), opts.max_modes)
-    finite = np.isfinite(Q).all(axis=1) & np.isfinite(QD).all(axis=1) & np.isfinite(QDD).all(axis=1)
-    Qs, QDs, QDDs = Q.copy(), QD.copy(), QDD.copy()
-    Qs[~finite], QDs[~finite], QDDs[~finite] = model.neutral(), 0.0, 0.0
-    terms = Dynamics(model).batch(
-        np.ascontiguousarray(Qs), np.ascontiguousarray(QDs), np.ascontiguousarray(QDDs), check=False
-    )
     S, M = Q.shape[0], modes.shape[0]
+    ev = np.zeros((S, M))
+    h = np.full((S, len(model.contacts)), np.nan)
+    V: FloatArray | None = None
     rows: tuple[str, ...] = ()
-    if opts.use_dynamics:
-        obs = observations(model, Qs, QDs, QDDs, measured_deflection, opts, terms=terms)
-        ev = dynamic_log_evidence(obs, modes)
-        ev[~finite] = 0.0
-        rows = obs.rows
-    else:
-        ev = np.zeros((S, M))
-    h, V = contact_kinematics(model, terms, QDs)
-    h[~finite] = np.nan
-    g = opts.ground_height
-    if g is None:
-        low = np.nanmin(h, axis=1) if finite.any() else np.zeros(1)
-        g = float(np.nanmedian(low)) if np.isfinite(low).any() else 0.0
-    kin = kinematic_log_likelihood(h, V, modes, opts, g) if opts.use_kinematics else np.zeros((S, M))
+    dyn = Dynamics(model)
+    for a in range(0, max(S, 1), TERMS_BATCH_ROWS):
+        b = min(a + TERMS_BATCH_ROWS, S)
+        q, qd, qdd = Q[a:b], QD[a:b], QDD[a:b]
+        finite = np.isfinite(q).all(axis=1) & np.isfinite(qd).all(axis=1) & np.isfinite(qdd).all(axis=1)
+        Qs, QDs, QDDs = q.copy(), qd.copy(), qdd.copy()
+        Qs[~finite], QDs[~finite], QDDs[~finite] = model.neutral(), 0.0, 0.0
+        terms = dyn.batch(np.ascontiguousarray(Qs), np.ascontiguousarray(QDs), np.ascontiguousarray(QDDs), check=False)
+        if opts.use_dynamics:
+            defl = None if measured_deflection is None else measured_deflection[a:b]
+            obs = observations(model, Qs, QDs, QDDs, defl, opts, terms=terms)
+            e = dynamic_log_evidence(obs, modes)
+            e[~finite] = 0.0
+            ev[a:b] = e
+            rows = obs.rows
+        hb, Vb = contact_kinematics(model, terms, QDs)
+        hb[~finite] = np.nan
+        h[a:b] = hb
+        if V is None:
+            V = np.empty((S, *Vb.shape[1:]))
+        V[a:b] = Vb
+    if V is None:
+        V = np.empty((S, len(model.contacts), 0))
+    return ModeTerms(modes, ev, h, V, rows)
+
+
+def ground_height(height: FloatArray) -> float:
+    """The ground's height [m] when not given (``ModeOptions.ground_height``): the median over the
+    rows of the lowest contact point."""
+    fin = np.isfinite(height).any(axis=1)
+    if not fin.any():
+        return 0.0
+    low = np.nanmin(height[fin], axis=1)
+    return float(np.nanmedian(low)) if np.isfinite(low).any() else 0.0
+
+
+def modes_from_terms(model: RobotModel, mt: ModeTerms, rate: float, options: ModeOptions | None = None,
+                     ground: float | None = None) -> ContactModes:  # fmt: skip
+    """The hidden Markov model over :func:`mode_terms` (the part of :func:`contact_modes` that
+    couples the rows): kinematic likelihoods, forward–backward, contact probabilities."""
+    opts = options or ModeOptions()
+    modes, ev, h, V = mt.modes, mt.log_evidence, mt.height, mt.velocity
+    S = ev.shape[0]
+    g = opts.ground_height if opts.ground_height is not None else (ground_height(h) if ground is None else ground)
+    kin = kinematic_log_likelihood(h, V, modes, opts, g) if opts.use_kinematics else np.zeros_like(ev)
     p_switch = switch_probability(opts.switch_rate_hz, float(rate))
     T = transition_matrix(modes, p_switch)
     w_dyn = independent_fraction(opts.deflection_cutoff_hz, float(rate))
@@ -754,7 +919,7 @@ def contact_modes(
         map_mode=best,
         active=modes[best],
         ground_height=float(g),
-        observation_rows=rows,
+        observation_rows=mt.rows,
         kinematic_contact_probability=kin_p,
         weights=(w_dyn, w_kin),
     )
@@ -764,6 +929,7 @@ __all__ = [
     "ContactModes",
     "ModeFilter",
     "ModeOptions",
+    "ModeTerms",
     "Observations",
     "contact_flag_check",
     "contact_kinematics",
@@ -776,6 +942,8 @@ __all__ = [
     "log_deflections",
     "mode_index",
     "mode_labels",
+    "mode_terms",
+    "modes_from_terms",
     "observations",
     "switch_probability",
     "transition_matrix",
