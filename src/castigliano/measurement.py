@@ -51,42 +51,56 @@ def loss_table(model: RobotModel) -> np.ndarray:
     ).reshape(len(model.elements), 4)
 
 
+@njit(cache=True, inline="always")
+def _equivalent_one(laws, losses, e, ae, rate, velocity):  # pragma: no cover - compiled
+    """``(a_eq, extra variance)`` of element ``e`` measured at ``ae``, with its deflection rate
+    and joint velocity (NaN: that term ignored); the module docstring's equivalent deflection."""
+    knots, coef, load_at_knots, _, n_pieces, anchor_offset = laws
+    c, fc, vs, b = losses[e, 0], losses[e, 1], losses[e, 2], losses[e, 3]
+    if not np.isfinite(ae) or (c == 0.0 and fc == 0.0 and b == 0.0):
+        return ae, 0.0
+    load = law_load(knots, coef, load_at_knots, n_pieces, anchor_offset, e, ae)
+    var = 0.0
+    if c > 0.0 and np.isfinite(rate):
+        d = c * rate
+        load += d
+        var += (DAMPING_SIGMA * d) ** 2
+    if np.isfinite(velocity):
+        v = velocity
+        if b > 0.0:
+            load -= b * v
+            var += (DAMPING_SIGMA * b * v) ** 2
+        if fc > 0.0:
+            th = np.tanh(v / vs)
+            load -= fc * th
+            sq = th * th
+            var += (1.0 - sq) * fc * fc / 3.0 + sq * (FRICTION_SIGMA * fc) ** 2
+    aq = law_deflection(knots, coef, load_at_knots, n_pieces, anchor_offset, e, load)
+    k = law_stiffness(knots, coef, load_at_knots, n_pieces, anchor_offset, e, aq)
+    return aq, var / (k * k)
+
+
 @njit(cache=True)
 def equivalent_into(laws, losses, a, rate, velocity, out_a, out_var):  # pragma: no cover - compiled
     """The compiled core of :func:`equivalent_deflection` on ``(S, m)`` arrays; ``rate`` or
     ``velocity`` with 0 rows: ignored. NaN deflections stay NaN (extra variance 0)."""
-    knots, coef, load_at_knots, _, n_pieces, anchor_offset = laws
     S, m = a.shape
     has_rate = rate.shape[0] > 0
     has_vel = velocity.shape[0] > 0
     for i in range(S):
         for e in range(m):
-            ae = a[i, e]
-            c, fc, vs, b = losses[e, 0], losses[e, 1], losses[e, 2], losses[e, 3]
-            if not np.isfinite(ae) or (c == 0.0 and fc == 0.0 and b == 0.0):
-                out_a[i, e] = ae
-                out_var[i, e] = 0.0
-                continue
-            load = law_load(knots, coef, load_at_knots, n_pieces, anchor_offset, e, ae)
-            var = 0.0
-            if c > 0.0 and has_rate and np.isfinite(rate[i, e]):
-                d = c * rate[i, e]
-                load += d
-                var += (DAMPING_SIGMA * d) ** 2
-            if has_vel and np.isfinite(velocity[i, e]):
-                v = velocity[i, e]
-                if b > 0.0:
-                    load -= b * v
-                    var += (DAMPING_SIGMA * b * v) ** 2
-                if fc > 0.0:
-                    th = np.tanh(v / vs)
-                    load -= fc * th
-                    sq = th * th
-                    var += (1.0 - sq) * fc * fc / 3.0 + sq * (FRICTION_SIGMA * fc) ** 2
-            aq = law_deflection(knots, coef, load_at_knots, n_pieces, anchor_offset, e, load)
-            k = law_stiffness(knots, coef, load_at_knots, n_pieces, anchor_offset, e, aq)
-            out_a[i, e] = aq
-            out_var[i, e] = var / (k * k)
+            r = rate[i, e] if has_rate else np.nan
+            v = velocity[i, e] if has_vel else np.nan
+            out_a[i, e], out_var[i, e] = _equivalent_one(laws, losses, e, a[i, e], r, v)
+
+
+@njit(cache=True)
+def equivalent_sample_into(laws, losses, a, joint_velocity, velocity_index, out_a, out_var):  # pragma: no cover
+    """:func:`equivalent_into` for one sample without deflection rates (the streaming step): ``a
+    (m,)``; the velocity of element ``e`` is ``joint_velocity[velocity_index[e]]`` (``joint_velocity``
+    the whole ``q̇ (nv,)``, so that the caller does not gather it)."""
+    for e in range(a.shape[0]):
+        out_a[e], out_var[e] = _equivalent_one(laws, losses, e, a[e], np.nan, joint_velocity[velocity_index[e]])
 
 
 def loss_load(
@@ -146,6 +160,7 @@ __all__ = [
     "FRICTION_SIGMA",
     "equivalent_deflection",
     "equivalent_into",
+    "equivalent_sample_into",
     "has_losses",
     "loss_load",
     "loss_table",

@@ -59,6 +59,8 @@ from castigliano._flags import (
 )
 from castigliano._piecewise import (
     deflection_piece,
+    end_slope_hi,
+    end_slope_lo,
     energy_piece,
     eval_piece,
     law_deflection,
@@ -222,6 +224,15 @@ def _householder_nullspace(Ah, b, rank_tol, wp):  # pragma: no cover - compiled
     """QR of ``Ah^T`` (p x n_r, p >= n_r). Fills the minimum-norm ``wp`` of ``Ah w = b`` and
     returns the orthonormal null-space basis (p x (p - n_r)), or an empty (p x 0) array with
     ``ok = False`` when a pivot is below ``rank_tol`` (the caller then uses the SVD)."""
+    return _householder_nullspace_pinv(Ah, b, rank_tol, wp, np.empty((wp.shape[0], 0)))
+
+
+@njit(cache=True)
+def _householder_nullspace_pinv(Ah, b, rank_tol, wp, P):  # pragma: no cover - compiled
+    """:func:`_householder_nullspace`, and from the same factorization the first ``P.shape[1]``
+    columns of ``Ah^+`` into ``P (p, n)`` (the minimum-norm solutions for the right-hand sides
+    ``e_i``: the same substitutions as ``wp``'s, so equal to separate solves to the last bit;
+    written only when ``ok``)."""
     n_r, p = Ah.shape
     if p < n_r:  # more rows than unknowns: no null space, and the QR below needs p >= n_r
         return False, np.empty((p, 0))
@@ -272,6 +283,17 @@ def _householder_nullspace(Ah, b, rank_tol, wp):  # pragma: no cover - compiled
         for i in range(n_r):
             s += Q[r, i] * y[i]
         wp[r] = s
+    for c in range(P.shape[1]):  # R^T y = e_c, P[:, c] = Q[:, :n_r] y
+        for i in range(n_r):
+            s = 1.0 if i == c else 0.0
+            for k in range(i):
+                s -= R[k, i] * y[k]
+            y[i] = s / R[i, i]
+        for r in range(p):
+            s = 0.0
+            for i in range(n_r):
+                s += Q[r, i] * y[i]
+            P[r, c] = s
     return True, np.ascontiguousarray(Q[:, n_r:])
 
 
@@ -391,9 +413,9 @@ def _line_search_newton(l0, B, z, laws, tol, max_iter, gap, load_floor):  # prag
 
 
 # -- the fused solve (docs/design.md §5, (F1)-(F4)) ------------------------------------------------
-#: Gauss-Newton of the fused solve: stop when the step is below this relative to |z| + 1 N
+#: Newton of the fused solve: stop when the step is below this relative to |z| + 1 N
 FUSED_STEP_TOL = 1e-12
-#: iteration cap of the fused Gauss-Newton (it converges in 2-4 from the energy solution)
+#: iteration cap of the fused Newton (it converges in 2-4 from the energy solution)
 FUSED_MAX_ITER = 30
 #: the chi-square threshold of MEASUREMENT_MISMATCH: the 99.9 % quantile (normal z = 3.090)
 CHI2_Z = 3.090
@@ -415,35 +437,46 @@ def _measurement_variance(laws, e, measured, variance_encoder, law_sigma):  # pr
 
 
 @njit(cache=True)
-def _fused_residuals(l0, B, z, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, r, Jr, a, cinv):  # pragma: no cover
+def _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv):  # pragma: no cover
     """Weighted residuals ``r`` (m + n_x,) and their Jacobian ``Jr`` (m + n_x, n_x) at ``z`` (n_x,),
-    the loads ``l = l0 - B z``: rows ``e`` the measured deflections (F2), 0 where ``measured[e]`` is
-    NaN; rows ``m + k``, ``k < n_c = gap.shape[0]``, the compatibility prior (F3) along the first
-    ``n_c`` columns of ``B`` (the split); rows ``m + k``, ``k >= n_c``, the unit prior ``z_k`` of
-    the base-row corrections (F7). Fills ``a``, ``cinv = 1 / f'(a)``. Returns the cost ``|r|^2``."""
+    the loads ``l = l0 - B z``: rows ``e`` the measured deflections (F2) with weights ``weight``
+    (``1 / sigma_e``), 0 where ``measured[e]`` is NaN; rows ``m + k``, ``k < n_c = gap.shape[0]``,
+    the compatibility prior (F3) along the first ``n_c`` columns of ``B`` (the split); rows
+    ``m + k``, ``k >= n_c``, the unit prior ``z_k`` of the base-row corrections (F7). Fills ``a``,
+    ``cinv = 1 / f'(a)`` and ``curv = -f''(a) / f'(a)^3``: the Hessian of ``a_e(z)`` is
+    ``curv_e B_e B_e^T`` (the laws' curvature, for the Newton step). Returns the cost ``|r|^2``."""
     knots, coef, load_at_knots, _strain_energy_at_knots, n_pieces, anchor_offset = laws
     m, n_z = B.shape
     n_c = gap.shape[0]
+    cost = 0.0
     for e in range(m):
         le = l0[e]
         for k in range(n_z):
             le -= B[e, k] * z[k]
-        ae = law_deflection(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le)
+        ae, kp = deflection_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le)
         a[e] = ae
-        ce = 1.0 / law_stiffness(knots, coef, load_at_knots, n_pieces, anchor_offset, e, ae)
+        if kp < 0 or kp >= n_pieces[e]:  # the straight continuations
+            fp = end_slope_lo(knots, coef, n_pieces, anchor_offset, e) if kp < 0 else end_slope_hi(
+                knots, coef, n_pieces, anchor_offset, e
+            )
+            fpp = 0.0
+        else:
+            t = ae - knots[e, kp + anchor_offset[e, kp]]
+            fp = coef[e, kp, 1] + t * (2.0 * coef[e, kp, 2] + 3.0 * coef[e, kp, 3] * t)
+            fpp = 2.0 * coef[e, kp, 2] + 6.0 * coef[e, kp, 3] * t
+        ce = 1.0 / fp
         cinv[e] = ce
+        curv[e] = -fpp * ce * ce * ce
         if np.isnan(measured[e]):
             r[e] = 0.0
             for k in range(n_z):
                 Jr[e, k] = 0.0
             continue
-        w = 1.0 / np.sqrt(_measurement_variance(laws, e, measured[e], variance_encoder[e], law_sigma[e]))
+        w = weight[e]
         r[e] = (ae - measured[e]) * w
+        cost += r[e] * r[e]
         for k in range(n_z):
             Jr[e, k] = -ce * B[e, k] * w  # da_e/dz_k = -B_ek / f'(a_e)
-    cost = 0.0
-    for e in range(m):
-        cost += r[e] * r[e]
     for k in range(n_c):
         s_ = -gap[k]
         for e in range(m):
@@ -463,21 +496,48 @@ def _fused_residuals(l0, B, z, laws, measured, variance_encoder, law_sigma, pres
     return cost
 
 
+@njit(cache=True, inline="always")
+def _normal_matrix(Jr, H):  # pragma: no cover - compiled
+    """``H = Jr^T Jr`` (the Gauss-Newton matrix)."""
+    n_q, n_x = Jr.shape
+    for i in range(n_x):
+        for j in range(i + 1):
+            h = 0.0
+            for q in range(n_q):
+                h += Jr[q, i] * Jr[q, j]
+            H[i, j] = h
+            H[j, i] = h
+
+
 @njit(cache=True)
-def _fused_gauss_newton(l0, B, z, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, cov):  # pragma: no cover
-    """Minimize the fused cost (F4) over ``z`` from its current value (the energy solution) by
-    Gauss-Newton with step halving; ``cov (n_z, n_z)``: the posterior covariance ``(Jr^T Jr)^-1`` at
-    the result (Laplace). Returns (converged, iterations, cost)."""
+def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, newton):  # pragma: no cover
+    """Minimize the fused cost (F4) ``|r(z)|^2`` over ``z`` from its current value (the energy
+    solution, or the previous sample's) with step halving on the cost; ``cov (n_z, n_z)``: the
+    posterior covariance ``(Jr^T Jr)^-1`` at the result (Laplace, F5). Returns (converged,
+    iterations, cost).
+
+    ``newton``: the step solves the exact Hessian of the cost, ``Jr^T Jr + sum_q r_q grad^2 r_q``
+    (quadratic convergence; the second-order term from the laws' curvature: with ``s_e = w_e r_e
+    + sum_{k < n_c} B_ek r_{m+k} / sigma_c``, ``sum_e s_e curv_e B_e B_e^T``), falling back to the
+    Gauss-Newton matrix ``Jr^T Jr`` where that Hessian is not positive definite (far from the
+    minimum). It stops when a step is below ``FUSED_STEP_TOL`` relative to ``|z| + 1``, taking that
+    step without evaluating the residuals again (quadratic convergence: what it moves is round-off);
+    warm-started at 1 kHz that is 2 Newton solves and 2 residual evaluations per sample, and 1 of
+    each in the closure iterations after the first. Without ``newton``: Gauss-Newton throughout,
+    stopping after a step below the tolerance (linear convergence, at a rate set by the residuals
+    times the curvature: ~5 iterations at 1 kHz; the earlier solver, kept as the tests' reference)."""
     m, n_z = B.shape
+    n_c = gap.shape[0]
     r = np.empty(m + n_z)
     Jr = np.empty((m + n_z, n_z))
     a = np.empty(m)
     cinv = np.empty(m)
+    curv = np.empty(m)
     H = np.empty((n_z, n_z))
     g = np.empty(n_z)
     dz = np.empty(n_z)
     zt = np.empty(n_z)
-    cost = _fused_residuals(l0, B, z, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, r, Jr, a, cinv)
+    cost = _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv)
     converged = False
     iters = 0
     for it in range(FUSED_MAX_ITER):
@@ -487,30 +547,48 @@ def _fused_gauss_newton(l0, B, z, laws, measured, variance_encoder, law_sigma, p
             for q in range(m + n_z):
                 s_ -= Jr[q, i] * r[q]
             g[i] = s_
-            for j in range(i + 1):
-                h = 0.0
-                for q in range(m + n_z):
-                    h += Jr[q, i] * Jr[q, j]
-                H[i, j] = h
-                H[j, i] = h
-        if not _cholesky_solve(H, g, dz):
+        _normal_matrix(Jr, H)
+        solved = False
+        if newton:
+            for e in range(m):
+                se = r[e] * weight[e] if not np.isnan(measured[e]) else 0.0
+                for k in range(n_c):
+                    se += B[e, k] * r[m + k] / prestress_sigma
+                se *= curv[e]
+                if se != 0.0:
+                    for i in range(n_z):
+                        for j in range(i + 1):
+                            H[i, j] += se * B[e, i] * B[e, j]
+            for i in range(n_z):
+                for j in range(i):
+                    H[j, i] = H[i, j]
+            solved = _cholesky_solve(H, g, dz)
+            if not solved:  # not positive definite here: the Gauss-Newton matrix
+                _normal_matrix(Jr, H)
+        if not solved and not _cholesky_solve(H, g, dz):
+            break
+        step = 0.0
+        size = 1.0
+        for k in range(n_z):
+            step = max(step, abs(dz[k]))
+            size = max(size, abs(z[k] + dz[k]))
+        if newton and step <= FUSED_STEP_TOL * size:  # converged: this last step is round-off, and
+            for k in range(n_z):  # the residuals at z stand for z + dz (the covariance, F5)
+                z[k] += dz[k]
+            converged = True
             break
         t = 1.0
         accepted = False
         for _ in range(LINE_SEARCH_MAX_HALVINGS):
             for k in range(n_z):
                 zt[k] = z[k] + t * dz[k]
-            cost_t = _fused_residuals(
-                l0, B, zt, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, r, Jr, a, cinv
-            )
+            cost_t = _fused_residuals(l0, B, zt, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv)
             if cost_t <= cost * (1.0 + 1e-12) + 1e-300:
                 accepted = True
                 break
             t *= 0.5
         if not accepted:
-            cost = _fused_residuals(
-                l0, B, z, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, r, Jr, a, cinv
-            )
+            cost = _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv)
             break
         step = 0.0
         size = 1.0
@@ -522,25 +600,23 @@ def _fused_gauss_newton(l0, B, z, laws, measured, variance_encoder, law_sigma, p
         if step <= FUSED_STEP_TOL * size:
             converged = True
             break
-    # posterior covariance at z (Jr is current: the last evaluation was at z)
-    for i in range(n_z):
-        for j in range(i + 1):
-            h = 0.0
-            for q in range(m + n_z):
-                h += Jr[q, i] * Jr[q, j]
-            H[i, j] = h
-            H[j, i] = h
-    e_k = np.zeros(n_z)
+    # posterior covariance at z (Jr is current: the last evaluation was at z): one factorization
+    _normal_matrix(Jr, H)
+    if not _cholesky_solve(H, np.zeros(n_z), dz):
+        cov[:, :] = np.inf
+        return False, iters, cost
     col = np.empty(n_z)
-    for j in range(n_z):
-        Hc = H.copy()
-        e_k[:] = 0.0
-        e_k[j] = 1.0
-        if not _cholesky_solve(Hc, e_k, col):
-            for i in range(n_z):
-                cov[i, j] = np.inf
-            converged = False
-            continue
+    for j in range(n_z):  # H holds its Cholesky factor L: L L^T col = e_j
+        for i in range(n_z):
+            s_ = 1.0 if i == j else 0.0
+            for k in range(i):
+                s_ -= H[i, k] * col[k]
+            col[i] = s_ / H[i, i]
+        for i in range(n_z - 1, -1, -1):
+            s_ = col[i]
+            for k in range(i + 1, n_z):
+                s_ -= H[k, i] * col[k]
+            col[i] = s_ / H[i, i]
         for i in range(n_z):
             cov[i, j] = col[i]
     return converged, iters, cost
@@ -695,6 +771,7 @@ def solve_sample(
     energy_out,
     fusion_in,
     prestress_sigma,
+    fused_newton,
     fusion_out,
     load_floor,
     rows,
@@ -729,7 +806,8 @@ def solve_sample(
             (NaN: not measured), their variance (encoders, losses), the laws' relative load
             uncertainty (F2); the joint rows' dynamics variance and
             the full-bandwidth measured loads with their variance (F6); prestress_sigma [m]: the
-            compatibility prior's scale (F3).
+            compatibility prior's scale (F3); fused_newton: the fused solve's step
+            (True: Newton on the exact Hessian; False: Gauss-Newton, :func:`_fused_newton`).
         fusion_out: ``(wrench_std (m_w,), load_std (m,), stats (2,) = (chi2, dof))``, written by
             METHOD_FUSED (NaN otherwise).
         load_floor: [N, N m] spring loads below this are round-off (FP_LOAD_FLOOR): compatibility
@@ -767,8 +845,16 @@ def solve_sample(
     rank = n_r
     ok = False
     N = np.empty((p, 0))
+    # (F7) the base-row columns of the known rows' pseudo-inverse, from the same QR: only for
+    # full-rank rows with at least as many unknowns (an overdetermined sample, e.g. one point
+    # foot of a spatial robot, has no such columns: its base rows stay as the least squares left them)
+    base_sigma = fusion_in[7]
+    want_p = (
+        method == METHOD_FUSED and base_sigma.shape[0] > 0 and n_base > 0 and p >= n_r and _any_finite(fusion_in[0])
+    )
+    P = np.empty((p, n_base if want_p else 0))
     if p >= n_r and n_r > 0:
-        ok, N = _householder_nullspace(Ah, b, rank_tol, wp)
+        ok, N = _householder_nullspace_pinv(Ah, b, rank_tol, wp, P)
     if not ok and n_ineq > 0:  # an inequality the exact rows cannot take (they force the violation)
         return _ROWS_DEPENDENT, 0, 0.0, 0.0, 0, 0
     if not ok:
@@ -883,19 +969,22 @@ def solve_sample(
                 for k in range(n_z):
                     le -= B[e, k] * z[k]
                 a[e] = law_deflection(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le)
-        z_start = z.copy()
-        converged, iters = _primal_dual_newton(
-            l0, B, z, a, laws, tol, min(max_iter, PRIMAL_DUAL_MAX_ITER), gap, load_floor
-        )
-        if converged:
-            have_a = True
-        else:  # safeguarded path from the start point
-            z[:] = z_start
-            st, it2, residual = _line_search_newton(l0, B, z, laws, tol, max_iter, gap, load_floor)
-            status |= st
-            iters += it2
-            if residual > tol and _max_abs(l0) > load_floor and not st & LINE_SEARCH_FAILED:
-                status |= MAX_ITER
+        # the fused solve starts from the energy solution, or when warm from the previous fused
+        # solution: then the energy solution would go unused, and is not computed
+        if not (method == METHOD_FUSED and use_start):
+            z_start = z.copy()
+            converged, iters = _primal_dual_newton(
+                l0, B, z, a, laws, tol, min(max_iter, PRIMAL_DUAL_MAX_ITER), gap, load_floor
+            )
+            if converged:
+                have_a = True
+            else:  # safeguarded path from the start point
+                z[:] = z_start
+                st, it2, residual = _line_search_newton(l0, B, z, laws, tol, max_iter, gap, load_floor)
+                status |= st
+                iters += it2
+                if residual > tol and _max_abs(l0) > load_floor and not st & LINE_SEARCH_FAILED:
+                    status |= MAX_ITER
     fused_ok = True
     Nx = N  # the wrench's directions of the fused unknowns: the split, then the base corrections (F7)
     x = z
@@ -910,14 +999,7 @@ def solve_sample(
                 warm_d = False
         d_prev = base_correction.copy()
         base_correction[:] = np.nan
-        n_b = 0
-        # the base-row columns of the known rows' pseudo-inverse: only for full-rank rows with at
-        # least as many unknowns (an overdetermined sample, e.g. one point foot of a spatial robot,
-        # has no such columns: its base rows stay as the least squares left them)
-        if base_sigma.shape[0] > 0 and n_base > 0 and rank == n_r and p >= n_r and _any_finite(measured):
-            P = np.empty((p, n_base))
-            if _base_row_inverse(Ah, n_base, rank_tol, P):
-                n_b = n_base
+        n_b = n_base if want_p and ok else 0  # P was filled by the QR of step 1
         if n_z > 0 or n_b > 0:  # from the energy solution: fuse the measured deflections
             Nx = np.empty((p, n_z + n_b))
             Bx = np.empty((m, n_z + n_b))
@@ -949,9 +1031,13 @@ def solve_sample(
                         s_ += N[j, k] * r_
                     x[k] = s_
             cov = np.zeros((n_z + n_b, n_z + n_b))
-            fused_ok, it3, _ = _fused_gauss_newton(
-                l0, Bx, x, laws, measured, variance_encoder, law_sigma, prestress_sigma, gap, cov
-            )
+            weight = np.zeros(m)  # 1 / sigma_e of each measured deflection (F2), fixed during the solve
+            for e in range(m):
+                if not np.isnan(measured[e]):
+                    weight[e] = 1.0 / np.sqrt(
+                        _measurement_variance(laws, e, measured[e], variance_encoder[e], law_sigma[e])
+                    )
+            fused_ok, it3, _ = _fused_newton(l0, Bx, x, laws, measured, weight, prestress_sigma, gap, cov, fused_newton)
             iters += it3
             have_a = False
             for i in range(n_b):
@@ -1048,7 +1134,8 @@ IP_GEOMETRY_MAX_ITER = 10  #: cap of the closure fixed-point iterations per samp
 IP_KINEMATICS = 11  #: 1: fill the contact Jacobians and poses from ``configuration`` first (streaming)
 IP_CONSTRAINTS = 12  #: 1: enforce the contact inequalities when violated (active set, docs/design.md §6)
 IP_SOFT_BASE = 13  #: 1: METHOD_FUSED corrects the base rows within their prior std (F7)
-N_INT_PARAMS = 14
+IP_FUSED_NEWTON = 14  #: 1: the fused solve steps on the exact Hessian (Newton); 0: Gauss-Newton (the reference)
+N_INT_PARAMS = 15
 FP_TOL = 0  #: tolerance on the compatibility residual
 FP_RANK_TOL = 1  #: relative threshold of the rank decisions
 FP_MIN_NORMAL_FORCE = 2  #: [N] below this Fz a contact has no centre of pressure
@@ -1088,6 +1175,7 @@ def kernel_parameters(
     violation_tol: float = 0.0,
     soft_base: bool = False,
     base_sigma_floor: float = 0.0,
+    fused_newton: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(int_params, float_params)`` of :func:`solve_batch` (the ``IP_*`` and ``FP_*`` entries)."""
     ints = np.zeros(N_INT_PARAMS, dtype=np.int64)
@@ -1105,6 +1193,7 @@ def kernel_parameters(
     ints[IP_KINEMATICS] = kinematics
     ints[IP_CONSTRAINTS] = constraints
     ints[IP_SOFT_BASE] = soft_base
+    ints[IP_FUSED_NEWTON] = fused_newton
     floats = np.zeros(N_FLOAT_PARAMS)
     floats[FP_TOL] = tol
     floats[FP_RANK_TOL] = rank_tol
@@ -1383,8 +1472,8 @@ def _save_outputs(src, dst):  # pragma: no cover - compiled
 def _solve_constrained(
     jacobian, tau_dyn, n_base, passive_index, cols, wrench_scale, element_index, laws, deflection_range, method,
     tol, max_iter, rank_tol, wrench_start, deflection_start, use_start, closure_gap, gap_work, wrench_out,
-    joint_torque_out, spring_load_out, deflection_out, energy_out, fusion_in, prestress_sigma, fusion_out,
-    load_floor, rows_eq, n_eq, cand, block, n_cand, constrain, viol_tol, dim, contact_model, rows_out, in_set,
+    joint_torque_out, spring_load_out, deflection_out, energy_out, fusion_in, prestress_sigma, fused_newton,
+    fusion_out, load_floor, rows_eq, n_eq, cand, block, n_cand, constrain, viol_tol, dim, contact_model, rows_out, in_set,
 ):  # pragma: no cover - compiled
     """:func:`solve_sample` with the exact rows of the contact kinds, and the contact inequalities
     by a primal active set (docs/design.md §6): solve; while an inequality is violated (by more than
@@ -1401,7 +1490,7 @@ def _solve_constrained(
         jacobian, tau_dyn, n_base, passive_index, cols, wrench_scale, element_index, laws, deflection_range,
         method, tol, max_iter, rank_tol, wrench_start, deflection_start, use_start, closure_gap, gap_work,
         wrench_out, joint_torque_out, spring_load_out, deflection_out, energy_out, fusion_in, prestress_sigma,
-        fusion_out, load_floor, rows_out[:n_eq], 0,
+        fused_newton, fusion_out, load_floor, rows_out[:n_eq], 0,
     )  # fmt: skip
     if not constrain or n_cand == 0:
         return res, n_rows
@@ -1443,7 +1532,7 @@ def _solve_constrained(
             jacobian, tau_dyn, n_base, passive_index, cols, wrench_scale, element_index, laws, deflection_range,
             method, tol, max_iter, rank_tol, wrench_start, deflection_start, use_start, closure_gap, gap_work,
             wrench_out, joint_torque_out, spring_load_out, deflection_out, energy_out, fusion_in, prestress_sigma,
-            fusion_out, load_floor, rows_out[:n_rows], n_in,
+            fused_newton, fusion_out, load_floor, rows_out[:n_rows], n_in,
         )  # fmt: skip
         solves += 1
         if res[0] & _ROWS_DEPENDENT:  # the exact rows force this violation: leave it (flagged later)
@@ -1465,7 +1554,7 @@ def _solve_constrained(
                 jacobian, tau_dyn, n_base, passive_index, cols, wrench_scale, element_index, laws,
                 deflection_range, method, tol, max_iter, rank_tol, wrench_start, deflection_start, use_start,
                 closure_gap, gap_work, wrench_out, joint_torque_out, spring_load_out, deflection_out, energy_out,
-                fusion_in, prestress_sigma, fusion_out, load_floor, rows_out[:n_rows], n_in,
+                fusion_in, prestress_sigma, fused_newton, fusion_out, load_floor, rows_out[:n_rows], n_in,
             )  # fmt: skip
             solves += 1
             if not res[0] & _ROWS_DEPENDENT and not _violation(cand[j], wrench_out, wrench_scale) > viol_tol:
@@ -1753,6 +1842,7 @@ def solve_batch(
     rank_tol = float_params[FP_RANK_TOL]
     o_wrench, o_torque, o_load, o_deflection, o_energy, o_compat, o_equilibrium, o_wstd, o_lstd, o_chi2 = offsets
     prestress_sigma = float_params[FP_PRESTRESS_SIGMA]
+    fused_newton = int_params[IP_FUSED_NEWTON] != 0
     load_floor = float_params[FP_LOAD_FLOOR]
     max_force = float_params[FP_MAX_FORCE]
     has_measurements = measured_deflection.shape[0] > 0
@@ -1941,6 +2031,7 @@ def solve_batch(
                     row[o_energy : o_energy + m],
                     fusion_in,
                     prestress_sigma,
+                    fused_newton,
                     fusion_out,
                     load_floor,
                     rows_eq,

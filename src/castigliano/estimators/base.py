@@ -11,6 +11,7 @@ assembly); they differ in how they pick the split of the total contact wrench:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
@@ -22,7 +23,7 @@ from castigliano.dynamics import Dynamics, DynamicsTerms, check_state
 from castigliano.errors import InputError, ModelError, UnknownNameError
 from castigliano.estimators import _kernel as K
 from castigliano.kinematics import KinematicTree
-from castigliano.measurement import equivalent_into, has_losses, loss_table
+from castigliano.measurement import equivalent_into, equivalent_sample_into, has_losses, loss_table
 from castigliano.model import RobotModel
 from castigliano.results import Estimate, EstimateLabels
 
@@ -426,11 +427,20 @@ class Stream:
         k, dim, nv = e._k, e._dim, m.nv
         self._q = np.empty((1, m.nq))  # read by exact geometry
         self._measured = np.full((1 if e._code == K.METHOD_FUSED else 0, K.N_MEAS_ROWS, e._eidx.size), np.nan)
+        self._velocity_index = np.ascontiguousarray(e.model.n_base + e.model.element_indices, dtype=np.int64)
+        # step()'s short path for one float array of measurements (what _measurements() makes of it,
+        # without its general checks and array traffic, ~9 µs): the constant rows written once here
+        if self._measured.shape[0]:
+            self._measured[0, K.MEAS_VARIANCE] = 0.0  # without losses (with: written per step)
+            self._measured[0, K.MEAS_DYNAMICS_VARIANCE] = e._dynamics_variance
+            self._meas_shape = (e._eidx.size,)
+            self._meas_deflection = self._measured[0, K.MEAS_DEFLECTION]
+            self._meas_variance = self._measured[0, K.MEAS_VARIANCE]
+            self._meas_full_band = self._measured[0, K.MEAS_FULL_BAND] if e.fuse_loads else None
         self._dynamics_state = e._initial_dynamics_state()  # running statistics (F6, F7)
         self._base_scale1 = np.ones(1 if e._code == K.METHOD_FUSED else 0)  # (F7) near a contact change
         self._since_change = 1 << 30  # samples since the contact set last changed
         self._stepped = False  # a step has run since the stream began or was reset
-        self._velocity_index = e.model.n_base + e.model.element_indices  # q̇ of each element (friction)
         self._gap_state = np.full((2, k * dim), np.nan)
         self._tau = np.empty((1, nv))
         self._jac = np.empty((1, k * dim, nv))
@@ -524,6 +534,36 @@ class Stream:
             if measured_deflection is None:
                 self._measured[0, K.MEAS_DEFLECTION] = np.nan
                 self._measured[0, K.MEAS_FULL_BAND] = np.nan
+            elif (
+                measured_deflection_rate is None
+                and type(measured_deflection) is np.ndarray
+                and measured_deflection.shape == self._meas_shape
+                and measured_deflection.dtype == np.float64
+                and not any(map(math.isinf, measured_deflection.tolist()))  # NaN passes: not measured
+                and (
+                    not e._losses
+                    or (
+                        type(qd) is np.ndarray
+                        and qd.shape == self._v_shape
+                        and qd.dtype == np.float64
+                        and not any(map(math.isinf, qd.tolist()))
+                    )
+                )
+            ):  # the short path: the same rows as _measurements() below, to the bit
+                if e._losses:  # friction (q̇ of each element's joint) and viscous terms
+                    equivalent_sample_into(
+                        e._laws,
+                        e._losses_table,
+                        measured_deflection,
+                        qd,
+                        self._velocity_index,
+                        self._meas_deflection,
+                        self._meas_variance,
+                    )
+                else:
+                    self._meas_deflection[:] = measured_deflection
+                if self._meas_full_band is not None:
+                    self._meas_full_band[:] = self._meas_deflection
             else:
                 vel = np.asarray(qd, dtype=float)[self._velocity_index] if e._losses else None
                 self._measured[0] = e._measurements(measured_deflection, measured_deflection_rate, vel, None)[0]
