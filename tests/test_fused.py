@@ -162,3 +162,74 @@ def test_contact_and_measurement_inputs_are_checked(model, states):
     meas[1] = 1e300  # a finite but absurd encoder reading
     r = cg.FusedEstimator(model).estimate(Q[0], QD[0], QDD[0], measured_deflection=meas)
     assert r.status & cg.Status.MEASUREMENT_MISMATCH
+
+
+def _stream_run(est: cg.FusedEstimator, Q, QD, QDD, meas) -> dict[str, np.ndarray]:
+    stream = est.stream()
+    out: dict[str, list] = {"wrench": [], "wrench_std": [], "spring_load": [], "chi2": [], "iterations": []}
+    for i in range(len(Q)):
+        r = stream.step(Q[i], QD[i], QDD[i], measured_deflection=meas[i])
+        for k in out:
+            out[k].append(np.array(getattr(r, k), dtype=float))
+    return {k: np.array(v) for k, v in out.items()}
+
+
+@pytest.mark.parametrize("lossy", [False, True])
+def test_newton_reaches_the_gauss_newton_fixed_point_in_fewer_iterations(model, lossy):
+    """The fused solve steps on the exact Hessian (the laws' curvature included); the Gauss-Newton
+    it replaced (``IP_FUSED_NEWTON = 0``) converges linearly to the same MAP estimate."""
+    from castigliano.estimators import _kernel as K
+
+    m = cg.load_model("exo2d") if lossy else model  # the built-in model has bearing friction
+    _, Q, QD, QDD = (x[:60] for x in weight_shift(m, duration=4.0, rate=1000.0))
+    energy = cg.EnergyEstimator(m).estimate_batch(Q, QD, QDD)
+    offset = np.where(np.arange(len(m.elements)) % 2 == 0, 0.01, -0.004)  # pre-stress: a far MAP point
+    meas = np.where(sea_mask(m), energy.deflection + offset, np.nan)
+    newton = _stream_run(cg.FusedEstimator(m), Q, QD, QDD, meas)
+    gn_est = cg.FusedEstimator(m)
+    gn_est._int_params[K.IP_FUSED_NEWTON] = 0
+    gn = _stream_run(gn_est, Q, QD, QDD, meas)
+    for k in ("wrench", "wrench_std", "spring_load", "chi2"):
+        assert np.abs(newton[k] - gn[k]).max() <= SOLVER * np.abs(gn[k]).max(), k
+    assert newton["iterations"].mean() < gn["iterations"].mean()
+    assert newton["iterations"][1:].max() <= 3  # warm: a step and a round-off step
+    # and the batch over the same samples is the stream's, to the bit
+    batch = cg.FusedEstimator(m).estimate_batch(Q, QD, QDD, measured_deflection=meas)
+    assert np.array_equal(batch.wrench, newton["wrench"]) and np.array_equal(batch.iterations, newton["iterations"])
+
+
+def test_the_base_row_pseudo_inverse_comes_from_the_null_space_qr_to_the_bit():
+    """(F7) ``P``, the base-row columns of the known rows' pseudo-inverse, from the QR of step 1
+    equals the separate solves for each unit right-hand side (``_base_row_inverse``)."""
+    from castigliano.estimators import _kernel as K
+
+    rng = np.random.default_rng(3)
+    Ah = rng.normal(size=(4, 7))
+    b = rng.normal(size=4)
+    wp, wp_ref = np.empty(7), np.empty(7)
+    P, P_ref = np.empty((7, 3)), np.empty((7, 3))
+    ok, N = K._householder_nullspace_pinv(Ah, b, 1e-12, wp, P)
+    ok_ref, N_ref = K._householder_nullspace(Ah, b, 1e-12, wp_ref)
+    assert ok and ok_ref and K._base_row_inverse(Ah, 3, 1e-12, P_ref)
+    assert np.array_equal(P, P_ref) and np.array_equal(wp, wp_ref) and np.array_equal(N, N_ref)
+    assert np.abs(Ah @ P - np.eye(4)[:, :3]).max() <= 1e-12
+
+
+@pytest.mark.parametrize("lossy", [False, True])
+def test_the_streams_short_measurement_path_is_the_general_one(model, states, lossy):
+    """``Stream.step`` copies one float array of measurements in (with the losses' equivalent
+    deflection, ``equivalent_sample_into``); anything else takes ``_measurements``: the same rows."""
+    m = cg.load_model("exo2d") if lossy else model
+    Q, QD, QDD = states
+    meas = np.where(sea_mask(m), cg.EnergyEstimator(m).estimate_batch(Q, QD, QDD).deflection + 2e-3, np.nan)
+    fast, slow = cg.FusedEstimator(m).stream(), cg.FusedEstimator(m).stream()
+    for i in range(len(Q)):
+        a = fast.step(Q[i], QD[i], QDD[i], measured_deflection=meas[i])
+        b = slow.step(Q[i], QD[i], QDD[i], measured_deflection=list(meas[i]))  # a list: the general path
+        assert np.array_equal(fast._measured, slow._measured, equal_nan=True)
+        assert np.array_equal(a.wrench, b.wrench) and np.array_equal(a.spring_load, b.spring_load)
+    bad = meas[0].copy()
+    bad[0] = np.inf
+    with pytest.raises(cg.InputError) as exc:
+        fast.step(Q[0], QD[0], QDD[0], measured_deflection=bad)
+    assert exc.value.parameter == "measured_deflection"

@@ -510,11 +510,12 @@ def _normal_matrix(Jr, H):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, newton):  # pragma: no cover
+def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, newton, a):  # pragma: no cover
     """Minimize the fused cost (F4) ``|r(z)|^2`` over ``z`` from its current value (the energy
     solution, or the previous sample's) with step halving on the cost; ``cov (n_z, n_z)``: the
     posterior covariance ``(Jr^T Jr)^-1`` at the result (Laplace, F5). Returns (converged,
-    iterations, cost).
+    iterations, cost). Leaves in ``a (m,)`` the deflections of the last evaluation (at the result,
+    or a round-off step before it).
 
     ``newton``: the step solves the exact Hessian of the cost, ``Jr^T Jr + sum_q r_q grad^2 r_q``
     (quadratic convergence; the second-order term from the laws' curvature: with ``s_e = w_e r_e
@@ -530,7 +531,6 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     n_c = gap.shape[0]
     r = np.empty(m + n_z)
     Jr = np.empty((m + n_z, n_z))
-    a = np.empty(m)
     cinv = np.empty(m)
     curv = np.empty(m)
     H = np.empty((n_z, n_z))
@@ -1037,9 +1037,11 @@ def solve_sample(
                     weight[e] = 1.0 / np.sqrt(
                         _measurement_variance(laws, e, measured[e], variance_encoder[e], law_sigma[e])
                     )
-            fused_ok, it3, _ = _fused_newton(l0, Bx, x, laws, measured, weight, prestress_sigma, gap, cov, fused_newton)
+            fused_ok, it3, _ = _fused_newton(
+                l0, Bx, x, laws, measured, weight, prestress_sigma, gap, cov, fused_newton, a
+            )
             iters += it3
-            have_a = False
+            have_a = fused_newton  # a = a(x) (to a round-off step): the outputs polish it, no inverse
             for i in range(n_b):
                 base_correction[i] = x[n_z + i] * base_sigma[i]
         else:
