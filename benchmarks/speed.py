@@ -537,32 +537,40 @@ def main(argv: list[str] | None = None) -> int:
 
     td = per_call(dyn)
     tdn = per_call(dyn, check=False)
-    tst = None
-    if hasattr(cg.EnergyEstimator, "stream"):  # allocation-free stepper (returns the same Estimate each step)
-        stepper = cg.EnergyEstimator(model).stream()
-        for i in range(min(200, S)):
-            stepper.step(Q[-1 - i], QD[-1 - i], QDD[-1 - i])
-        stepper.reset()
-        tst = per_call(stepper.step)
     stepper_lin = cg.EnergyEstimator(model, geometry="linear").stream()
     for i in range(min(200, S)):
         stepper_lin.step(Q[-1 - i], QD[-1 - i], QDD[-1 - i])
     stepper_lin.reset()
     tsl = per_call(stepper_lin.step)
+    # the energy (exact geometry) and fused steps interleaved, sample by sample: their ratio (issue 7)
+    # is then measured under the same load of a shared machine
+    stepper = cg.EnergyEstimator(model).stream()  # allocation-free stepper (returns the same Estimate each step)
     fused = cg.FusedEstimator(model)  # measured deflections: the exact estimate's own, 1 mrad off
     meas = exact.estimate_batch(Q[:n_s], QD[:n_s], QDD[:n_s]).deflection + 1e-3
     meas[:, [not e.encoder for e in model.elements]] = np.nan
     stepper_f = fused.stream()
     for i in range(min(200, n_s)):
+        stepper.step(Q[-1 - i], QD[-1 - i], QDD[-1 - i])
         stepper_f.step(Q[-1 - i], QD[-1 - i], QDD[-1 - i], measured_deflection=meas[i])
+    stepper.reset()
     stepper_f.reset()
+    tst = np.empty(n_s)
     tsf = np.empty(n_s)
+    iters_f = np.empty(n_s, dtype=int)
+    geom_e = np.empty(n_s, dtype=int)
+    geom_f = np.empty(n_s, dtype=int)
     for i in range(n_s):
         q, qd, qdd, mi = Q[i], QD[i], QDD[i], meas[i]
         t0 = clock()
-        stepper_f.step(q, qd, qdd, measured_deflection=mi)
+        stepper.step(q, qd, qdd)
+        tst[i] = clock() - t0
+        t0 = clock()
+        ef = stepper_f.step(q, qd, qdd, measured_deflection=mi)
         tsf[i] = clock() - t0
-    step_exact = float(np.median(tst)) * US if tst is not None else float("nan")
+        iters_f[i] = int(ef.iterations)
+        geom_e[i] = stepper.geometry_iterations
+        geom_f[i] = stepper_f.geometry_iterations
+    step_exact = float(np.median(tst)) * US
     step_linear = float(np.median(tsl)) * US
     step_fused = float(np.median(tsf)) * US
     stream_med, stream_p99 = float(np.median(ts)) * US, float(np.percentile(ts, 99)) * US
@@ -578,7 +586,7 @@ def main(argv: list[str] | None = None) -> int:
     table(
         [
             stats("EnergyEstimator.estimate (incl. dynamics)", ts),
-            *([stats("EnergyEstimator().stream().step (exact, no copy)", tst)] if tst is not None else []),
+            stats("EnergyEstimator().stream().step (exact, no copy)", tst),
             stats("EnergyEstimator(geometry='linear').stream().step", tsl),
             stats("FusedEstimator().stream().step (6 SEAs measured)", tsf),
             stats("Dynamics.__call__ alone (checks included)", td),
@@ -590,6 +598,11 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"   Newton iterations per call: mean {iters.mean():.2f}, max {int(iters.max())}; streaming vs batch "
         f"wrenches on the same samples: max relative difference {np.abs(ws - w_ref).max() / np.abs(w_ref).max():.1e}"
+    )
+    print(
+        f"   fused step: Newton iterations of its last solve mean {iters_f.mean():.2f}, max {int(iters_f.max())}; "
+        f"closure iterations per step mean {geom_f.mean():.2f} (energy step {geom_e.mean():.2f}); fused / energy "
+        f"step, median of the per-sample ratios (interleaved) {float(np.median(tsf / tst)):.2f}x"
     )
 
     # -- 5. NLP solver ----------------------------------------------------------------------------
