@@ -523,8 +523,8 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     Gauss-Newton matrix ``Jr^T Jr`` where that Hessian is not positive definite (far from the
     minimum). It stops when a step is below ``FUSED_STEP_TOL`` relative to ``|z| + 1``, taking that
     step without evaluating the residuals again (quadratic convergence: what it moves is round-off);
-    warm-started at 1 kHz that is 2 Newton solves and 2 residual evaluations per sample, and 1 of
-    each in the closure iterations after the first. Without ``newton``: Gauss-Newton throughout,
+    warm-started at 1 kHz that is 2 Newton solves and 2 residual evaluations per solve (the closure
+    iterations after a sample's first move the gap by more than the tolerance). Without ``newton``: Gauss-Newton throughout,
     stopping after a step below the tolerance (linear convergence, at a rate set by the residuals
     times the curvature: ~5 iterations at 1 kHz; the earlier solver, kept as the tests' reference)."""
     m, n_z = B.shape
@@ -688,7 +688,8 @@ def _any_finite(x):  # pragma: no cover - compiled
 def _base_row_inverse(Ah, n_base, rank_tol, P):  # pragma: no cover - compiled
     """``P (p, n_base)``: the minimum-norm wrench change (scaled) that moves base row ``i`` of the
     known rows ``Ah w = b`` by one unit and the other known rows not at all (the columns of
-    ``Ah^+`` of the base rows). False when the known rows are rank deficient."""
+    ``Ah^+`` of the base rows). False when the known rows are rank deficient. The solve takes
+    them from its own QR (:func:`_householder_nullspace_pinv`); this is the tests' reference."""
     n_r, p = Ah.shape
     e_i = np.zeros(n_r)
     col = np.empty(p)
@@ -992,7 +993,7 @@ def solve_sample(
     if method == METHOD_FUSED:
         measured, variance_encoder, law_sigma, _, _, _, _, base_sigma, base_correction = fusion_in
         # the previous solve's base corrections (the last sample, or this sample's last closure
-        # iteration): with the warm start they start this Gauss-Newton, as its wrench does
+        # iteration): with the warm start they start this Newton, as its wrench does
         warm_d = use_start
         for i in range(base_correction.shape[0]):
             if not np.isfinite(base_correction[i]):

@@ -695,7 +695,7 @@ class EnergyEstimator(Estimator):
 class FusedEstimator(EnergyEstimator):
     """The energy method fused with measured SEA deflections (motor encoders), with uncertainty.
 
-    Per sample, from the energy solution ``z_E`` (exact geometry by default), Gauss–Newton on the
+    Per sample, from the energy solution ``z_E`` (exact geometry by default), Newton on the
     split coordinates ``z`` minimizes (docs/design.md §5)
 
         sum_{e measured} (a_e(z) - a_meas,e)^2 / sigma_e^2  +  |B^T a(z) - N^T S c|^2 / sigma_c^2     (F4)
