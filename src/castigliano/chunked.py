@@ -280,6 +280,8 @@ def estimate_file_chunked(
                 df = rd.read(w.start, w.stop)
                 info = _window_info(df, model, opts, w, rate, dt, segments, irregular)
                 yield w, df, info, windows[i + 1] if i + 1 < len(windows) else None
+                del df, info  # one window in memory at a time
+                _release_memory()
 
         # -- the deflection fixed point (O4), one sweep per pass ----------------------------------
         first = next(sweep(), None)
@@ -333,6 +335,8 @@ def estimate_file_chunked(
                         dot_pp += float(np.vdot(prev, prev))
                     tick(w.keep_stop - w.keep_start)
                     _add_notes(window_notes, sig.notes, w)
+                    del df, info, sig, qu, step, moved
+                    est = new = q_new = None
                 moved_all = np.concatenate([m[:, 0] for _, m in moved_f.blocks()])
                 inner_all = np.isfinite(moved_all)
                 sel = moved_all[inner_all] if inner_all.any() else np.nan_to_num(moved_all)
@@ -379,6 +383,7 @@ def estimate_file_chunked(
                 n_bad += int((~estimable_rows(sig)[kept]).sum())
                 _add_notes(window_notes, sig.notes + more, w)
                 tick(len(meths) * (w.keep_stop - w.keep_start))
+                del df, info, sig, table, part
         if modes_state is not None:
             bad_rows, first_bad = modes_state.finish(rate, staged, output, meths, rows_ok, summary_counts)
             if bad_rows:
@@ -398,6 +403,20 @@ def estimate_file_chunked(
         summary = _summary(S, meths, rows_ok, summary_counts, notes)
         return FileResult(log=str(log), output=str(output), rows=S, methods=meths, rows_ok=rows_ok, summary=summary,
                           notes=tuple(notes))  # fmt: skip
+
+
+def _release_memory() -> None:
+    """Give the freed memory of a window back to the system (pyarrow's pool, glibc's heap), so that
+    the peak resident size is one window's."""
+    import ctypes
+
+    import pyarrow as pa
+
+    pa.default_memory_pool().release_unused()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
 
 
 def _count(part: Any, meths: Sequence[str], rows_ok: dict[str, int], counts: dict[str, Any]) -> None:
@@ -522,7 +541,8 @@ class _ModesState:
         names = self.model.contact_names
         with TableWriter(output) as out:
             row = 0
-            for batch in pq.ParquetFile(staged).iter_batches(batch_size=1 << 16, use_threads=False):
+            staged_file = pq.ParquetFile(staged, pre_buffer=False, buffer_size=1 << 20)
+            for batch in staged_file.iter_batches(batch_size=1 << 14, use_threads=False):
                 part = batch.to_pandas()
                 n = len(part)
                 post = P.read(row, row + n)
@@ -545,6 +565,8 @@ class _ModesState:
                 _count(part, meths, rows_ok, counts)
                 out.write(part)
                 row += n
+                del part, post, pm, kin_p, flags, bad, cp
+                _release_memory()
         return flagged, first_bad
 
 
