@@ -340,3 +340,29 @@ def test_the_smoother_in_blocks_equals_the_whole_log():
         beta[a:b] = _backward_block(L[a:b], T, L[nxt], beta[nxt] if b < S else np.ones(M), b == S)
     assert np.array_equal(alpha, filt)
     assert np.array_equal(posterior(alpha, beta), post)
+
+
+def test_the_compiled_gaussian_evidence_equals_the_dense_formula():
+    """``_gaussian_evidence`` (one compiled Cholesky per sample) against numpy's batched Cholesky and
+    solves of ``C = R + H P Hᵀ``; a covariance that is not positive definite gives ``−inf``."""
+    from castigliano.modes import _gaussian_evidence
+
+    rng = np.random.default_rng(4)
+    S, n, c = 200, 9, 6
+    A = rng.normal(size=(S, n, n))
+    R = np.einsum("sij,skj->sik", A, A) + np.eye(n)
+    H, y, pv = rng.normal(size=(S, n, c)), rng.normal(size=(S, n)), rng.random(c) + 0.1
+    C = R + np.einsum("sik,k,sjk->sij", H, pv, H)
+    L = np.linalg.cholesky(C)
+    z = np.linalg.solve(L, y[:, :, None])[:, :, 0]
+    G = np.linalg.solve(L, H)
+    ev_ref = -0.5 * (
+        (z**2).sum(axis=1) + 2 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1) + n * math.log(2 * math.pi)
+    )
+    ev, mean, var = _gaussian_evidence(y, R, H, pv)
+    assert rel_err(ev, ev_ref) < EXACT
+    assert rel_err(mean, pv * np.einsum("sik,si->sk", G, z)) < EXACT
+    assert rel_err(var, np.maximum(pv - pv**2 * (G**2).sum(axis=1), 0.0)) < EXACT
+    R[0] = -np.eye(n)
+    H[0] = 0.0
+    assert _gaussian_evidence(y, R, H, pv)[0][0] == -np.inf

@@ -274,11 +274,15 @@ def estimate_file_chunked(
             if progress is not None:
                 progress(min(work[0], total), total)
 
+        infos: dict[int, Any] = {}  # each window's validation, made in the first sweep (it does not change)
+
         def sweep() -> Iterator[tuple[Window, Any, Any, Window | None]]:
             rd = LogWindows(source, units=units, gravity=model.gravity)
             for i, w in enumerate(windows):
                 df = rd.read(w.start, w.stop)
-                info = _window_info(df, model, opts, w, rate, dt, segments, irregular)
+                if i not in infos:
+                    infos[i] = _window_info(df, model, opts, w, rate, dt, segments, irregular)
+                info = infos[i]
                 yield w, df, info, windows[i + 1] if i + 1 < len(windows) else None
                 del df, info  # one window in memory at a time
                 _release_memory()

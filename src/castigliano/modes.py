@@ -207,8 +207,9 @@ def _mass_matrices(model: RobotModel, Q: FloatArray) -> FloatArray:
     S, nv = Q.shape[0], model.nv
     out = np.empty((S, nv, nv))
     for i in range(S):
-        Mi = pin.crba(model.pin, data, Q[i])
-        out[i] = np.triu(Mi) + np.triu(Mi, 1).T
+        out[i] = pin.crba(model.pin, data, Q[i])  # the upper triangle
+    lo_r, lo_c = np.tril_indices(nv, -1)
+    out[:, lo_r, lo_c] = out[:, lo_c, lo_r]  # symmetrized (the lower triangle from the upper)
     return out
 
 
@@ -354,18 +355,76 @@ def _gaussian_evidence(
     y: FloatArray, R: FloatArray, Hm: FloatArray, pv: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """``log N(y; 0, Hm diag(pv) Hmᵀ + R)`` per sample and the Gaussian posterior mean and variance
-    of each unknown, ``pv ⊙ Hmᵀ C⁻¹ y`` and ``pv − pv² diag(Hmᵀ C⁻¹ Hm)``; ``pv`` ``(c,)`` or ``(S, c)``."""
-    n_y = y.shape[1]
-    pv = np.broadcast_to(pv, (y.shape[0], Hm.shape[2]))
-    C = R + np.einsum("sik,sk,sjk->sij", Hm, pv, Hm)
-    L = np.linalg.cholesky(C)
-    z = np.linalg.solve(L, y[:, :, None])[:, :, 0]
-    G = np.linalg.solve(L, Hm)  # L⁻¹ Hm
-    logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
-    ev = -0.5 * ((z**2).sum(axis=1) + logdet + n_y * _LOG_2PI)
-    mean = pv * np.einsum("sik,si->sk", G, z)
-    var = pv - pv**2 * (G**2).sum(axis=1)
-    return ev, mean, np.maximum(var, 0.0)
+    of each unknown, ``pv ⊙ Hmᵀ C⁻¹ y`` and ``pv − pv² diag(Hmᵀ C⁻¹ Hm)``; ``pv`` ``(c,)`` or ``(S, c)``.
+    One compiled Cholesky per sample (:func:`_evidence_rows`)."""
+    S = y.shape[0]
+    pv = np.ascontiguousarray(np.broadcast_to(pv, (S, Hm.shape[2])), dtype=float)
+    ev, mean, var = np.empty(S), np.empty((S, Hm.shape[2])), np.empty((S, Hm.shape[2]))
+    _evidence_rows(np.ascontiguousarray(y), np.ascontiguousarray(R), np.ascontiguousarray(Hm), pv, ev, mean, var)
+    return ev, mean, var
+
+
+@njit(cache=True)
+def _evidence_rows(y, R, Hm, pv, ev, mean, var):  # pragma: no cover - numba
+    """Per sample ``s``: ``C = R + Hm diag(pv) Hmᵀ = L Lᵀ``, ``z = L⁻¹ y``, ``G = L⁻¹ Hm``;
+    ``ev = −(|z|² + log det C + n log 2π) / 2``, ``mean = pv ⊙ Gᵀ z``, ``var = max(pv − pv² Σ G², 0)``.
+    A ``C`` that is not positive definite gives ``ev = −inf`` (the mode cannot explain the row)."""
+    S, n, c = Hm.shape
+    C = np.empty((n, n))
+    z = np.empty(n)
+    G = np.empty((n, c))
+    for s in range(S):
+        for i in range(n):
+            for j in range(i + 1):
+                acc = R[s, i, j]
+                for k in range(c):
+                    acc += Hm[s, i, k] * pv[s, k] * Hm[s, j, k]
+                C[i, j] = acc
+        ok = True
+        logdet = 0.0
+        for j in range(n):  # Cholesky, lower triangle in place
+            d = C[j, j]
+            for k in range(j):
+                d -= C[j, k] * C[j, k]
+            if not (d > 0.0):
+                ok = False
+                break
+            d = math.sqrt(d)
+            C[j, j] = d
+            logdet += 2.0 * math.log(d)
+            for i in range(j + 1, n):
+                acc = C[i, j]
+                for k in range(j):
+                    acc -= C[i, k] * C[j, k]
+                C[i, j] = acc / d
+        if not ok:
+            ev[s] = -np.inf
+            for k in range(c):
+                mean[s, k] = 0.0
+                var[s, k] = pv[s, k]
+            continue
+        zz = 0.0
+        for i in range(n):  # forward substitution of y and of the columns of Hm
+            acc = y[s, i]
+            for k in range(i):
+                acc -= C[i, k] * z[k]
+            z[i] = acc / C[i, i]
+            zz += z[i] * z[i]
+            for col in range(c):
+                acc = Hm[s, i, col]
+                for k in range(i):
+                    acc -= C[i, k] * G[k, col]
+                G[i, col] = acc / C[i, i]
+        ev[s] = -0.5 * (zz + logdet + n * _LOG_2PI)
+        for col in range(c):
+            gz = 0.0
+            gg = 0.0
+            for i in range(n):
+                gz += G[i, col] * z[i]
+                gg += G[i, col] * G[i, col]
+            mean[s, col] = pv[s, col] * gz
+            v = pv[s, col] - pv[s, col] ** 2 * gg
+            var[s, col] = v if v > 0.0 else 0.0
 
 
 #: passes of (E1'): the normal forces' posterior under the previous pass's priors sets the cone's scale
