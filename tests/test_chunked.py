@@ -133,3 +133,25 @@ def test_chunked_reads_csv_and_names_bad_rows(model, long_log, tmp_path):
     with pytest.raises(LogError) as exc:
         estimate_file_chunked(tmp_path / "bad.parquet", tmp_path / "x.parquet", model, "energy", block_rows=400)
     assert exc.value.row == 900 and exc.value.column == "time"
+
+
+def test_the_cli_estimates_in_blocks_when_asked(model, long_log, tmp_path):
+    """``castigliano estimate --chunked`` on a log far below the automatic threshold: the one-shot
+    table, and the summary says how it was cut."""
+    from typer.testing import CliRunner
+
+    from castigliano.cli import app
+
+    path, _ = long_log
+    runner = CliRunner()
+    r1 = runner.invoke(
+        app, ["estimate", str(path), "-o", str(tmp_path / "a.parquet"), "--method", "pinv", "--one-shot"]
+    )
+    r2 = runner.invoke(app, ["estimate", str(path), "-o", str(tmp_path / "b.parquet"), "--method", "pinv", "--chunked"])
+    assert r1.exit_code == 0 and r2.exit_code == 0, r2.output
+    assert "chunked:" in r2.output and "chunked:" not in r1.output
+    a, b = pd.read_parquet(tmp_path / "a.parquet"), pd.read_parquet(tmp_path / "b.parquet")
+    assert list(a.columns) == list(b.columns)
+    x, y = b["pinv.left.Fz"].to_numpy(), a["pinv.left.Fz"].to_numpy()
+    fin = np.isfinite(y)
+    assert np.array_equal(fin, np.isfinite(x)) and rel_err(x[fin], y[fin]) < SOLVER

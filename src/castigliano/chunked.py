@@ -41,7 +41,7 @@ from castigliano.model import RobotModel
 from castigliano.signals import OdometryCarry, SignalOptions, Signals
 
 #: a block is this long by default [s]
-DEFAULT_BLOCK_S = 60.0
+DEFAULT_BLOCK_S = 30.0
 #: a zero-lag filter's edge transient decays below this fraction within the halo
 TRANSIENT_DECAY = 1e-13
 #: logs with more rows than this go through the chunked pipeline by default (estimate_file)
@@ -204,6 +204,7 @@ def estimate_file_chunked(
     halo: int | None = None,
     tol: float = 1e-6,
     max_passes: int = 5,
+    check_cutoff: bool = False,
 ) -> Any:
     """:func:`castigliano.pipeline.estimate_file` in windows (see the module's docstring): the same
     table, written block by block, with memory bounded by one window. ``block_rows``/``halo``:
@@ -261,6 +262,12 @@ def estimate_file_chunked(
         segments = segments_of(t, dt) if dt > 0 else ((0, S),)
         irregular = bool(np.any((np.abs(np.diff(t) - dt) > 0.1 * dt) & (np.diff(t) <= 10 * dt)))
         del t
+        if check_cutoff and opts.cutoff_hz is not None and dt > 0 and opts.cutoff_hz >= 0.5 / dt:
+            raise InputError(
+                f"--cutoff {opts.cutoff_hz:g} Hz is not below the log's Nyquist frequency {0.5 / dt:g} Hz "
+                "(it would turn the low-pass off)",
+                parameter="cutoff",
+            )
         block = block_rows or max(1, round(DEFAULT_BLOCK_S * rate))
         h = halo if halo is not None else halo_rows(rate, opts)
         windows = plan_windows(S, block, h)

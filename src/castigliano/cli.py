@@ -148,6 +148,12 @@ def estimate(
     fmt: str | None = typer.Option(
         None, "--format", help="several logs: output format parquet | csv | csv.gz (default: each input's)"
     ),
+    chunked: bool | None = typer.Option(
+        None,
+        "--chunked/--one-shot",
+        help="process the log in 30 s blocks with bounded memory (default: for logs over 400 000 rows or "
+        "CSV files over 300 MB; docs/long-logs.md) or all at once",
+    ),
 ) -> None:
     """Estimate contact wrenches and spring loads for every row of a log, or of many logs.
 
@@ -203,6 +209,7 @@ def estimate(
             progress=lambda done, total: update(100.0 * done / max(total, 1.0)),
             overwrite_input=force,
             check_cutoff=cutoff is not None,
+            chunk=chunked,
         )
     typer.echo(res.summary)
     typer.echo(f"wrote {res.rows} rows to {res.output}")
