@@ -45,7 +45,7 @@ DEFAULT_BLOCK_S = 30.0
 #: a zero-lag filter's edge transient decays below this fraction within the halo
 TRANSIENT_DECAY = 1e-13
 #: logs with more rows than this go through the chunked pipeline by default (estimate_file)
-CHUNKED_ABOVE_ROWS = 400_000
+CHUNKED_ABOVE_ROWS = 60_000
 
 
 @dataclass(frozen=True)

@@ -151,8 +151,8 @@ def estimate(
     chunked: bool | None = typer.Option(
         None,
         "--chunked/--one-shot",
-        help="process the log in 30 s blocks with bounded memory (default: for logs over 400 000 rows or "
-        "CSV files over 300 MB; docs/long-logs.md) or all at once",
+        help="process the log in 30 s blocks with bounded memory (default: for logs over 60 000 rows or "
+        "CSV files over 100 MB; docs/long-logs.md) or all at once",
     ),
 ) -> None:
     """Estimate contact wrenches and spring loads for every row of a log, or of many logs.

@@ -495,8 +495,8 @@ def estimate_file(
     )
 
 
-#: CSV logs larger than this go through the chunked pipeline by default (about 400 000 rows of a bench log)
-CHUNKED_ABOVE_CSV_BYTES = 300_000_000
+#: CSV logs larger than this go through the chunked pipeline by default (about 50 000 rows of a bench log)
+CHUNKED_ABOVE_CSV_BYTES = 100_000_000
 
 
 def _long_log(path: Any) -> bool:
