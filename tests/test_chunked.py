@@ -25,6 +25,9 @@ RATE = 100.0
 def long_log(model, tmp_path_factory):  # type: ignore[no-untyped-def]
     df, (t, base, J, C, _) = walk_log(model, rate=RATE)
     df["contact.left"], df["contact.right"] = C[:, 0].astype(float), C[:, 1].astype(float)
+    for k, j in enumerate(model.element_names):  # motor encoders: some deflection of each SEA
+        if f"q.{j}" in df.columns:
+            df[f"motor.{j}"] = df[f"q.{j}"] + 0.01 * np.sin(2 * np.pi * (0.5 + 0.1 * k) * t)
     parts = [df if k % 2 == 0 else df.iloc[::-1] for k in range(16)]  # 32 s, continuous (mirrored)
     big = pd.concat([p.iloc[1:] if k else p for k, p in enumerate(parts)], ignore_index=True)
     big["time"] = np.arange(len(big)) / RATE
@@ -90,15 +93,19 @@ def test_a_window_with_the_carried_odometry_has_the_whole_logs_signals(model, lo
 @pytest.mark.parametrize("contacts", ["trust", "check"])
 def test_chunked_estimates_equal_the_one_shot(model, long_log, tmp_path, contacts):
     """Blocks of 347 rows (and cuts on a handover, after a NaN gap, at the hole): the same table as
-    the one-shot pipeline, the deflection fixed point included. Floats agree to the solver's
+    the one-shot pipeline, the deflection fixed point and the fused estimator (its running
+    statistics) included. Floats agree to the solver's
     tolerance: the energy solve is warm-started from the previous row, and its converged answer
     depends on that start at ~1e-9 (the one-shot pipeline started one row later differs as much)."""
     path, big = long_log
-    one = estimate_file(path, tmp_path / "one.parquet", model, "energy,pinv", contacts=contacts, chunk=False)
+    meths = "energy,pinv,fused"
+    fo = {"dynamics_window": 20.0}  # the fused memory in samples (the halo covers 30 of them): a short test log
+    one = estimate_file(path, tmp_path / "one.parquet", model, meths, contacts=contacts, chunk=False,
+                        estimator_options=fo)  # fmt: skip
     a = pd.read_parquet(one.output)
     for block in (347, 1500):
-        res = estimate_file_chunked(path, tmp_path / f"chk{block}.parquet", model, "energy,pinv", contacts=contacts,
-                                    block_rows=block)  # fmt: skip
+        res = estimate_file_chunked(path, tmp_path / f"chk{block}.parquet", model, meths, contacts=contacts,
+                                    block_rows=block, estimator_options=fo)  # fmt: skip
         b = pd.read_parquet(res.output)
         assert list(b.columns) == list(a.columns) and len(b) == len(a)
         for c in a.columns:

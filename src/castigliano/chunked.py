@@ -69,13 +69,14 @@ def plan_windows(n_rows: int, block: int, halo: int) -> list[Window]:
     return out
 
 
-def halo_rows(rate: float, options: SignalOptions, mode_options: Any = None) -> int:
+def halo_rows(rate: float, options: SignalOptions, mode_options: Any = None, memory_samples: float = 0.0) -> int:
     """Rows on each side of a block so that the result of its rows does not depend on the cut:
     the slowest zero-lag Butterworth in use (the low-pass at ``cutoff_hz``, the pitch fusion at
     ``pitch_crossover_hz``, the contact modes' deflection filter), whose edge transient decays as
     ``exp(-2 pi f_c sin(pi / 2n) t)`` (order ``n``), falls below :data:`TRANSIENT_DECAY`, plus the
-    longest finite window (Savitzky-Golay, spike detector) and one second for the estimators'
-    running statistics."""
+    longest finite window (Savitzky-Golay, spike detector) and one second; ``memory_samples``: an
+    estimator's exponential memory in samples (the fused estimator's ``dynamics_window``), which
+    must decay below :data:`TRANSIENT_DECAY` too."""
     from castigliano.io import SPIKE_HALF_WINDOW
     from castigliano.modes import ModeOptions
     from castigliano.signals import effective_cutoff
@@ -87,7 +88,8 @@ def halo_rows(rate: float, options: SignalOptions, mode_options: Any = None) -> 
     decay_s = max((math.log(1.0 / TRANSIENT_DECAY) / (2 * math.pi * f * math.sin(math.pi / (2 * n))) for f in cutoffs),
                   default=0.0)  # fmt: skip
     finite_s = 2 * options.sg_window_s + 1.0
-    return math.ceil((decay_s + finite_s) * rate) + 2 * SPIKE_HALF_WINDOW
+    memory = math.ceil(memory_samples * math.log(1.0 / TRANSIENT_DECAY)) if memory_samples > 0 else 0
+    return max(math.ceil((decay_s + finite_s) * rate) + 2 * SPIKE_HALF_WINDOW, memory)
 
 
 class _RowState:
@@ -269,7 +271,10 @@ def estimate_file_chunked(
                 parameter="cutoff",
             )
         block = block_rows or max(1, round(DEFAULT_BLOCK_S * rate))
-        h = halo if halo is not None else halo_rows(rate, opts)
+        memory = 0.0
+        if "fused" in meths:  # its innovation statistics: an exponential memory of dynamics_window samples
+            memory = float((estimator_options or {}).get("dynamics_window", 200.0))
+        h = halo if halo is not None else halo_rows(rate, opts, memory_samples=memory)
         windows = plan_windows(S, block, h)
         started = time.perf_counter()
         work = [0.0]
