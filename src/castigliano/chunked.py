@@ -41,7 +41,7 @@ from castigliano.model import RobotModel
 from castigliano.signals import OdometryCarry, SignalOptions, Signals
 
 #: a block is this long by default [s]
-DEFAULT_BLOCK_S = 30.0
+DEFAULT_BLOCK_S = 20.0
 #: a zero-lag filter's edge transient decays below this fraction within the halo
 TRANSIENT_DECAY = 1e-13
 #: logs with more rows than this go through the chunked pipeline by default (estimate_file)
@@ -252,18 +252,19 @@ def estimate_file_chunked(
         S = reader.n_rows
         if S < 2:
             raise LogError("a log needs at least 2 rows to define a sample rate", path=str(log))
-        t = reader.column("time")
-        bad = np.flatnonzero(~np.isfinite(t[1:]) | ~np.isfinite(t[:-1]) | (np.diff(t) <= 0))
+        t = reader.column("time")  # 8 bytes per row: the one whole-log array (the rate, the holes in time)
+        step = np.diff(t)
+        bad = np.flatnonzero(~np.isfinite(t[1:]) | ~np.isfinite(t[:-1]) | (step <= 0))
         if bad.size:  # the validation of that row's window says what is wrong there
             r = int(bad[0])
             w = Window(max(0, r - 2), max(0, r - 2), min(S, r + 3), min(S, r + 3))
             _window_info(reader.read(w.start, w.stop), model, opts, w, 1.0, 1.0, ((0, S),), False)
         del reader
-        dt = float(np.median(np.diff(t)))
+        dt = float(np.median(step))
         rate = 1.0 / dt if dt > 0 else float("nan")
         segments = segments_of(t, dt) if dt > 0 else ((0, S),)
-        irregular = bool(np.any((np.abs(np.diff(t) - dt) > 0.1 * dt) & (np.diff(t) <= 10 * dt)))
-        del t
+        irregular = bool(np.any((np.abs(step - dt) > 0.1 * dt) & (step <= 10 * dt)))
+        del t, step
         if check_cutoff and opts.cutoff_hz is not None and dt > 0 and opts.cutoff_hz >= 0.5 / dt:
             raise InputError(
                 f"--cutoff {opts.cutoff_hz:g} Hz is not below the log's Nyquist frequency {0.5 / dt:g} Hz "

@@ -151,7 +151,7 @@ def estimate(
     chunked: bool | None = typer.Option(
         None,
         "--chunked/--one-shot",
-        help="process the log in 30 s blocks with bounded memory (default: for logs over 60 000 rows or "
+        help="process the log in 20 s blocks with bounded memory (default: for logs over 60 000 rows or "
         "CSV files over 100 MB; docs/long-logs.md) or all at once",
     ),
 ) -> None:
