@@ -213,7 +213,7 @@ def estimate_file_chunked(
     default :data:`DEFAULT_BLOCK_S` of rows and :func:`halo_rows`. Returns a
     :class:`~castigliano.pipeline.FileResult`."""
     from castigliano.estimators import make_estimator
-    from castigliano.io import LogWindows, TableWriter, csv_to_parquet, segments_of
+    from castigliano.io import _IRREGULAR, SEGMENT_GAP_STEPS, LogWindows, TableWriter, csv_to_parquet, segments_of
     from castigliano.odometry import (
         CHANGE_PERCENTILE,
         OdometryReport,
@@ -263,7 +263,7 @@ def estimate_file_chunked(
         dt = float(np.median(step))
         rate = 1.0 / dt if dt > 0 else float("nan")
         segments = segments_of(t, dt) if dt > 0 else ((0, S),)
-        irregular = bool(np.any((np.abs(step - dt) > 0.1 * dt) & (step <= 10 * dt)))
+        irregular = bool(np.any((np.abs(step - dt) > _IRREGULAR * dt) & (step <= SEGMENT_GAP_STEPS * dt)))
         del t, step
         if check_cutoff and opts.cutoff_hz is not None and dt > 0 and opts.cutoff_hz >= 0.5 / dt:
             raise InputError(
