@@ -162,3 +162,15 @@ def test_the_cli_estimates_in_blocks_when_asked(model, long_log, tmp_path):
     x, y = b["pinv.left.Fz"].to_numpy(), a["pinv.left.Fz"].to_numpy()
     fin = np.isfinite(y)
     assert np.array_equal(fin, np.isfinite(x)) and rel_err(x[fin], y[fin]) < SOLVER
+
+
+def test_check_without_flags_is_refused_in_blocks(model, long_log, tmp_path):
+    """Without contact flags ``check`` runs as ``detect`` (one shot): the chunked path says so."""
+    from castigliano.errors import InputError
+
+    _, big = long_log
+    bare = big.drop(columns=["contact.left", "contact.right"]).iloc[:900]
+    bare.to_parquet(tmp_path / "bare.parquet", index=False)
+    with pytest.raises(InputError) as exc:
+        estimate_file_chunked(tmp_path / "bare.parquet", tmp_path / "x.parquet", model, "pinv", block_rows=300)
+    assert exc.value.parameter == "contacts" and "detect" in str(exc.value)

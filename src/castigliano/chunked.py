@@ -58,6 +58,11 @@ class Window:
     stop: int
 
 
+def has_contact_flags(model: RobotModel, columns: Sequence[str]) -> bool:
+    """Whether a log with these columns has every contact flag of the model (``contact.<c>``)."""
+    return all(f"contact.{c}" in columns for c in model.contact_names)
+
+
 def plan_windows(n_rows: int, block: int, halo: int) -> list[Window]:
     """Blocks of ``block`` rows with ``halo`` rows on each side (clipped to the log)."""
     if block < 1 or halo < 0:
@@ -250,6 +255,12 @@ def estimate_file_chunked(
             notes += csv_to_parquet(log, source)
         reader = LogWindows(source, units=units, gravity=model.gravity)
         S = reader.n_rows
+        if contacts == "check" and not has_contact_flags(model, reader.columns):
+            raise InputError(
+                "the log has no contact flags: the check policy runs as detect, which the chunked pipeline "
+                "does not do (estimate it in one shot, or with contacts='trust': flags from the kinematics)",
+                parameter="contacts",
+            )
         if S < 2:
             raise LogError("a log needs at least 2 rows to define a sample rate", path=str(log))
         t = reader.column("time")  # 8 bytes per row: the one whole-log array (the rate, the holes in time)

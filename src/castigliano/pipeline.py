@@ -434,7 +434,7 @@ def estimate_file(
         raise LogError("the output is the input log: it would be overwritten (pass --force to allow)", path=str(output))
     meths = parse_methods(methods)
     if chunk is None:
-        chunk = contacts != "detect" and _long_log(log)
+        chunk = contacts != "detect" and _long_log(log) and (contacts == "trust" or _has_flags(log, model))
     if chunk:
         from castigliano.chunked import estimate_file_chunked
 
@@ -510,6 +510,23 @@ def _long_log(path: Any) -> bool:
 
             return int(pq.ParquetFile(path).metadata.num_rows) > CHUNKED_ABOVE_ROWS
         return path.stat().st_size > CHUNKED_ABOVE_CSV_BYTES
+    except Exception:  # unreadable: the one-shot reader says why
+        return False
+
+
+def _has_flags(path: Any, model: RobotModel) -> bool:
+    """Whether the log file has the contact flags (without them ``check`` runs as ``detect``, one-shot)."""
+    from castigliano.chunked import has_contact_flags
+    from castigliano.io import _check_names, _csv_header
+
+    try:
+        if path.name.lower().endswith((".parquet", ".pq")):
+            import pyarrow.parquet as pq
+
+            names = pq.read_schema(path).names
+        else:
+            names = _csv_header(path, path.name.lower().endswith(".gz"))
+        return has_contact_flags(model, _check_names(names, str(path)))
     except Exception:  # unreadable: the one-shot reader says why
         return False
 
