@@ -253,16 +253,17 @@ def validate(
 
     Example: castigliano validate est.parquet --reference meas
     """
-    from castigliano.io import read_log
     from castigliano.modelfile import load_model
-    from castigliano.pipeline import scored_rows
-    from castigliano.validation import validate as _validate
+    from castigliano.validation import scored_block, validate_file
 
-    df = read_log(estimates)
     weight = load_model(model).weight if model else None
-    rows = None if all_rows else scored_rows(df)
-    v = _validate(
-        df, reference=reference, weight=weight, by_phase=by_phase, rows=rows, reference_cutoff_hz=reference_cutoff
+    v = validate_file(  # in row blocks: bounded memory whatever the table's length
+        estimates,
+        reference=reference,
+        weight=weight,
+        by_phase=by_phase,
+        rows=None if all_rows else scored_block,  # = pipeline.scored_rows, block by block
+        reference_cutoff_hz=reference_cutoff,
     )
     typer.echo(str(v))
     if output is not None:

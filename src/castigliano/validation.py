@@ -25,7 +25,7 @@ import pandas as pd
 
 from castigliano.errors import InputError, LogError
 
-__all__ = ["METRIC_COLUMNS", "Validation", "format_value", "validate"]
+__all__ = ["METRIC_COLUMNS", "Validation", "format_value", "validate", "validate_file"]
 
 #: the metric columns of :attr:`Validation.table`, in order (after ``phase``, ``method``, ``quantity``, ``unit``)
 METRIC_COLUMNS = (
@@ -188,7 +188,7 @@ class Validation:
 
 # ---- public entry point ------------------------------------------------------------------
 def validate(
-    estimates: pd.DataFrame | Mapping[str, Any],
+    estimates: pd.DataFrame | Mapping[str, Any] | str | Path,
     *,
     reference: str = "meas",
     methods: Sequence[str] | None = None,
@@ -225,39 +225,20 @@ def validate(
     NaN or the method's ``ok`` is false (or, without an ``ok`` column, when ``status`` has a
     failure flag); exclusions are counted in ``n_excluded``.
 
+    A path (Parquet, CSV) is read in row blocks by :func:`validate_file` (bounded memory, the same
+    table).
+
     Raises:
         LogError: no reference columns, no method columns, nothing in common, a mask or column
             of the wrong length, a non-numeric column.
     """
+    if isinstance(estimates, str | Path):
+        return validate_file(estimates, reference=reference, methods=methods, weight=weight, by_phase=by_phase,
+                             rows=rows, units=units, reference_cutoff_hz=reference_cutoff_hz)  # fmt: skip
     df = _as_frame(estimates)
     n_total = len(df)
     mask = _row_mask(rows, n_total)
-    prefix = f"{reference}."
-    ref_q = [c[len(prefix) :] for c in df.columns if isinstance(c, str) and c.startswith(prefix)]
-    ref_q = [q for q in ref_q if q not in _METHOD_META]
-    if not ref_q:
-        raise LogError(
-            f"no reference columns '{reference}.*' in the table (have: {_prefixes(df)})", column=f"{reference}.*"
-        )
-    if methods is None:
-        methods = _detect_methods(df, reference, ref_q)
-        if not methods:
-            raise LogError(
-                f"no method columns '<method>.<quantity>' matching the reference quantities (have: {_prefixes(df)})",
-                column="<method>.*",
-            )
-    else:
-        methods = list(methods)
-        if not methods:
-            raise LogError("methods is empty", column="<method>.*")
-        for m in methods:
-            if not any(isinstance(c, str) and c.startswith(f"{m}.") for c in df.columns):
-                raise LogError(f"no columns for method {m!r} (have: {_prefixes(df)})", column=f"{m}.*")
-    quantities = _ordered([q for q in ref_q if any(f"{m}.{q}" in df.columns for m in methods)])
-    if not quantities:
-        raise LogError(
-            f"no quantity of the reference {reference!r} is estimated by {', '.join(methods)}", column=f"{reference}.*"
-        )
+    _, methods, quantities = _compared(df, reference, methods)
 
     data: dict[str, np.ndarray] = {}
 
@@ -321,11 +302,7 @@ def validate(
                         100.0 * rec["rmse"] / weight_f if _is_force(q) and math.isfinite(weight_f) else float("nan")
                     )
                     records.append(rec)
-        cols = (["phase"] if groups and groups[0][0] is not None else []) + ["method", "quantity", "unit"]
-        t = pd.DataFrame.from_records(records, columns=[*cols, *METRIC_COLUMNS])
-        t["n"] = t["n"].astype("int64")
-        t["n_excluded"] = t["n_excluded"].astype("int64")
-        return t
+        return _records_table(records, grouped=bool(groups) and groups[0][0] is not None)
 
     table = metrics_table(groups, all_q)
 
@@ -349,6 +326,39 @@ def validate(
         split_table=split_table,
         split_rows=split_rows,
     )
+
+
+def _compared(
+    df: pd.DataFrame, reference: str, methods: Sequence[str] | None
+) -> tuple[list[str], list[str], list[str]]:
+    """The reference quantities, the methods and the quantities compared (only ``df.columns`` is read)."""
+    prefix = f"{reference}."
+    ref_q = [c[len(prefix) :] for c in df.columns if isinstance(c, str) and c.startswith(prefix)]
+    ref_q = [q for q in ref_q if q not in _METHOD_META]
+    if not ref_q:
+        raise LogError(
+            f"no reference columns '{reference}.*' in the table (have: {_prefixes(df)})", column=f"{reference}.*"
+        )
+    if methods is None:
+        methods = _detect_methods(df, reference, ref_q)
+        if not methods:
+            raise LogError(
+                f"no method columns '<method>.<quantity>' matching the reference quantities (have: {_prefixes(df)})",
+                column="<method>.*",
+            )
+    else:
+        methods = list(methods)
+        if not methods:
+            raise LogError("methods is empty", column="<method>.*")
+        for m in methods:
+            if not any(isinstance(c, str) and c.startswith(f"{m}.") for c in df.columns):
+                raise LogError(f"no columns for method {m!r} (have: {_prefixes(df)})", column=f"{m}.*")
+    quantities = _ordered([q for q in ref_q if any(f"{m}.{q}" in df.columns for m in methods)])
+    if not quantities:
+        raise LogError(
+            f"no quantity of the reference {reference!r} is estimated by {', '.join(methods)}", column=f"{reference}.*"
+        )
+    return ref_q, list(methods), quantities
 
 
 def _band_limiter(df: pd.DataFrame, cutoff_hz: float | None) -> Callable[[np.ndarray], np.ndarray]:
@@ -380,6 +390,567 @@ def _band_limiter(df: pd.DataFrame, cutoff_hz: float | None) -> Callable[[np.nda
         return cache[key]
 
     return band
+
+
+# ---- streamed: a table file in row blocks (docs/validation.md § Long tables) -------------
+#: rows per block of :func:`validate_file` (castigliano's Parquet row groups)
+STREAM_BLOCK_ROWS = 65_536
+#: the fields of a streamed accumulator, per (group, quantity): rows used, means of the reference
+#: and the estimate, their centred sums of squares and co-moment, max |e|, Σ(e / max|e|)², Σe and
+#: the reference's and the estimate's ranges
+_N, _MX, _MY, _M2X, _M2Y, _CXY, _EMAX, _SSQ, _SE, _XMIN, _XMAX, _YMIN, _YMAX = range(13)
+_FIELDS = 13
+_ONE_GROUP = np.zeros(1, dtype=np.int64)
+
+
+def _new_acc(groups: int, width: int) -> np.ndarray:
+    acc = np.zeros((groups, width, _FIELDS))
+    acc[..., _XMIN] = acc[..., _YMIN] = np.inf
+    acc[..., _XMAX] = acc[..., _YMAX] = -np.inf
+    return acc
+
+
+def _grow(acc: np.ndarray, groups: int) -> np.ndarray:
+    if acc.shape[0] >= groups:
+        return acc
+    return np.concatenate([acc, _new_acc(groups - acc.shape[0], acc.shape[1])])
+
+
+def _accumulate_py(ref: np.ndarray, est: np.ndarray, cols: np.ndarray, group: np.ndarray, present: np.ndarray,
+                   acc: np.ndarray) -> None:  # fmt: skip
+    """Merge one block into ``acc`` (groups, quantities, fields): for each quantity ``j`` of
+    ``cols`` and group ``g`` of ``present``, the rows ``i`` with ``group[i] == g`` and finite
+    ``ref[j, i]``, ``est[j, i]``. The block's sums are centred on the block's own means (two passes
+    over the block), then merged with Chan's update, so that large offsets do not cancel; the
+    squared errors are summed scaled by the block's max |e| and rescaled on merging (no under- or
+    overflow)."""
+    k = ref.shape[1]
+    for jj in range(cols.shape[0]):
+        j = cols[jj]
+        for gg in range(present.shape[0]):
+            g = present[gg]
+            n = 0
+            sx = sy = se = emax = 0.0
+            xmin = ymin = np.inf
+            xmax = ymax = -np.inf
+            for i in range(k):
+                if group[i] != g:
+                    continue
+                x = ref[j, i]
+                y = est[j, i]
+                if not (np.isfinite(x) and np.isfinite(y)):
+                    continue
+                e = y - x
+                n += 1
+                sx += x
+                sy += y
+                se += e
+                emax = max(emax, abs(e))
+                xmin = min(xmin, x)
+                xmax = max(xmax, x)
+                ymin = min(ymin, y)
+                ymax = max(ymax, y)
+            if n == 0:
+                continue
+            mx = sx / n  # the block's means
+            my = sy / n
+            m2x = m2y = cxy = ssq = 0.0
+            for i in range(k):
+                if group[i] != g:
+                    continue
+                x = ref[j, i]
+                y = est[j, i]
+                if not (np.isfinite(x) and np.isfinite(y)):
+                    continue
+                dx = x - mx
+                dy = y - my
+                m2x += dx * dx
+                m2y += dy * dy
+                cxy += dx * dy
+                if emax > 0:
+                    r = (y - x) / emax
+                    ssq += r * r
+            a = acc[g, j]
+            na = a[_N]
+            nb = float(n)
+            if na == 0:
+                a[_N], a[_MX], a[_MY], a[_M2X], a[_M2Y], a[_CXY] = nb, mx, my, m2x, m2y, cxy
+                a[_EMAX], a[_SSQ], a[_SE] = emax, ssq, se
+            else:
+                nn = na + nb
+                dmx = mx - a[_MX]
+                dmy = my - a[_MY]
+                f = na * nb / nn
+                a[_M2X] += m2x + dmx * dmx * f
+                a[_M2Y] += m2y + dmy * dmy * f
+                a[_CXY] += cxy + dmx * dmy * f
+                a[_MX] += dmx * nb / nn
+                a[_MY] += dmy * nb / nn
+                a[_N] = nn
+                s = max(a[_EMAX], emax)
+                if s > 0:
+                    old = a[_SSQ] * (a[_EMAX] / s) ** 2 if a[_EMAX] > 0 else 0.0
+                    new = ssq * (emax / s) ** 2 if emax > 0 else 0.0
+                    a[_SSQ] = old + new
+                a[_EMAX] = s
+                a[_SE] += se
+            a[_XMIN] = min(a[_XMIN], xmin)
+            a[_XMAX] = max(a[_XMAX], xmax)
+            a[_YMIN] = min(a[_YMIN], ymin)
+            a[_YMAX] = max(a[_YMAX], ymax)
+
+
+try:  # compiled when numba is there (it is a dependency of the estimators); the same code otherwise
+    from numba import njit
+
+    _accumulate = njit(cache=True, nogil=True)(_accumulate_py)
+except ImportError:  # pragma: no cover
+    _accumulate = _accumulate_py
+
+
+def _finish(a: np.ndarray) -> dict[str, Any]:
+    """:func:`_metrics` from one accumulator."""
+    n = int(a[_N])
+    nan = float("nan")
+    if n == 0:
+        return dict(n=0, rmse=nan, rmse_pct_peak=nan, max_abs_error=nan, bias=nan, correlation=nan)
+    emax = float(a[_EMAX])
+    rmse = emax * math.sqrt(a[_SSQ] / n) if emax > 0 else 0.0
+    peak = max(abs(a[_XMIN]), abs(a[_XMAX]))
+    const_x = a[_XMAX] - a[_XMIN] <= 1e-12 * peak
+    const_y = a[_YMAX] - a[_YMIN] <= 1e-12 * max(abs(a[_YMIN]), abs(a[_YMAX]))
+    corr = nan
+    if n >= 2 and not const_x and not const_y:
+        den = math.sqrt(a[_M2X]) * math.sqrt(a[_M2Y])
+        if den > 0 and math.isfinite(den):
+            corr = float(np.clip(a[_CXY] / den, -1.0, 1.0))
+    return dict(
+        n=n,
+        rmse=float(rmse),
+        rmse_pct_peak=100.0 * rmse / peak if peak > 0 else nan,
+        max_abs_error=emax,
+        bias=float(a[_SE] / n),
+        correlation=corr,
+    )
+
+
+@dataclass(frozen=True)
+class _Window:
+    """:class:`castigliano.chunked.Window` without its imports: rows ``[start, stop)``, of which
+    ``[keep_start, keep_stop)`` are kept."""
+
+    start: int
+    keep_start: int
+    keep_stop: int
+    stop: int
+
+
+#: the EDGE bit of castigliano.signals.RowFlag (tested equal), without importing scipy
+_EDGE = 4
+
+
+def scored_block(table: pd.DataFrame) -> np.ndarray:
+    """:func:`castigliano.pipeline.scored_rows` of a block (the same rows, tested), without the
+    estimation stack's imports: not the bench's ``settle`` phase, not the filters' ``EDGE`` rows."""
+    keep = np.ones(len(table), dtype=bool)
+    if "phase" in table.columns:
+        keep &= (table["phase"].astype(str) != "settle").to_numpy()
+    if "signal_flags" in table.columns:
+        keep &= (table["signal_flags"].to_numpy().astype(np.int64) & _EDGE) == 0
+    return keep
+
+
+class _Rows:
+    """Rows ``[a, b)`` of some columns of a Parquet file as a pyarrow table; windows come in order
+    (``a`` never decreases, windows may overlap); the record batches before ``a`` are released."""
+
+    def __init__(self, pf: Any, columns: Sequence[str], batch_rows: int) -> None:
+        self._iter = pf.iter_batches(batch_size=batch_rows, columns=list(columns), use_threads=True)
+        self._batches: list[Any] = []
+        self._start = 0
+        self._end = 0
+
+    def read(self, a: int, b: int) -> Any:
+        import pyarrow as pa
+
+        while self._end < b:
+            try:
+                batch = next(self._iter)
+            except StopIteration:
+                break
+            self._batches.append(batch)
+            self._end += batch.num_rows
+        while self._batches and self._start + self._batches[0].num_rows <= a:
+            self._start += self._batches.pop(0).num_rows
+        return pa.Table.from_batches(self._batches).slice(a - self._start, b - a)
+
+
+def _floats(table: Any, name: str, factor: float) -> np.ndarray:
+    """Column ``name`` of a pyarrow table as float64 (nulls NaN), times its unit factor."""
+    import pyarrow as pa
+
+    arr = table.column(name)
+    if pa.types.is_floating(arr.type) or pa.types.is_integer(arr.type):
+        out = np.asarray(arr.to_numpy(), dtype=np.float64)
+    else:
+        out = _numeric(pd.DataFrame({name: arr.to_pandas()}), name)
+    return out * factor if factor != 1.0 else out
+
+
+def _file_attrs(schema: Any) -> dict[str, Any]:
+    """``DataFrame.attrs`` as pyarrow stores them in a Parquet file's pandas metadata (what
+    :func:`castigliano.io.read_log` restores: ``attributes``)."""
+    import json
+
+    raw = (schema.metadata or {}).get(b"pandas")
+    try:
+        return dict(json.loads(raw).get("attributes") or {}) if raw else {}
+    except (ValueError, TypeError, AttributeError):
+        return {}
+
+
+def validate_file(
+    path: str | Path,
+    *,
+    reference: str = "meas",
+    methods: Sequence[str] | None = None,
+    weight: float | None = None,
+    by_phase: bool = False,
+    rows: Any = None,
+    units: Mapping[str, str] | None = None,
+    reference_cutoff_hz: float | None = None,
+    block_rows: int = STREAM_BLOCK_ROWS,
+) -> Validation:
+    """:func:`validate` of an estimate table file (Parquet, CSV), read in blocks of ``block_rows``
+    rows: the same :class:`Validation` as ``validate(read_log(path), ...)`` in bounded memory.
+
+    Only the columns compared are read (the reference and method columns, ``<m>.ok``/``<m>.status``,
+    ``phase``, ``signal_flags``, ``time``); every metric comes from running sums per (phase, method,
+    quantity) merged block by block (docs/validation.md § Long tables). ``rows`` is a boolean mask
+    of the table's rows or a function of a block, called with a DataFrame of the block's ``time``,
+    ``phase``, ``signal_flags`` and ok/status columns (those present) and returning its mask, e.g.
+    :func:`castigliano.pipeline.scored_rows`. With ``reference_cutoff_hz`` the blocks are filtered
+    inside windows with a halo (:func:`castigliano.chunked.plan_windows`) long enough for the
+    filter's edge transient to vanish. A CSV file is converted to a temporary Parquet file first
+    (:func:`castigliano.io.csv_to_parquet`).
+
+    Memory: one window of the columns read, plus 1 byte per row (the mask) when the weight is
+    inferred or the reference filtered, 8 bytes per selected row for an inferred weight (the
+    median) and 16 per row for ``time`` when filtering (its median step).
+    """
+    import pyarrow.parquet as pq
+
+    from castigliano.io import _check_names, _format, _parquet_units, csv_to_parquet
+
+    p = Path(path)
+    kind = _format(p)
+    if not p.is_file():
+        raise LogError("no such file" if not p.exists() else "not a file", path=str(p))
+    if isinstance(block_rows, bool) or not isinstance(block_rows, int) or block_rows < 1:
+        raise InputError(f"must be an integer >= 1, got {block_rows!r}", parameter="block_rows")
+    args = dict(reference=reference, methods=methods, weight=weight, by_phase=by_phase, rows=rows, units=units,
+                reference_cutoff_hz=reference_cutoff_hz, block_rows=block_rows)  # fmt: skip
+    if kind != "parquet":
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="castigliano-validate-") as tmp:
+            staged = Path(tmp) / (p.name.split(".")[0] + ".parquet")
+            csv_to_parquet(p, staged)
+            return validate_file(staged, **args)  # type: ignore[arg-type]
+    try:
+        pf = pq.ParquetFile(p, pre_buffer=False, buffer_size=1 << 20)
+        raw_names = list(pf.schema_arrow.names)
+        names = _check_names(raw_names, str(p))
+    except LogError:
+        raise
+    except Exception as exc:
+        raise LogError(f"cannot read the Parquet file: {type(exc).__name__}: {exc}", path=str(p)) from exc
+    source = dict(zip(names, raw_names))
+    n_total = int(pf.metadata.num_rows)
+    if not names:
+        raise LogError("empty log: no columns", path=str(p))
+    if n_total == 0:
+        raise LogError("empty log: no data rows", path=str(p))
+    attrs = _file_attrs(pf.schema_arrow)
+    from castigliano.io import UNIT_FACTORS
+
+    file_units = {c: u for c, u in _parquet_units(p).items() if c in names}
+    bad = {c: u for c, u in file_units.items() if u not in UNIT_FACTORS}
+    if bad:
+        c, u = next(iter(bad.items()))
+        known = ", ".join(k for k in UNIT_FACTORS if k)
+        raise LogError(f"unknown unit {u!r} in the Parquet field metadata; known: {known}", column=c, path=str(p))
+    if file_units:
+        attrs["units"] = {**dict(attrs.get("units", {}) or {}), **file_units}
+    factor = {c: UNIT_FACTORS[u] for c, u in file_units.items()}  # as read_log converts them
+
+    band = reference_cutoff_hz is not None
+    mask_fn = rows if callable(rows) else None
+    mask_all = None if rows is None or mask_fn is not None else _row_mask(rows, n_total)
+    head = pd.DataFrame(columns=names)
+    head.attrs = attrs
+    _, methods, quantities = _compared(head, reference, methods)
+    contacts = _contacts(quantities)
+    totals = _totals(quantities, contacts, methods, head)
+    unit_map = dict(attrs.get("units", {}) or {})
+    unit_map.update(units or {})
+    all_q = _ordered(quantities + totals)
+    col_of = {q: i for i, q in enumerate(all_q)}
+
+    def parts(prefix: str, q: str) -> list[str]:
+        if q.startswith("total."):
+            comp = q.split(".", 1)[1]
+            return [f"{prefix}.{c}.{comp}" for c in contacts]
+        return [f"{prefix}.{q}"]
+
+    ref_cols = list(dict.fromkeys(c for q in all_q for c in parts(reference, q)))
+    est_parts = {m: {q: parts(m, q) for q in all_q if all(c in names for c in parts(m, q))} for m in methods}
+    ok_cols = [f"{m}.ok" if f"{m}.ok" in names else f"{m}.status" for m in methods]
+    ok_cols = [c for c in ok_cols if c in names]
+    meta_cols = [c for c in ("time", "phase", "signal_flags", *ok_cols) if c in names and (c != "time" or band)]
+    est_cols = list(dict.fromkeys(c for m in methods for cs in est_parts[m].values() for c in cs))
+    fz = [f"{reference}.{c}.Fz" for c in contacts if f"{c}.Fz" in quantities]
+
+    # the weight (an argument or the file's attrs, else the median summed reference Fz of the selected rows)
+    infer = weight is None and attrs.get("weight") is None and bool(fz)
+    if not infer:
+        weight_f, wsource = _weight(head, weight, reference, contacts, quantities, np.ones(0, bool), None)
+    if by_phase and "phase" not in names:
+        raise LogError("by_phase=True needs a 'phase' column", column="phase")
+
+    def block_mask(meta: pd.DataFrame, a: int, b: int) -> np.ndarray:
+        if mask_all is not None:
+            return mask_all[a:b]
+        if mask_fn is None:
+            return np.ones(b - a, dtype=bool)
+        m = np.asarray(mask_fn(meta))
+        if m.ndim != 1 or m.shape[0] != b - a:
+            raise LogError(f"rows mask has shape {m.shape} for a block of {b - a} rows", column="rows")
+        if m.dtype != bool:
+            raise TypeError(f"rows must be a boolean mask, got dtype {m.dtype}")
+        return m
+
+    def meta_frame(table: Any) -> pd.DataFrame:
+        if not meta_cols:
+            return pd.DataFrame(index=pd.RangeIndex(table.num_rows))
+        df = table.select([source[c] for c in meta_cols]).to_pandas()
+        df.columns = meta_cols
+        if "time" in df.columns:
+            df["time"] = _floats(table, source["time"], factor.get("time", 1.0))
+        return df
+
+    # the reference filter: the rate from the whole time column, windows with a halo
+    if band:  # scipy (castigliano.signals) is imported only to filter: 1 s of the 5 s budget
+        from castigliano.chunked import TRANSIENT_DECAY, plan_windows
+        from castigliano.signals import lowpass
+
+        if "time" not in names:
+            raise LogError("reference_cutoff_hz needs a 'time' column for the sample rate", column="time")
+        t_all = _floats(pq.read_table(p, columns=[source["time"]]), source["time"], factor.get("time", 1.0))
+        steps = np.diff(t_all)
+        if t_all.size < 2 or not np.all(steps > 0):
+            raise LogError("reference_cutoff_hz needs increasing times", column="time")
+        rate = 1.0 / float(np.median(steps))
+        del steps
+        cutoff = reference_cutoff_hz
+        if isinstance(cutoff, bool) or not (isinstance(cutoff, int | float) and 0 < cutoff < rate / 2):
+            raise InputError(f"must be in (0, {rate / 2:g}) Hz, got {cutoff!r}", parameter="reference_cutoff_hz")
+        cutoff = float(cutoff)
+        # lowpass(): order 2 forward and backward, odd padding over 3 rate / cutoff rows; its edge
+        # transient decays as exp(-2 pi f_c sin(pi / 4) t) (castigliano.chunked.halo_rows)
+        padlen = math.ceil(3.0 * rate / cutoff)
+        decay_s = math.log(1.0 / TRANSIENT_DECAY) / (2 * math.pi * cutoff * math.sin(math.pi / 4))
+        halo = math.ceil(decay_s * rate) + padlen
+        windows = plan_windows(n_total, max(block_rows, 2 * halo), halo)
+    else:
+        windows = [_Window(a, a, min(a + block_rows, n_total), min(a + block_rows, n_total))
+                   for a in range(0, n_total, block_rows)]  # fmt: skip
+
+    # a first pass when the weight is inferred (the median) or the reference filtered (the values
+    # that bridge a NaN run across a window's edge, as np.interp over the whole table does)
+    first_pass = infer or band
+    mask_saved: np.ndarray | None = None
+    if first_pass:
+        cols1 = list(dict.fromkeys([*meta_cols, *(fz if infer else []), *(ref_cols if band else [])]))
+        mask_saved = np.empty(n_total, dtype=bool)
+        totals_fz: list[np.ndarray] = []
+        if band:
+            starts = np.array([w.start for w in windows])
+            stops = np.array([w.stop for w in windows])
+            finite = dict.fromkeys(ref_cols, 0)
+            prev = {c: np.full(len(windows), -1) for c in ref_cols}
+            prev_x = {c: np.full(len(windows), np.nan) for c in ref_cols}
+            nxt = {c: np.full(len(windows), -1) for c in ref_cols}
+            nxt_x = {c: np.full(len(windows), np.nan) for c in ref_cols}
+            last = {c: (-1, np.nan) for c in ref_cols}
+        reader = _Rows(pf, [source[c] for c in cols1], block_rows)
+        for a in range(0, n_total, block_rows):
+            b = min(a + block_rows, n_total)
+            tb = reader.read(a, b)
+            mk = block_mask(meta_frame(tb), a, b)
+            mask_saved[a:b] = mk
+            if infer:
+                tot = np.sum([_floats(tb, source[f], factor.get(f, 1.0)) for f in fz], axis=0)[mk]
+                totals_fz.append(tot[np.isfinite(tot)])
+            if band:
+                for c in ref_cols:
+                    x = _floats(tb, source[c], factor.get(c, 1.0))
+                    fin = np.flatnonzero(np.isfinite(x))
+                    finite[c] += fin.size
+                    sel = np.flatnonzero((starts > a) & (starts <= b))  # the last finite row before each start
+                    if sel.size:
+                        j = np.searchsorted(fin + a, starts[sel]) - 1
+                        here = j >= 0
+                        prev[c][sel[here]] = fin[j[here]] + a
+                        prev_x[c][sel[here]] = x[fin[j[here]]]
+                        prev[c][sel[~here]] = last[c][0]
+                        prev_x[c][sel[~here]] = last[c][1]
+                    if fin.size:
+                        last[c] = (int(fin[-1] + a), float(x[fin[-1]]))
+                        # the first finite row at or after each stop
+                        pend = np.flatnonzero((nxt[c] < 0) & (stops < b) & (stops < n_total))
+                        if pend.size:
+                            j = np.searchsorted(fin + a, stops[pend])
+                            here = j < fin.size
+                            nxt[c][pend[here]] = fin[j[here]] + a
+                            nxt_x[c][pend[here]] = x[fin[j[here]]]
+        del reader
+        if infer:
+            total = np.concatenate(totals_fz) if totals_fz else np.empty(0)
+            del totals_fz
+            weight_f = float(np.median(total)) if total.size else float("nan")
+            wsource = "median summed reference Fz"
+            if not (math.isfinite(weight_f) and weight_f > 0):
+                raise LogError(f"cannot infer the body weight: median summed reference Fz is {weight_f}; pass weight=",
+                               column=fz[0])  # fmt: skip
+            del total
+    split = len(contacts) >= 2 and len(fz) == len(contacts) and math.isfinite(weight_f)
+    split_q = [q for q in quantities if _kind(q) in ("wrench", "torque")] if split else []
+
+    # the main pass: running sums per (group, method, quantity)
+    Q = len(all_q)
+    cols_m = {m: np.array([col_of[q] for q in est_parts[m]], dtype=np.int64) for m in methods}
+    split_cols = {m: np.array([col_of[q] for q in split_q if q in est_parts[m]], dtype=np.int64) for m in methods}
+    acc = {m: _new_acc(1, Q) for m in methods}
+    acc_split = {m: _new_acc(1, Q) for m in methods}
+    group_ids: dict[str, int] = {}
+    group_rows = np.zeros(1, dtype=np.int64)
+    n_rows = split_rows = 0
+    reader = _Rows(pf, [source[c] for c in dict.fromkeys([*meta_cols, *ref_cols, *est_cols])], block_rows)
+    for wi, w in enumerate(windows):
+        tw = reader.read(w.start, w.stop)
+        lo, hi = w.keep_start - w.start, w.keep_stop - w.start
+        tk = tw.slice(lo, hi - lo)
+        k = hi - lo
+        meta = meta_frame(tk)
+        if mask_saved is not None:
+            mk = mask_saved[w.keep_start : w.keep_stop]
+        else:
+            mk = block_mask(meta, w.keep_start, w.keep_stop)
+        n_rows += int(mk.sum())
+        raw = {c: _floats(tw if band else tk, source[c], factor.get(c, 1.0)) for c in ref_cols}
+        if band:
+            t_w = t_all[w.start : w.stop]
+            ref = {}
+            for c, x in raw.items():
+                fine = np.isfinite(x)
+                if finite[c] < 2:
+                    ref[c] = x[lo:hi]
+                    continue
+                tt, xx = t_w[fine], x[fine]
+                if prev[c][wi] >= 0:
+                    tt, xx = np.concatenate([[t_all[prev[c][wi]]], tt]), np.concatenate([[prev_x[c][wi]], xx])
+                if nxt[c][wi] >= 0:
+                    tt, xx = np.concatenate([tt, [t_all[nxt[c][wi]]]]), np.concatenate([xx, [nxt_x[c][wi]]])
+                filled = np.interp(t_w, tt, xx)
+                ref[c] = np.where(fine, lowpass(filled, rate, cutoff), np.nan)[lo:hi]
+            raw = {c: x[lo:hi] for c, x in raw.items()}
+        else:
+            ref = raw
+        R = np.empty((Q, k))
+        for q, i in col_of.items():
+            names_q = parts(reference, q)
+            R[i] = np.sum([ref[c] for c in names_q], axis=0) if q.startswith("total.") else ref[names_q[0]]
+        # groups: the phases in order of appearance among the selected rows
+        if by_phase:
+            ph = meta["phase"]
+            labels = ph.astype(object).where(ph.notna(), "(none)").astype(str).to_numpy()
+            for lab in dict.fromkeys(labels[mk]):
+                group_ids.setdefault(lab, len(group_ids))
+            uniq, inv = np.unique(labels, return_inverse=True)
+            gidx = np.array([group_ids.get(u, -1) for u in uniq], dtype=np.int64)[inv.reshape(-1)]
+            gidx[~mk] = -1
+            n_groups = max(len(group_ids), 1)
+        else:
+            gidx = np.where(mk, 0, -1).astype(np.int64)
+            n_groups = 1
+        if group_rows.size < n_groups:
+            group_rows = np.concatenate([group_rows, np.zeros(n_groups - group_rows.size, np.int64)])
+        counts = np.bincount(gidx[gidx >= 0], minlength=n_groups)
+        group_rows += counts
+        present = np.flatnonzero(counts).astype(np.int64)
+        gsplit, split_rows_block = None, 0
+        if split:
+            loaded = np.all([raw[f] > LOADED_FRACTION * weight_f for f in fz], axis=0)
+            gsplit = np.where(mk & loaded, 0, -1).astype(np.int64)
+            split_rows_block = int((gsplit == 0).sum())
+            split_rows += split_rows_block
+        for m in methods:
+            E = np.full((Q, k), np.nan)
+            for q, cs in est_parts[m].items():
+                vals = [_floats(tk, source[c], factor.get(c, 1.0)) for c in cs]
+                E[col_of[q]] = np.sum(vals, axis=0) if q.startswith("total.") else vals[0]
+            okm = _ok(meta, m)
+            acc[m] = _grow(acc[m], n_groups)
+            _accumulate(R, E, cols_m[m], np.where(okm, gidx, -1), present, acc[m])
+            if gsplit is not None and split_rows_block:
+                _accumulate(R, E, split_cols[m], np.where(okm, gsplit, -1), _ONE_GROUP, acc_split[m])
+    del reader
+
+    def records_of(
+        accs: Mapping[str, np.ndarray], groups: list[tuple[str | None, int, int]], qs: list[str]
+    ) -> pd.DataFrame:
+        records: list[dict[str, Any]] = []
+        for phase, g, count in groups:
+            for m in methods:
+                for q in qs:
+                    if q not in est_parts[m]:
+                        continue
+                    rec: dict[str, Any] = {} if phase is None else {"phase": phase}
+                    rec.update(method=m, quantity=q, unit=_unit(q, unit_map))
+                    rec.update(_finish(accs[m][g, col_of[q]]))
+                    rec["n_excluded"] = count - rec["n"]
+                    rec["rmse_pct_bw"] = (
+                        100.0 * rec["rmse"] / weight_f if _is_force(q) and math.isfinite(weight_f) else float("nan")
+                    )
+                    records.append(rec)
+        return _records_table(records, grouped=bool(groups) and groups[0][0] is not None)
+
+    if by_phase:
+        groups = [(lab, g, int(group_rows[g])) for lab, g in group_ids.items()]
+    else:
+        groups = [(None, 0, int(group_rows[0]))]
+    table = records_of(acc, groups, all_q)
+    split_table = records_of(acc_split, [(None, 0, split_rows)], split_q) if split else None
+    return Validation(
+        table=table,
+        reference=reference,
+        methods=tuple(methods),
+        weight=weight_f,
+        weight_source=wsource,
+        by_phase=by_phase,
+        n_rows=n_rows,
+        split_table=split_table,
+        split_rows=split_rows if split else 0,
+    )
+
+
+def _records_table(records: list[dict[str, Any]], *, grouped: bool) -> pd.DataFrame:
+    cols = (["phase"] if grouped else []) + ["method", "quantity", "unit"]
+    t = pd.DataFrame.from_records(records, columns=[*cols, *METRIC_COLUMNS])
+    t["n"] = t["n"].astype("int64")
+    t["n_excluded"] = t["n_excluded"].astype("int64")
+    return t
 
 
 # ---- metrics -----------------------------------------------------------------------------
