@@ -11,7 +11,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from castigliano.errors import LogError
+from castigliano.errors import InputError, LogError
 from castigliano.validation import Validation, format_value, validate
 from tolerances import EXACT, rel_err
 
@@ -417,3 +417,197 @@ def test_percent_of_weight_scales_as_inverse_weight(ref: np.ndarray, data: st.Da
     p1 = row(validate(frame(ref, est), weight=w1), "left.Fz")["rmse_pct_bw"]
     p2 = row(validate(frame(ref, est), weight=w2), "left.Fz")["rmse_pct_bw"]
     assert rel_err(p1 * w1, p2 * w2) <= 1e-12 or p1 == p2 == 0.0
+
+
+# ---- the streamed path (validate_file): the same table as in memory, block by block ------------
+METRICS = ("n", "n_excluded", "rmse", "rmse_pct_bw", "rmse_pct_peak", "max_abs_error", "bias", "correlation")
+
+
+def long_table(n: int = 4000, seed: int = 3) -> pd.DataFrame:
+    """A 100 Hz estimate table with runs of phases (blocks that hold one, two or three of them), a
+    settle phase and EDGE rows, NaN rows and NaN runs longer than a block in the reference and the
+    estimates, rows not ok, a quantity on a large offset and a constant total."""
+    d = two_contacts(n, seed=seed)
+    rng = np.random.default_rng(seed)
+    phase = np.array(["double"] * n, dtype=object)
+    phase[:300] = "settle"
+    phase[1200:1260] = "left"
+    phase[2000:2900] = "right"
+    phase[3100:3103] = None  # missing labels: "(none)"
+    d["phase"] = phase
+    flags = np.zeros(n, dtype=np.int64)
+    flags[300:340] = 4  # EDGE
+    flags[-25:] = 4 | 1
+    d["signal_flags"] = flags
+    d["meas.tau.offset_knee"] = 1e6 + 30 * np.sin(np.arange(n) / 37.0)  # Σx² would cancel 1e12 - 1e12
+    d["energy.tau.offset_knee"] = d["meas.tau.offset_knee"] + rng.normal(0, 0.5, n)
+    d["pinv.tau.offset_knee"] = d["meas.tau.offset_knee"] + rng.normal(0, 2.0, n)
+    for c, rows in (("meas.left.Fx", rng.integers(0, n, 40)), ("energy.right.My", rng.integers(0, n, 60))):
+        d.loc[rows, c] = np.nan
+    d.loc[1500:2150, "meas.right.Fx"] = np.nan  # a NaN run across blocks and windows' edges
+    d.loc[3990:, "meas.left.My"] = np.nan  # to the end of the table
+    d.loc[:120, "meas.tau.left_knee"] = np.nan  # from its start
+    d.loc[rng.integers(0, n, 80), "pinv.ok"] = False
+    d.loc[rng.integers(0, n, 30), "energy.ok"] = False
+    return d
+
+
+def same_validation(a: Validation, b: Validation) -> None:
+    """b (streamed) equals a (in memory): the same rows, labels and counts, every metric to EXACT."""
+    assert (b.reference, b.methods, b.weight, b.weight_source, b.by_phase) == (
+        a.reference, a.methods, a.weight, a.weight_source, a.by_phase)  # fmt: skip
+    assert (b.n_rows, b.split_rows) == (a.n_rows, a.split_rows)
+    for ta, tb in ((a.table, b.table), (a.split_table, b.split_table)):
+        if ta is None:
+            assert tb is None
+            continue
+        assert list(tb.columns) == list(ta.columns)
+        labels = [c for c in ("phase", "method", "quantity", "unit") if c in ta.columns]
+        assert tb[labels].equals(ta[labels])
+        assert tb["n"].equals(ta["n"]) and tb["n_excluded"].equals(ta["n_excluded"])
+        for c in METRICS[2:]:
+            va, vb = ta[c].to_numpy(float), tb[c].to_numpy(float)
+            assert np.array_equal(np.isnan(va), np.isnan(vb)), c
+            ok = ~np.isnan(va)
+            if ok.any():
+                assert rel_err(vb[ok], va[ok]) <= EXACT, (c, rel_err(vb[ok], va[ok]))
+
+
+@pytest.mark.parametrize("block_rows", [29, 1000, 100_000])
+@pytest.mark.parametrize("by_phase", [False, True])
+def test_streamed_metrics_equal_the_in_memory_ones(tmp_path, block_rows: int, by_phase: bool) -> None:
+    from castigliano.io import read_log, write_table
+    from castigliano.pipeline import scored_rows
+    from castigliano.validation import validate_file
+
+    path = write_table(long_table(), tmp_path / "est.parquet")
+    df = read_log(path)
+    for weight in (None, 500.0):  # inferred (the median of the selected rows) and given
+        for scored in (False, True):
+            a = validate(df, by_phase=by_phase, weight=weight, rows=scored_rows(df) if scored else None)
+            b = validate_file(path, by_phase=by_phase, weight=weight, rows=scored_rows if scored else None,
+                              block_rows=block_rows)  # fmt: skip
+            same_validation(a, b)
+            assert b.n_rows < len(df) if scored else b.n_rows == len(df)
+    mask = np.random.default_rng(0).random(len(df)) < 0.7  # a mask array
+    same_validation(validate(df, rows=mask, by_phase=by_phase), validate_file(path, rows=mask, by_phase=by_phase,
+                                                                               block_rows=block_rows))  # fmt: skip
+
+
+def test_streamed_large_offsets_keep_their_correlation(tmp_path) -> None:
+    """Shifted sums: a quantity on a 1e6 offset with 30 N m of signal keeps its correlation (raw
+    Σx², Σxy of 1e12 would leave ~1e-4 of it) and equals the in-memory value to EXACT."""
+    from castigliano.io import write_table
+    from castigliano.validation import validate_file
+
+    d = long_table()
+    path = write_table(d, tmp_path / "est.parquet")
+    a = row(validate(d), "tau.offset_knee")
+    b = row(validate_file(path, block_rows=37), "tau.offset_knee")
+    assert 0.9 < b["correlation"] < 1.0
+    assert b["correlation"] == pytest.approx(a["correlation"], rel=EXACT)
+    assert b["rmse"] == pytest.approx(a["rmse"], rel=EXACT)
+
+
+@pytest.mark.parametrize("block_rows", [37, 500, 100_000])
+def test_streamed_reference_cutoff_equals_the_in_memory_filter(tmp_path, block_rows: int) -> None:
+    """The zero-lag low-pass of the reference in windows with a halo (NaN runs bridged across the
+    windows' edges as over the whole table) equals the whole-table filter to EXACT. Not on a large
+    offset: filtering 1e6 + 30 sin leaves round-off of ~1e-10 of the offset that differs between a
+    window and the whole table (measured in docs/validation.md), so that quantity is left out."""
+    from castigliano.io import read_log, write_table
+    from castigliano.pipeline import scored_rows
+    from castigliano.validation import validate_file
+
+    d = long_table().drop(columns=["meas.tau.offset_knee", "energy.tau.offset_knee", "pinv.tau.offset_knee"])
+    path = write_table(d, tmp_path / "est.parquet")
+    df = read_log(path)
+    for cutoff, by_phase in ((6.0, False), (2.0, True), (20.0, True)):
+        a = validate(df, reference_cutoff_hz=cutoff, by_phase=by_phase, rows=scored_rows(df))
+        b = validate_file(path, reference_cutoff_hz=cutoff, by_phase=by_phase, rows=scored_rows,
+                          block_rows=block_rows)  # fmt: skip
+        same_validation(a, b)
+    raw = validate(df, by_phase=True, rows=scored_rows(df))
+    assert not np.allclose(a.table["rmse"], raw.table["rmse"])  # the filter did something
+    with pytest.raises(InputError):
+        validate_file(path, reference_cutoff_hz=60.0)  # above Nyquist (50 Hz)
+
+
+def test_streamed_csv_and_validate_of_a_path(tmp_path) -> None:
+    from castigliano.io import read_log, write_table
+    from castigliano.validation import validate_file
+
+    d = long_table(1500)
+    csv = write_table(d, tmp_path / "est.csv")
+    a = validate(read_log(csv), by_phase=True)
+    same_validation(a, validate_file(csv, by_phase=True, block_rows=100))
+    same_validation(a, validate(csv, by_phase=True))  # a path goes through validate_file
+    pq_path = write_table(d, tmp_path / "est.parquet")
+    same_validation(validate(read_log(pq_path), weight=480.0), validate(str(pq_path), weight=480.0))
+
+
+def test_streamed_weight_from_the_files_attrs(tmp_path) -> None:
+    from castigliano.io import read_log, write_table
+    from castigliano.validation import validate_file
+
+    d = long_table(800)
+    d.attrs["weight"] = 612.5
+    path = write_table(d, tmp_path / "est.parquet")
+    assert read_log(path).attrs["weight"] == 612.5  # what the in-memory path sees
+    v = validate_file(path, block_rows=64)
+    assert (v.weight, v.weight_source) == (612.5, "attrs")
+    same_validation(validate(read_log(path)), v)
+
+
+def test_streamed_errors_are_those_of_validate(tmp_path) -> None:
+    from castigliano.io import write_table
+    from castigliano.validation import validate_file
+
+    path = write_table(tiny(), tmp_path / "tiny.parquet")
+    with pytest.raises(LogError, match="phase"):
+        validate_file(path, by_phase=True)
+    with pytest.raises(LogError, match="rows mask"):
+        validate_file(path, rows=np.ones(3, bool))
+    with pytest.raises(LogError, match="rows mask"):
+        validate_file(path, rows=lambda block: np.ones(len(block) + 1, bool))
+    with pytest.raises(LogError, match="reference columns 'true"):
+        validate_file(path, reference="true")
+    with pytest.raises(LogError, match="no such file"):
+        validate_file(tmp_path / "missing.parquet")
+    v = validate_file(path, weight=10.0, block_rows=3)
+    r = row(v, "left.Fz")
+    assert r["rmse"] == pytest.approx(math.sqrt(1.5), rel=EXACT) and r["bias"] == pytest.approx(0.5, rel=EXACT)
+    assert r["correlation"] == pytest.approx(6 / math.sqrt(60), rel=EXACT)
+
+
+def test_scored_block_is_pipeline_scored_rows() -> None:
+    from castigliano.pipeline import scored_rows
+    from castigliano.signals import RowFlag
+    from castigliano.validation import _EDGE, scored_block
+
+    assert _EDGE == int(RowFlag.EDGE)
+    d = long_table()
+    keep = scored_block(d)
+    assert np.array_equal(keep, scored_rows(d))
+    assert 0 < keep.sum() < len(d)
+
+
+def test_cli_validate_streams_the_file(tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from castigliano.cli import app
+    from castigliano.io import read_log, write_table
+    from castigliano.pipeline import scored_rows
+
+    path = write_table(long_table(), tmp_path / "est.parquet")
+    df = read_log(path)
+    for extra, kw in (([], {}), (["--by-phase", "--reference-cutoff", "6"], dict(by_phase=True, reference_cutoff_hz=6.0))):
+        res = CliRunner().invoke(app, ["validate", str(path), *extra, "-o", str(tmp_path / "m.csv")])
+        assert res.exit_code == 0, res.output
+        expected = validate(df, rows=scored_rows(df), **kw)
+        assert str(expected) in res.output
+        got = pd.read_csv(tmp_path / "m.csv")
+        for c in METRICS[2:]:
+            va, vb = expected.table[c].to_numpy(float), got[c].to_numpy(float)
+            ok = ~np.isnan(va)
+            assert np.array_equal(ok, ~np.isnan(vb)) and rel_err(vb[ok], va[ok]) <= EXACT

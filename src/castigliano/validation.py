@@ -396,10 +396,11 @@ def _band_limiter(df: pd.DataFrame, cutoff_hz: float | None) -> Callable[[np.nda
 #: rows per block of :func:`validate_file` (castigliano's Parquet row groups)
 STREAM_BLOCK_ROWS = 65_536
 #: the fields of a streamed accumulator, per (group, quantity): rows used, means of the reference
-#: and the estimate, their centred sums of squares and co-moment, max |e|, Σ(e / max|e|)², Σe and
-#: the reference's and the estimate's ranges
-_N, _MX, _MY, _M2X, _M2Y, _CXY, _EMAX, _SSQ, _SE, _XMIN, _XMAX, _YMIN, _YMAX = range(13)
-_FIELDS = 13
+#: and the estimate (less their shifts), their centred sums of squares and co-moment, max |e|,
+#: Σ(e / max|e|)², Σe, the reference's and the estimate's ranges, and the shifts (the first
+#: reference and estimate values of the group: their differences from nearby values are exact)
+_N, _MX, _MY, _M2X, _M2Y, _CXY, _EMAX, _SSQ, _SE, _XMIN, _XMAX, _YMIN, _YMAX, _KX, _KY = range(15)
+_FIELDS = 15
 _ONE_GROUP = np.zeros(1, dtype=np.int64)
 
 
@@ -420,8 +421,10 @@ def _accumulate_py(ref: np.ndarray, est: np.ndarray, cols: np.ndarray, group: np
                    acc: np.ndarray) -> None:  # fmt: skip
     """Merge one block into ``acc`` (groups, quantities, fields): for each quantity ``j`` of
     ``cols`` and group ``g`` of ``present``, the rows ``i`` with ``group[i] == g`` and finite
-    ``ref[j, i]``, ``est[j, i]``. The block's sums are centred on the block's own means (two passes
-    over the block), then merged with Chan's update, so that large offsets do not cancel; the
+    ``ref[j, i]``, ``est[j, i]``. The values are shifted by the group's first ones, the block's
+    sums centred on the block's own means (two passes over the block), then merged with Chan's
+    update, so that large offsets do not cancel (the shift keeps a small variation on a large
+    offset from losing digits in the means and their differences); the
     squared errors are summed scaled by the block's max |e| and rescaled on merging (no under- or
     overflow)."""
     k = ref.shape[1]
@@ -431,6 +434,10 @@ def _accumulate_py(ref: np.ndarray, est: np.ndarray, cols: np.ndarray, group: np
             g = present[gg]
             n = 0
             sx = sy = se = emax = 0.0
+            a = acc[g, j]
+            shifted = a[_N] > 0
+            kx = a[_KX]
+            ky = a[_KY]
             xmin = ymin = np.inf
             xmax = ymax = -np.inf
             for i in range(k):
@@ -440,10 +447,12 @@ def _accumulate_py(ref: np.ndarray, est: np.ndarray, cols: np.ndarray, group: np
                 y = est[j, i]
                 if not (np.isfinite(x) and np.isfinite(y)):
                     continue
+                if not shifted:
+                    kx, ky, shifted = x, y, True
                 e = y - x
                 n += 1
-                sx += x
-                sy += y
+                sx += x - kx
+                sy += y - ky
                 se += e
                 emax = max(emax, abs(e))
                 xmin = min(xmin, x)
@@ -462,19 +471,19 @@ def _accumulate_py(ref: np.ndarray, est: np.ndarray, cols: np.ndarray, group: np
                 y = est[j, i]
                 if not (np.isfinite(x) and np.isfinite(y)):
                     continue
-                dx = x - mx
-                dy = y - my
+                dx = (x - kx) - mx
+                dy = (y - ky) - my
                 m2x += dx * dx
                 m2y += dy * dy
                 cxy += dx * dy
                 if emax > 0:
                     r = (y - x) / emax
                     ssq += r * r
-            a = acc[g, j]
             na = a[_N]
             nb = float(n)
             if na == 0:
                 a[_N], a[_MX], a[_MY], a[_M2X], a[_M2Y], a[_CXY] = nb, mx, my, m2x, m2y, cxy
+                a[_KX], a[_KY] = kx, ky
                 a[_EMAX], a[_SSQ], a[_SE] = emax, ssq, se
             else:
                 nn = na + nb
