@@ -21,6 +21,7 @@ test: $(STAMP)  ## install, then run the test suite
 bench: $(STAMP)  ## speed benchmarks (prints its figures)
 	$(PY) benchmarks/speed.py
 	$(PY) benchmarks/long_log.py
+	$(PY) benchmarks/validate_long.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
