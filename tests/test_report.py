@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import html
+import math
 import re
 import subprocess
 import sys
@@ -334,3 +335,77 @@ def test_plot_sensitivity_labels_and_errors(tmp_path: Path) -> None:
     assert info.value.column == "quantity"
     with pytest.raises(ValueError, match="aggregate"):
         plot_sensitivity(t, tmp_path / "bad.png", aggregate="sum")
+
+
+# ---- long tables: the plotted rows of a file, read in blocks ------------------------------------
+def test_plot_table_keeps_every_point_the_figures_draw(tmp_path) -> None:
+    """Per plotted series and error, the rows of the full table's min/max envelope (the figures'
+    decimation) are among the rows plot_table keeps, whatever the blocks; the phase changes, the
+    first and last rows are kept; only the plotted columns are read."""
+    from castigliano.io import write_table
+    from castigliano.report import plot_table
+    from castigliano.validation import validate_file
+
+    n = 40_000
+    df = synthetic(n, rate=1000.0)
+    path = write_table(df, tmp_path / "est.parquet")
+    v = validate_file(path)
+    for block_rows in (1000, 65_536):
+        small = plot_table(path, v, block_rows=block_rows)
+        assert small.attrs["rows"] == n
+        rows = np.searchsorted(df["time"].to_numpy(), small["time"].to_numpy())
+        assert np.array_equal(df["time"].to_numpy()[rows], small["time"].to_numpy())
+        assert not any(c.startswith("true.") for c in small.columns) and "energy.energy" not in small.columns
+        kept = set(rows.tolist())
+        t = np.arange(n, dtype=float)  # the envelope's rows, as times
+        b = math.ceil(n / (MAX_PLOT_POINTS // 2))
+        m = (n // b) * b
+        series = {c: df[c].to_numpy(float) for c in small.columns if c not in ("time", "phase")}
+        series.update({f"{c}-err": df[c].to_numpy(float) - df["meas." + c.split(".", 1)[1]].to_numpy(float)
+                       for c in small.columns if c.startswith(("energy.", "pinv.")) and "cop" not in c})  # fmt: skip
+        buckets, blocks = math.ceil(n / b), math.ceil(n / (b * max(1, block_rows // b)))
+        assert len(small) <= 2 * buckets * len(series) + 2 * 3 + 3 * blocks  # two rows per bucket and series
+        for name, y in series.items():
+            env_rows = _envelope(t, y)[0].astype(int)
+            assert set(env_rows[env_rows < m].tolist()) <= kept, name
+        labels = df["phase"].to_numpy()
+        change = np.flatnonzero(labels[1:] != labels[:-1]) + 1
+        assert set(change.tolist()) | set((change - 1).tolist()) | {0, n - 1} <= kept
+
+
+def test_report_of_a_streamed_file_has_the_metrics_of_the_whole_table(tmp_path) -> None:
+    from castigliano.io import read_log, write_table
+    from castigliano.report import plot_table
+    from castigliano.validation import validate_file
+    from tolerances import EXACT, rel_err
+
+    n = 30_000
+    path = write_table(synthetic(n, rate=1000.0), tmp_path / "est.parquet")
+    whole = read_log(path)
+    write_report(whole, tmp_path / "whole", figures=False)
+    v = validate_file(path)
+    vp = validate_file(path, by_phase=True, weight=v.weight)
+    write_report({"run": plot_table(path, v)}, tmp_path / "streamed", validation={"run": v},
+                 phase_validation={"run": vp}, figures=False)  # fmt: skip
+    a = pd.read_csv(tmp_path / "whole" / "metrics.csv")
+    b = pd.read_csv(tmp_path / "streamed" / "metrics.csv")
+    assert a[["method", "quantity", "n", "n_excluded"]].equals(b[["method", "quantity", "n", "n_excluded"]])
+    for c in ("rmse", "rmse_pct_peak", "max_abs_error", "bias", "correlation"):
+        assert rel_err(b[c], a[c]) <= EXACT, c
+    page = (tmp_path / "streamed" / "index.html").read_text()
+    assert f"{n} rows" in page and "metrics per phase" in page
+
+
+def test_cli_report_streams_the_file(tmp_path) -> None:
+    pytest.importorskip("matplotlib")
+    from typer.testing import CliRunner
+
+    from castigliano.cli import app
+    from castigliano.io import write_table
+
+    path = write_table(synthetic(6000, rate=1000.0), tmp_path / "est.parquet")
+    res = CliRunner().invoke(app, ["report", str(path), "-o", str(tmp_path / "rep"), "--all-rows"])
+    assert res.exit_code == 0, res.output
+    page = (tmp_path / "rep" / "index.html").read_text()
+    assert "6000 rows" in page and "metrics per phase" in page
+    assert (tmp_path / "rep" / "est_wrench_left.png").read_bytes().startswith(PNG)

@@ -285,19 +285,22 @@ def report(
 
     Example: castigliano report out/config1-estimates.parquet out/config2-estimates.parquet -o report/
     """
-    from castigliano.io import read_log
+    from castigliano.errors import LogError
     from castigliano.modelfile import load_model
-    from castigliano.pipeline import scored_rows
-    from castigliano.report import write_report
-    from castigliano.validation import validate as _validate
+    from castigliano.report import plot_table, write_report
+    from castigliano.validation import scored_block, validate_file
 
-    runs = {label: read_log(p) for label, p in _run_labels(estimates).items()}
     weight = load_model(model).weight if model else None
-    vals = {
-        name: _validate(df, reference=reference, weight=weight, rows=None if all_rows else scored_rows(df))
-        for name, df in runs.items()
-    }
-    index = write_report(runs, output, validation=vals, reference=reference, weight=weight)
+    runs, vals, phases = {}, {}, {}
+    for name, path in _run_labels(estimates).items():  # each table streamed: bounded memory whatever its length
+        v = validate_file(path, reference=reference, weight=weight, rows=None if all_rows else scored_block)
+        vals[name] = v
+        try:  # the report's per-phase metrics: all rows
+            phases[name] = validate_file(path, reference=v.reference, methods=v.methods, weight=v.weight, by_phase=True)
+        except LogError:
+            pass  # no phase column
+        runs[name] = plot_table(path, v)  # the columns plotted, the rows the figures' decimation keeps
+    index = write_report(runs, output, validation=vals, phase_validation=phases, reference=reference, weight=weight)
     typer.echo(f"wrote {index}")
 
 

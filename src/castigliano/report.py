@@ -22,7 +22,7 @@ import pandas as pd
 from castigliano.errors import LogError, MissingExtraError
 from castigliano.validation import Validation, _kind, format_value, table_cells, validate
 
-__all__ = ["plot_sensitivity", "write_report"]
+__all__ = ["plot_sensitivity", "plot_table", "write_report"]
 
 DPI = 110
 _LEGEND_SIDE = 0.05  # least margin left and right of a figure legend [in]
@@ -94,6 +94,7 @@ def write_report(
     model_description: str = "",
     extra_sections: Sequence[tuple[str, str]] = (),
     figures: bool | str = True,
+    phase_validation: Validation | Mapping[str, Validation] | None = None,
 ) -> Path:
     """Write an HTML validation report; returns the path of ``index.html``.
 
@@ -111,6 +112,9 @@ def write_report(
         figures: draw the figures (needs matplotlib): per contact its wrench components, the
             spring loads, the wrench errors and the centres of pressure; ``"all"`` adds the
             spring-load errors (about 30 % more drawing time).
+        phase_validation: precomputed per-phase metrics (``validate(..., by_phase=True)`` of all
+            rows; one, or one per run), e.g. from :func:`~castigliano.validation.validate_file`
+            when the run's table is the decimated :func:`plot_table` of a long file.
 
     Raises:
         MissingExtraError: ``figures=True`` without matplotlib.
@@ -138,12 +142,14 @@ def write_report(
         body = [_run_header(df, v)]
         if len(runs) > 1:
             body.append(_html_table(v.table))
-        if "phase" in df.columns:
+        vp = phase_validation.get(name) if isinstance(phase_validation, Mapping) else phase_validation
+        if vp is None and "phase" in df.columns and "rows" not in df.attrs:
             try:
                 vp = validate(df, reference=v.reference, methods=v.methods, weight=v.weight, by_phase=True)
-                body.append("<details><summary>metrics per phase</summary>" + _html_table(vp.table) + "</details>")
             except LogError:
                 pass
+        if vp is not None:
+            body.append("<details><summary>metrics per phase</summary>" + _html_table(vp.table) + "</details>")
         if new_figure is not None:
             with new_figure.rc():
                 label = name if len(runs) > 1 else ""
@@ -264,6 +270,101 @@ def plot_sensitivity(
         path = Path(path)
         fig.savefig(path, dpi=DPI)
     return path
+
+
+def plot_table(
+    path: str | Path,
+    validation: Validation,
+    *,
+    max_points: int | None = None,
+    block_rows: int = 65_536,
+) -> pd.DataFrame:
+    """The rows of an estimate table file that :func:`write_report`'s figures draw, read in blocks
+    (bounded memory whatever the table's length).
+
+    Only the columns plotted are read (``time``, ``phase``, the reference and method columns of
+    ``validation``'s quantities and the methods' centres of pressure), and only the rows the
+    figures' min/max decimation can show: the table is cut into ``max_points // 2`` buckets of rows
+    (the figures' own buckets) and of each bucket the rows that hold the smallest and the largest
+    value of every plotted series and of every wrench and spring-load error are kept, with the
+    first and last rows and the rows on both sides of a phase change (exact phase shading). Peaks
+    survive as in the figures of the whole table. ``attrs["rows"]`` holds the table's row count
+    (the report's header); pass the metrics from
+    :func:`~castigliano.validation.validate_file` as ``validation`` and ``phase_validation``.
+    """
+    import tempfile
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from castigliano.io import _format, coerce_numeric, csv_to_parquet
+    from castigliano.validation import _file_attrs, _Rows
+
+    p = Path(path)
+    if not p.is_file():
+        raise LogError("no such file" if not p.exists() else "not a file", path=str(p))
+    if _format(p) != "parquet":
+        with tempfile.TemporaryDirectory(prefix="castigliano-report-") as tmp:
+            staged = Path(tmp) / (p.name.split(".")[0] + ".parquet")
+            csv_to_parquet(p, staged)
+            return plot_table(staged, validation, max_points=max_points, block_rows=block_rows)
+    pf = pq.ParquetFile(p, pre_buffer=False, buffer_size=1 << 20)
+    names = list(pf.schema_arrow.names)
+    n = int(pf.metadata.num_rows)
+    ref, methods = validation.reference, list(validation.methods)
+    quantities = [q for q in validation.quantities if _kind(q) != "total"]
+    cops = [c for c in names if _is_cop_col(c, methods)]
+    cops += [f"{ref}.{c.split('.', 1)[1]}" for c in cops]
+    plotted = [f"{x}.{q}" for q in quantities for x in (ref, *methods)]
+    plotted = list(dict.fromkeys(c for c in [*plotted, *cops] if c in names))
+    errors = [(f"{m}.{q}", f"{ref}.{q}") for q in quantities if _kind(q) in ("wrench", "torque") for m in methods
+              if f"{m}.{q}" in names and f"{ref}.{q}" in names]  # fmt: skip
+    columns = [c for c in ("time", "phase") if c in names] + plotted
+    max_points = MAX_PLOT_POINTS if max_points is None else max_points
+    bucket = math.ceil(n / max(max_points // 2, 1))
+    block = bucket * max(1, block_rows // bucket)
+    reader = _Rows(pf, columns, block)
+    pieces = []
+    last_label: Any = None
+    for a in range(0, n, block):
+        b = min(a + block, n)
+        tb = reader.read(a, b)
+        k = b - a
+        keep = [np.array([0, k - 1])]
+        if bucket > 2:
+            values = {c: np.asarray(tb.column(c).to_numpy(zero_copy_only=False), dtype=float) for c in plotted}
+            for y in values.values():
+                keep += _bucket_extremes(y, bucket)
+            for m_col, r_col in errors:
+                keep += _bucket_extremes(values[m_col] - values[r_col], bucket)
+        else:
+            keep.append(np.arange(k))
+        if "phase" in columns:
+            ph = tb.column("phase").to_pandas()
+            lab = ph.astype(object).where(ph.notna(), "").astype(str).to_numpy()
+            change = np.flatnonzero(lab[1:] != lab[:-1]) + 1
+            keep += [change, change - 1]
+            if last_label is not None and lab[0] != last_label:
+                keep.append(np.array([0]))
+            last_label = lab[-1]
+        idx = np.unique(np.concatenate(keep))
+        pieces.append(tb.take(pa.array(idx[(idx >= 0) & (idx < k)])))
+    del reader
+    df = coerce_numeric(pa.concat_tables(pieces).to_pandas(), path=str(p))
+    df.attrs = {**_file_attrs(pf.schema_arrow), "rows": n}
+    return df
+
+
+def _bucket_extremes(y: np.ndarray, bucket: int) -> list[np.ndarray]:
+    """Rows of the smallest and the largest value of ``y`` in each bucket of ``bucket`` rows (as
+    :func:`_envelope`: NaN never chosen unless the bucket holds nothing else)."""
+    nb = math.ceil(len(y) / bucket)
+    Y = np.full(nb * bucket, np.nan)
+    Y[: len(y)] = y
+    Y = Y.reshape(nb, bucket)
+    nan = np.isnan(Y)
+    base = np.arange(nb) * bucket
+    return [base + np.where(nan, np.inf, Y).argmin(axis=1), base + np.where(nan, -np.inf, Y).argmax(axis=1)]
 
 
 # ---- runs and validations ----------------------------------------------------------------
@@ -722,8 +823,9 @@ def _run_header(df: pd.DataFrame, v: Validation) -> str:
     if "time" in df.columns and len(df) > 1:
         tt = pd.to_numeric(df["time"], errors="coerce")
         dur = f", {format_value(float(tt.iloc[-1] - tt.iloc[0]))} s"
+    rows = int(df.attrs.get("rows", len(df)))  # a plot_table holds the rows it plots, attrs["rows"] the table's
     return (
-        f'<p class="meta">{len(df)} rows{dur}; '
+        f'<p class="meta">{rows} rows{dur}; '
         f"reference <b>{html.escape(_REF_LABELS.get(v.reference, v.reference))}</b>"
         f" (<code>{html.escape(v.reference)}.*</code>); methods {html.escape(', '.join(v.methods))}; "
         f"body weight {format_value(v.weight)} N ({html.escape(v.weight_source)}); up to {excluded} rows excluded "

@@ -884,12 +884,13 @@ def validate_file(
             R[i] = np.sum([ref[c] for c in names_q], axis=0) if q.startswith("total.") else ref[names_q[0]]
         # groups: the phases in order of appearance among the selected rows
         if by_phase:
-            ph = meta["phase"]
-            labels = ph.astype(object).where(ph.notna(), "(none)").astype(str).to_numpy()
-            for lab in dict.fromkeys(labels[mk]):
-                group_ids.setdefault(lab, len(group_ids))
-            uniq, inv = np.unique(labels, return_inverse=True)
-            gidx = np.array([group_ids.get(u, -1) for u in uniq], dtype=np.int64)[inv.reshape(-1)]
+            # the labels of validate() (missing: "(none)"), converted once per distinct raw value
+            codes, uniq = pd.factorize(meta["phase"], use_na_sentinel=False)
+            u = pd.Series(uniq, dtype=object)
+            labels = u.where(u.notna(), "(none)").astype(str).to_numpy()
+            for c in pd.unique(codes[mk]):  # in order of appearance among the selected rows
+                group_ids.setdefault(labels[c], len(group_ids))
+            gidx = np.array([group_ids.get(lab, -1) for lab in labels], dtype=np.int64)[codes]
             gidx[~mk] = -1
             n_groups = max(len(group_ids), 1)
         else:
