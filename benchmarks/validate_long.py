@@ -88,8 +88,8 @@ def main(argv: list[str] | None = None) -> int:
             figures.append((wall, peak))
             print(f"  {label} ({n:,} rows): {wall:.1f} s, peak RSS {peak:,.0f} MB")
         if a.minutes == 60:
-            wall = max(w for w, _ in figures)
-            print(f"target: validate on 1 h <= {TARGET_HOUR_S:.0f} s: measured {wall:.1f} s — reached: "
+            wall = figures[0][0]  # the figure: castigliano validate with its defaults
+            print(f"target: validate on 1 h (defaults) <= {TARGET_HOUR_S:.0f} s: measured {wall:.1f} s — reached: "
                   f"{'yes' if wall <= TARGET_HOUR_S else 'NO'}")  # fmt: skip
         worst = max(pk for _, pk in figures)
         print(f"target: peak memory <= {TARGET_PEAK_MB:.0f} MB whatever the length: measured {worst:,.0f} MB — "

@@ -862,19 +862,21 @@ def validate_file(
         raw = {c: _floats(tw if band else tk, source[c], factor.get(c, 1.0)) for c in ref_cols}
         if band:
             t_w = t_all[w.start : w.stop]
-            ref = {}
-            for c, x in raw.items():
-                fine = np.isfinite(x)
-                if finite[c] < 2:
-                    ref[c] = x[lo:hi]
-                    continue
-                tt, xx = t_w[fine], x[fine]
-                if prev[c][wi] >= 0:
-                    tt, xx = np.concatenate([[t_all[prev[c][wi]]], tt]), np.concatenate([[prev_x[c][wi]], xx])
-                if nxt[c][wi] >= 0:
-                    tt, xx = np.concatenate([tt, [t_all[nxt[c][wi]]]]), np.concatenate([xx, [nxt_x[c][wi]]])
-                filled = np.interp(t_w, tt, xx)
-                ref[c] = np.where(fine, lowpass(filled, rate, cutoff), np.nan)[lo:hi]
+            ref = {c: x[lo:hi] for c, x in raw.items() if finite[c] < 2}  # too few values: not filtered
+            todo = [c for c in ref_cols if finite[c] >= 2]
+            if todo:
+                filled = np.empty((len(t_w), len(todo)))
+                for i, c in enumerate(todo):
+                    fine = np.isfinite(raw[c])
+                    tt, xx = t_w[fine], raw[c][fine]
+                    if prev[c][wi] >= 0:
+                        tt, xx = np.concatenate([[t_all[prev[c][wi]]], tt]), np.concatenate([[prev_x[c][wi]], xx])
+                    if nxt[c][wi] >= 0:
+                        tt, xx = np.concatenate([tt, [t_all[nxt[c][wi]]]]), np.concatenate([xx, [nxt_x[c][wi]]])
+                    filled[:, i] = np.interp(t_w, tt, xx)
+                low = lowpass(filled, rate, cutoff)  # every column at once (filtered along the rows)
+                for i, c in enumerate(todo):
+                    ref[c] = np.where(np.isfinite(raw[c][lo:hi]), low[lo:hi, i], np.nan)
             raw = {c: x[lo:hi] for c, x in raw.items()}
         else:
             ref = raw
