@@ -30,21 +30,35 @@ TARGET_PEAK_MB = 1024.0  # whatever the table's length
 def tile(src: Path, out: Path, seconds: float) -> int:
     """Tile the estimate table ``src`` to ``seconds`` of rows in ``out`` (streamed, row groups of
     :data:`castigliano.io.ROW_GROUP_ROWS`); returns the number of rows."""
-    from castigliano.io import TableWriter, read_log
+    import pandas as pd
+
+    from castigliano.io import ROW_GROUP_ROWS, TableWriter, read_log
 
     df = read_log(src)
     dt = float(np.median(np.diff(df["time"].to_numpy())))
     need = round(seconds / dt)
     rest = df[df["phase"].astype(str) != "settle"].reset_index(drop=True) if "phase" in df.columns else df
-    done, first = 0, True
+    done, first, pending = 0, True, []
     with TableWriter(out) as w:
+
+        def flush(rows: int) -> None:  # pieces of ROW_GROUP_ROWS rows: one row group each
+            nonlocal pending
+            piece = pd.concat(pending, ignore_index=True)
+            head, tail = piece.iloc[:rows], piece.iloc[rows:]
+            head.attrs = dict(df.attrs)
+            w.write(head)
+            pending = [tail] if len(tail) else []
+
         while done < need:
             part = (df if first else rest).iloc[: need - done].copy()
             part["time"] = (done + np.arange(len(part))) * dt
-            part.attrs = dict(df.attrs)
-            w.write(part)
+            pending.append(part)
             done += len(part)
             first = False
+            while sum(len(p) for p in pending) >= ROW_GROUP_ROWS:
+                flush(ROW_GROUP_ROWS)
+        if pending:
+            flush(sum(len(p) for p in pending))
     return need
 
 
