@@ -44,19 +44,21 @@ def has_losses(model: RobotModel) -> bool:
 
 
 def loss_table(model: RobotModel) -> np.ndarray:
-    """``(m, 4)`` per element: ``damping, friction, friction_velocity, viscous`` (the compiled
-    :func:`equivalent_into` reads it)."""
+    """``(4, m)``, rows ``damping, friction, friction_velocity, viscous`` of each element (the
+    compiled :func:`equivalent_into` reads it; the fused kernel's ``measurement_model`` carries
+    it as its last rows)."""
     return np.array(
         [[e.damping, e.friction, e.friction_velocity, e.viscous] for e in model.elements], dtype=float
-    ).reshape(len(model.elements), 4)
+    ).reshape(len(model.elements), 4).T.copy()
 
 
 @njit(cache=True, inline="always")
-def _equivalent_one(laws, losses, e, ae, rate, velocity):  # pragma: no cover - compiled
+def equivalent_one(laws, losses, e, ae, rate, velocity):  # pragma: no cover - compiled
     """``(a_eq, extra variance)`` of element ``e`` measured at ``ae``, with its deflection rate
-    and joint velocity (NaN: that term ignored); the module docstring's equivalent deflection."""
+    and joint velocity (NaN: that term ignored); the module docstring's equivalent deflection.
+    ``losses (4, m)``: :func:`loss_table`."""
     knots, coef, load_at_knots, _, n_pieces, anchor_offset = laws
-    c, fc, vs, b = losses[e, 0], losses[e, 1], losses[e, 2], losses[e, 3]
+    c, fc, vs, b = losses[0, e], losses[1, e], losses[2, e], losses[3, e]
     if not np.isfinite(ae) or (c == 0.0 and fc == 0.0 and b == 0.0):
         return ae, 0.0
     load = law_load(knots, coef, load_at_knots, n_pieces, anchor_offset, e, ae)
@@ -91,7 +93,7 @@ def equivalent_into(laws, losses, a, rate, velocity, out_a, out_var):  # pragma:
         for e in range(m):
             r = rate[i, e] if has_rate else np.nan
             v = velocity[i, e] if has_vel else np.nan
-            out_a[i, e], out_var[i, e] = _equivalent_one(laws, losses, e, a[i, e], r, v)
+            out_a[i, e], out_var[i, e] = equivalent_one(laws, losses, e, a[i, e], r, v)
 
 
 @njit(cache=True)
@@ -100,7 +102,7 @@ def equivalent_sample_into(laws, losses, a, joint_velocity, velocity_index, out_
     (m,)``; the velocity of element ``e`` is ``joint_velocity[velocity_index[e]]`` (``joint_velocity``
     the whole ``q̇ (nv,)``, so that the caller does not gather it)."""
     for e in range(a.shape[0]):
-        out_a[e], out_var[e] = _equivalent_one(laws, losses, e, a[e], np.nan, joint_velocity[velocity_index[e]])
+        out_a[e], out_var[e] = equivalent_one(laws, losses, e, a[e], np.nan, joint_velocity[velocity_index[e]])
 
 
 def loss_load(model: RobotModel, deflection_rate: np.ndarray | None, joint_velocity: np.ndarray | None) -> np.ndarray:
@@ -158,6 +160,7 @@ __all__ = [
     "FRICTION_SIGMA",
     "equivalent_deflection",
     "equivalent_into",
+    "equivalent_one",
     "equivalent_sample_into",
     "has_losses",
     "loss_load",

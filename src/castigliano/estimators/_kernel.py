@@ -70,6 +70,7 @@ from castigliano._piecewise import (
     piece_of_deflection,
 )
 from castigliano.estimators._kinematics import contact_displacement, frame_jacobians
+from castigliano.measurement import equivalent_one
 
 METHOD_PINV = 0
 METHOD_ENERGY = 1
@@ -497,6 +498,82 @@ def _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, 
 
 
 @njit(cache=True, inline="always")
+def _carry_matches(carry, l0, B):  # pragma: no cover - compiled
+    """Whether ``carry`` holds an evaluation of the same ``l0``, ``B`` (to the bit)."""
+    info, l0_c, B_c = carry[0], carry[1], carry[2]
+    m, n_x = B.shape
+    if info[0] == 0 or info[1] != n_x or l0_c.shape[0] != m or B_c.shape[1] < n_x:
+        return False
+    for e in range(m):
+        if l0_c[e] != l0[e]:
+            return False
+        for k in range(n_x):
+            if B_c[e, k] != B[e, k]:
+                return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _carry_store(carry, l0, B, x, r, Jr, a, cinv, curv):  # pragma: no cover - compiled
+    info, l0_c, B_c, x_c, r_c, Jr_c, a_c, cinv_c, curv_c = carry
+    m, n_x = B.shape
+    if B_c.shape[1] < n_x or l0_c.shape[0] != m:
+        info[0] = 0
+        return
+    for e in range(m):
+        l0_c[e] = l0[e]
+        a_c[e] = a[e]
+        cinv_c[e] = cinv[e]
+        curv_c[e] = curv[e]
+        for k in range(n_x):
+            B_c[e, k] = B[e, k]
+    for k in range(n_x):
+        x_c[k] = x[k]
+    for q in range(m + n_x):
+        r_c[q] = r[q]
+        for k in range(n_x):
+            Jr_c[q, k] = Jr[q, k]
+    info[0] = 1
+    info[1] = n_x
+
+
+@njit(cache=True, inline="always")
+def _carry_restart(carry, B, z, measured, prestress_sigma, gap, r, Jr, a, cinv, curv):  # pragma: no cover
+    """Load the carried evaluation into ``z, r, Jr, a, cinv, curv``, the prior rows (F3) for this
+    ``gap``, and return the cost as :func:`_fused_residuals` sums it (the same order: bit for bit
+    what it returns at that point)."""
+    _, _, _, x_c, r_c, Jr_c, a_c, cinv_c, curv_c = carry
+    m, n_z = B.shape
+    n_c = gap.shape[0]
+    for k in range(n_z):
+        z[k] = x_c[k]
+    cost = 0.0
+    for e in range(m):
+        a[e] = a_c[e]
+        cinv[e] = cinv_c[e]
+        curv[e] = curv_c[e]
+        r[e] = r_c[e]
+        for k in range(n_z):
+            Jr[e, k] = Jr_c[e, k]
+        if not np.isnan(measured[e]):
+            cost += r[e] * r[e]
+    for k in range(n_c):
+        s_ = -gap[k]
+        for e in range(m):
+            s_ += B[e, k] * a[e]
+        r[m + k] = s_ / prestress_sigma
+        cost += r[m + k] * r[m + k]
+        for j in range(n_z):
+            Jr[m + k, j] = Jr_c[m + k, j]
+    for k in range(n_c, n_z):
+        r[m + k] = z[k]
+        cost += z[k] * z[k]
+        for j in range(n_z):
+            Jr[m + k, j] = Jr_c[m + k, j]
+    return cost
+
+
+@njit(cache=True, inline="always")
 def _normal_matrix(Jr, H):  # pragma: no cover - compiled
     """``H = Jr^T Jr`` (the Gauss-Newton matrix)."""
     n_q, n_x = Jr.shape
@@ -510,7 +587,7 @@ def _normal_matrix(Jr, H):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, newton, a):  # pragma: no cover
+def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, newton, a, carry):  # pragma: no cover
     """Minimize the fused cost (F4) ``|r(z)|^2`` over ``z`` from its current value (the energy
     solution, or the previous sample's) with step halving on the cost; ``cov (n_z, n_z)``: the
     posterior covariance ``(Jr^T Jr)^-1`` at the result (Laplace, F5). Returns (converged,
@@ -526,7 +603,16 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     warm-started at 1 kHz that is 2 Newton solves and 2 residual evaluations per solve (the closure
     iterations after a sample's first move the gap by more than the tolerance). Without ``newton``: Gauss-Newton throughout,
     stopping after a step below the tolerance (linear convergence, at a rate set by the residuals
-    times the curvature: ~5 iterations at 1 kHz; the earlier solver, kept as the tests' reference)."""
+    times the curvature: ~5 iterations at 1 kHz; the earlier solver, kept as the tests' reference).
+
+    ``carry = (info, l0, B, x, r, Jr, a, cinv, curv)`` (``info = (valid, n_x)``, the arrays sized for
+    the most unknowns; :func:`solve_batch` allocates it): the last evaluation of the previous call,
+    kept for the next (``info[0] = 0``: none).
+    When that call solved the same problem up to the gap — the same ``l0`` and ``B`` to the bit
+    (the next closure iteration of a sample; the caller clears it between samples) — this solve
+    starts where that one last evaluated, from its residuals: only the prior rows (F3) depend on
+    the gap, and they are recomputed (no law inversion). The start then differs from the caller's
+    ``z`` by the previous solve's last, round-off step."""
     m, n_z = B.shape
     n_c = gap.shape[0]
     r = np.empty(m + n_z)
@@ -537,7 +623,12 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     g = np.empty(n_z)
     dz = np.empty(n_z)
     zt = np.empty(n_z)
-    cost = _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv)
+    z_eval = np.empty(n_z)  # where the residuals were last evaluated (for the carry)
+    if _carry_matches(carry, l0, B):
+        cost = _carry_restart(carry, B, z, measured, prestress_sigma, gap, r, Jr, a, cinv, curv)
+    else:
+        cost = _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv)
+    z_eval[:] = z
     converged = False
     iters = 0
     for it in range(FUSED_MAX_ITER):
@@ -583,12 +674,14 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
             for k in range(n_z):
                 zt[k] = z[k] + t * dz[k]
             cost_t = _fused_residuals(l0, B, zt, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv)
+            z_eval[:] = zt
             if cost_t <= cost * (1.0 + 1e-12) + 1e-300:
                 accepted = True
                 break
             t *= 0.5
         if not accepted:
             cost = _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv)
+            z_eval[:] = z
             break
         step = 0.0
         size = 1.0
@@ -600,6 +693,7 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
         if step <= FUSED_STEP_TOL * size:
             converged = True
             break
+    _carry_store(carry, l0, B, z_eval, r, Jr, a, cinv, curv)
     # posterior covariance at z (Jr is current: the last evaluation was at z): one factorization
     _normal_matrix(Jr, H)
     if not _cholesky_solve(H, np.zeros(n_z), dz):
@@ -624,12 +718,13 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
 
 @njit(cache=True)
 def _fused_outputs(
-    wp, N, B, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load, deflection,
-    wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2, dynamics_variance,
+    wp, N, B, cov, cols, wrench_scale, measured, chi2_variance, spring_load, deflection,
+    wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2,
 ):  # pragma: no cover - compiled
     """Standard deviations of the wrench components (F5) and spring loads, and the
     chi-square ``stats_out = (chi2, dof)`` of the measurements at the final deflections (each
-    normalized by its variance plus its joint row's ``dynamics_variance`` in deflection units, F6)
+    normalized by ``chi2_variance``, its variance plus its joint row's dynamics variance in
+    deflection units, F6: :func:`_measurement_weights`)
     plus the priors' part of the cost ``prior_chi2`` (as many prior rows as unknowns: dof = the
     number of measurements); returns MEASUREMENT_MISMATCH
     when chi2 exceeds its 99.9 % quantile (Wilson-Hilferty) or is not finite. Components that an
@@ -659,11 +754,7 @@ def _fused_outputs(
         if np.isnan(measured[e]):
             continue
         d = deflection[e] - measured[e]
-        v = _measurement_variance(laws, e, measured[e], variance_encoder[e], law_sigma[e])
-        if dynamics_variance[e] > 0.0:  # the innovation also carries the joint row's dynamics error (F6)
-            fp = law_stiffness(laws[0], laws[1], laws[2], laws[4], laws[5], e, measured[e])
-            v += dynamics_variance[e] / (fp * fp)
-        chi2 += d * d / v
+        chi2 += d * d / chi2_variance[e]
         dof += 1
     stats_out[0] = chi2
     stats_out[1] = dof
@@ -709,7 +800,14 @@ MEAS_DEFLECTION = 0  #: [rad | m] measured deflection, low-passed like the kinem
 MEAS_VARIANCE = 1  #: [rad² | m²] its variance on top of the encoders' (damping, friction)
 MEAS_DYNAMICS_VARIANCE = 2  #: [N² m² | N²] variance of the joint row's dynamics ``(M q̈ + h)_e`` (F6)
 MEAS_FULL_BAND = 3  #: [rad | m] the deflection measured at full bandwidth, whose load ``f(a)`` updates the load (F6; NaN: no update)
-N_MEAS_ROWS = 4
+MEAS_JOINT_VELOCITY = 4  #: [rad/s | m/s] q̇ of the element's joint, for its friction (read with IP_RAW_MEASUREMENTS)
+N_MEAS_ROWS = 5
+#: rows of ``measurement_model (MM_N, m)``: the encoders' variance [rad² | m²], the laws' relative load
+#: uncertainty [-], then the losses (:func:`castigliano.measurement.loss_table`, transposed)
+MM_ENCODER_VARIANCE = 0
+MM_LAW_SIGMA = 1
+MM_LOSSES = 2
+MM_N = 6
 
 
 @njit(cache=True)
@@ -991,7 +1089,7 @@ def solve_sample(
     x = z
     Bx = B
     if method == METHOD_FUSED:
-        measured, variance_encoder, law_sigma, _, _, _, _, base_sigma, base_correction = fusion_in
+        measured, _, _, _, _, _, _, base_sigma, base_correction, weight, _, carry = fusion_in
         # the previous solve's base corrections (the last sample, or this sample's last closure
         # iteration): with the warm start they start this Newton, as its wrench does
         warm_d = use_start
@@ -1032,14 +1130,9 @@ def solve_sample(
                         s_ += N[j, k] * r_
                     x[k] = s_
             cov = np.zeros((n_z + n_b, n_z + n_b))
-            weight = np.zeros(m)  # 1 / sigma_e of each measured deflection (F2), fixed during the solve
-            for e in range(m):
-                if not np.isnan(measured[e]):
-                    weight[e] = 1.0 / np.sqrt(
-                        _measurement_variance(laws, e, measured[e], variance_encoder[e], law_sigma[e])
-                    )
+            # weight: 1 / sigma_e of each measured deflection (F2), per sample (solve_batch)
             fused_ok, it3, _ = _fused_newton(
-                l0, Bx, x, laws, measured, weight, prestress_sigma, gap, cov, fused_newton, a
+                l0, Bx, x, laws, measured, weight, prestress_sigma, gap, cov, fused_newton, a, carry
             )
             iters += it3
             have_a = fused_newton  # a = a(x) (to a round-off step): the outputs polish it, no inverse
@@ -1086,7 +1179,7 @@ def solve_sample(
             status |= MAX_ITER
     wrench_std_out, load_std_out, stats_out = fusion_out
     if method == METHOD_FUSED:
-        measured, variance_encoder, law_sigma, dynamics_variance, measured_load, load_variance, innovation, _, _ = (
+        measured, _, _, dynamics_variance, measured_load, load_variance, innovation, _, _, _, chi2_variance, _ = (
             fusion_in
         )
         prior_chi2 = 0.0  # the priors' rows of the fused cost at the solution (F3, F7)
@@ -1099,8 +1192,8 @@ def solve_sample(
                     s_ += B[e, k] * deflection_out[e]
                 prior_chi2 += (s_ / prestress_sigma) ** 2
         status |= _fused_outputs(
-            wp, Nx, Bx, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load_out,
-            deflection_out, wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2, dynamics_variance,
+            wp, Nx, Bx, cov, cols, wrench_scale, measured, chi2_variance, spring_load_out, deflection_out,
+            wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2,
         )  # fmt: skip
         if n_z > 0:
             g = np.empty(n_z)
@@ -1138,7 +1231,12 @@ IP_KINEMATICS = 11  #: 1: fill the contact Jacobians and poses from ``configurat
 IP_CONSTRAINTS = 12  #: 1: enforce the contact inequalities when violated (active set, docs/design.md §6)
 IP_SOFT_BASE = 13  #: 1: METHOD_FUSED corrects the base rows within their prior std (F7)
 IP_FUSED_NEWTON = 14  #: 1: the fused solve steps on the exact Hessian (Newton); 0: Gauss-Newton (the reference)
-N_INT_PARAMS = 15
+IP_FUSED_CARRY = 15  #: 1: a closure iteration's fused solve starts from the last one's evaluation; 0: afresh (the reference)
+#: 1: ``MEAS_DEFLECTION`` holds raw deflections, turned into their equivalents with the losses
+#: (``MEAS_JOINT_VELOCITY``, ``measurement_model[MM_LOSSES:]``) in place, ``MEAS_VARIANCE`` written
+#: (the stream); 2: and copied into ``MEAS_FULL_BAND``; 0: the rows are the equivalents already
+IP_RAW_MEASUREMENTS = 16
+N_INT_PARAMS = 17
 FP_TOL = 0  #: tolerance on the compatibility residual
 FP_RANK_TOL = 1  #: relative threshold of the rank decisions
 FP_MIN_NORMAL_FORCE = 2  #: [N] below this Fz a contact has no centre of pressure
@@ -1179,6 +1277,8 @@ def kernel_parameters(
     soft_base: bool = False,
     base_sigma_floor: float = 0.0,
     fused_newton: bool = True,
+    fused_carry: bool = True,
+    raw_measurements: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(int_params, float_params)`` of :func:`solve_batch` (the ``IP_*`` and ``FP_*`` entries)."""
     ints = np.zeros(N_INT_PARAMS, dtype=np.int64)
@@ -1197,6 +1297,8 @@ def kernel_parameters(
     ints[IP_CONSTRAINTS] = constraints
     ints[IP_SOFT_BASE] = soft_base
     ints[IP_FUSED_NEWTON] = fused_newton
+    ints[IP_FUSED_CARRY] = fused_carry
+    ints[IP_RAW_MEASUREMENTS] = raw_measurements
     floats = np.zeros(N_FLOAT_PARAMS)
     floats[FP_TOL] = tol
     floats[FP_RANK_TOL] = rank_tol
@@ -1743,6 +1845,25 @@ def _sample_variances(
 
 
 @njit(cache=True)
+def _measurement_weights(laws, measured, variance, law_sigma, dynamics_variance, weight, chi2_variance):  # pragma: no cover
+    """Per sample, of each measured deflection: ``weight = 1 / sigma_e`` of the split (F2: the
+    encoders and losses ``variance`` and the law's uncertainty at the measurement, fixed during
+    the solve) and ``chi2_variance``, that variance plus the joint row's ``dynamics_variance``
+    in deflection units (F6: the innovation carries both); 0 and NaN where not measured."""
+    for e in range(measured.shape[0]):
+        if np.isnan(measured[e]):
+            weight[e] = 0.0
+            chi2_variance[e] = np.nan
+            continue
+        v = _measurement_variance(laws, e, measured[e], variance[e], law_sigma[e])
+        weight[e] = 1.0 / np.sqrt(v)
+        if dynamics_variance[e] > 0.0:
+            fp = law_stiffness(laws[0], laws[1], laws[2], laws[4], laws[5], e, measured[e])
+            v += dynamics_variance[e] / (fp * fp)
+        chi2_variance[e] = v
+
+
+@njit(cache=True)
 def solve_batch(
     jacobian,
     tau_dyn,
@@ -1859,6 +1980,19 @@ def solve_batch(
     dynamics_variance = np.zeros(element_index.shape[0])
     measured_load = np.full(element_index.shape[0], np.nan)
     innovation = np.full(element_index.shape[0], np.nan)
+    weight = np.zeros(element_index.shape[0])  # of the measured deflections (F2), per sample
+    chi2_variance = np.full(element_index.shape[0], np.nan)
+    no_weight = np.zeros(element_index.shape[0])
+    # the fused solve's last evaluation, carried across the closure iterations of a sample (F4)
+    n_x_max = jacobian.shape[1] + n_base
+    m_ = element_index.shape[0]
+    carry = (
+        np.zeros(2, dtype=np.int64), np.empty(m_), np.empty((m_, n_x_max)), np.empty(n_x_max),
+        np.empty(m_ + n_x_max), np.empty((m_ + n_x_max, n_x_max)), np.empty(m_), np.empty(m_), np.empty(m_),
+    )  # fmt: skip
+    carry_on = int_params[IP_FUSED_CARRY] != 0
+    raw_measurements = int_params[IP_RAW_MEASUREMENTS]
+    losses = measurement_model[MM_LOSSES : MM_LOSSES + 4]
     alpha = float_params[FP_DYNAMICS_ALPHA]
     soft_base = int_params[IP_SOFT_BASE] != 0 and has_measurements
     base_floor = float_params[FP_BASE_SIGMA_FLOOR]
@@ -1918,7 +2052,16 @@ def solve_batch(
                 if active[i, c] != active[i - 1, c]:
                     use_start = False
         after_bad = False
+        carry[0][0] = 0  # nothing carried into a new sample
         if has_measurements:
+            if raw_measurements:  # the stream's raw deflections: their equivalents with the losses, in place
+                meas_i = measured_deflection[i]
+                for e in range(m):
+                    meas_i[MEAS_DEFLECTION, e], meas_i[MEAS_VARIANCE, e] = equivalent_one(
+                        laws, losses, e, meas_i[MEAS_DEFLECTION, e], np.nan, meas_i[MEAS_JOINT_VELOCITY, e]
+                    )
+                    if raw_measurements == 2:  # the full band is the same signal
+                        meas_i[MEAS_FULL_BAND, e] = meas_i[MEAS_DEFLECTION, e]
             innovation[:] = np.nan
             for r in range(base_sigma.shape[0]):  # the base rows' prior std (F7), floored
                 base_sigma[r] = np.sqrt(max(dynamics_state[1, m + r], base_floor * base_floor))
@@ -1927,6 +2070,10 @@ def solve_batch(
             _sample_variances(
                 laws, measured_deflection[i], variance_encoder, law_sigma, dynamics_state,
                 variance_sample, load_variance, dynamics_variance, measured_load,
+            )  # fmt: skip
+            _measurement_weights(
+                laws, measured_deflection[i, MEAS_DEFLECTION], variance_sample, law_sigma, dynamics_variance, weight,
+                chi2_variance,
             )  # fmt: skip
         if kinematics:
             frame_jacobians(
@@ -1994,11 +2141,14 @@ def solve_batch(
                 innovation,
                 base_sigma,
                 base_correction,
+                weight,
+                chi2_variance,
+                carry,
             )
             if has_measurements
             else (
                 no_measurement, variance_encoder, law_sigma, no_dynamics, no_measurement, load_variance, innovation,
-                no_base, base_correction,
+                no_base, base_correction, no_weight, no_measurement, carry,
             )
         )
         fusion_out = (row[o_wstd : o_wstd + mw], row[o_lstd : o_lstd + m], row[o_chi2 : o_chi2 + 2])
@@ -2008,6 +2158,8 @@ def solve_batch(
         while True:  # pass 1: unconstrained; pass 2 only if it violates a contact inequality
             settled = not exact
             while True:
+                if not carry_on:  # each solve evaluates afresh (the reference of the carry)
+                    carry[0][0] = 0
                 (status, iterations, compat_res, equilibrium_res, n_null, n_unresolved), n_rows = _solve_constrained(
                     jacobian[i],
                     tau_dyn[i],

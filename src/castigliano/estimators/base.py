@@ -23,7 +23,7 @@ from castigliano.dynamics import Dynamics, DynamicsTerms, check_state
 from castigliano.errors import InputError, ModelError, UnknownNameError
 from castigliano.estimators import _kernel as K
 from castigliano.kinematics import KinematicTree
-from castigliano.measurement import equivalent_into, equivalent_sample_into, has_losses, loss_table
+from castigliano.measurement import equivalent_into, has_losses, loss_table
 from castigliano.model import RobotModel
 from castigliano.results import Estimate, EstimateLabels
 
@@ -120,9 +120,10 @@ class Estimator:
         exact = getattr(self, "geometry", "linear") == "exact"
         # the fused solve's measurements: none by default (the FusedEstimator sets them per call)
         self._measured = np.empty((0, K.N_MEAS_ROWS, m))  # the fused solve's measurements (K.MEAS_* rows)
-        self._measurement_model = np.array(
-            [[e.measurement_variance for e in model.elements], [e.law_sigma for e in model.elements]], dtype=float
-        ).reshape(2, m)
+        self._measurement_model = np.empty((K.MM_N, m))  # K.MM_* rows: encoders, laws, losses
+        self._measurement_model[K.MM_ENCODER_VARIANCE] = [e.measurement_variance for e in model.elements]
+        self._measurement_model[K.MM_LAW_SIGMA] = [e.law_sigma for e in model.elements]
+        self._measurement_model[K.MM_LOSSES :] = loss_table(model)
         self._layout = K.OutputLayout(n_wrench=mw, n_joints=model.n_joints, n_elements=m)
         self._labels = EstimateLabels.for_model(model, self.method)
         comps = model.wrench_components
@@ -428,14 +429,16 @@ class Stream:
         self._measured = np.full((1 if e._code == K.METHOD_FUSED else 0, K.N_MEAS_ROWS, e._eidx.size), np.nan)
         self._velocity_index = np.ascontiguousarray(e.model.n_base + e.model.element_indices, dtype=np.int64)
         # step()'s short path for one float array of measurements (what _measurements() makes of it,
-        # without its general checks and array traffic, ~9 µs): the constant rows written once here
+        # without its general checks and array traffic, ~9 µs): the constant rows written once here,
+        # the raw deflections (and the joints' velocities, for the losses) copied in per step, and
+        # the kernel turns them into the rows _measurements() writes (K.IP_RAW_MEASUREMENTS)
         if self._measured.shape[0]:
-            self._measured[0, K.MEAS_VARIANCE] = 0.0  # without losses (with: written per step)
+            self._measured[0, K.MEAS_VARIANCE] = 0.0  # without losses (with: written by the kernel)
             self._measured[0, K.MEAS_DYNAMICS_VARIANCE] = e._dynamics_variance
             self._meas_shape = (e._eidx.size,)
             self._meas_deflection = self._measured[0, K.MEAS_DEFLECTION]
-            self._meas_variance = self._measured[0, K.MEAS_VARIANCE]
-            self._meas_full_band = self._measured[0, K.MEAS_FULL_BAND] if e.fuse_loads else None
+            self._meas_velocity = self._measured[0, K.MEAS_JOINT_VELOCITY]
+            self._raw_mode = 2 if e.fuse_loads else 1  # 2: the full band is the same signal
         self._dynamics_state = e._initial_dynamics_state()  # running statistics (F6, F7)
         self._base_scale1 = np.ones(1 if e._code == K.METHOD_FUSED else 0)  # (F7) near a contact change
         self._since_change = 1 << 30  # samples since the contact set last changed
@@ -533,39 +536,23 @@ class Stream:
             if measured_deflection is None:
                 self._measured[0, K.MEAS_DEFLECTION] = np.nan
                 self._measured[0, K.MEAS_FULL_BAND] = np.nan
+                self._int_params[K.IP_RAW_MEASUREMENTS] = 0
             elif (
                 measured_deflection_rate is None
                 and type(measured_deflection) is np.ndarray
                 and measured_deflection.shape == self._meas_shape
                 and measured_deflection.dtype == np.float64
                 and not any(map(math.isinf, measured_deflection.tolist()))  # NaN passes: not measured
-                and (
-                    not e._losses
-                    or (
-                        type(qd) is np.ndarray
-                        and qd.shape == self._v_shape
-                        and qd.dtype == np.float64
-                        and not any(map(math.isinf, qd.tolist()))
-                    )
-                )
-            ):  # the short path: the same rows as _measurements() below, to the bit
-                if e._losses:  # friction (q̇ of each element's joint) and viscous terms
-                    equivalent_sample_into(
-                        e._laws,
-                        e._losses_table,
-                        measured_deflection,
-                        qd,
-                        self._velocity_index,
-                        self._meas_deflection,
-                        self._meas_variance,
-                    )
-                else:
-                    self._meas_deflection[:] = measured_deflection
-                if self._meas_full_band is not None:
-                    self._meas_full_band[:] = self._meas_deflection
+                and (not e._losses or (type(qd) is np.ndarray and qd.shape == self._v_shape and qd.dtype == np.float64))
+            ):  # the short path: the kernel writes the same rows as _measurements() below, to the bit
+                self._meas_deflection[:] = measured_deflection
+                if e._losses:  # friction (q̇ of each element's joint) and viscous terms; a non-finite
+                    self._meas_velocity[:] = qd[self._velocity_index]  # q̇ is named by check_state below
+                self._int_params[K.IP_RAW_MEASUREMENTS] = self._raw_mode
             else:
                 vel = np.asarray(qd, dtype=float)[self._velocity_index] if e._losses else None
                 self._measured[0] = e._measurements(measured_deflection, measured_deflection_rate, vel, None)[0]
+                self._int_params[K.IP_RAW_MEASUREMENTS] = 0
         elif measured_deflection is not None:
             raise InputError(
                 f"the {e.method!r} estimator takes no measurements: use method 'fused'", parameter="method"
@@ -873,6 +860,7 @@ class FusedEstimator(EnergyEstimator):
         equivalent_into(self._laws, self._losses_table, a, none if r is None else r, vel, work, out[:, K.MEAS_VARIANCE])
         out[:, K.MEAS_DEFLECTION] = work
         out[:, K.MEAS_DYNAMICS_VARIANCE] = self._dynamics_variance
+        out[:, K.MEAS_JOINT_VELOCITY] = np.nan if v is None else v  # the losses' (informative: not raw)
         if not self.fuse_loads:
             out[:, K.MEAS_FULL_BAND] = np.nan
         elif full_band is None:
