@@ -425,6 +425,43 @@ CHI2_Z = 3.090
 UNRESOLVED_COMPONENT_TOL = 1e-9
 
 
+#: Newton steps of an inversion from a close start (:func:`_deflection_near`) before it falls back
+#: to the bracketed inversion: from a first-order start 2 (a step, and a round-off step), 3-4 from
+#: the last sample's deflections at 1 kHz
+NEAR_INVERSE_MAX_ITER = 6
+_EPS = 2.220446049250313e-16
+
+
+@njit(cache=True, inline="always")
+def _deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, load, guess):  # pragma: no cover
+    """``(f^-1(load), piece)`` by Newton from ``guess``, a deflection near the answer (the last
+    evaluation's, moved to first order): exact to round-off like :func:`deflection_piece`, with
+    its stopping rule (a step below 4 ulp of the piece's scale), in 2-3 evaluations of the piece
+    instead of a bracketed search of the load table (~8x faster, measured). Falls back to
+    :func:`deflection_piece` off the table (the straight continuations: exact there), when a step
+    leaves the piece at convergence, or after ``NEAR_INVERSE_MAX_ITER`` steps."""
+    if np.isfinite(guess):
+        x = guess
+        K = n_pieces[e]
+        for _ in range(NEAR_INVERSE_MAX_ITER):
+            k = piece_of_deflection(knots, n_pieces, e, x)
+            if k < 0 or k >= K:
+                break
+            xa = knots[e, k + anchor_offset[e, k]]
+            t = x - xa
+            f = coef[e, k, 0] + t * (coef[e, k, 1] + t * (coef[e, k, 2] + t * coef[e, k, 3]))
+            fp = coef[e, k, 1] + t * (2.0 * coef[e, k, 2] + 3.0 * coef[e, k, 3] * t)
+            if not fp > 0.0:
+                break
+            d = (load - f) / fp
+            x = x + d
+            if abs(d) <= 4.0 * _EPS * (abs(xa) + (knots[e, k + 1] - knots[e, k])):
+                if knots[e, k] <= x <= knots[e, k + 1]:
+                    return x, k
+                break
+    return deflection_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, load)
+
+
 @njit(cache=True, inline="always")
 def _measurement_variance(laws, e, measured, variance_encoder, law_sigma):  # pragma: no cover - compiled
     """Variance of a measured deflection (F2): the encoders' counts, and the law's relative load
@@ -438,14 +475,19 @@ def _measurement_variance(laws, e, measured, variance_encoder, law_sigma):  # pr
 
 
 @njit(cache=True)
-def _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv):  # pragma: no cover
+def _fused_residuals(
+    l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval, near
+):  # pragma: no cover - compiled
     """Weighted residuals ``r`` (m + n_x,) and their Jacobian ``Jr`` (m + n_x, n_x) at ``z`` (n_x,),
     the loads ``l = l0 - B z``: rows ``e`` the measured deflections (F2) with weights ``weight``
     (``1 / sigma_e``), 0 where ``measured[e]`` is NaN; rows ``m + k``, ``k < n_c = gap.shape[0]``,
     the compatibility prior (F3) along the first ``n_c`` columns of ``B`` (the split); rows
     ``m + k``, ``k >= n_c``, the unit prior ``z_k`` of the base-row corrections (F7). Fills ``a``,
     ``cinv = 1 / f'(a)`` and ``curv = -f''(a) / f'(a)^3``: the Hessian of ``a_e(z)`` is
-    ``curv_e B_e B_e^T`` (the laws' curvature, for the Newton step). Returns the cost ``|r|^2``."""
+    ``curv_e B_e B_e^T`` (the laws' curvature, for the Newton step), and ``l_eval`` the loads.
+    The laws are inverted from a start (:func:`_deflection_near`): with ``near`` the last
+    evaluation's ``a + cinv (l - l_eval)`` (first order), else ``a`` as given (the start point's
+    deflections). Returns the cost ``|r|^2``."""
     knots, coef, load_at_knots, _strain_energy_at_knots, n_pieces, anchor_offset = laws
     m, n_z = B.shape
     n_c = gap.shape[0]
@@ -454,8 +496,10 @@ def _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, 
         le = l0[e]
         for k in range(n_z):
             le -= B[e, k] * z[k]
-        ae, kp = deflection_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le)
+        guess = a[e] + cinv[e] * (le - l_eval[e]) if near else a[e]
+        ae, kp = _deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le, guess)
         a[e] = ae
+        l_eval[e] = le
         if kp < 0 or kp >= n_pieces[e]:  # the straight continuations
             fp = end_slope_lo(knots, coef, n_pieces, anchor_offset, e) if kp < 0 else end_slope_hi(
                 knots, coef, n_pieces, anchor_offset, e
@@ -514,8 +558,8 @@ def _carry_matches(carry, l0, B):  # pragma: no cover - compiled
 
 
 @njit(cache=True, inline="always")
-def _carry_store(carry, l0, B, x, r, Jr, a, cinv, curv):  # pragma: no cover - compiled
-    info, l0_c, B_c, x_c, r_c, Jr_c, a_c, cinv_c, curv_c = carry
+def _carry_store(carry, l0, B, x, r, Jr, a, cinv, curv, l_eval):  # pragma: no cover - compiled
+    info, l0_c, B_c, x_c, r_c, Jr_c, a_c, cinv_c, curv_c, l_c = carry
     m, n_x = B.shape
     if B_c.shape[1] < n_x or l0_c.shape[0] != m:
         info[0] = 0
@@ -525,6 +569,7 @@ def _carry_store(carry, l0, B, x, r, Jr, a, cinv, curv):  # pragma: no cover - c
         a_c[e] = a[e]
         cinv_c[e] = cinv[e]
         curv_c[e] = curv[e]
+        l_c[e] = l_eval[e]
         for k in range(n_x):
             B_c[e, k] = B[e, k]
     for k in range(n_x):
@@ -538,11 +583,11 @@ def _carry_store(carry, l0, B, x, r, Jr, a, cinv, curv):  # pragma: no cover - c
 
 
 @njit(cache=True, inline="always")
-def _carry_restart(carry, B, z, measured, prestress_sigma, gap, r, Jr, a, cinv, curv):  # pragma: no cover
+def _carry_restart(carry, B, z, measured, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval):  # pragma: no cover
     """Load the carried evaluation into ``z, r, Jr, a, cinv, curv``, the prior rows (F3) for this
     ``gap``, and return the cost as :func:`_fused_residuals` sums it (the same order: bit for bit
     what it returns at that point)."""
-    _, _, _, x_c, r_c, Jr_c, a_c, cinv_c, curv_c = carry
+    _, _, _, x_c, r_c, Jr_c, a_c, cinv_c, curv_c, l_c = carry
     m, n_z = B.shape
     n_c = gap.shape[0]
     for k in range(n_z):
@@ -552,6 +597,7 @@ def _carry_restart(carry, B, z, measured, prestress_sigma, gap, r, Jr, a, cinv, 
         a[e] = a_c[e]
         cinv[e] = cinv_c[e]
         curv[e] = curv_c[e]
+        l_eval[e] = l_c[e]
         r[e] = r_c[e]
         for k in range(n_z):
             Jr[e, k] = Jr_c[e, k]
@@ -605,7 +651,7 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     stopping after a step below the tolerance (linear convergence, at a rate set by the residuals
     times the curvature: ~5 iterations at 1 kHz; the earlier solver, kept as the tests' reference).
 
-    ``carry = (info, l0, B, x, r, Jr, a, cinv, curv)`` (``info = (valid, n_x)``, the arrays sized for
+    ``carry = (info, l0, B, x, r, Jr, a, cinv, curv, l_eval)`` (``info = (valid, n_x)``, the arrays sized for
     the most unknowns; :func:`solve_batch` allocates it): the last evaluation of the previous call,
     kept for the next (``info[0] = 0``: none).
     When that call solved the same problem up to the gap — the same ``l0`` and ``B`` to the bit
@@ -619,15 +665,18 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     Jr = np.empty((m + n_z, n_z))
     cinv = np.empty(m)
     curv = np.empty(m)
+    l_eval = np.empty(m)
     H = np.empty((n_z, n_z))
     g = np.empty(n_z)
     dz = np.empty(n_z)
     zt = np.empty(n_z)
     z_eval = np.empty(n_z)  # where the residuals were last evaluated (for the carry)
     if _carry_matches(carry, l0, B):
-        cost = _carry_restart(carry, B, z, measured, prestress_sigma, gap, r, Jr, a, cinv, curv)
-    else:
-        cost = _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv)
+        cost = _carry_restart(carry, B, z, measured, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval)
+    else:  # the laws inverted from the deflections in a (the start point's)
+        cost = _fused_residuals(
+            l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval, False
+        )
     z_eval[:] = z
     converged = False
     iters = 0
@@ -673,14 +722,18 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
         for _ in range(LINE_SEARCH_MAX_HALVINGS):
             for k in range(n_z):
                 zt[k] = z[k] + t * dz[k]
-            cost_t = _fused_residuals(l0, B, zt, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv)
+            cost_t = _fused_residuals(
+                l0, B, zt, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval, True
+            )
             z_eval[:] = zt
             if cost_t <= cost * (1.0 + 1e-12) + 1e-300:
                 accepted = True
                 break
             t *= 0.5
         if not accepted:
-            cost = _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv)
+            cost = _fused_residuals(
+                l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval, True
+            )
             z_eval[:] = z
             break
         step = 0.0
@@ -693,7 +746,7 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
         if step <= FUSED_STEP_TOL * size:
             converged = True
             break
-    _carry_store(carry, l0, B, z_eval, r, Jr, a, cinv, curv)
+    _carry_store(carry, l0, B, z_eval, r, Jr, a, cinv, curv, l_eval)
     # posterior covariance at z (Jr is current: the last evaluation was at z): one factorization
     _normal_matrix(Jr, H)
     if not _cholesky_solve(H, np.zeros(n_z), dz):
@@ -831,7 +884,7 @@ def _fuse_loads(
         prior = load_std[e] * load_std[e] + vd
         gain = prior / (prior + load_variance[e])
         le = spring_load[e] + gain * (lm - spring_load[e])
-        ae, k = deflection_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le)
+        ae, k = _deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le, deflection[e])
         spring_load[e] = le
         joint_torque[element_index[e]] = le
         deflection[e] = ae
@@ -1234,7 +1287,8 @@ IP_FUSED_NEWTON = 14  #: 1: the fused solve steps on the exact Hessian (Newton);
 IP_FUSED_CARRY = 15  #: 1: a closure iteration's fused solve starts from the last one's evaluation; 0: afresh (the reference)
 #: 1: ``MEAS_DEFLECTION`` holds raw deflections, turned into their equivalents with the losses
 #: (``MEAS_JOINT_VELOCITY``, ``measurement_model[MM_LOSSES:]``) in place, ``MEAS_VARIANCE`` written
-#: (the stream); 2: and copied into ``MEAS_FULL_BAND``; 0: the rows are the equivalents already
+#: (the stream; an inf deflection makes the sample BAD_INPUT); 2: and copied into
+#: ``MEAS_FULL_BAND``; 0: the rows are the equivalents already
 IP_RAW_MEASUREMENTS = 16
 N_INT_PARAMS = 17
 FP_TOL = 0  #: tolerance on the compatibility residual
@@ -1989,6 +2043,7 @@ def solve_batch(
     carry = (
         np.zeros(2, dtype=np.int64), np.empty(m_), np.empty((m_, n_x_max)), np.empty(n_x_max),
         np.empty(m_ + n_x_max), np.empty((m_ + n_x_max, n_x_max)), np.empty(m_), np.empty(m_), np.empty(m_),
+        np.empty(m_),
     )  # fmt: skip
     carry_on = int_params[IP_FUSED_CARRY] != 0
     raw_measurements = int_params[IP_RAW_MEASUREMENTS]
@@ -2053,10 +2108,13 @@ def solve_batch(
                     use_start = False
         after_bad = False
         carry[0][0] = 0  # nothing carried into a new sample
+        bad_measurement = False
         if has_measurements:
             if raw_measurements:  # the stream's raw deflections: their equivalents with the losses, in place
                 meas_i = measured_deflection[i]
                 for e in range(m):
+                    if np.isinf(meas_i[MEAS_DEFLECTION, e]):  # refused (NaN: not measured)
+                        bad_measurement = True
                     meas_i[MEAS_DEFLECTION, e], meas_i[MEAS_VARIANCE, e] = equivalent_one(
                         laws, losses, e, meas_i[MEAS_DEFLECTION, e], np.nan, meas_i[MEAS_JOINT_VELOCITY, e]
                     )
@@ -2087,14 +2145,14 @@ def solve_batch(
                 closure_work[6],
             )
         row = values[i]
-        finite = True
+        finite = not bad_measurement
         for r in range(tau_dyn.shape[1]):
             if not np.isfinite(tau_dyn[i, r]):
                 finite = False
             for c in range(mw):
                 if not np.isfinite(jacobian[i, c, r]):
                     finite = False
-        if not finite:  # NaN or inf in the dynamics terms: flag, never a silent number
+        if not finite:  # NaN or inf in the dynamics terms (or an inf raw measurement): flag, never a silent number
             row[:] = np.nan
             cop[i] = np.nan
             cop_inside_sole[i] = False

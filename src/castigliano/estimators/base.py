@@ -11,7 +11,6 @@ assembly); they differ in how they pick the split of the total contact wrench:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
@@ -509,6 +508,7 @@ class Stream:
         self._have_prev = False
         self._dynamics_state[:] = self.estimator._initial_dynamics_state()
         self._since_change = 1 << 30
+        self._base_scale1[:] = 1.0
         self._stepped = False
 
     @property
@@ -542,9 +542,9 @@ class Stream:
                 and type(measured_deflection) is np.ndarray
                 and measured_deflection.shape == self._meas_shape
                 and measured_deflection.dtype == np.float64
-                and not any(map(math.isinf, measured_deflection.tolist()))  # NaN passes: not measured
                 and (not e._losses or (type(qd) is np.ndarray and qd.shape == self._v_shape and qd.dtype == np.float64))
             ):  # the short path: the kernel writes the same rows as _measurements() below, to the bit
+                # (and refuses an inf deflection as BAD_INPUT: raised below, as _measurements() would)
                 self._meas_deflection[:] = measured_deflection
                 if e._losses:  # friction (q̇ of each element's joint) and viscous terms; a non-finite
                     self._meas_velocity[:] = qd[self._velocity_index]  # q̇ is named by check_state below
@@ -583,13 +583,20 @@ class Stream:
             self._eval(q, qd, qdd, self._tau0, self._jac[0], self._pos[0], self._rot[0])
         self._int_params[K.IP_USE_START] = self._have_prev and key == self._key and e.warm_start
         if self._base_scale1.shape[0]:  # causal: the samples after a change of the contact set
-            self._since_change = 0 if (self._stepped and key != self._key) else self._since_change + 1
+            if self._stepped and key != self._key:
+                self._since_change = 0
+                self._base_scale1[0] = e.impact_scale
+            elif self._since_change <= e.impact_window:  # inside the window: count, and leave it
+                self._since_change += 1
+                if self._since_change > e.impact_window:
+                    self._base_scale1[0] = 1.0
             self._stepped = True
-            self._base_scale1[0] = e.impact_scale if self._since_change <= e.impact_window else 1.0
         self._key = key
         K.solve_batch(self._jac, self._tau, *self._args)
         if self._status0[0] & BAD_INPUT:
             self._have_prev = False
+            if self._measured.shape[0] and self._int_params[K.IP_RAW_MEASUREMENTS]:
+                _measured_deflection(e.model, measured_deflection, None)  # names an inf measurement
             check_state(e.model, q, qd, qdd)  # names the NaN or inf
             raise InputError("the dynamics terms are not finite at this state", parameter="q")
         self._have_prev = True
