@@ -29,7 +29,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from castigliano._piecewise import law_deflection, law_load, law_stiffness
+from castigliano._near_inverse import deflection_near
+from castigliano._piecewise import eval_piece, law_load
 from castigliano.model import RobotModel
 
 #: relative uncertainty of a declared damping coefficient [-]
@@ -77,8 +78,9 @@ def equivalent_one(laws, losses, e, ae, rate, velocity):  # pragma: no cover - c
             load -= fc * th
             sq = th * th
             var += (1.0 - sq) * fc * fc / 3.0 + sq * (FRICTION_SIGMA * fc) ** 2
-    aq = law_deflection(knots, coef, load_at_knots, n_pieces, anchor_offset, e, load)
-    k = law_stiffness(knots, coef, load_at_knots, n_pieces, anchor_offset, e, aq)
+    # the equivalent deflection is near the measured one (the losses are a small part of the load)
+    aq, kq = deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, load, ae)
+    k = eval_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, kq, aq)[1]
     return aq, var / (k * k)
 
 

@@ -57,6 +57,7 @@ from castigliano._flags import (
     RANK_DEFICIENT,
     TENSILE_CONTACT,
 )
+from castigliano._near_inverse import deflection_near
 from castigliano._piecewise import (
     deflection_piece,
     end_slope_hi,
@@ -425,43 +426,6 @@ CHI2_Z = 3.090
 UNRESOLVED_COMPONENT_TOL = 1e-9
 
 
-#: Newton steps of an inversion from a close start (:func:`_deflection_near`) before it falls back
-#: to the bracketed inversion: from a first-order start 2 (a step, and a round-off step), 3-4 from
-#: the last sample's deflections at 1 kHz
-NEAR_INVERSE_MAX_ITER = 6
-_EPS = 2.220446049250313e-16
-
-
-@njit(cache=True, inline="always")
-def _deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, load, guess):  # pragma: no cover
-    """``(f^-1(load), piece)`` by Newton from ``guess``, a deflection near the answer (the last
-    evaluation's, moved to first order): exact to round-off like :func:`deflection_piece`, with
-    its stopping rule (a step below 4 ulp of the piece's scale), in 2-3 evaluations of the piece
-    instead of a bracketed search of the load table (~8x faster, measured). Falls back to
-    :func:`deflection_piece` off the table (the straight continuations: exact there), when a step
-    leaves the piece at convergence, or after ``NEAR_INVERSE_MAX_ITER`` steps."""
-    if np.isfinite(guess):
-        x = guess
-        K = n_pieces[e]
-        for _ in range(NEAR_INVERSE_MAX_ITER):
-            k = piece_of_deflection(knots, n_pieces, e, x)
-            if k < 0 or k >= K:
-                break
-            xa = knots[e, k + anchor_offset[e, k]]
-            t = x - xa
-            f = coef[e, k, 0] + t * (coef[e, k, 1] + t * (coef[e, k, 2] + t * coef[e, k, 3]))
-            fp = coef[e, k, 1] + t * (2.0 * coef[e, k, 2] + 3.0 * coef[e, k, 3] * t)
-            if not fp > 0.0:
-                break
-            d = (load - f) / fp
-            x = x + d
-            if abs(d) <= 4.0 * _EPS * (abs(xa) + (knots[e, k + 1] - knots[e, k])):
-                if knots[e, k] <= x <= knots[e, k + 1]:
-                    return x, k
-                break
-    return deflection_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, load)
-
-
 @njit(cache=True, inline="always")
 def _measurement_variance(laws, e, measured, variance_encoder, law_sigma):  # pragma: no cover - compiled
     """Variance of a measured deflection (F2): the encoders' counts, and the law's relative load
@@ -485,7 +449,7 @@ def _fused_residuals(
     ``m + k``, ``k >= n_c``, the unit prior ``z_k`` of the base-row corrections (F7). Fills ``a``,
     ``cinv = 1 / f'(a)`` and ``curv = -f''(a) / f'(a)^3``: the Hessian of ``a_e(z)`` is
     ``curv_e B_e B_e^T`` (the laws' curvature, for the Newton step), and ``l_eval`` the loads.
-    The laws are inverted from a start (:func:`_deflection_near`): with ``near`` the last
+    The laws are inverted from a start (:func:`deflection_near`): with ``near`` the last
     evaluation's ``a + cinv (l - l_eval)`` (first order), else ``a`` as given (the start point's
     deflections). Returns the cost ``|r|^2``."""
     knots, coef, load_at_knots, _strain_energy_at_knots, n_pieces, anchor_offset = laws
@@ -497,7 +461,7 @@ def _fused_residuals(
         for k in range(n_z):
             le -= B[e, k] * z[k]
         guess = a[e] + cinv[e] * (le - l_eval[e]) if near else a[e]
-        ae, kp = _deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le, guess)
+        ae, kp = deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le, guess)
         a[e] = ae
         l_eval[e] = le
         if kp < 0 or kp >= n_pieces[e]:  # the straight continuations
@@ -559,7 +523,7 @@ def _carry_matches(carry, l0, B):  # pragma: no cover - compiled
 
 @njit(cache=True, inline="always")
 def _carry_store(carry, l0, B, x, r, Jr, a, cinv, curv, l_eval):  # pragma: no cover - compiled
-    info, l0_c, B_c, x_c, r_c, Jr_c, a_c, cinv_c, curv_c, l_c = carry
+    info, l0_c, B_c, x_c, r_c, Jr_c, a_c, cinv_c, curv_c, l_c, _ = carry
     m, n_x = B.shape
     if B_c.shape[1] < n_x or l0_c.shape[0] != m:
         info[0] = 0
@@ -587,7 +551,7 @@ def _carry_restart(carry, B, z, measured, prestress_sigma, gap, r, Jr, a, cinv, 
     """Load the carried evaluation into ``z, r, Jr, a, cinv, curv``, the prior rows (F3) for this
     ``gap``, and return the cost as :func:`_fused_residuals` sums it (the same order: bit for bit
     what it returns at that point)."""
-    _, _, _, x_c, r_c, Jr_c, a_c, cinv_c, curv_c, l_c = carry
+    x_c, r_c, Jr_c, a_c, cinv_c, curv_c, l_c = carry[3], carry[4], carry[5], carry[6], carry[7], carry[8], carry[9]
     m, n_z = B.shape
     n_c = gap.shape[0]
     for k in range(n_z):
@@ -651,8 +615,9 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     stopping after a step below the tolerance (linear convergence, at a rate set by the residuals
     times the curvature: ~5 iterations at 1 kHz; the earlier solver, kept as the tests' reference).
 
-    ``carry = (info, l0, B, x, r, Jr, a, cinv, curv, l_eval)`` (``info = (valid, n_x)``, the arrays sized for
-    the most unknowns; :func:`solve_batch` allocates it): the last evaluation of the previous call,
+    ``carry = (info, l0, B, x, r, Jr, a, cinv, curv, l_eval, work)`` (``info = (valid, n_x)``, the
+    arrays sized for the most unknowns, ``work`` one buffer for this function's work arrays;
+    :func:`solve_batch` allocates it): the last evaluation of the previous call,
     kept for the next (``info[0] = 0``: none).
     When that call solved the same problem up to the gap — the same ``l0`` and ``B`` to the bit
     (the next closure iteration of a sample; the caller clears it between samples) — this solve
@@ -661,16 +626,20 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     ``z`` by the previous solve's last, round-off step."""
     m, n_z = B.shape
     n_c = gap.shape[0]
-    r = np.empty(m + n_z)
-    Jr = np.empty((m + n_z, n_z))
-    cinv = np.empty(m)
-    curv = np.empty(m)
-    l_eval = np.empty(m)
-    H = np.empty((n_z, n_z))
-    g = np.empty(n_z)
-    dz = np.empty(n_z)
-    zt = np.empty(n_z)
-    z_eval = np.empty(n_z)  # where the residuals were last evaluated (for the carry)
+    # work arrays: views of the carry's buffers (no allocation per call)
+    buf = carry[10]
+    n_q = m + n_z
+    r = buf[:n_q]
+    Jr = buf[n_q : n_q + n_q * n_z].reshape((n_q, n_z))
+    o = n_q + n_q * n_z
+    H = buf[o : o + n_z * n_z].reshape((n_z, n_z))
+    o += n_z * n_z
+    cinv, curv, l_eval = buf[o : o + m], buf[o + m : o + 2 * m], buf[o + 2 * m : o + 3 * m]
+    o += 3 * m
+    g, dz, zt = buf[o : o + n_z], buf[o + n_z : o + 2 * n_z], buf[o + 2 * n_z : o + 3 * n_z]
+    o += 3 * n_z
+    z_eval, col, zero = buf[o : o + n_z], buf[o + n_z : o + 2 * n_z], buf[o + 2 * n_z : o + 3 * n_z]
+    # ^ z_eval: where the residuals were last evaluated (for the carry)
     if _carry_matches(carry, l0, B):
         cost = _carry_restart(carry, B, z, measured, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval)
     else:  # the laws inverted from the deflections in a (the start point's)
@@ -749,10 +718,10 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     _carry_store(carry, l0, B, z_eval, r, Jr, a, cinv, curv, l_eval)
     # posterior covariance at z (Jr is current: the last evaluation was at z): one factorization
     _normal_matrix(Jr, H)
-    if not _cholesky_solve(H, np.zeros(n_z), dz):
+    zero[:] = 0.0
+    if not _cholesky_solve(H, zero, dz):
         cov[:, :] = np.inf
         return False, iters, cost
-    col = np.empty(n_z)
     for j in range(n_z):  # H holds its Cholesky factor L: L L^T col = e_j
         for i in range(n_z):
             s_ = 1.0 if i == j else 0.0
@@ -777,7 +746,7 @@ def _fused_outputs(
     """Standard deviations of the wrench components (F5) and spring loads, and the
     chi-square ``stats_out = (chi2, dof)`` of the measurements at the final deflections (each
     normalized by ``chi2_variance``, its variance plus its joint row's dynamics variance in
-    deflection units, F6: :func:`_measurement_weights`)
+    deflection units, F6: :func:`_sample_variances`)
     plus the priors' part of the cost ``prior_chi2`` (as many prior rows as unknowns: dof = the
     number of measurements); returns MEASUREMENT_MISMATCH
     when chi2 exceeds its 99.9 % quantile (Wilson-Hilferty) or is not finite. Components that an
@@ -884,7 +853,7 @@ def _fuse_loads(
         prior = load_std[e] * load_std[e] + vd
         gain = prior / (prior + load_variance[e])
         le = spring_load[e] + gain * (lm - spring_load[e])
-        ae, k = _deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le, deflection[e])
+        ae, k = deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le, deflection[e])
         spring_load[e] = le
         joint_torque[element_index[e]] = le
         deflection[e] = ae
@@ -1868,7 +1837,8 @@ def _gap_update(
 
 @njit(cache=True)
 def _sample_variances(
-    laws, meas, variance_encoder, law_sigma, dynamics_state, variance, load_variance, dynamics_variance, measured_load
+    laws, meas, variance_encoder, law_sigma, dynamics_state, variance, load_variance, dynamics_variance, measured_load,
+    weight, chi2_variance,
 ):  # pragma: no cover - compiled
     """Per-sample variances of the fused solve from ``meas (N_MEAS_ROWS, m)``: ``load_variance``
     of each full-bandwidth measured load (F6: encoders and losses through ``f'``, and the law's
@@ -1876,7 +1846,12 @@ def _sample_variances(
     innovation variance ``dynamics_state[1]`` less the measurement's), and ``variance`` of each
     measured deflection for the split (F2: encoders + losses; the dynamics variance is left out of
     the split's weights — docs/design.md (F6) says why);
-    ``measured_load`` the loads ``f(a)`` of the full-band deflections (NaN: none)."""
+    ``measured_load`` the loads ``f(a)`` of the full-band deflections (NaN: none). And of each
+    measured deflection ``weight = 1 / sigma_e`` of the split (F2: ``variance`` and the law's
+    uncertainty at the measurement, :func:`_measurement_variance`; fixed during the solve) and
+    ``chi2_variance``, that variance plus the dynamics variance in deflection units (F6: the
+    innovation carries both); 0 and NaN where not measured. One evaluation of the law at the
+    measurement serves them all (and the full band's load when it is the same deflection)."""
     knots, coef, load_at_knots, _, n_pieces, anchor_offset = laws
     for e in range(variance.shape[0]):
         own = variance_encoder[e] + meas[MEAS_VARIANCE, e]
@@ -1886,33 +1861,24 @@ def _sample_variances(
         measured_load[e] = np.nan
         am = meas[MEAS_DEFLECTION, e]
         af = meas[MEAS_FULL_BAND, e]
-        if not (np.isfinite(am) and np.isfinite(af)):
-            continue
-        lm = law_load(knots, coef, load_at_knots, n_pieces, anchor_offset, e, af)
-        measured_load[e] = lm
-        fp = law_stiffness(knots, coef, load_at_knots, n_pieces, anchor_offset, e, am)
-        load_variance[e] = own * fp * fp + (law_sigma[e] * lm) ** 2
-        vd = meas[MEAS_DYNAMICS_VARIANCE, e]
-        if np.isnan(vd):  # adaptive: what the innovations show beyond the measurement's own variance
-            vd = dynamics_state[1, e] - load_variance[e] if np.isfinite(dynamics_state[1, e]) else 0.0
-        dynamics_variance[e] = max(vd, 0.0)
-
-
-@njit(cache=True)
-def _measurement_weights(laws, measured, variance, law_sigma, dynamics_variance, weight, chi2_variance):  # pragma: no cover
-    """Per sample, of each measured deflection: ``weight = 1 / sigma_e`` of the split (F2: the
-    encoders and losses ``variance`` and the law's uncertainty at the measurement, fixed during
-    the solve) and ``chi2_variance``, that variance plus the joint row's ``dynamics_variance``
-    in deflection units (F6: the innovation carries both); 0 and NaN where not measured."""
-    for e in range(measured.shape[0]):
-        if np.isnan(measured[e]):
+        if np.isnan(am):
             weight[e] = 0.0
             chi2_variance[e] = np.nan
             continue
-        v = _measurement_variance(laws, e, measured[e], variance[e], law_sigma[e])
+        k = piece_of_deflection(knots, n_pieces, e, am)
+        fa, fp = eval_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, k, am)
+        if np.isfinite(am) and np.isfinite(af):
+            lm = fa if af == am else law_load(knots, coef, load_at_knots, n_pieces, anchor_offset, e, af)
+            measured_load[e] = lm
+            load_variance[e] = own * fp * fp + (law_sigma[e] * lm) ** 2
+            vd = meas[MEAS_DYNAMICS_VARIANCE, e]
+            if np.isnan(vd):  # adaptive: what the innovations show beyond the measurement's own variance
+                vd = dynamics_state[1, e] - load_variance[e] if np.isfinite(dynamics_state[1, e]) else 0.0
+            dynamics_variance[e] = max(vd, 0.0)
+        law = law_sigma[e] * fa / fp  # (F2) as _measurement_variance, from the same evaluation
+        v = own + law * law
         weight[e] = 1.0 / np.sqrt(v)
         if dynamics_variance[e] > 0.0:
-            fp = law_stiffness(laws[0], laws[1], laws[2], laws[4], laws[5], e, measured[e])
             v += dynamics_variance[e] / (fp * fp)
         chi2_variance[e] = v
 
@@ -2044,6 +2010,7 @@ def solve_batch(
         np.zeros(2, dtype=np.int64), np.empty(m_), np.empty((m_, n_x_max)), np.empty(n_x_max),
         np.empty(m_ + n_x_max), np.empty((m_ + n_x_max, n_x_max)), np.empty(m_), np.empty(m_), np.empty(m_),
         np.empty(m_),
+        np.empty(2 * (m_ + n_x_max) * (n_x_max + 1) + n_x_max * n_x_max + 3 * m_ + 6 * n_x_max),  # work arrays
     )  # fmt: skip
     carry_on = int_params[IP_FUSED_CARRY] != 0
     raw_measurements = int_params[IP_RAW_MEASUREMENTS]
@@ -2127,11 +2094,7 @@ def solve_batch(
                     base_sigma[r] *= base_scale[i]
             _sample_variances(
                 laws, measured_deflection[i], variance_encoder, law_sigma, dynamics_state,
-                variance_sample, load_variance, dynamics_variance, measured_load,
-            )  # fmt: skip
-            _measurement_weights(
-                laws, measured_deflection[i, MEAS_DEFLECTION], variance_sample, law_sigma, dynamics_variance, weight,
-                chi2_variance,
+                variance_sample, load_variance, dynamics_variance, measured_load, weight, chi2_variance,
             )  # fmt: skip
         if kinematics:
             frame_jacobians(
