@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from castigliano._piecewise import deflection_piece, piece_of_deflection
+from castigliano._piecewise import deflection_piece, end_slope_hi, end_slope_lo, piece_of_deflection
 
 #: Newton steps of an inversion from a close start (:func:`deflection_near`) before it falls back
 #: to the bracketed inversion: from a first-order start 2 (a step, and a round-off step), 3-4 from
@@ -25,16 +25,25 @@ _EPS = 2.220446049250313e-16
 def deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, load, guess):  # pragma: no cover
     """``(f^-1(load), piece)`` by Newton from ``guess``, a deflection near the answer (the last
     evaluation's, moved to first order): exact to round-off like :func:`deflection_piece`, with
-    its stopping rule (a step below 4 ulp of the piece's scale), in 2-3 evaluations of the piece
+    its stopping rule (a step below 4 ulp of the piece's scale; or, since without the bracket a
+    Newton step at round-off does not shrink further, a step within 64 ulp that stopped
+    shrinking), in 2-4 evaluations of the piece
     instead of a bracketed search of the load table (~8x faster, measured). Falls back to
-    :func:`deflection_piece` off the table (the straight continuations: exact there), when a step
-    leaves the piece at convergence, or after ``NEAR_INVERSE_MAX_ITER`` steps."""
+    :func:`deflection_piece` when a step leaves the table or, at convergence, the piece, or after
+    ``NEAR_INVERSE_MAX_ITER`` steps. Off the table (the straight continuations) its exact formula."""
+    K = n_pieces[e]
+    # off the table: the straight continuations, exactly as deflection_piece has them (without a
+    # call: a compiled call with the law arrays costs ~80 ns, the formula ~5)
+    if load < load_at_knots[e, 0]:
+        return knots[e, 0] + (load - load_at_knots[e, 0]) / end_slope_lo(knots, coef, n_pieces, anchor_offset, e), -1
+    if load > load_at_knots[e, K]:
+        return knots[e, K] + (load - load_at_knots[e, K]) / end_slope_hi(knots, coef, n_pieces, anchor_offset, e), K
     if np.isfinite(guess):
-        x = guess
-        K = n_pieces[e]
+        x = min(max(guess, knots[e, 0]), knots[e, K])  # the load is on the table: so is its deflection
+        d_prev = np.inf
         for _ in range(NEAR_INVERSE_MAX_ITER):
             k = piece_of_deflection(knots, n_pieces, e, x)
-            if k < 0 or k >= K:
+            if k < 0 or k >= K:  # stepped off the table
                 break
             xa = knots[e, k + anchor_offset[e, k]]
             t = x - xa
@@ -44,8 +53,12 @@ def deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, load
                 break
             d = (load - f) / fp
             x = x + d
-            if abs(d) <= 4.0 * _EPS * (abs(xa) + (knots[e, k + 1] - knots[e, k])):
+            scale = abs(xa) + (knots[e, k + 1] - knots[e, k])
+            # converged: a step below 4 ulp of the scale, or one at the round-off floor of f (within
+            # 64 ulp, no longer shrinking: the load's own round-off over the stiffness)
+            if abs(d) <= 4.0 * _EPS * scale or (abs(d) <= 64.0 * _EPS * scale and abs(d) >= 0.25 * d_prev):
                 if knots[e, k] <= x <= knots[e, k + 1]:
                     return x, k
                 break
+            d_prev = abs(d)
     return deflection_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, load)

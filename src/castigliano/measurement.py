@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit
 
 from castigliano._near_inverse import deflection_near
-from castigliano._piecewise import eval_piece, law_load
+from castigliano._piecewise import eval_piece, piece_of_deflection
 from castigliano.model import RobotModel
 
 #: relative uncertainty of a declared damping coefficient [-]
@@ -62,7 +62,9 @@ def equivalent_one(laws, losses, e, ae, rate, velocity):  # pragma: no cover - c
     c, fc, vs, b = losses[0, e], losses[1, e], losses[2, e], losses[3, e]
     if not np.isfinite(ae) or (c == 0.0 and fc == 0.0 and b == 0.0):
         return ae, 0.0
-    load = law_load(knots, coef, load_at_knots, n_pieces, anchor_offset, e, ae)
+    load = eval_piece(  # f(ae), as law_load has it (inline: no compiled call)
+        knots, coef, load_at_knots, n_pieces, anchor_offset, e, piece_of_deflection(knots, n_pieces, e, ae), ae
+    )[0]
     var = 0.0
     if c > 0.0 and np.isfinite(rate):
         d = c * rate

@@ -1868,7 +1868,7 @@ def _sample_variances(
         k = piece_of_deflection(knots, n_pieces, e, am)
         fa, fp = eval_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, k, am)
         if np.isfinite(am) and np.isfinite(af):
-            lm = fa if af == am else law_load(knots, coef, load_at_knots, n_pieces, anchor_offset, e, af)
+            lm = fa if af == am else law_load(knots, coef, load_at_knots, n_pieces, anchor_offset, e, af)  # the batch's
             measured_load[e] = lm
             load_variance[e] = own * fp * fp + (law_sigma[e] * lm) ** 2
             vd = meas[MEAS_DYNAMICS_VARIANCE, e]
