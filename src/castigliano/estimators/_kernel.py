@@ -210,6 +210,22 @@ def _cholesky_solve(H, rhs, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, inline="always")
+def _cholesky_apply(L, rhs, out):  # pragma: no cover - compiled
+    """Solve ``L L^T x = rhs`` with the factor :func:`_cholesky_solve` leaves in its matrix."""
+    n = L.shape[0]
+    for i in range(n):
+        s = rhs[i]
+        for k in range(i):
+            s -= L[i, k] * out[k]
+        out[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = out[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * out[k]
+        out[i] = s / L[i, i]
+
+
+@njit(cache=True, inline="always")
 def _hessian(B, c, H):  # pragma: no cover - compiled
     m, n = B.shape
     for i in range(n):
@@ -610,6 +626,10 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     Gauss-Newton matrix ``Jr^T Jr`` where that Hessian is not positive definite (far from the
     minimum). It stops when a step is below ``FUSED_STEP_TOL`` relative to ``|z| + 1``, taking that
     step without evaluating the residuals again (quadratic convergence: what it moves is round-off);
+    that test first solves with the last step's factorization (the gradient is new, the Hessian one
+    step old: a simplified Newton step, which differs from the exact one by the Hessian's change
+    over that step times a round-off step), building and factorizing the new Hessian only when it
+    fails;
     warm-started at 1 kHz that is 2 Newton solves and 2 residual evaluations per solve (the closure
     iterations after a sample's first move the gap by more than the tolerance). Without ``newton``: Gauss-Newton throughout,
     stopping after a step below the tolerance (linear convergence, at a rate set by the residuals
@@ -649,6 +669,7 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     z_eval[:] = z
     converged = False
     iters = 0
+    have_factor = False  # H holds the Cholesky factor of the last step's matrix
     for it in range(FUSED_MAX_ITER):
         iters = it + 1
         for i in range(n_z):
@@ -656,6 +677,18 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
             for q in range(m + n_z):
                 s_ -= Jr[q, i] * r[q]
             g[i] = s_
+        if newton and have_factor:  # the convergence test on the last factorization (see the docstring)
+            _cholesky_apply(H, g, dz)
+            step = 0.0
+            size = 1.0
+            for k in range(n_z):
+                step = max(step, abs(dz[k]))
+                size = max(size, abs(z[k] + dz[k]))
+            if step <= FUSED_STEP_TOL * size:
+                for k in range(n_z):
+                    z[k] += dz[k]
+                converged = True
+                break
         _normal_matrix(Jr, H)
         solved = False
         if newton:
@@ -676,6 +709,7 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
                 _normal_matrix(Jr, H)
         if not solved and not _cholesky_solve(H, g, dz):
             break
+        have_factor = True
         step = 0.0
         size = 1.0
         for k in range(n_z):
