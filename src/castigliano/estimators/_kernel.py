@@ -616,7 +616,8 @@ def _normal_matrix(Jr, H):  # pragma: no cover - compiled
 def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, newton, a, carry):  # pragma: no cover
     """Minimize the fused cost (F4) ``|r(z)|^2`` over ``z`` from its current value (the energy
     solution, or the previous sample's) with step halving on the cost; ``cov (n_z, n_z)``: the
-    posterior covariance ``(Jr^T Jr)^-1`` at the result (Laplace, F5). Returns (converged,
+    posterior covariance ``(Jr^T Jr)^-1`` at the result (Laplace, F5) as its lower Cholesky factor
+    ``L`` of ``Jr^T Jr`` (``Sigma = L^-T L^-1``; all inf when ``Jr^T Jr`` is singular). Returns (converged,
     iterations, cost). Leaves in ``a (m,)`` the deflections of the last evaluation (at the result,
     or a round-off step before it).
 
@@ -658,7 +659,7 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     o += 3 * m
     g, dz, zt = buf[o : o + n_z], buf[o + n_z : o + 2 * n_z], buf[o + 2 * n_z : o + 3 * n_z]
     o += 3 * n_z
-    z_eval, col, zero = buf[o : o + n_z], buf[o + n_z : o + 2 * n_z], buf[o + 2 * n_z : o + 3 * n_z]
+    z_eval, zero = buf[o : o + n_z], buf[o + n_z : o + 2 * n_z]
     # ^ z_eval: where the residuals were last evaluated (for the carry)
     if _carry_matches(carry, l0, B):
         cost = _carry_restart(carry, B, z, measured, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval)
@@ -750,25 +751,16 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
             converged = True
             break
     _carry_store(carry, l0, B, z_eval, r, Jr, a, cinv, curv, l_eval)
-    # posterior covariance at z (Jr is current: the last evaluation was at z): one factorization
+    # posterior covariance at z (Jr is current: the last evaluation was at z), as its Cholesky
+    # factor L (Sigma = L^-T L^-1): the stds are |L^-1 v| (_fused_outputs), no inverse formed
     _normal_matrix(Jr, H)
     zero[:] = 0.0
     if not _cholesky_solve(H, zero, dz):
         cov[:, :] = np.inf
         return False, iters, cost
-    for j in range(n_z):  # H holds its Cholesky factor L: L L^T col = e_j
-        for i in range(n_z):
-            s_ = 1.0 if i == j else 0.0
-            for k in range(i):
-                s_ -= H[i, k] * col[k]
-            col[i] = s_ / H[i, i]
-        for i in range(n_z - 1, -1, -1):
-            s_ = col[i]
-            for k in range(i + 1, n_z):
-                s_ -= H[k, i] * col[k]
-            col[i] = s_ / H[i, i]
-        for i in range(n_z):
-            cov[i, j] = col[i]
+    for i in range(n_z):
+        for j in range(n_z):
+            cov[i, j] = H[i, j] if j <= i else 0.0
     return converged, iters, cost
 
 
@@ -777,7 +769,8 @@ def _fused_outputs(
     wp, N, B, cov, cols, wrench_scale, measured, chi2_variance, spring_load, deflection,
     wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2,
 ):  # pragma: no cover - compiled
-    """Standard deviations of the wrench components (F5) and spring loads, and the
+    """Standard deviations of the wrench components (F5) and spring loads from ``cov``, the
+    posterior's Cholesky factor (:func:`_fused_newton`; all inf: singular), and the
     chi-square ``stats_out = (chi2, dof)`` of the measurements at the final deflections (each
     normalized by ``chi2_variance``, its variance plus its joint row's dynamics variance in
     deflection units, F6: :func:`_sample_variances`)
@@ -787,22 +780,43 @@ def _fused_outputs(
     unresolved direction ``N_unresolved (p, n_u)`` moves (RANK_DEFICIENT) get an infinite std."""
     p = cols.shape[0]
     m, n_z = B.shape
+    factor = True  # cov holds the factor L of (F4)'s Jr^T Jr: v^T Sigma v = |L^-1 v|^2
+    for k in range(n_z):
+        if not np.isfinite(cov[k, k]):
+            factor = False  # singular: inf, as the quadratic form below has it
+    y = np.empty(n_z)
     for i in range(wrench_std_out.shape[0]):
         wrench_std_out[i] = 0.0
     for j in range(p):
         v = 0.0
-        for k in range(n_z):
-            for q in range(n_z):
-                v += N[j, k] * cov[k, q] * N[j, q]
+        if factor:
+            for i in range(n_z):
+                s_ = N[j, i]
+                for k in range(i):
+                    s_ -= cov[i, k] * y[k]
+                y[i] = s_ / cov[i, i]
+                v += y[i] * y[i]
+        else:
+            for k in range(n_z):
+                for q in range(n_z):
+                    v += N[j, k] * cov[k, q] * N[j, q]
         wrench_std_out[cols[j]] = np.sqrt(max(v, 0.0)) * wrench_scale[cols[j]]
         for k in range(N_unresolved.shape[1]):
             if abs(N_unresolved[j, k]) > UNRESOLVED_COMPONENT_TOL:  # no information along it
                 wrench_std_out[cols[j]] = np.inf
     for e in range(m):
         v = 0.0
-        for k in range(n_z):
-            for q in range(n_z):
-                v += B[e, k] * cov[k, q] * B[e, q]
+        if factor:
+            for i in range(n_z):
+                s_ = B[e, i]
+                for k in range(i):
+                    s_ -= cov[i, k] * y[k]
+                y[i] = s_ / cov[i, i]
+                v += y[i] * y[i]
+        else:
+            for k in range(n_z):
+                for q in range(n_z):
+                    v += B[e, k] * cov[k, q] * B[e, q]
         load_std_out[e] = np.sqrt(max(v, 0.0))
     chi2 = prior_chi2
     dof = 0
