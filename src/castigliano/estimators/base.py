@@ -427,6 +427,9 @@ class Stream:
         self._q = np.empty((1, m.nq))  # read by exact geometry
         self._measured = np.full((1 if e._code == K.METHOD_FUSED else 0, K.N_MEAS_ROWS, e._eidx.size), np.nan)
         self._velocity_index = np.ascontiguousarray(e.model.n_base + e.model.element_indices, dtype=np.int64)
+        vi = self._velocity_index  # the elements' joints in order (the usual case): a slice, no gather
+        contiguous = vi.size > 0 and bool(np.array_equal(vi, np.arange(vi[0], vi[0] + vi.size)))
+        self._velocity_key: slice | np.ndarray = slice(int(vi[0]), int(vi[0]) + vi.size) if contiguous else vi
         # step()'s short path for one float array of measurements (what _measurements() makes of it,
         # without its general checks and array traffic, ~9 µs): the constant rows written once here,
         # the raw deflections (and the joints' velocities, for the losses) copied in per step, and
@@ -438,6 +441,7 @@ class Stream:
             self._meas_deflection = self._measured[0, K.MEAS_DEFLECTION]
             self._meas_velocity = self._measured[0, K.MEAS_JOINT_VELOCITY]
             self._raw_mode = 2 if e.fuse_loads else 1  # 2: the full band is the same signal
+        self._raw = False  # the value of K.IP_RAW_MEASUREMENTS in _int_params (written when it changes)
         self._dynamics_state = e._initial_dynamics_state()  # running statistics (F6, F7)
         self._base_scale1 = np.ones(1 if e._code == K.METHOD_FUSED else 0)  # (F7) near a contact change
         self._since_change = 1 << 30  # samples since the contact set last changed
@@ -536,7 +540,9 @@ class Stream:
             if measured_deflection is None:
                 self._measured[0, K.MEAS_DEFLECTION] = np.nan
                 self._measured[0, K.MEAS_FULL_BAND] = np.nan
-                self._int_params[K.IP_RAW_MEASUREMENTS] = 0
+                if self._raw:
+                    self._int_params[K.IP_RAW_MEASUREMENTS] = 0
+                    self._raw = False
             elif (
                 measured_deflection_rate is None
                 and type(measured_deflection) is np.ndarray
@@ -547,12 +553,16 @@ class Stream:
                 # (and refuses an inf deflection as BAD_INPUT: raised below, as _measurements() would)
                 self._meas_deflection[:] = measured_deflection
                 if e._losses:  # friction (q̇ of each element's joint) and viscous terms; a non-finite
-                    self._meas_velocity[:] = qd[self._velocity_index]  # q̇ is named by check_state below
-                self._int_params[K.IP_RAW_MEASUREMENTS] = self._raw_mode
+                    self._meas_velocity[:] = qd[self._velocity_key]  # q̇ is named by check_state below
+                if not self._raw:
+                    self._int_params[K.IP_RAW_MEASUREMENTS] = self._raw_mode
+                    self._raw = True
             else:
                 vel = np.asarray(qd, dtype=float)[self._velocity_index] if e._losses else None
                 self._measured[0] = e._measurements(measured_deflection, measured_deflection_rate, vel, None)[0]
-                self._int_params[K.IP_RAW_MEASUREMENTS] = 0
+                if self._raw:
+                    self._int_params[K.IP_RAW_MEASUREMENTS] = 0
+                    self._raw = False
         elif measured_deflection is not None:
             raise InputError(
                 f"the {e.method!r} estimator takes no measurements: use method 'fused'", parameter="method"
@@ -595,7 +605,7 @@ class Stream:
         K.solve_batch(self._jac, self._tau, *self._args)
         if self._status0[0] & BAD_INPUT:
             self._have_prev = False
-            if self._measured.shape[0] and self._int_params[K.IP_RAW_MEASUREMENTS]:
+            if self._raw:
                 _measured_deflection(e.model, measured_deflection, None)  # names an inf measurement
             check_state(e.model, q, qd, qdd)  # names the NaN or inf
             raise InputError("the dynamics terms are not finite at this state", parameter="q")
