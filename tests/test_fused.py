@@ -233,3 +233,48 @@ def test_the_streams_short_measurement_path_is_the_general_one(model, states, lo
     with pytest.raises(cg.InputError) as exc:
         fast.step(Q[0], QD[0], QDD[0], measured_deflection=bad)
     assert exc.value.parameter == "measured_deflection"
+
+
+@pytest.mark.parametrize("lossy", [False, True])
+def test_the_carried_evaluation_moves_the_fused_stream_only_within_the_solver_tolerance(model, lossy):
+    """A closure iteration's fused solve starts from the previous iteration's last evaluation
+    (``IP_FUSED_CARRY``: the same problem but for the gap, whose prior rows are recomputed): the
+    estimates of solving each closure iteration afresh, in no more Newton iterations."""
+    from castigliano.estimators import _kernel as K
+
+    m = cg.load_model("exo2d") if lossy else model
+    _, Q, QD, QDD = (x[:60] for x in weight_shift(m, duration=4.0, rate=1000.0))
+    energy = cg.EnergyEstimator(m).estimate_batch(Q, QD, QDD)
+    offset = np.where(np.arange(len(m.elements)) % 2 == 0, 0.01, -0.004)
+    meas = np.where(sea_mask(m), energy.deflection + offset, np.nan)
+    carried = _stream_run(cg.FusedEstimator(m), Q, QD, QDD, meas)
+    fresh_est = cg.FusedEstimator(m)
+    fresh_est._int_params[K.IP_FUSED_CARRY] = 0
+    fresh = _stream_run(fresh_est, Q, QD, QDD, meas)
+    for k in ("wrench", "wrench_std", "spring_load", "chi2"):
+        assert np.abs(carried[k] - fresh[k]).max() <= SOLVER * np.abs(fresh[k]).max(), k
+    assert carried["iterations"].max() <= fresh["iterations"].max()
+
+
+def test_the_near_inversion_is_the_bracketed_one_to_round_off():
+    """``deflection_near`` (Newton in the piece from a close start, the fused solve's inversions)
+    returns the deflection of ``deflection_piece`` (the bracketed inversion) to round-off, on and
+    off the table, from close, far and missing starts."""
+    from castigliano._near_inverse import deflection_near
+    from castigliano._piecewise import deflection_piece
+    from tolerances import EXACT
+
+    knots, coef, load_at_knots, _, n_pieces, anchor = cg.load_model("exo2d").laws.kernel_args()
+    rng = np.random.default_rng(5)
+    for e in range(knots.shape[0]):
+        K = n_pieces[e]
+        lo, hi = load_at_knots[e, 0], load_at_knots[e, K]
+        width = knots[e, K] - knots[e, 0]
+        for load in rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo), 100):
+            a_ref, k_ref = deflection_piece(knots, coef, load_at_knots, n_pieces, anchor, e, load)
+            for guess in (a_ref, a_ref + 1e-9 * width, a_ref - 1e-3 * width, knots[e, 0], knots[e, K], np.nan):
+                a, k = deflection_near(knots, coef, load_at_knots, n_pieces, anchor, e, load, guess)
+                assert abs(a - a_ref) <= EXACT * (abs(a_ref) + width), (e, load, guess)
+                assert (k < 0) == (k_ref < 0) and (k >= K) == (k_ref >= K)
+                if 0 <= k < K:
+                    assert knots[e, k] <= a <= knots[e, k + 1]
