@@ -539,7 +539,7 @@ def _carry_matches(carry, l0, B):  # pragma: no cover - compiled
 
 @njit(cache=True, inline="always")
 def _carry_store(carry, l0, B, x, r, Jr, a, cinv, curv, l_eval):  # pragma: no cover - compiled
-    info, l0_c, B_c, x_c, r_c, Jr_c, a_c, cinv_c, curv_c, l_c, _ = carry
+    info, l0_c, B_c, x_c, r_c, Jr_c, a_c, cinv_c, curv_c, l_c = carry[:10]
     m, n_x = B.shape
     if B_c.shape[1] < n_x or l0_c.shape[0] != m:
         info[0] = 0
@@ -636,9 +636,9 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     stopping after a step below the tolerance (linear convergence, at a rate set by the residuals
     times the curvature: ~5 iterations at 1 kHz; the earlier solver, kept as the tests' reference).
 
-    ``carry = (info, l0, B, x, r, Jr, a, cinv, curv, l_eval, work)`` (``info = (valid, n_x)``, the
-    arrays sized for the most unknowns, ``work`` one buffer for this function's work arrays;
-    :func:`solve_batch` allocates it): the last evaluation of the previous call,
+    ``carry = (info, l0, B, x, r, Jr, a, cinv, curv, l_eval, work, work_sample)`` (``info = (valid,
+    n_x)``, the arrays sized for the most unknowns, ``work`` one buffer for this function's work
+    arrays, ``work_sample`` one for :func:`solve_sample`'s; :func:`solve_batch` allocates it): the last evaluation of the previous call,
     kept for the next (``info[0] = 0``: none).
     When that call solved the same problem up to the gap — the same ``l0`` and ``B`` to the bit
     (the next closure iteration of a sample; the caller clears it between samples) — this solve
@@ -1166,13 +1166,25 @@ def solve_sample(
         for i in range(base_correction.shape[0]):
             if not np.isfinite(base_correction[i]):
                 warm_d = False
-        d_prev = base_correction.copy()
-        base_correction[:] = np.nan
         n_b = n_base if want_p and ok else 0  # P was filled by the QR of step 1
+        n_x = n_z + n_b
+        # Nx, Bx, x, the posterior factor and d_prev: views of the carry's second buffer (no allocation)
+        buf = carry[11]
+        Nx_ = buf[: p * n_x].reshape((p, n_x))
+        o = p * n_x
+        Bx_ = buf[o : o + m * n_x].reshape((m, n_x))
+        o += m * n_x
+        cov_ = buf[o : o + n_x * n_x].reshape((n_x, n_x))
+        o += n_x * n_x
+        x_ = buf[o : o + n_x]
+        d_prev = buf[o + n_x : o + n_x + base_correction.shape[0]]
+        d_prev[:] = base_correction
+        base_correction[:] = np.nan
         if n_z > 0 or n_b > 0:  # from the energy solution: fuse the measured deflections
-            Nx = np.empty((p, n_z + n_b))
-            Bx = np.empty((m, n_z + n_b))
-            x = np.zeros(n_z + n_b)
+            Nx = Nx_
+            Bx = Bx_
+            x = x_
+            x[:] = 0.0
             for k in range(n_z):
                 x[k] = z[k]
                 for j in range(p):
@@ -1199,7 +1211,7 @@ def solve_sample(
                             r_ -= Nx[j, n_z + i] * x[n_z + i]
                         s_ += N[j, k] * r_
                     x[k] = s_
-            cov = np.zeros((n_z + n_b, n_z + n_b))
+            cov = cov_  # written by _fused_newton
             # weight: 1 / sigma_e of each measured deflection (F2), per sample (solve_batch)
             fused_ok, it3, _ = _fused_newton(
                 l0, Bx, x, laws, measured, weight, prestress_sigma, gap, cov, fused_newton, a, carry
@@ -1987,9 +1999,11 @@ def solve_batch(
         measured_deflection: ``(S, N_MEAS_ROWS, m)`` of METHOD_FUSED, rows ``MEAS_*``: the
             measured deflections [rad | m] (NaN where an element has no measurement), their
             per-sample variance on top of the encoders' (damping, friction: docs/design.md (F2)),
-            the joint rows' dynamics variance and the full-bandwidth deflections (F6);
-            ``(0, N_MEAS_ROWS, m)``: none. measurement_model: ``(2, m)`` the encoder variance
-            [rad² | m²] and the laws' relative load uncertainty [-]. dynamics_state: the
+            the joint rows' dynamics variance and the full-bandwidth deflections (F6), the joints'
+            velocities (the losses' input with ``IP_RAW_MEASUREMENTS``: the stream's raw
+            deflections, turned into their equivalents in place); ``(0, N_MEAS_ROWS, m)``: none.
+            measurement_model: ``(MM_N, m)`` the encoder variance [rad² | m²], the laws' relative
+            load uncertainty [-] and the losses (``MM_*`` rows). dynamics_state: the
             running statistics, ``(2, m + n_base)``, overwritten (streaming): columns
             ``< m`` the mean [N m | N] and variance about it of the measured loads' innovations
             (F6; NaN before the first; the variance is used where ``MEAS_DYNAMICS_VARIANCE`` is
@@ -2059,6 +2073,7 @@ def solve_batch(
         np.empty(m_ + n_x_max), np.empty((m_ + n_x_max, n_x_max)), np.empty(m_), np.empty(m_), np.empty(m_),
         np.empty(m_),
         np.empty(2 * (m_ + n_x_max) * (n_x_max + 1) + n_x_max * n_x_max + 3 * m_ + 6 * n_x_max),  # work arrays
+        np.empty((jacobian.shape[1] + m_ + n_x_max + 1) * n_x_max + n_base),  # solve_sample's fused arrays
     )  # fmt: skip
     carry_on = int_params[IP_FUSED_CARRY] != 0
     raw_measurements = int_params[IP_RAW_MEASUREMENTS]
