@@ -1,10 +1,11 @@
 """Inversion of a law from a close start: the fused solve's hot path (docs/design.md §5, *Speed*).
 
 :func:`castigliano._piecewise.deflection_piece` inverts a law from nothing: a bracketed search
-of the load table, then a safeguarded Newton in the piece (~100 ns on exo2d's 16-piece laws).
-Inside the fused solve the answer is nearly known — the last evaluation's deflection moved to
-first order, the measured deflection for its equivalent — and plain Newton in the piece from
-there meets the same stopping rule in 2-3 evaluations of the piece (~15 ns).
+of the load table, then a safeguarded Newton in the piece, as a compiled call (~90-250 ns on
+exo2d's 16-piece laws, a loaded machine). Inside the fused solve the answer is nearly known — the
+last evaluation's deflection moved to first order, the measured deflection for its equivalent —
+and plain Newton in the piece from there meets the same stopping rule in 2-4 evaluations of the
+piece, inline (measured 1.5-4x faster per inversion, same loads, same run).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ def deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, load
     its stopping rule (a step below 4 ulp of the piece's scale; or, since without the bracket a
     Newton step at round-off does not shrink further, a step within 64 ulp that stopped
     shrinking), in 2-4 evaluations of the piece
-    instead of a bracketed search of the load table (~8x faster, measured). Falls back to
+    instead of a bracketed search of the load table (module docstring). Falls back to
     :func:`deflection_piece` when a step leaves the table or, at convergence, the piece, or after
     ``NEAR_INVERSE_MAX_ITER`` steps. Off the table (the straight continuations) its exact formula."""
     K = n_pieces[e]
