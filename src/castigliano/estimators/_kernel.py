@@ -57,6 +57,7 @@ from castigliano._flags import (
     RANK_DEFICIENT,
     TENSILE_CONTACT,
 )
+from castigliano._near_inverse import deflection_near
 from castigliano._piecewise import (
     deflection_piece,
     end_slope_hi,
@@ -70,6 +71,7 @@ from castigliano._piecewise import (
     piece_of_deflection,
 )
 from castigliano.estimators._kinematics import contact_displacement, frame_jacobians
+from castigliano.measurement import equivalent_one
 
 METHOD_PINV = 0
 METHOD_ENERGY = 1
@@ -205,6 +207,22 @@ def _cholesky_solve(H, rhs, out):  # pragma: no cover - compiled
             s -= H[k, i] * out[k]
         out[i] = s / H[i, i]
     return True
+
+
+@njit(cache=True, inline="always")
+def _cholesky_apply(L, rhs, out):  # pragma: no cover - compiled
+    """Solve ``L L^T x = rhs`` with the factor :func:`_cholesky_solve` leaves in its matrix."""
+    n = L.shape[0]
+    for i in range(n):
+        s = rhs[i]
+        for k in range(i):
+            s -= L[i, k] * out[k]
+        out[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = out[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * out[k]
+        out[i] = s / L[i, i]
 
 
 @njit(cache=True, inline="always")
@@ -437,14 +455,19 @@ def _measurement_variance(laws, e, measured, variance_encoder, law_sigma):  # pr
 
 
 @njit(cache=True)
-def _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv):  # pragma: no cover
+def _fused_residuals(
+    l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval, near
+):  # pragma: no cover - compiled
     """Weighted residuals ``r`` (m + n_x,) and their Jacobian ``Jr`` (m + n_x, n_x) at ``z`` (n_x,),
     the loads ``l = l0 - B z``: rows ``e`` the measured deflections (F2) with weights ``weight``
     (``1 / sigma_e``), 0 where ``measured[e]`` is NaN; rows ``m + k``, ``k < n_c = gap.shape[0]``,
     the compatibility prior (F3) along the first ``n_c`` columns of ``B`` (the split); rows
     ``m + k``, ``k >= n_c``, the unit prior ``z_k`` of the base-row corrections (F7). Fills ``a``,
     ``cinv = 1 / f'(a)`` and ``curv = -f''(a) / f'(a)^3``: the Hessian of ``a_e(z)`` is
-    ``curv_e B_e B_e^T`` (the laws' curvature, for the Newton step). Returns the cost ``|r|^2``."""
+    ``curv_e B_e B_e^T`` (the laws' curvature, for the Newton step), and ``l_eval`` the loads.
+    The laws are inverted from a start (:func:`deflection_near`): with ``near`` the last
+    evaluation's ``a + cinv (l - l_eval)`` (first order), else ``a`` as given (the start point's
+    deflections). Returns the cost ``|r|^2``."""
     knots, coef, load_at_knots, _strain_energy_at_knots, n_pieces, anchor_offset = laws
     m, n_z = B.shape
     n_c = gap.shape[0]
@@ -453,8 +476,10 @@ def _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, 
         le = l0[e]
         for k in range(n_z):
             le -= B[e, k] * z[k]
-        ae, kp = deflection_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le)
+        guess = a[e] + cinv[e] * (le - l_eval[e]) if near else a[e]
+        ae, kp = deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le, guess)
         a[e] = ae
+        l_eval[e] = le
         if kp < 0 or kp >= n_pieces[e]:  # the straight continuations
             fp = end_slope_lo(knots, coef, n_pieces, anchor_offset, e) if kp < 0 else end_slope_hi(
                 knots, coef, n_pieces, anchor_offset, e
@@ -497,6 +522,84 @@ def _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, 
 
 
 @njit(cache=True, inline="always")
+def _carry_matches(carry, l0, B):  # pragma: no cover - compiled
+    """Whether ``carry`` holds an evaluation of the same ``l0``, ``B`` (to the bit)."""
+    info, l0_c, B_c = carry[0], carry[1], carry[2]
+    m, n_x = B.shape
+    if info[0] == 0 or info[1] != n_x or l0_c.shape[0] != m or B_c.shape[1] < n_x:
+        return False
+    for e in range(m):
+        if l0_c[e] != l0[e]:
+            return False
+        for k in range(n_x):
+            if B_c[e, k] != B[e, k]:
+                return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _carry_store(carry, l0, B, x, r, Jr, a, cinv, curv, l_eval):  # pragma: no cover - compiled
+    info, l0_c, B_c, x_c, r_c, Jr_c, a_c, cinv_c, curv_c, l_c = carry[:10]
+    m, n_x = B.shape
+    if B_c.shape[1] < n_x or l0_c.shape[0] != m:
+        info[0] = 0
+        return
+    for e in range(m):
+        l0_c[e] = l0[e]
+        a_c[e] = a[e]
+        cinv_c[e] = cinv[e]
+        curv_c[e] = curv[e]
+        l_c[e] = l_eval[e]
+        for k in range(n_x):
+            B_c[e, k] = B[e, k]
+    for k in range(n_x):
+        x_c[k] = x[k]
+    for q in range(m + n_x):
+        r_c[q] = r[q]
+        for k in range(n_x):
+            Jr_c[q, k] = Jr[q, k]
+    info[0] = 1
+    info[1] = n_x
+
+
+@njit(cache=True, inline="always")
+def _carry_restart(carry, B, z, measured, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval):  # pragma: no cover
+    """Load the carried evaluation into ``z, r, Jr, a, cinv, curv``, the prior rows (F3) for this
+    ``gap``, and return the cost as :func:`_fused_residuals` sums it (the same order: bit for bit
+    what it returns at that point)."""
+    x_c, r_c, Jr_c, a_c, cinv_c, curv_c, l_c = carry[3], carry[4], carry[5], carry[6], carry[7], carry[8], carry[9]
+    m, n_z = B.shape
+    n_c = gap.shape[0]
+    for k in range(n_z):
+        z[k] = x_c[k]
+    cost = 0.0
+    for e in range(m):
+        a[e] = a_c[e]
+        cinv[e] = cinv_c[e]
+        curv[e] = curv_c[e]
+        l_eval[e] = l_c[e]
+        r[e] = r_c[e]
+        for k in range(n_z):
+            Jr[e, k] = Jr_c[e, k]
+        if not np.isnan(measured[e]):
+            cost += r[e] * r[e]
+    for k in range(n_c):
+        s_ = -gap[k]
+        for e in range(m):
+            s_ += B[e, k] * a[e]
+        r[m + k] = s_ / prestress_sigma
+        cost += r[m + k] * r[m + k]
+        for j in range(n_z):
+            Jr[m + k, j] = Jr_c[m + k, j]
+    for k in range(n_c, n_z):
+        r[m + k] = z[k]
+        cost += z[k] * z[k]
+        for j in range(n_z):
+            Jr[m + k, j] = Jr_c[m + k, j]
+    return cost
+
+
+@njit(cache=True, inline="always")
 def _normal_matrix(Jr, H):  # pragma: no cover - compiled
     """``H = Jr^T Jr`` (the Gauss-Newton matrix)."""
     n_q, n_x = Jr.shape
@@ -510,10 +613,11 @@ def _normal_matrix(Jr, H):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, newton, a):  # pragma: no cover
+def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, newton, a, carry):  # pragma: no cover
     """Minimize the fused cost (F4) ``|r(z)|^2`` over ``z`` from its current value (the energy
     solution, or the previous sample's) with step halving on the cost; ``cov (n_z, n_z)``: the
-    posterior covariance ``(Jr^T Jr)^-1`` at the result (Laplace, F5). Returns (converged,
+    posterior covariance ``(Jr^T Jr)^-1`` at the result (Laplace, F5) as its lower Cholesky factor
+    ``L`` of ``Jr^T Jr`` (``Sigma = L^-T L^-1``; all inf when ``Jr^T Jr`` is singular). Returns (converged,
     iterations, cost). Leaves in ``a (m,)`` the deflections of the last evaluation (at the result,
     or a round-off step before it).
 
@@ -523,23 +627,50 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     Gauss-Newton matrix ``Jr^T Jr`` where that Hessian is not positive definite (far from the
     minimum). It stops when a step is below ``FUSED_STEP_TOL`` relative to ``|z| + 1``, taking that
     step without evaluating the residuals again (quadratic convergence: what it moves is round-off);
+    that test first solves with the last step's factorization (the gradient is new, the Hessian one
+    step old: a simplified Newton step, which differs from the exact one by the Hessian's change
+    over that step times a round-off step), building and factorizing the new Hessian only when it
+    fails;
     warm-started at 1 kHz that is 2 Newton solves and 2 residual evaluations per solve (the closure
     iterations after a sample's first move the gap by more than the tolerance). Without ``newton``: Gauss-Newton throughout,
     stopping after a step below the tolerance (linear convergence, at a rate set by the residuals
-    times the curvature: ~5 iterations at 1 kHz; the earlier solver, kept as the tests' reference)."""
+    times the curvature: ~5 iterations at 1 kHz; the earlier solver, kept as the tests' reference).
+
+    ``carry = (info, l0, B, x, r, Jr, a, cinv, curv, l_eval, work, work_sample)`` (``info = (valid,
+    n_x)``, the arrays sized for the most unknowns, ``work`` one buffer for this function's work
+    arrays, ``work_sample`` one for :func:`solve_sample`'s; :func:`solve_batch` allocates it): the last evaluation of the previous call,
+    kept for the next (``info[0] = 0``: none).
+    When that call solved the same problem up to the gap — the same ``l0`` and ``B`` to the bit
+    (the next closure iteration of a sample; the caller clears it between samples) — this solve
+    starts where that one last evaluated, from its residuals: only the prior rows (F3) depend on
+    the gap, and they are recomputed (no law inversion). The start then differs from the caller's
+    ``z`` by the previous solve's last, round-off step."""
     m, n_z = B.shape
     n_c = gap.shape[0]
-    r = np.empty(m + n_z)
-    Jr = np.empty((m + n_z, n_z))
-    cinv = np.empty(m)
-    curv = np.empty(m)
-    H = np.empty((n_z, n_z))
-    g = np.empty(n_z)
-    dz = np.empty(n_z)
-    zt = np.empty(n_z)
-    cost = _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv)
+    # work arrays: views of the carry's buffers (no allocation per call)
+    buf = carry[10]
+    n_q = m + n_z
+    r = buf[:n_q]
+    Jr = buf[n_q : n_q + n_q * n_z].reshape((n_q, n_z))
+    o = n_q + n_q * n_z
+    H = buf[o : o + n_z * n_z].reshape((n_z, n_z))
+    o += n_z * n_z
+    cinv, curv, l_eval = buf[o : o + m], buf[o + m : o + 2 * m], buf[o + 2 * m : o + 3 * m]
+    o += 3 * m
+    g, dz, zt = buf[o : o + n_z], buf[o + n_z : o + 2 * n_z], buf[o + 2 * n_z : o + 3 * n_z]
+    o += 3 * n_z
+    z_eval, zero = buf[o : o + n_z], buf[o + n_z : o + 2 * n_z]
+    # ^ z_eval: where the residuals were last evaluated (for the carry)
+    if _carry_matches(carry, l0, B):
+        cost = _carry_restart(carry, B, z, measured, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval)
+    else:  # the laws inverted from the deflections in a (the start point's)
+        cost = _fused_residuals(
+            l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval, False
+        )
+    z_eval[:] = z
     converged = False
     iters = 0
+    have_factor = False  # H holds the Cholesky factor of the last step's matrix
     for it in range(FUSED_MAX_ITER):
         iters = it + 1
         for i in range(n_z):
@@ -547,6 +678,18 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
             for q in range(m + n_z):
                 s_ -= Jr[q, i] * r[q]
             g[i] = s_
+        if newton and have_factor:  # the convergence test on the last factorization (see the docstring)
+            _cholesky_apply(H, g, dz)
+            step = 0.0
+            size = 1.0
+            for k in range(n_z):
+                step = max(step, abs(dz[k]))
+                size = max(size, abs(z[k] + dz[k]))
+            if step <= FUSED_STEP_TOL * size:
+                for k in range(n_z):
+                    z[k] += dz[k]
+                converged = True
+                break
         _normal_matrix(Jr, H)
         solved = False
         if newton:
@@ -567,6 +710,7 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
                 _normal_matrix(Jr, H)
         if not solved and not _cholesky_solve(H, g, dz):
             break
+        have_factor = True
         step = 0.0
         size = 1.0
         for k in range(n_z):
@@ -582,13 +726,19 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
         for _ in range(LINE_SEARCH_MAX_HALVINGS):
             for k in range(n_z):
                 zt[k] = z[k] + t * dz[k]
-            cost_t = _fused_residuals(l0, B, zt, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv)
+            cost_t = _fused_residuals(
+                l0, B, zt, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval, True
+            )
+            z_eval[:] = zt
             if cost_t <= cost * (1.0 + 1e-12) + 1e-300:
                 accepted = True
                 break
             t *= 0.5
         if not accepted:
-            cost = _fused_residuals(l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv)
+            cost = _fused_residuals(
+                l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval, True
+            )
+            z_eval[:] = z
             break
         step = 0.0
         size = 1.0
@@ -600,58 +750,73 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
         if step <= FUSED_STEP_TOL * size:
             converged = True
             break
-    # posterior covariance at z (Jr is current: the last evaluation was at z): one factorization
+    _carry_store(carry, l0, B, z_eval, r, Jr, a, cinv, curv, l_eval)
+    # posterior covariance at z (Jr is current: the last evaluation was at z), as its Cholesky
+    # factor L (Sigma = L^-T L^-1): the stds are |L^-1 v| (_fused_outputs), no inverse formed
     _normal_matrix(Jr, H)
-    if not _cholesky_solve(H, np.zeros(n_z), dz):
+    zero[:] = 0.0
+    if not _cholesky_solve(H, zero, dz):
         cov[:, :] = np.inf
         return False, iters, cost
-    col = np.empty(n_z)
-    for j in range(n_z):  # H holds its Cholesky factor L: L L^T col = e_j
-        for i in range(n_z):
-            s_ = 1.0 if i == j else 0.0
-            for k in range(i):
-                s_ -= H[i, k] * col[k]
-            col[i] = s_ / H[i, i]
-        for i in range(n_z - 1, -1, -1):
-            s_ = col[i]
-            for k in range(i + 1, n_z):
-                s_ -= H[k, i] * col[k]
-            col[i] = s_ / H[i, i]
-        for i in range(n_z):
-            cov[i, j] = col[i]
+    for i in range(n_z):
+        for j in range(n_z):
+            cov[i, j] = H[i, j] if j <= i else 0.0
     return converged, iters, cost
 
 
 @njit(cache=True)
 def _fused_outputs(
-    wp, N, B, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load, deflection,
-    wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2, dynamics_variance,
+    wp, N, B, cov, cols, wrench_scale, measured, chi2_variance, spring_load, deflection,
+    wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2,
 ):  # pragma: no cover - compiled
-    """Standard deviations of the wrench components (F5) and spring loads, and the
+    """Standard deviations of the wrench components (F5) and spring loads from ``cov``, the
+    posterior's Cholesky factor (:func:`_fused_newton`; all inf: singular), and the
     chi-square ``stats_out = (chi2, dof)`` of the measurements at the final deflections (each
-    normalized by its variance plus its joint row's ``dynamics_variance`` in deflection units, F6)
+    normalized by ``chi2_variance``, its variance plus its joint row's dynamics variance in
+    deflection units, F6: :func:`_sample_variances`)
     plus the priors' part of the cost ``prior_chi2`` (as many prior rows as unknowns: dof = the
     number of measurements); returns MEASUREMENT_MISMATCH
     when chi2 exceeds its 99.9 % quantile (Wilson-Hilferty) or is not finite. Components that an
     unresolved direction ``N_unresolved (p, n_u)`` moves (RANK_DEFICIENT) get an infinite std."""
     p = cols.shape[0]
     m, n_z = B.shape
+    factor = True  # cov holds the factor L of (F4)'s Jr^T Jr: v^T Sigma v = |L^-1 v|^2
+    for k in range(n_z):
+        if not np.isfinite(cov[k, k]):
+            factor = False  # singular: inf, as the quadratic form below has it
+    y = np.empty(n_z)
     for i in range(wrench_std_out.shape[0]):
         wrench_std_out[i] = 0.0
     for j in range(p):
         v = 0.0
-        for k in range(n_z):
-            for q in range(n_z):
-                v += N[j, k] * cov[k, q] * N[j, q]
+        if factor:
+            for i in range(n_z):
+                s_ = N[j, i]
+                for k in range(i):
+                    s_ -= cov[i, k] * y[k]
+                y[i] = s_ / cov[i, i]
+                v += y[i] * y[i]
+        else:
+            for k in range(n_z):
+                for q in range(n_z):
+                    v += N[j, k] * cov[k, q] * N[j, q]
         wrench_std_out[cols[j]] = np.sqrt(max(v, 0.0)) * wrench_scale[cols[j]]
         for k in range(N_unresolved.shape[1]):
             if abs(N_unresolved[j, k]) > UNRESOLVED_COMPONENT_TOL:  # no information along it
                 wrench_std_out[cols[j]] = np.inf
     for e in range(m):
         v = 0.0
-        for k in range(n_z):
-            for q in range(n_z):
-                v += B[e, k] * cov[k, q] * B[e, q]
+        if factor:
+            for i in range(n_z):
+                s_ = B[e, i]
+                for k in range(i):
+                    s_ -= cov[i, k] * y[k]
+                y[i] = s_ / cov[i, i]
+                v += y[i] * y[i]
+        else:
+            for k in range(n_z):
+                for q in range(n_z):
+                    v += B[e, k] * cov[k, q] * B[e, q]
         load_std_out[e] = np.sqrt(max(v, 0.0))
     chi2 = prior_chi2
     dof = 0
@@ -659,11 +824,7 @@ def _fused_outputs(
         if np.isnan(measured[e]):
             continue
         d = deflection[e] - measured[e]
-        v = _measurement_variance(laws, e, measured[e], variance_encoder[e], law_sigma[e])
-        if dynamics_variance[e] > 0.0:  # the innovation also carries the joint row's dynamics error (F6)
-            fp = law_stiffness(laws[0], laws[1], laws[2], laws[4], laws[5], e, measured[e])
-            v += dynamics_variance[e] / (fp * fp)
-        chi2 += d * d / v
+        chi2 += d * d / chi2_variance[e]
         dof += 1
     stats_out[0] = chi2
     stats_out[1] = dof
@@ -709,7 +870,14 @@ MEAS_DEFLECTION = 0  #: [rad | m] measured deflection, low-passed like the kinem
 MEAS_VARIANCE = 1  #: [rad² | m²] its variance on top of the encoders' (damping, friction)
 MEAS_DYNAMICS_VARIANCE = 2  #: [N² m² | N²] variance of the joint row's dynamics ``(M q̈ + h)_e`` (F6)
 MEAS_FULL_BAND = 3  #: [rad | m] the deflection measured at full bandwidth, whose load ``f(a)`` updates the load (F6; NaN: no update)
-N_MEAS_ROWS = 4
+MEAS_JOINT_VELOCITY = 4  #: [rad/s | m/s] q̇ of the element's joint, for its friction (read with IP_RAW_MEASUREMENTS)
+N_MEAS_ROWS = 5
+#: rows of ``measurement_model (MM_N, m)``: the encoders' variance [rad² | m²], the laws' relative load
+#: uncertainty [-], then the losses (:func:`castigliano.measurement.loss_table`, transposed)
+MM_ENCODER_VARIANCE = 0
+MM_LAW_SIGMA = 1
+MM_LOSSES = 2
+MM_N = 6
 
 
 @njit(cache=True)
@@ -733,7 +901,7 @@ def _fuse_loads(
         prior = load_std[e] * load_std[e] + vd
         gain = prior / (prior + load_variance[e])
         le = spring_load[e] + gain * (lm - spring_load[e])
-        ae, k = deflection_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le)
+        ae, k = deflection_near(knots, coef, load_at_knots, n_pieces, anchor_offset, e, le, deflection[e])
         spring_load[e] = le
         joint_torque[element_index[e]] = le
         deflection[e] = ae
@@ -991,20 +1159,32 @@ def solve_sample(
     x = z
     Bx = B
     if method == METHOD_FUSED:
-        measured, variance_encoder, law_sigma, _, _, _, _, base_sigma, base_correction = fusion_in
+        measured, _, _, _, _, _, _, base_sigma, base_correction, weight, _, carry = fusion_in
         # the previous solve's base corrections (the last sample, or this sample's last closure
         # iteration): with the warm start they start this Newton, as its wrench does
         warm_d = use_start
         for i in range(base_correction.shape[0]):
             if not np.isfinite(base_correction[i]):
                 warm_d = False
-        d_prev = base_correction.copy()
-        base_correction[:] = np.nan
         n_b = n_base if want_p and ok else 0  # P was filled by the QR of step 1
+        n_x = n_z + n_b
+        # Nx, Bx, x, the posterior factor and d_prev: views of the carry's second buffer (no allocation)
+        buf = carry[11]
+        Nx_ = buf[: p * n_x].reshape((p, n_x))
+        o = p * n_x
+        Bx_ = buf[o : o + m * n_x].reshape((m, n_x))
+        o += m * n_x
+        cov_ = buf[o : o + n_x * n_x].reshape((n_x, n_x))
+        o += n_x * n_x
+        x_ = buf[o : o + n_x]
+        d_prev = buf[o + n_x : o + n_x + base_correction.shape[0]]
+        d_prev[:] = base_correction
+        base_correction[:] = np.nan
         if n_z > 0 or n_b > 0:  # from the energy solution: fuse the measured deflections
-            Nx = np.empty((p, n_z + n_b))
-            Bx = np.empty((m, n_z + n_b))
-            x = np.zeros(n_z + n_b)
+            Nx = Nx_
+            Bx = Bx_
+            x = x_
+            x[:] = 0.0
             for k in range(n_z):
                 x[k] = z[k]
                 for j in range(p):
@@ -1031,15 +1211,10 @@ def solve_sample(
                             r_ -= Nx[j, n_z + i] * x[n_z + i]
                         s_ += N[j, k] * r_
                     x[k] = s_
-            cov = np.zeros((n_z + n_b, n_z + n_b))
-            weight = np.zeros(m)  # 1 / sigma_e of each measured deflection (F2), fixed during the solve
-            for e in range(m):
-                if not np.isnan(measured[e]):
-                    weight[e] = 1.0 / np.sqrt(
-                        _measurement_variance(laws, e, measured[e], variance_encoder[e], law_sigma[e])
-                    )
+            cov = cov_  # written by _fused_newton
+            # weight: 1 / sigma_e of each measured deflection (F2), per sample (solve_batch)
             fused_ok, it3, _ = _fused_newton(
-                l0, Bx, x, laws, measured, weight, prestress_sigma, gap, cov, fused_newton, a
+                l0, Bx, x, laws, measured, weight, prestress_sigma, gap, cov, fused_newton, a, carry
             )
             iters += it3
             have_a = fused_newton  # a = a(x) (to a round-off step): the outputs polish it, no inverse
@@ -1086,7 +1261,7 @@ def solve_sample(
             status |= MAX_ITER
     wrench_std_out, load_std_out, stats_out = fusion_out
     if method == METHOD_FUSED:
-        measured, variance_encoder, law_sigma, dynamics_variance, measured_load, load_variance, innovation, _, _ = (
+        measured, _, _, dynamics_variance, measured_load, load_variance, innovation, _, _, _, chi2_variance, _ = (
             fusion_in
         )
         prior_chi2 = 0.0  # the priors' rows of the fused cost at the solution (F3, F7)
@@ -1099,8 +1274,8 @@ def solve_sample(
                     s_ += B[e, k] * deflection_out[e]
                 prior_chi2 += (s_ / prestress_sigma) ** 2
         status |= _fused_outputs(
-            wp, Nx, Bx, cov, cols, wrench_scale, measured, variance_encoder, law_sigma, laws, spring_load_out,
-            deflection_out, wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2, dynamics_variance,
+            wp, Nx, Bx, cov, cols, wrench_scale, measured, chi2_variance, spring_load_out, deflection_out,
+            wrench_std_out, load_std_out, stats_out, N_unresolved, prior_chi2,
         )  # fmt: skip
         if n_z > 0:
             g = np.empty(n_z)
@@ -1138,7 +1313,13 @@ IP_KINEMATICS = 11  #: 1: fill the contact Jacobians and poses from ``configurat
 IP_CONSTRAINTS = 12  #: 1: enforce the contact inequalities when violated (active set, docs/design.md §6)
 IP_SOFT_BASE = 13  #: 1: METHOD_FUSED corrects the base rows within their prior std (F7)
 IP_FUSED_NEWTON = 14  #: 1: the fused solve steps on the exact Hessian (Newton); 0: Gauss-Newton (the reference)
-N_INT_PARAMS = 15
+IP_FUSED_CARRY = 15  #: 1: a closure iteration's fused solve starts from the last one's evaluation; 0: afresh (the reference)
+#: 1: ``MEAS_DEFLECTION`` holds raw deflections, turned into their equivalents with the losses
+#: (``MEAS_JOINT_VELOCITY``, ``measurement_model[MM_LOSSES:]``) in place, ``MEAS_VARIANCE`` written
+#: (the stream; an inf deflection makes the sample BAD_INPUT); 2: and copied into
+#: ``MEAS_FULL_BAND``; 0: the rows are the equivalents already
+IP_RAW_MEASUREMENTS = 16
+N_INT_PARAMS = 17
 FP_TOL = 0  #: tolerance on the compatibility residual
 FP_RANK_TOL = 1  #: relative threshold of the rank decisions
 FP_MIN_NORMAL_FORCE = 2  #: [N] below this Fz a contact has no centre of pressure
@@ -1179,6 +1360,8 @@ def kernel_parameters(
     soft_base: bool = False,
     base_sigma_floor: float = 0.0,
     fused_newton: bool = True,
+    fused_carry: bool = True,
+    raw_measurements: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(int_params, float_params)`` of :func:`solve_batch` (the ``IP_*`` and ``FP_*`` entries)."""
     ints = np.zeros(N_INT_PARAMS, dtype=np.int64)
@@ -1197,6 +1380,8 @@ def kernel_parameters(
     ints[IP_CONSTRAINTS] = constraints
     ints[IP_SOFT_BASE] = soft_base
     ints[IP_FUSED_NEWTON] = fused_newton
+    ints[IP_FUSED_CARRY] = fused_carry
+    ints[IP_RAW_MEASUREMENTS] = raw_measurements
     floats = np.zeros(N_FLOAT_PARAMS)
     floats[FP_TOL] = tol
     floats[FP_RANK_TOL] = rank_tol
@@ -1712,7 +1897,8 @@ def _gap_update(
 
 @njit(cache=True)
 def _sample_variances(
-    laws, meas, variance_encoder, law_sigma, dynamics_state, variance, load_variance, dynamics_variance, measured_load
+    laws, meas, variance_encoder, law_sigma, dynamics_state, variance, load_variance, dynamics_variance, measured_load,
+    weight, chi2_variance,
 ):  # pragma: no cover - compiled
     """Per-sample variances of the fused solve from ``meas (N_MEAS_ROWS, m)``: ``load_variance``
     of each full-bandwidth measured load (F6: encoders and losses through ``f'``, and the law's
@@ -1720,7 +1906,12 @@ def _sample_variances(
     innovation variance ``dynamics_state[1]`` less the measurement's), and ``variance`` of each
     measured deflection for the split (F2: encoders + losses; the dynamics variance is left out of
     the split's weights — docs/design.md (F6) says why);
-    ``measured_load`` the loads ``f(a)`` of the full-band deflections (NaN: none)."""
+    ``measured_load`` the loads ``f(a)`` of the full-band deflections (NaN: none). And of each
+    measured deflection ``weight = 1 / sigma_e`` of the split (F2: ``variance`` and the law's
+    uncertainty at the measurement, :func:`_measurement_variance`; fixed during the solve) and
+    ``chi2_variance``, that variance plus the dynamics variance in deflection units (F6: the
+    innovation carries both); 0 and NaN where not measured. One evaluation of the law at the
+    measurement serves them all (and the full band's load when it is the same deflection)."""
     knots, coef, load_at_knots, _, n_pieces, anchor_offset = laws
     for e in range(variance.shape[0]):
         own = variance_encoder[e] + meas[MEAS_VARIANCE, e]
@@ -1730,16 +1921,26 @@ def _sample_variances(
         measured_load[e] = np.nan
         am = meas[MEAS_DEFLECTION, e]
         af = meas[MEAS_FULL_BAND, e]
-        if not (np.isfinite(am) and np.isfinite(af)):
+        if np.isnan(am):
+            weight[e] = 0.0
+            chi2_variance[e] = np.nan
             continue
-        lm = law_load(knots, coef, load_at_knots, n_pieces, anchor_offset, e, af)
-        measured_load[e] = lm
-        fp = law_stiffness(knots, coef, load_at_knots, n_pieces, anchor_offset, e, am)
-        load_variance[e] = own * fp * fp + (law_sigma[e] * lm) ** 2
-        vd = meas[MEAS_DYNAMICS_VARIANCE, e]
-        if np.isnan(vd):  # adaptive: what the innovations show beyond the measurement's own variance
-            vd = dynamics_state[1, e] - load_variance[e] if np.isfinite(dynamics_state[1, e]) else 0.0
-        dynamics_variance[e] = max(vd, 0.0)
+        k = piece_of_deflection(knots, n_pieces, e, am)
+        fa, fp = eval_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, k, am)
+        if np.isfinite(am) and np.isfinite(af):
+            lm = fa if af == am else law_load(knots, coef, load_at_knots, n_pieces, anchor_offset, e, af)  # the batch's
+            measured_load[e] = lm
+            load_variance[e] = own * fp * fp + (law_sigma[e] * lm) ** 2
+            vd = meas[MEAS_DYNAMICS_VARIANCE, e]
+            if np.isnan(vd):  # adaptive: what the innovations show beyond the measurement's own variance
+                vd = dynamics_state[1, e] - load_variance[e] if np.isfinite(dynamics_state[1, e]) else 0.0
+            dynamics_variance[e] = max(vd, 0.0)
+        law = law_sigma[e] * fa / fp  # (F2) as _measurement_variance, from the same evaluation
+        v = own + law * law
+        weight[e] = 1.0 / np.sqrt(v)
+        if dynamics_variance[e] > 0.0:
+            v += dynamics_variance[e] / (fp * fp)
+        chi2_variance[e] = v
 
 
 @njit(cache=True)
@@ -1798,9 +1999,11 @@ def solve_batch(
         measured_deflection: ``(S, N_MEAS_ROWS, m)`` of METHOD_FUSED, rows ``MEAS_*``: the
             measured deflections [rad | m] (NaN where an element has no measurement), their
             per-sample variance on top of the encoders' (damping, friction: docs/design.md (F2)),
-            the joint rows' dynamics variance and the full-bandwidth deflections (F6);
-            ``(0, N_MEAS_ROWS, m)``: none. measurement_model: ``(2, m)`` the encoder variance
-            [rad² | m²] and the laws' relative load uncertainty [-]. dynamics_state: the
+            the joint rows' dynamics variance and the full-bandwidth deflections (F6), the joints'
+            velocities (the losses' input with ``IP_RAW_MEASUREMENTS``: the stream's raw
+            deflections, turned into their equivalents in place); ``(0, N_MEAS_ROWS, m)``: none.
+            measurement_model: ``(MM_N, m)`` the encoder variance [rad² | m²], the laws' relative
+            load uncertainty [-] and the losses (``MM_*`` rows). dynamics_state: the
             running statistics, ``(2, m + n_base)``, overwritten (streaming): columns
             ``< m`` the mean [N m | N] and variance about it of the measured loads' innovations
             (F6; NaN before the first; the variance is used where ``MEAS_DYNAMICS_VARIANCE`` is
@@ -1859,6 +2062,22 @@ def solve_batch(
     dynamics_variance = np.zeros(element_index.shape[0])
     measured_load = np.full(element_index.shape[0], np.nan)
     innovation = np.full(element_index.shape[0], np.nan)
+    weight = np.zeros(element_index.shape[0])  # of the measured deflections (F2), per sample
+    chi2_variance = np.full(element_index.shape[0], np.nan)
+    no_weight = np.zeros(element_index.shape[0])
+    # the fused solve's last evaluation, carried across the closure iterations of a sample (F4)
+    n_x_max = jacobian.shape[1] + n_base
+    m_ = element_index.shape[0]
+    carry = (
+        np.zeros(2, dtype=np.int64), np.empty(m_), np.empty((m_, n_x_max)), np.empty(n_x_max),
+        np.empty(m_ + n_x_max), np.empty((m_ + n_x_max, n_x_max)), np.empty(m_), np.empty(m_), np.empty(m_),
+        np.empty(m_),
+        np.empty(2 * (m_ + n_x_max) * (n_x_max + 1) + n_x_max * n_x_max + 3 * m_ + 6 * n_x_max),  # work arrays
+        np.empty((jacobian.shape[1] + m_ + n_x_max + 1) * n_x_max + n_base),  # solve_sample's fused arrays
+    )  # fmt: skip
+    carry_on = int_params[IP_FUSED_CARRY] != 0
+    raw_measurements = int_params[IP_RAW_MEASUREMENTS]
+    losses = measurement_model[MM_LOSSES : MM_LOSSES + 4]
     alpha = float_params[FP_DYNAMICS_ALPHA]
     soft_base = int_params[IP_SOFT_BASE] != 0 and has_measurements
     base_floor = float_params[FP_BASE_SIGMA_FLOOR]
@@ -1918,7 +2137,19 @@ def solve_batch(
                 if active[i, c] != active[i - 1, c]:
                     use_start = False
         after_bad = False
+        carry[0][0] = 0  # nothing carried into a new sample
+        bad_measurement = False
         if has_measurements:
+            if raw_measurements:  # the stream's raw deflections: their equivalents with the losses, in place
+                meas_i = measured_deflection[i]
+                for e in range(m):
+                    if np.isinf(meas_i[MEAS_DEFLECTION, e]):  # refused (NaN: not measured)
+                        bad_measurement = True
+                    meas_i[MEAS_DEFLECTION, e], meas_i[MEAS_VARIANCE, e] = equivalent_one(
+                        laws, losses, e, meas_i[MEAS_DEFLECTION, e], np.nan, meas_i[MEAS_JOINT_VELOCITY, e]
+                    )
+                    if raw_measurements == 2:  # the full band is the same signal
+                        meas_i[MEAS_FULL_BAND, e] = meas_i[MEAS_DEFLECTION, e]
             innovation[:] = np.nan
             for r in range(base_sigma.shape[0]):  # the base rows' prior std (F7), floored
                 base_sigma[r] = np.sqrt(max(dynamics_state[1, m + r], base_floor * base_floor))
@@ -1926,7 +2157,7 @@ def solve_batch(
                     base_sigma[r] *= base_scale[i]
             _sample_variances(
                 laws, measured_deflection[i], variance_encoder, law_sigma, dynamics_state,
-                variance_sample, load_variance, dynamics_variance, measured_load,
+                variance_sample, load_variance, dynamics_variance, measured_load, weight, chi2_variance,
             )  # fmt: skip
         if kinematics:
             frame_jacobians(
@@ -1940,14 +2171,14 @@ def solve_batch(
                 closure_work[6],
             )
         row = values[i]
-        finite = True
+        finite = not bad_measurement
         for r in range(tau_dyn.shape[1]):
             if not np.isfinite(tau_dyn[i, r]):
                 finite = False
             for c in range(mw):
                 if not np.isfinite(jacobian[i, c, r]):
                     finite = False
-        if not finite:  # NaN or inf in the dynamics terms: flag, never a silent number
+        if not finite:  # NaN or inf in the dynamics terms (or an inf raw measurement): flag, never a silent number
             row[:] = np.nan
             cop[i] = np.nan
             cop_inside_sole[i] = False
@@ -1994,11 +2225,14 @@ def solve_batch(
                 innovation,
                 base_sigma,
                 base_correction,
+                weight,
+                chi2_variance,
+                carry,
             )
             if has_measurements
             else (
                 no_measurement, variance_encoder, law_sigma, no_dynamics, no_measurement, load_variance, innovation,
-                no_base, base_correction,
+                no_base, base_correction, no_weight, no_measurement, carry,
             )
         )
         fusion_out = (row[o_wstd : o_wstd + mw], row[o_lstd : o_lstd + m], row[o_chi2 : o_chi2 + 2])
@@ -2008,6 +2242,8 @@ def solve_batch(
         while True:  # pass 1: unconstrained; pass 2 only if it violates a contact inequality
             settled = not exact
             while True:
+                if not carry_on:  # each solve evaluates afresh (the reference of the carry)
+                    carry[0][0] = 0
                 (status, iterations, compat_res, equilibrium_res, n_null, n_unresolved), n_rows = _solve_constrained(
                     jacobian[i],
                     tau_dyn[i],
