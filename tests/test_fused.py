@@ -218,7 +218,7 @@ def test_the_base_row_pseudo_inverse_comes_from_the_null_space_qr_to_the_bit():
 @pytest.mark.parametrize("lossy", [False, True])
 def test_the_streams_short_measurement_path_is_the_general_one(model, states, lossy):
     """``Stream.step`` copies one float array of measurements in (with the losses' equivalent
-    deflection, ``equivalent_sample_into``); anything else takes ``_measurements``: the same rows."""
+    deflection, inside the kernel call); anything else takes ``_measurements``: the same rows."""
     m = cg.load_model("exo2d") if lossy else model
     Q, QD, QDD = states
     meas = np.where(sea_mask(m), cg.EnergyEstimator(m).estimate_batch(Q, QD, QDD).deflection + 2e-3, np.nan)

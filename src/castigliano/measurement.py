@@ -100,15 +100,6 @@ def equivalent_into(laws, losses, a, rate, velocity, out_a, out_var):  # pragma:
             out_a[i, e], out_var[i, e] = equivalent_one(laws, losses, e, a[i, e], r, v)
 
 
-@njit(cache=True)
-def equivalent_sample_into(laws, losses, a, joint_velocity, velocity_index, out_a, out_var):  # pragma: no cover
-    """:func:`equivalent_into` for one sample without deflection rates (the streaming step): ``a
-    (m,)``; the velocity of element ``e`` is ``joint_velocity[velocity_index[e]]`` (``joint_velocity``
-    the whole ``q̇ (nv,)``, so that the caller does not gather it)."""
-    for e in range(a.shape[0]):
-        out_a[e], out_var[e] = equivalent_one(laws, losses, e, a[e], np.nan, joint_velocity[velocity_index[e]])
-
-
 def loss_load(model: RobotModel, deflection_rate: np.ndarray | None, joint_velocity: np.ndarray | None) -> np.ndarray:
     """``(S, m)`` the losses' part of each SEA joint's load, ``c ȧ − F tanh(q̇ / v) − b q̇``
     [N m | N] (the joint load less the spring's: module docstring); 0 where a term's input is
@@ -165,7 +156,6 @@ __all__ = [
     "equivalent_deflection",
     "equivalent_into",
     "equivalent_one",
-    "equivalent_sample_into",
     "has_losses",
     "loss_load",
     "loss_table",

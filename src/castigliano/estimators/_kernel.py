@@ -442,18 +442,6 @@ CHI2_Z = 3.090
 UNRESOLVED_COMPONENT_TOL = 1e-9
 
 
-@njit(cache=True, inline="always")
-def _measurement_variance(laws, e, measured, variance_encoder, law_sigma):  # pragma: no cover - compiled
-    """Variance of a measured deflection (F2): the encoders' counts, and the law's relative load
-    uncertainty turned into a deflection at the measured point, ``sigma_law f(a_m) / f'(a_m)``
-    (evaluated at the measurement, so that the weights do not move with the solution)."""
-    knots, coef, load_at_knots, _, n_pieces, anchor_offset = laws
-    k = piece_of_deflection(knots, n_pieces, e, measured)
-    fa, fp = eval_piece(knots, coef, load_at_knots, n_pieces, anchor_offset, e, k, measured)
-    law = law_sigma * fa / fp
-    return variance_encoder + law * law
-
-
 @njit(cache=True)
 def _fused_residuals(
     l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval, near
@@ -1908,7 +1896,8 @@ def _sample_variances(
     the split's weights — docs/design.md (F6) says why);
     ``measured_load`` the loads ``f(a)`` of the full-band deflections (NaN: none). And of each
     measured deflection ``weight = 1 / sigma_e`` of the split (F2: ``variance`` and the law's
-    uncertainty at the measurement, :func:`_measurement_variance`; fixed during the solve) and
+    uncertainty turned into a deflection at the measurement, ``sigma_law f(a_m) / f'(a_m)``; fixed during
+    the solve) and
     ``chi2_variance``, that variance plus the dynamics variance in deflection units (F6: the
     innovation carries both); 0 and NaN where not measured. One evaluation of the law at the
     measurement serves them all (and the full band's load when it is the same deflection)."""
@@ -1935,7 +1924,7 @@ def _sample_variances(
             if np.isnan(vd):  # adaptive: what the innovations show beyond the measurement's own variance
                 vd = dynamics_state[1, e] - load_variance[e] if np.isfinite(dynamics_state[1, e]) else 0.0
             dynamics_variance[e] = max(vd, 0.0)
-        law = law_sigma[e] * fa / fp  # (F2) as _measurement_variance, from the same evaluation
+        law = law_sigma[e] * fa / fp  # (F2) the law's uncertainty as a deflection, from the same evaluation
         v = own + law * law
         weight[e] = 1.0 / np.sqrt(v)
         if dynamics_variance[e] > 0.0:
