@@ -224,7 +224,6 @@ def estimate_file_chunked(
         OdometryReport,
         odometry_applies,
         unencoded_joints,
-        unencoded_positions,
     )
     from castigliano.pipeline import (
         CONTACT_POLICIES,
@@ -235,7 +234,6 @@ def estimate_file_chunked(
         method_options,
         parse_methods,
     )
-    from castigliano.results import Status
     from castigliano.signals import RowFlag, prepare
 
     log, output = Path(log), Path(output)
@@ -329,6 +327,7 @@ def estimate_file_chunked(
             prev_f = _RowState(folder, "prev_step", S, len(names))
             moved_f = _RowState(folder, "moved", S, 1, fill=np.nan)
             relax, have_prev = 1.0, False
+            margin = max(round(rate), 4 * opts.max_nan_gap)  # rows estimated beyond the block (see below)
             for k in range(max_passes):
                 dot_sp = dot_pp = 0.0
                 anchors_fixed = k > 0
@@ -339,16 +338,10 @@ def estimate_file_chunked(
                     sig = prepare(df, model, opts, info=info, unencoded_positions=qu if k else None, anchors=anchors,
                                   carry=carry)  # fmt: skip
                     _record_odometry(odo, sig, w, None if nxt is None else nxt.keep_start, first_sweep=k == 0)
-                    idx = np.flatnonzero(estimable_rows(sig))
                     kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
                     step = np.zeros((w.keep_stop - w.keep_start, len(names)))
-                    if idx.size:
-                        est = estimator.estimate_batch(
-                            sig.Q[idx], sig.QD[idx], sig.QDD[idx], contacts=sig.contacts[idx]
-                        )
-                        new = unencoded_positions(model, est.deflection)
-                        good = np.isfinite(new).all(axis=1) & np.asarray(est.ok)
-                        good &= (est.status & int(Status.TENSILE_CONTACT)) == 0
+                    est, idx, good, new = _fixed_point_estimate(estimator, model, sig, kept, margin)
+                    if est is not None:
                         if good.any():
                             tg = sig.time[idx[good]]
                             q_new = np.stack([np.interp(sig.time, tg, new[good, j]) for j in range(len(names))], axis=1)
@@ -431,6 +424,33 @@ def estimate_file_chunked(
         summary = _summary(S, meths, rows_ok, summary_counts, notes)
         return FileResult(log=str(log), output=str(output), rows=S, methods=meths, rows_ok=rows_ok, summary=summary,
                           notes=tuple(notes))  # fmt: skip
+
+
+def _fixed_point_estimate(estimator: Any, model: RobotModel, sig: Signals, kept: slice, margin: int) -> tuple:
+    """The fixed point's estimate of a window: only the block's rows and ``margin`` rows on each
+    side (its step is taken on the block; the rows beyond bridge the rows that cannot be trusted
+    near the block's ends by interpolation in time, as over the whole log). If no trusted row falls
+    within the margin on a side, the whole window is estimated. Returns the estimate, the window
+    rows it is of, which of them can be trusted and the unencoded joints' positions they imply
+    (``None`` four times: no estimable row)."""
+    from castigliano.odometry import unencoded_positions
+    from castigliano.pipeline import estimable_rows
+    from castigliano.results import Status
+
+    every = np.flatnonzero(estimable_rows(sig))
+    n = sig.n_samples
+    lo, hi = max(0, kept.start - margin), min(n, kept.stop + margin)
+    for rows in (every[(every >= lo) & (every < hi)], every):
+        if not rows.size:
+            continue
+        est = estimator.estimate_batch(sig.Q[rows], sig.QD[rows], sig.QDD[rows], contacts=sig.contacts[rows])
+        new = unencoded_positions(model, est.deflection)
+        good = np.isfinite(new).all(axis=1) & np.asarray(est.ok) & ((est.status & int(Status.TENSILE_CONTACT)) == 0)
+        trusted = rows[good]
+        covered = (lo == 0 or (trusted < kept.start).any()) and (hi == n or (trusted >= kept.stop).any())
+        if covered or rows.size == every.size:
+            return est, rows, good, new
+    return None, None, None, None
 
 
 def _release_memory() -> None:
