@@ -26,6 +26,7 @@ of the fixed point's state, in files) whatever the log's length.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tempfile
 import time
@@ -380,6 +381,16 @@ def estimate_file_chunked(
                                     estimator.method, tuple(largest))  # fmt: skip
 
         # -- the final sweep: every method, the table block by block ------------------------------
+        # rows estimated around a block: the fused estimator's memory before it and its impact window
+        # (F7, before and after a contact change) after it; the other estimators are row by row
+        # (and one second before every block: the solve's warm-start chain starts cold there, and its first
+        # rows' converged answers sit ~1e-9 from the one-shot chain's; a second of warm rows brings them in)
+        pre = max(math.ceil(memory * math.log(1.0 / TRANSIENT_DECAY)) if memory else 0, round(rate))
+        post = 0
+        if "fused" in meths:
+            from castigliano.pipeline import IMPACT_WINDOW_S
+
+            post = int((estimator_options or {}).get("impact_window", max(1.0, round(IMPACT_WINDOW_S * rate))))
         rows_ok = dict.fromkeys(meths, 0)
         n_bad = 0
         summary_counts: dict[str, np.ndarray] = {}
@@ -393,9 +404,11 @@ def estimate_file_chunked(
                 carry = _carry(odo, w, segments)
                 sig = prepare(df, model, opts, info=info, unencoded_positions=qu, anchors=anchors, carry=carry)
                 _record_odometry(odo, sig, w, None if nxt is None else nxt.keep_start, first_sweep=not iterate)
-                table, _, more = finish_table(df, model, sig, meths, "trust", estimator_options=estimator_options)
                 kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
-                part = table.iloc[kept].reset_index(drop=True)
+                a, b = max(0, kept.start - pre), min(sig.n_samples, kept.stop + post)  # the rows the estimators need
+                table, _, more = finish_table(df.iloc[a:b].reset_index(drop=True), model, _slice_signals(sig, a, b),
+                                              meths, "trust", estimator_options=estimator_options)  # fmt: skip
+                part = table.iloc[kept.start - a : kept.stop - a].reset_index(drop=True)
                 if modes_state is not None:
                     modes_state.add(df, sig, w, part)
                 out.write(part)
@@ -424,6 +437,20 @@ def estimate_file_chunked(
         summary = _summary(S, meths, rows_ok, summary_counts, notes)
         return FileResult(log=str(log), output=str(output), rows=S, methods=meths, rows_ok=rows_ok, summary=summary,
                           notes=tuple(notes))  # fmt: skip
+
+
+def _slice_signals(sig: Signals, a: int, b: int) -> Signals:
+    """Rows ``a:b`` of ``sig`` (every per-row array; the anchors as their window)."""
+    S = sig.n_samples
+    if a == 0 and b == S:
+        return sig
+    changes: dict[str, Any] = {}
+    for f in dataclasses.fields(sig):
+        v = getattr(sig, f.name)
+        if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == S:
+            changes[f.name] = v[a:b]
+    changes["anchors"] = None if sig.anchors is None else sig.anchors.window(a, b)
+    return replace(sig, **changes)
 
 
 def _fixed_point_estimate(estimator: Any, model: RobotModel, sig: Signals, kept: slice, margin: int) -> tuple:
