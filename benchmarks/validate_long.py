@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from long_log import run  # a sibling script: benchmarks/ is on sys.path when run as one
+
 TARGET_HOUR_S = 5.0  # validate on 1 h of 1 kHz
 TARGET_PEAK_MB = 1024.0  # whatever the table's length
 
@@ -60,18 +62,6 @@ def tile(src: Path, out: Path, seconds: float) -> int:
         if pending:
             flush(sum(len(p) for p in pending))
     return need
-
-
-def run(cmd: list[str]) -> tuple[float, float]:
-    """Wall time [s] and peak RSS [MB] of one child process (its own ``rusage``, ``os.wait4``)."""
-    t0 = time.perf_counter()
-    child = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
-    _, status, usage = os.wait4(child.pid, 0)
-    wall = time.perf_counter() - t0
-    code = os.waitstatus_to_exitcode(status)
-    if code:
-        raise subprocess.CalledProcessError(code, cmd)
-    return wall, usage.ru_maxrss / 1024.0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -401,6 +401,33 @@ def read_log(path: str | Path, *, units: str | Mapping[str, str] | None = None, 
 ROW_GROUP_ROWS = 65_536
 
 
+class BatchWindows:
+    """Rows ``[a, b)`` of a stream of pyarrow record batches as a pyarrow table. Windows come in order
+    (``a`` never decreases; they may overlap); the batches before ``a`` are released."""
+
+    def __init__(self, batches: Any) -> None:
+        self._iter = iter(batches)
+        self._batches: list[Any] = []  # record batches held, the first starting at row self._start
+        self._start = 0
+        self._end = 0
+
+    def read(self, a: int, b: int) -> Any:
+        import pyarrow as pa
+
+        if a < self._start:
+            raise ValueError(f"windows must come in order: row {a} was released")
+        while self._end < b:
+            try:
+                batch = next(self._iter)
+            except StopIteration:
+                break
+            self._batches.append(batch)
+            self._end += batch.num_rows
+        while self._batches and self._start + self._batches[0].num_rows <= a:  # release rows before a
+            self._start += self._batches.pop(0).num_rows
+        return pa.Table.from_batches(self._batches).slice(a - self._start, b - a)
+
+
 class LogWindows:
     """Rows ``[a, b)`` of a Parquet log, read in increasing windows without holding the file.
 
@@ -435,11 +462,7 @@ class LogWindows:
                            + ", ".join(k for k in UNIT_FACTORS if k), column=c, path=where)  # fmt: skip
         self._units = {**meta, **decl}
         self._gravity = gravity
-        self._batch_rows = batch_rows
-        self._iter = self._file.iter_batches(batch_size=batch_rows, use_threads=False)
-        self._batches: list[Any] = []  # record batches held, the first starting at row self._start
-        self._start = 0
-        self._end = 0
+        self._rows = BatchWindows(self._file.iter_batches(batch_size=batch_rows, use_threads=False))
 
     def column(self, name: str) -> np.ndarray:
         """One whole column as float64 (e.g. ``time``, for the global sample rate)."""
@@ -452,21 +475,7 @@ class LogWindows:
 
     def read(self, a: int, b: int) -> pd.DataFrame:
         """Rows ``a:b`` as a log table (index ``0..b-a-1``); row numbers in errors are the file's."""
-        import pyarrow as pa
-
-        if a < self._start:
-            raise ValueError(f"windows must come in order: row {a} was released")
-        while self._end < b:
-            try:
-                batch = next(self._iter)
-            except StopIteration:
-                break
-            self._batches.append(batch)
-            self._end += batch.num_rows
-        while self._batches and self._start + self._batches[0].num_rows <= a:  # release rows before a
-            self._start += self._batches.pop(0).num_rows
-        table = pa.Table.from_batches(self._batches).slice(a - self._start, b - a)
-        df = table.to_pandas()
+        df = self._rows.read(a, b).to_pandas()
         if not isinstance(df.index, pd.RangeIndex):
             named = [n for n in df.index.names if n is not None and n not in df.columns]
             df = df.reset_index(drop=not named)

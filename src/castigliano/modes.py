@@ -538,66 +538,13 @@ def switch_probability(rate_hz: float, sample_rate: float) -> float:
     return -math.expm1(-rate_hz / sample_rate)
 
 
-@njit(cache=True)
-def _forward_backward(loglik: np.ndarray, T: np.ndarray, prior: np.ndarray) -> tuple:  # pragma: no cover - numba
-    S, M = loglik.shape
-    alpha = np.empty((S, M))
-    beta = np.empty((S, M))
-    lik = np.empty((S, M))
-    for t in range(S):
-        mx = -np.inf
-        for j in range(M):
-            if loglik[t, j] > mx:
-                mx = loglik[t, j]
-        for j in range(M):
-            lik[t, j] = math.exp(loglik[t, j] - mx) if np.isfinite(mx) else 1.0
-    pred = prior.copy()
-    for t in range(S):
-        if t > 0:
-            for j in range(M):
-                s = 0.0
-                for i in range(M):
-                    s += alpha[t - 1, i] * T[i, j]
-                pred[j] = s
-        tot = 0.0
-        for j in range(M):
-            alpha[t, j] = pred[j] * lik[t, j]
-            tot += alpha[t, j]
-        if not (tot > 0.0):  # every mode impossible here: keep the prediction
-            tot = 0.0
-            for j in range(M):
-                alpha[t, j] = pred[j]
-                tot += pred[j]
-        for j in range(M):
-            alpha[t, j] /= tot
-    for j in range(M):
-        beta[S - 1, j] = 1.0
-    for t in range(S - 2, -1, -1):
-        tot = 0.0
-        for i in range(M):
-            s = 0.0
-            for j in range(M):
-                s += T[i, j] * lik[t + 1, j] * beta[t + 1, j]
-            beta[t, i] = s
-            tot += s
-        if not (tot > 0.0):
-            for i in range(M):
-                beta[t, i] = 1.0
-            tot = M
-        for i in range(M):
-            beta[t, i] /= tot
-    post = alpha * beta
-    for t in range(S):
-        tot = 0.0
-        for j in range(M):
-            tot += post[t, j]
-        if tot > 0.0:
-            for j in range(M):
-                post[t, j] /= tot
-        else:
-            for j in range(M):
-                post[t, j] = alpha[t, j]
-    return alpha, post
+def _forward_backward(loglik: np.ndarray, T: np.ndarray, prior: np.ndarray) -> tuple:
+    """The whole log as one block of :func:`_forward_block` and :func:`_backward_block`."""
+    lik = _likelihoods(loglik)
+    M = lik.shape[1]
+    alpha = _forward_block(lik, T, prior, True)
+    beta = _backward_block(lik, T, np.ones(M), np.ones(M), True)
+    return alpha, posterior(alpha, beta)
 
 
 @njit(cache=True)

@@ -569,31 +569,13 @@ def scored_block(table: pd.DataFrame) -> np.ndarray:
     return keep
 
 
-class _Rows:
-    """Rows ``[a, b)`` of some columns of a Parquet file as a pyarrow table; windows come in order
-    (``a`` never decreases, windows may overlap); the record batches before ``a`` are released.
+def _column_windows(pf: Any, columns: Sequence[str], batch_rows: int) -> Any:
+    """Rows ``[a, b)`` of some columns of a Parquet file (:class:`castigliano.io.BatchWindows`).
     Decoded on one thread: on 2 shared cores pyarrow's threads cost more wall time than they save
     (1 h at 1 kHz: 4.7 s instead of 7.1 s, 0.49 GB instead of 0.53 GB, measured)."""
+    from castigliano.io import BatchWindows
 
-    def __init__(self, pf: Any, columns: Sequence[str], batch_rows: int) -> None:
-        self._iter = pf.iter_batches(batch_size=batch_rows, columns=list(columns), use_threads=False)
-        self._batches: list[Any] = []
-        self._start = 0
-        self._end = 0
-
-    def read(self, a: int, b: int) -> Any:
-        import pyarrow as pa
-
-        while self._end < b:
-            try:
-                batch = next(self._iter)
-            except StopIteration:
-                break
-            self._batches.append(batch)
-            self._end += batch.num_rows
-        while self._batches and self._start + self._batches[0].num_rows <= a:
-            self._start += self._batches.pop(0).num_rows
-        return pa.Table.from_batches(self._batches).slice(a - self._start, b - a)
+    return BatchWindows(pf.iter_batches(batch_size=batch_rows, columns=list(columns), use_threads=False))
 
 
 def _floats(table: Any, name: str, factor: float) -> np.ndarray:
@@ -794,7 +776,7 @@ def validate_file(
             nxt = {c: np.full(len(windows), -1) for c in ref_cols}
             nxt_x = {c: np.full(len(windows), np.nan) for c in ref_cols}
             last = {c: (-1, np.nan) for c in ref_cols}
-        reader = _Rows(pf, [source[c] for c in cols1], block_rows)
+        reader = _column_windows(pf, [source[c] for c in cols1], block_rows)
         for a in range(0, n_total, block_rows):
             b = min(a + block_rows, n_total)
             tb = reader.read(a, b)
@@ -847,7 +829,7 @@ def validate_file(
     group_ids: dict[str, int] = {}
     group_rows = np.zeros(1, dtype=np.int64)
     n_rows = split_rows = 0
-    reader = _Rows(pf, [source[c] for c in dict.fromkeys([*meta_cols, *ref_cols, *est_cols])], block_rows)
+    reader = _column_windows(pf, [source[c] for c in dict.fromkeys([*meta_cols, *ref_cols, *est_cols])], block_rows)
     for wi, w in enumerate(windows):
         tw = reader.read(w.start, w.stop)
         lo, hi = w.keep_start - w.start, w.keep_stop - w.start
