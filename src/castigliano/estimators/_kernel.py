@@ -752,6 +752,25 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     return converged, iters, cost
 
 
+@njit(cache=True, inline="always")
+def _quadratic_form(v, n, cov, factor, y):  # pragma: no cover - compiled
+    """``vᵀ Σ v`` over the first ``n`` entries: with ``factor``, ``cov`` holds the Cholesky factor ``L``
+    of ``Σ⁻¹``'s normal matrix and the form is ``|L⁻¹ v|²`` (``y`` a work vector); else ``cov`` is ``Σ``."""
+    out = 0.0
+    if factor:
+        for i in range(n):
+            s_ = v[i]
+            for k in range(i):
+                s_ -= cov[i, k] * y[k]
+            y[i] = s_ / cov[i, i]
+            out += y[i] * y[i]
+    else:
+        for k in range(n):
+            for q in range(n):
+                out += v[k] * cov[k, q] * v[q]
+    return out
+
+
 @njit(cache=True)
 def _fused_outputs(
     wp, N, B, cov, cols, wrench_scale, measured, chi2_variance, spring_load, deflection,
@@ -776,36 +795,13 @@ def _fused_outputs(
     for i in range(wrench_std_out.shape[0]):
         wrench_std_out[i] = 0.0
     for j in range(p):
-        v = 0.0
-        if factor:
-            for i in range(n_z):
-                s_ = N[j, i]
-                for k in range(i):
-                    s_ -= cov[i, k] * y[k]
-                y[i] = s_ / cov[i, i]
-                v += y[i] * y[i]
-        else:
-            for k in range(n_z):
-                for q in range(n_z):
-                    v += N[j, k] * cov[k, q] * N[j, q]
+        v = _quadratic_form(N[j], n_z, cov, factor, y)
         wrench_std_out[cols[j]] = np.sqrt(max(v, 0.0)) * wrench_scale[cols[j]]
         for k in range(N_unresolved.shape[1]):
             if abs(N_unresolved[j, k]) > UNRESOLVED_COMPONENT_TOL:  # no information along it
                 wrench_std_out[cols[j]] = np.inf
     for e in range(m):
-        v = 0.0
-        if factor:
-            for i in range(n_z):
-                s_ = B[e, i]
-                for k in range(i):
-                    s_ -= cov[i, k] * y[k]
-                y[i] = s_ / cov[i, i]
-                v += y[i] * y[i]
-        else:
-            for k in range(n_z):
-                for q in range(n_z):
-                    v += B[e, k] * cov[k, q] * B[e, q]
-        load_std_out[e] = np.sqrt(max(v, 0.0))
+        load_std_out[e] = np.sqrt(max(_quadratic_form(B[e], n_z, cov, factor, y), 0.0))
     chi2 = prior_chi2
     dof = 0
     for e in range(m):
