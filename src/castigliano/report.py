@@ -298,7 +298,7 @@ def plot_table(
     import pyarrow.parquet as pq
 
     from castigliano.io import _format, coerce_numeric, csv_to_parquet
-    from castigliano.validation import _file_attrs, _Rows
+    from castigliano.validation import _column_windows, _file_attrs
 
     p = Path(path)
     if not p.is_file():
@@ -323,7 +323,7 @@ def plot_table(
     max_points = MAX_PLOT_POINTS if max_points is None else max_points
     bucket = math.ceil(n / max(max_points // 2, 1))
     block = bucket * max(1, block_rows // bucket)
-    reader = _Rows(pf, columns, block)
+    reader = _column_windows(pf, columns, block)
     pieces = []
     last_label: Any = None
     for a in range(0, n, block):
