@@ -151,7 +151,21 @@ def estimate_table(
             point[idx] = res.contact_point
     if source is not None and point is not None:
         cols.update(reference_cops(model, source, point))
+    if point is not None:
+        cols.update(contact_point_columns(model, point))
     return pd.DataFrame(cols)
+
+
+def contact_point_columns(model: RobotModel, point: np.ndarray) -> dict[str, np.ndarray]:
+    """``point.<contact>.x``, ``.z`` (and ``.y`` spatial) [m]: each contact point in the world, from
+    the kinematics (the point the wrenches are expressed at; NaN in rows not estimated), so that a
+    wrench measured elsewhere (a lab force plate, :mod:`castigliano.c3d`) can be moved to it."""
+    axes = ("x", "y", "z") if model.base == "spatial" else ("x", "z")
+    return {
+        f"point.{c}.{a}": point[:, k, "xyz".index(a)].copy()
+        for k, c in enumerate(model.contact_names)
+        for a in axes
+    }
 
 
 def reference_cops(
