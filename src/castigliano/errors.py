@@ -140,6 +140,21 @@ class LogError(InputError):
         CastiglianoError.__init__(self, f"{prefix}{message}")
 
 
+class AlignmentError(InputError):
+    """Two recordings cannot be aligned in time with confidence (docs/lab-data.md): the best
+    cross-correlation is too weak, ambiguous or at the edge of the searched offsets.
+
+    Attributes:
+        correlation: the peak normalized correlation found (NaN if none).
+        offset: the offset at that peak [s] (NaN if none).
+    """
+
+    def __init__(self, message: str, *, correlation: float = float("nan"), offset: float = float("nan")):
+        self.correlation = float(correlation)
+        self.offset = float(offset)
+        super().__init__(message, parameter="offset")
+
+
 class BenchError(CastiglianoError):
     """The simulated bench failed (the robot fell, a foot slipped off its plate, a bad scenario).
 
