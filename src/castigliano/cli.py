@@ -10,6 +10,7 @@ Examples:
   castigliano report est.parquet -o report/          # HTML page with the seeds' figures
   castigliano sensitivity log.parquet -o sens/       # error growth with a deliberately wrong model
   castigliano calibrate log.parquet --model exo2d -o calibrated.toml   # SEA offsets and stiffness scales
+  castigliano plates trial.c3d -e est.parquet -p plates.toml -o est-plates.parquet   # lab force plates as meas.*
   castigliano model exo2d                            # summary of a model (built-in name or model file)
   castigliano tour                                   # static stances printed as tables (no simulator)
 """
@@ -380,6 +381,49 @@ def calibrate(
     header = f"written by castigliano calibrate from {log.name} and {model}\n" + res.table(m)
     path = write_model_file(m, laws, output, header=header, sources=src)
     typer.echo(f"wrote {path} ({len(laws)} laws corrected" + (f"; kept: {', '.join(weak)}" if weak else "") + ")")
+
+
+@app.command()
+def plates(
+    c3d: Path = typer.Argument(..., help="C3D file of the lab's force plates (FORCE_PLATFORM TYPE 2 or 4)"),
+    estimates: Path = typer.Option(..., "--estimates", "-e", help="estimate table written by `castigliano estimate`"),
+    setup: Path = typer.Option(
+        ..., "--plates", "-p", help="plate setup (TOML): per plate its contact and pose lab -> world (docs/lab-data.md)"
+    ),
+    output: Path = typer.Option(..., "--output", "-o", help="the estimate table with the plates' meas.* columns"),
+    reference: str = typer.Option(
+        "auto", help="the robot's vertical force to align on: a method of the table (fused, energy, pinv...) or meas; "
+        "auto: the first of fused, energy, energy_linear, pinv"
+    ),
+    signal: str = typer.Option(
+        "total", help="total (the plated contacts' summed Fz) | contacts (each contact's Fz jointly: weight shifts)"
+    ),
+    offset: float | None = typer.Option(
+        None, "--offset", help="declared offset [s], t_robot = t_c3d + offset: no search"
+    ),
+    max_offset: float | None = typer.Option(None, "--max-offset", help="search within this [s] of --offset-guess"),
+    offset_guess: float = typer.Option(0.0, "--offset-guess", help="centre of the --max-offset search [s]"),
+    min_correlation: float = typer.Option(0.9, "--min-correlation", help="refuse a weaker peak correlation"),
+    cutoff: float = typer.Option(6.0, "--cutoff", help="low-pass of both forces before correlating [Hz]"),
+    force: bool = typer.Option(False, "--force", help="allow the output to overwrite the estimate table"),
+) -> None:
+    """Lab force plates (C3D) into an estimate table, aligned in time, as its meas.* columns.
+
+    Reads the plates (ezc3d: pip install 'castigliano[c3d]'), moves them into the robot's world by
+    the setup's poses, finds the clock offset by cross-correlating the vertical forces (printed with
+    its uncertainty and peak correlation; refused when weak or ambiguous) and writes each plate's
+    wrench at its contact point, so that `castigliano validate OUTPUT` scores against the plates.
+
+    Example: castigliano plates trial.c3d -e est.parquet -p plates.toml -o est-plates.parquet
+    """
+    from castigliano.c3d import attach_plates_file
+
+    run = attach_plates_file(
+        c3d, estimates, setup, output, overwrite_input=force, reference=reference, signal=signal, offset=offset,
+        max_offset=max_offset, offset_guess=offset_guess, min_correlation=min_correlation, cutoff_hz=cutoff,
+    )  # fmt: skip
+    typer.echo(run.summary())
+    typer.echo(f"wrote {len(run.table)} rows to {output}")
 
 
 def _run_labels(paths: list[Path]) -> dict[str, Path]:
