@@ -1,0 +1,459 @@
+"""C3D force plates (castigliano.c3d): reading, the plate pose, time alignment, the estimate table.
+
+Every C3D file is written here by ezc3d (tests/c3dfiles.py) from a known ground reaction; the
+channels are stored as 32-bit floats, hence the FLOAT32 tolerance where a wrench is recovered
+from a file.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from typer.testing import CliRunner
+
+import castigliano as cg
+from c3dfiles import Plate, channels_for, rectangle, write_c3d
+from castigliano.c3d import (
+    C3DPlates,
+    _lagged_moments,
+    align,
+    attach_plates,
+    read_plate_setup,
+    read_plates,
+)
+from castigliano.errors import AlignmentError, InputError
+from tolerances import EXACT, FLOAT32, rel_err
+
+ezc3d = pytest.importorskip("ezc3d")
+
+ANALOG_UNITS_MM = ["N", "N", "N", "Nmm", "Nmm", "Nmm"]
+
+
+def _wrench(S: int, seed: int = 0, fz: float = 600.0) -> tuple[np.ndarray, np.ndarray]:
+    """A random ground reaction (S, 3) [N] and moment (S, 3) [N m]: pushing up, sheared, twisted."""
+    rng = np.random.default_rng(seed)
+    F = np.column_stack([rng.normal(0, 40, S), rng.normal(0, 25, S), fz + rng.normal(0, 80, S)])
+    M = rng.normal(0, 8, (S, 3))
+    return F, M
+
+
+def _two_plates(rng: np.random.Generator) -> list[Plate]:
+    cal = np.eye(6) * np.array([500, 500, 1000, 400, 400, 200.0]) + rng.normal(0, 5, (6, 6))
+    return [
+        Plate(rectangle(0, 0, 600, 400), np.array([1.5, -2.0, -40.0])),  # TYPE 2, ORIGIN z < 0
+        Plate(rectangle(650, -100, 500, 500, z=3.0), np.array([0.0, 0.0, 38.5]), type=4, cal=cal),  # z > 0: negated
+    ]
+
+
+@pytest.fixture(scope="module")
+def two_plate_file(tmp_path_factory):  # type: ignore[no-untyped-def]
+    """A TYPE 2 plate (N, N mm channels, SCALE and GEN_SCALE not 1) and a TYPE 4 plate (volts through
+    CAL_MATRIX), 2000 Hz analogs, 200 Hz points, POINT:UNITS mm; a known wrench about a known point each."""
+    rng = np.random.default_rng(7)
+    plates = _two_plates(rng)
+    S = 800
+    (F1, M1), (F2, M2) = _wrench(S, 1), _wrench(S, 2, fz=450.0)
+    q1, q2 = np.array([0.31, 0.17, 0.0]), np.array([0.92, 0.12, 0.003])  # [m] the moments' points
+    ch = np.vstack([channels_for(plates[0], F1, M1, q1, 1e-3, 1e-3), channels_for(plates[1], F2, M2, q2, 1e-3, 1e-3)])
+    path = tmp_path_factory.mktemp("c3d") / "two.c3d"
+    write_c3d(path, plates, ch, analog_units=ANALOG_UNITS_MM + ["V"] * 6, scale=[0.5, 2.0, 1.5] + [1.0] * 9,
+              gen_scale=0.25)  # fmt: skip
+    return path, plates, ((F1, M1, q1), (F2, M2, q2))
+
+
+def test_type2_and_type4_plates_recover_the_known_wrench(two_plate_file) -> None:  # type: ignore[no-untyped-def]
+    path, plates, truth = two_plate_file
+    rec = read_plates(path)
+    assert isinstance(rec, C3DPlates) and [p.type for p in rec.plates] == [2, 4]
+    assert rec.analog_rate == 2000.0 and rec.point_units == "mm" and rec.time.shape == (800,)
+    assert np.allclose(np.diff(rec.time), 1 / 2000.0, rtol=0, atol=EXACT)
+    assert any("ORIGIN" in n and "negated" in n for n in rec.notes)  # plate 2's ORIGIN had z > 0
+    for p, (F, M, q) in zip(rec.plates, truth):
+        assert rel_err(p.force_in_lab, F) < FLOAT32
+        assert rel_err(p.moment_about(q), M) < FLOAT32
+        assert rel_err(p.centre_in_lab, np.asarray(plates[p.index - 1].corners).mean(axis=0) * 1e-3) < EXACT
+        assert np.allclose(p.normal_in_lab, [0, 0, 1], atol=EXACT)  # z-down plates in a z-up lab
+
+
+def test_the_plates_agree_with_ezc3d_force_platform_module(two_plate_file) -> None:  # type: ignore[no-untyped-def]
+    """ezc3d's own ForcePlatforms (the load on the plate, N mm) is an independent computation."""
+    path, _, _ = two_plate_file
+    rec = read_plates(path)
+    theirs = ezc3d.c3d(str(path), extract_forceplat_data=True)["data"]["platform"]
+    for p, q in zip(rec.plates, theirs):
+        assert rel_err(p.force_in_lab, -q["force"].T) < EXACT
+        assert rel_err(p.moment_about(p.centre_in_lab), -q["moment"].T * 1e-3) < EXACT
+        assert rel_err(p.cop, q["center_of_pressure"].T * 1e-3) < EXACT
+        assert rel_err(p.free_moment, -(q["Tz"].T @ p.normal_in_lab) * 1e-3) < EXACT
+
+
+def test_cop_and_free_moment_of_a_force_at_a_known_point(tmp_path: Path) -> None:
+    """A force applied at a point of the surface with a twist about the normal: the CoP is that
+    point and the free moment that twist, whatever the shear and the plate's origin offset."""
+    plate = Plate(rectangle(100, 200, 500, 400, z=2.0), np.array([4.0, -3.0, -45.0]))
+    S = 400
+    t = np.arange(S) / 2000.0
+    cop = np.column_stack([0.3 + 0.1 * np.sin(3 * t), 0.35 + 0.05 * np.cos(2 * t), np.full(S, 0.002)])  # [m] lab
+    F = np.column_stack([30 * np.sin(5 * t), -20 + 0 * t, 500 + 100 * np.cos(4 * t)])
+    F[:20, 2] = 5.0  # below the 10 N threshold: CoP and free moment NaN
+    tz = 3.0 * np.sin(7 * t)
+    M0 = np.cross(cop, F) + np.column_stack([0 * t, 0 * t, tz])  # about the lab origin: the force at `cop`, the twist
+    ch = channels_for(plate, F, M0, np.zeros(3), 1e-3, 1e-3)
+    path = write_c3d(tmp_path / "cop.c3d", [plate], ch, analog_units=ANALOG_UNITS_MM)
+    p = read_plates(path).plates[0]
+    assert np.isnan(p.cop[:20]).all() and np.isnan(p.free_moment[:20]).all()
+    assert rel_err(p.cop[20:], cop[20:]) < FLOAT32
+    assert rel_err(p.free_moment[20:], tz[20:]) < FLOAT32
+    # the standard horizontal-plate formulas about the surface centre C: x = x_C - My/Fz, y = y_C + Mx/Fz
+    Mc = p.moment_about(p.centre_in_lab)
+    fz = p.force_in_lab[20:, 2]
+    assert rel_err(p.cop[20:, 0], p.centre_in_lab[0] - Mc[20:, 1] / fz) < EXACT
+    assert rel_err(p.cop[20:, 1], p.centre_in_lab[1] + Mc[20:, 0] / fz) < EXACT
+
+
+def test_metres_and_millimetres_give_the_same_plate(tmp_path: Path) -> None:
+    F, M = _wrench(200, 3)
+    q = np.array([0.2, 0.2, 0.0])
+    mm = Plate(rectangle(0, 0, 600, 400), np.array([0.0, 0.0, -40.0]))
+    m = Plate(rectangle(0, 0, 0.6, 0.4), np.array([0.0, 0.0, -0.04]))
+    a = read_plates(write_c3d(tmp_path / "mm.c3d", [mm], channels_for(mm, F, M, q, 1e-3, 1e-3),
+                              analog_units=ANALOG_UNITS_MM)).plates[0]  # fmt: skip
+    b = read_plates(write_c3d(tmp_path / "m.c3d", [m], channels_for(m, F, M, q, 1.0, 1.0), point_units="m",
+                              analog_units=["N"] * 3 + ["N.m"] * 3)).plates[0]  # fmt: skip
+    assert rel_err(a.moment_about(q), M) < FLOAT32 and rel_err(b.moment_about(q), M) < FLOAT32
+    assert rel_err(a.cop, b.cop) < FLOAT32 and rel_err(a.corners_in_lab, b.corners_in_lab) < FLOAT32
+    # no POINT:UNITS: told from the plate's size, and said
+    c = read_plates(write_c3d(tmp_path / "none.c3d", [mm], channels_for(mm, F, M, q, 1e-3, 1e-3), point_units=None,
+                              analog_units=ANALOG_UNITS_MM))  # fmt: skip
+    assert any("POINT:UNITS missing" in n for n in c.notes) and rel_err(c.plates[0].cop, a.cop) < EXACT
+    # units that contradict the plate's size are refused
+    bad = write_c3d(tmp_path / "bad.c3d", [mm], channels_for(mm, F, M, q, 1e-3, 1e-3), point_units="m",
+                    analog_units=ANALOG_UNITS_MM)  # fmt: skip
+    with pytest.raises(InputError, match="600 m wide") as e:
+        read_plates(bad)
+    assert e.value.parameter == "POINT:UNITS"
+
+
+def test_the_load_convention_is_checked(tmp_path: Path) -> None:
+    plate = Plate(rectangle(0, 0, 600, 400), np.array([0.0, 0.0, -40.0]))
+    F, M = _wrench(200, 4)
+    q = np.array([0.3, 0.2, 0.0])
+    path = write_c3d(tmp_path / "r.c3d", [plate], -channels_for(plate, F, M, q, 1e-3, 1e-3),
+                     analog_units=ANALOG_UNITS_MM)  # fmt: skip  (the reaction stored, not the applied load)
+    with pytest.raises(InputError, match="load='reaction'") as e:
+        read_plates(path)
+    assert e.value.parameter == "load"
+    assert rel_err(read_plates(path, load="reaction").plates[0].force_in_lab, F) < FLOAT32
+
+
+def _good(tmp_path: Path, **kw):  # type: ignore[no-untyped-def]
+    plate = kw.pop("plate", Plate(rectangle(0, 0, 600, 400), np.array([0.0, 0.0, -40.0])))
+    F, M = _wrench(200, 5)
+    ch = channels_for(plate, F, M, np.array([0.3, 0.2, 0.0]), 1e-3, 1e-3)
+    return write_c3d(tmp_path / "f.c3d", [plate], ch, analog_units=ANALOG_UNITS_MM, **kw)
+
+
+@pytest.mark.parametrize(
+    ("kw", "parameter", "text"),
+    [
+        ({"used": 0}, "FORCE_PLATFORM:USED", "no force plates"),
+        ({"omit": ["CORNERS"]}, "FORCE_PLATFORM:CORNERS", "FORCE_PLATFORM:CORNERS (is empty|has)"),
+        ({"omit": ["ORIGIN"]}, "FORCE_PLATFORM:ORIGIN", "FORCE_PLATFORM:ORIGIN (is empty|has)"),
+        ({"omit": ["CHANNEL"]}, "FORCE_PLATFORM:CHANNEL", "FORCE_PLATFORM:CHANNEL (is empty|has)"),
+        ({"omit": ["TYPE"]}, "FORCE_PLATFORM:TYPE", "FORCE_PLATFORM:TYPE (is empty|has)"),
+        ({"used": 2}, "FORCE_PLATFORM:TYPE", "needs 2"),
+        ({"plate": Plate(rectangle(0, 0, 600, 400), np.zeros(3), type=3)}, "FORCE_PLATFORM:TYPE", "TYPE 3"),
+        ({"plate": Plate(rectangle(0, 0, 600, 400), np.zeros(3), channels=[1, 2, 3, 4, 5, 9])},
+         "FORCE_PLATFORM:CHANNEL", "channel 9"),
+        ({"plate": Plate(rectangle(0, 0, 600, 400), np.zeros(3), type=4, cal=np.eye(6)), "omit": ["CAL_MATRIX"]},
+         "FORCE_PLATFORM:CAL_MATRIX", "CAL_MATRIX is empty"),
+        ({"plate": Plate(np.zeros((4, 3)), np.zeros(3))}, "POINT:UNITS", "0 m wide"),
+    ],
+)
+def test_bad_files_are_named(tmp_path: Path, kw: dict, parameter: str, text: str) -> None:
+    path = _good(tmp_path, **kw)
+    with pytest.raises(InputError, match=text) as e:
+        read_plates(path)
+    assert e.value.parameter == parameter and str(path) in str(e.value)
+
+
+def test_a_file_without_plates_or_not_a_c3d(tmp_path: Path) -> None:
+    c = ezc3d.c3d()  # markers only: no FORCE_PLATFORM group
+    c["parameters"]["POINT"]["RATE"]["value"] = [100]
+    c["parameters"]["POINT"]["LABELS"]["value"] = ("m",)
+    c["data"]["points"] = np.ones((4, 1, 10))
+    c.write(str(tmp_path / "markers.c3d"))
+    with pytest.raises(InputError, match="no force plates") as e:
+        read_plates(tmp_path / "markers.c3d")
+    assert e.value.parameter == "FORCE_PLATFORM:USED"
+    (tmp_path / "text.c3d").write_text("time,q\n0,1\n")
+    with pytest.raises(InputError, match="not a readable C3D") as e:
+        read_plates(tmp_path / "text.c3d")
+    assert e.value.parameter == "c3d"
+    with pytest.raises(InputError, match="no such file"):
+        read_plates(tmp_path / "missing.c3d")
+
+
+# -- the plate setup and the transform ---------------------------------------------------------------------
+
+
+def test_plate_setup_defaults_overrides_and_errors(tmp_path: Path) -> None:
+    f = tmp_path / "plates.toml"
+    f.write_text(
+        '[lab_to_world]\nrpy = [0.0, 0.0, 1.5707963267948966]\ntranslation = [1.0, 2.0, 0.0]\n'
+        '[[plate]]\nindex = 1\ncontact = "left"\n'
+        '[[plate]]\nindex = 2\ncontact = "right"\ntranslation = [0.0, 0.0, -0.01]\n'
+    )
+    s = read_plate_setup(f)
+    assert s.contacts == ["left", "right"] and s.load == "applied"
+    a, b = s.plates
+    assert rel_err(a.rotation_world_lab, np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])) < EXACT
+    assert rel_err(a.translation_world_lab, [1, 2, 0]) < EXACT and rel_err(b.translation_world_lab, [0, 0, -0.01]) < EXACT
+    assert rel_err(b.rotation_world_lab, a.rotation_world_lab) < EXACT
+    bad = [
+        ({"plate": [{"index": 1, "contact": "l", "rotation": [[1, 0, 0], [0, 1, 0], [0, 0, 2]]}]}, "plate[1].rotation"),
+        ({"plate": [{"index": 1, "contact": "l", "rotation": [[1, 0, 0], [0, -1, 0], [0, 0, 1]]}]}, "plate[1].rotation"),
+        ({"plate": [{"index": 1, "contact": "l", "rpy": [0, 0, 0], "rotation": np.eye(3).tolist()}]}, "plate[1].rpy"),
+        ({"plate": [{"index": 1, "contact": "l"}, {"index": 1, "contact": "r"}]}, "plate[2].index"),
+        ({"plate": [{"index": 0, "contact": "l"}]}, "plate[1].index"),
+        ({"plate": [{"index": 1}]}, "plate[1].contact"),
+        ({"plate": [{"index": 1, "contact": "l", "translate": [0, 0, 0]}]}, "plate[1].translate"),
+        ({"plate": [{"index": 1, "contact": "l", "translation": [0, 0]}]}, "plate[1].translation"),
+        ({"plates": []}, "plates"),
+        ({}, "plate"),
+        ({"load": "pushed", "plate": [{"index": 1, "contact": "l"}]}, "load"),
+    ]
+    for spec, parameter in bad:
+        with pytest.raises(InputError) as e:
+            read_plate_setup(spec)
+        assert e.value.parameter == parameter, (spec, e.value)
+    (tmp_path / "broken.toml").write_text("[[plate]\nindex = 1")
+    with pytest.raises(InputError, match="not a TOML file"):
+        read_plate_setup(tmp_path / "broken.toml")
+
+
+_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-3, 3) | st.floats(allow_nan=True) | st.text(max_size=4),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=12,
+)
+_keys = st.sampled_from(["load", "moment_unit", "lab_to_world", "plate", "index", "contact", "rotation", "rpy",
+                         "translation", "other"])  # fmt: skip
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(spec=st.dictionaries(_keys, _values | st.lists(st.dictionaries(_keys, _values, max_size=5), max_size=3),
+                            max_size=5))  # fmt: skip
+def test_plate_setup_parser_only_raises_input_errors(spec: dict) -> None:
+    """Whatever the TOML holds, the parser answers with a setup or an InputError naming an entry."""
+    try:
+        s = read_plate_setup(spec)
+    except InputError as e:
+        assert e.parameter
+        return
+    for p in s.plates:
+        assert p.index >= 1 and p.contact
+        assert np.abs(p.rotation_world_lab.T @ p.rotation_world_lab - np.eye(3)).max() < 1e-6
+
+
+@settings(max_examples=60, deadline=None)
+@given(rpy=st.lists(st.floats(-math.pi, math.pi), min_size=3, max_size=3))
+def test_rpy_is_rep103_fixed_axis(rpy: list[float]) -> None:
+    R = read_plate_setup({"lab_to_world": {"rpy": rpy}, "plate": [{"index": 1, "contact": "c"}]}).plates[0]
+    r, p, y = rpy
+    cz, sz, cy, sy, cx, sx = math.cos(y), math.sin(y), math.cos(p), math.sin(p), math.cos(r), math.sin(r)
+    expect = np.array([[cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
+                       [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
+                       [-sy, cy * sx, cy * cx]])  # fmt: skip
+    assert np.abs(R.rotation_world_lab - expect).max() < EXACT
+
+
+def test_the_plate_in_the_world_frame(two_plate_file) -> None:  # type: ignore[no-untyped-def]
+    path, _, _ = two_plate_file
+    p = read_plates(path).plates[0]
+    pose = read_plate_setup({"lab_to_world": {"rpy": [0.0, 0.0, math.pi], "translation": [2.0, 0.5, 0.01]},
+                             "plate": [{"index": 1, "contact": "left"}]}).plates[0]  # fmt: skip
+    w = p.in_world(pose)
+    R, t = pose.rotation_world_lab, pose.translation_world_lab
+    assert rel_err(w.force_in_world[:, :2], -p.force_in_lab[:, :2]) < EXACT  # a half turn about z
+    assert rel_err(w.force_in_world[:, 2], p.force_in_lab[:, 2]) < EXACT
+    assert rel_err(w.cop_in_world, p.cop @ R.T + t) < EXACT and rel_err(w.free_moment, p.free_moment) < EXACT
+    # the moment about a world point is the rotated moment about the same physical point
+    q_lab = np.array([0.4, 0.1, 0.0])
+    M_w = w.moment_at_origin + np.cross(w.origin_in_world - (R @ q_lab + t), w.force_in_world)
+    assert rel_err(M_w, p.moment_about(q_lab) @ R.T) < EXACT
+
+
+# -- time alignment ------------------------------------------------------------------------------------------
+
+
+def test_lagged_moments_equal_the_direct_sums() -> None:
+    rng = np.random.default_rng(0)
+    ru, pu = rng.normal(size=(40, 2)), rng.normal(size=(55, 2)) + 3.0
+    s, n, cov, var_r, var_p = _lagged_moments(ru, pu)
+    for lag in (-30, -7, 0, 5, 30, 50):
+        i = int(np.flatnonzero(s == lag)[0])
+        k = np.arange(max(0, -lag), min(40, 55 - lag))
+        x, y = ru[k], pu[k + lag]
+        direct = [((x - x.mean(0)) * (y - y.mean(0))).sum(), ((x - x.mean(0)) ** 2).sum(), ((y - y.mean(0)) ** 2).sum()]
+        assert n[i] == len(k) and rel_err([cov[i], var_r[i], var_p[i]], direct) < EXACT
+
+
+def _smooth(t: np.ndarray, seed: int, fc: float = 2.0) -> np.ndarray:
+    """A smooth aperiodic unit signal (white noise low-passed at fc), defined on -1 .. 40 s."""
+    from scipy.signal import butter, sosfiltfilt
+
+    g = np.arange(-1.0, 40.0, 1e-3)
+    x = sosfiltfilt(butter(2, fc, fs=1000.0, output="sos"), np.random.default_rng(seed).normal(size=g.size))
+    return np.interp(t, g, x / x.std())
+
+
+def _weight_shift(t: np.ndarray, weight: float = 480.0) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right Fz [N] of a weight shift with some bobbing (the total moves by ~3 % BW)."""
+    total = weight * (1 + 0.03 * _smooth(t, 11))
+    share = 0.5 + 0.25 * np.tanh(_smooth(t, 12, fc=0.4))
+    return total * share, total * (1 - share)
+
+
+@pytest.mark.parametrize("robot_rate", [1000.0, 500.0])
+def test_alignment_recovers_a_known_offset_within_one_sample(robot_rate: float) -> None:
+    rng = np.random.default_rng(int(robot_rate))
+    offset = 3.2345678  # [s] t_robot = t_c3d + offset, not on either grid
+    tr = np.arange(0.0, 20.0, 1 / robot_rate)
+    tp = np.arange(0.0, 15.0, 1 / 2000.0)
+    ref = sum(_weight_shift(tr)) + rng.normal(0, 1.0, tr.size)  # the estimate's total Fz
+    plate = sum(_weight_shift(tp + offset)) + rng.normal(0, 2.0, tp.size)  # the plates' (2 N noise)
+    a = align(tr, ref, tp, plate)
+    err = (a.offset - offset) * robot_rate  # [samples]
+    assert abs(err) < 1.0 and abs(err) < 4 * a.uncertainty * robot_rate
+    assert a.correlation > 0.99 and a.uncertainty > 0 and a.second_correlation < a.correlation
+    # each contact jointly: the same offset
+    left, right = _weight_shift(tr)
+    pl, pr = _weight_shift(tp + offset)
+    b = align(tr, np.column_stack([left, right]), tp, np.column_stack([pl, pr]), signal="contacts")
+    assert abs(b.offset - offset) * robot_rate < 1.0
+
+
+def test_alignment_refuses_weak_ambiguous_and_edge_peaks() -> None:
+    rng = np.random.default_rng(3)
+    tr = np.arange(0.0, 20.0, 1e-3)
+    tp = np.arange(0.0, 15.0, 5e-4)
+    with pytest.raises(AlignmentError, match="too weakly") as e:  # unrelated recordings
+        align(tr, 480 + 10 * _smooth(tr, 1), tp, 480 + 10 * _smooth(tp, 2))
+    assert e.value.correlation < 0.9 and e.value.parameter == "offset"
+    with pytest.raises(AlignmentError, match="too weakly"):  # a still stance: noise only
+        align(tr, 480 + rng.normal(0, 1, tr.size), tp, 480 + rng.normal(0, 2, tp.size))
+    # a periodic bobbing: every period fits as well
+    sine = lambda t: 480 + 15 * np.sin(2 * np.pi * 0.8 * t) + rng.normal(0, 1, t.size)  # noqa: E731
+    with pytest.raises(AlignmentError, match="ambiguous"):
+        align(tr, sine(tr), tp, sine(tp + 2.1))
+    a = align(tr, sine(tr), tp, sine(tp + 2.1), max_offset=0.4, offset_guess=2.0)  # narrowed: unique
+    assert abs(a.offset - 2.1) < 1e-3
+    with pytest.raises(AlignmentError, match="edge"):
+        align(tr, sum(_weight_shift(tr)), tp, sum(_weight_shift(tp + 3.0)), max_offset=0.5, offset_guess=1.0)
+
+
+# -- into the estimate table and through the CLI --------------------------------------------------------------
+
+
+def _bench(tmp_path: Path, robot_rate: float = 1000.0):  # type: ignore[no-untyped-def]
+    """A planar estimate table (two feet on two plates, a weight shift) and the C3D of its plates, the
+    lab turned by a half turn about z and shifted from the world; returns the table, the paths, the
+    true wrenches at the contact points (world axes) and the true offset t_robot = t_c3d + offset."""
+    fx = {"left": lambda t: 15 * np.sin(0.7 * t), "right": lambda t: 15 * np.sin(0.7 * t + 1.0)}
+    my = {"left": lambda t: 4 * np.sin(0.5 * t) + 2.0, "right": lambda t: 4 * np.sin(0.5 * t + 1.0) - 1.0}
+    point = {"left": lambda t: np.column_stack([0.02 * np.sin(t), 0 * t, 0.01 + 0.001 * np.cos(t)]),
+             "right": lambda t: np.column_stack([0.3 + 0.01 * np.cos(t), 0 * t, 0.01 + 0 * t])}  # fmt: skip
+    fz = {"left": lambda t: _weight_shift(t)[0], "right": lambda t: _weight_shift(t)[1]}
+    tr = np.arange(0.0, 12.0, 1 / robot_rate)
+    noise = np.random.default_rng(1)
+    table: dict = {"time": tr}
+    truth = {}
+    for c in ("left", "right"):
+        truth[c] = {"Fx": fx[c](tr), "Fz": fz[c](tr), "My": my[c](tr)}
+        table |= {f"point.{c}.x": point[c](tr)[:, 0], f"point.{c}.z": point[c](tr)[:, 2]}
+        table |= {f"energy.{c}.Fx": truth[c]["Fx"] + 0.5, f"energy.{c}.My": truth[c]["My"],
+                  f"energy.{c}.Fz": truth[c]["Fz"] + noise.normal(0, 1, tr.size)}  # fmt: skip
+        table[f"meas.{c}.Fz"] = np.zeros(tr.size)  # the robot's own reference, to be replaced
+    table["energy.ok"] = np.ones(tr.size, dtype=bool)
+    table["energy.status"] = np.zeros(tr.size, dtype=np.int64)
+    est = pd.DataFrame(table)
+    est.attrs["weight"] = 480.0
+    # the lab: x_world = R x_lab + t (a half turn about z); 280 x 400 mm plates, surfaces at world z = 0.01
+    R, t = np.diag([-1.0, -1.0, 1.0]), np.array([1.0, 0.2, 0.01])
+    plates = [Plate(rectangle(860, 0, 280, 400), np.array([0.0, 0.0, -40.0])),
+              Plate(rectangle(560, 0, 280, 400), np.array([2.0, 1.0, -38.0]), type=4,
+                    cal=np.diag([500, 500, 1000, 300, 300, 150.0]))]  # fmt: skip
+    offset = -0.6215  # the file's clock starts at 0 at robot time -0.6215 s (on the 2 kHz grid)
+    ti = offset + np.arange(26000) / 2000.0  # the plates' samples in robot time: beyond the table's ends
+    chans = []
+    for plate, c in zip(plates, ("left", "right")):
+        Fw = np.column_stack([fx[c](ti), 0 * ti, fz[c](ti)])
+        Mw = np.column_stack([0 * ti, my[c](ti), 0 * ti])  # about the contact point
+        chans.append(channels_for(plate, Fw @ R, Mw @ R, (point[c](ti) - t) @ R, 1e-3, 1e-3))
+    write_c3d(tmp_path / "trial.c3d", plates, np.vstack(chans), analog_units=ANALOG_UNITS_MM + ["V"] * 6)
+    (tmp_path / "plates.toml").write_text(
+        '[lab_to_world]\nrotation = [[-1, 0, 0], [0, -1, 0], [0, 0, 1]]\ntranslation = [1.0, 0.2, 0.01]\n'
+        '[[plate]]\nindex = 1\ncontact = "left"\n[[plate]]\nindex = 2\ncontact = "right"\n'
+    )
+    return est, tmp_path / "trial.c3d", tmp_path / "plates.toml", truth, offset
+
+
+def test_plates_into_the_estimate_table_at_the_contact_points(tmp_path: Path) -> None:
+    est, c3d, toml, truth, offset = _bench(tmp_path)
+    plates, setup = read_plates(c3d), read_plate_setup(toml)
+    run = attach_plates(est, plates, setup, offset=offset)  # declared: robot rows on every other plate sample
+    t = run.table
+    for c in ("left", "right"):
+        for comp in ("Fx", "Fz", "My"):
+            assert rel_err(t[f"meas.{c}.{comp}"], truth[c][comp]) < FLOAT32, (c, comp)
+        assert rel_err(t[f"meas.{c}.cop_x"], t[f"point.{c}.x"] - truth[c]["My"] / truth[c]["Fz"]) < FLOAT32
+    assert any("replaced" in n and "meas.left.Fz" in n for n in run.notes)
+    assert run.table.attrs["c3d"]["offset_s"] == offset and run.alignment.declared
+    # searched: the offset within one sample, and the columns then agree with the declared run
+    found = attach_plates(est, plates, setup)
+    assert abs(found.alignment.offset - offset) < 1e-3 and found.alignment.correlation > 0.99
+    assert found.alignment.reference == "energy"
+
+
+def test_plates_refuses_unknown_contacts_plates_and_old_tables(tmp_path: Path) -> None:
+    est, c3d, toml, _, offset = _bench(tmp_path)
+    plates = read_plates(c3d)
+    with pytest.raises(InputError, match="unknown contact 'hand'") as e:
+        attach_plates(est, plates, read_plate_setup({"plate": [{"index": 1, "contact": "hand"}]}), offset=offset)
+    assert e.value.parameter == "plate.contact"
+    with pytest.raises(InputError, match="plate 3 of the setup") as e:
+        attach_plates(est, plates, read_plate_setup({"plate": [{"index": 3, "contact": "left"}]}), offset=offset)
+    with pytest.raises(cg.LogError, match="no contact points") as e:
+        attach_plates(est.drop(columns=[c for c in est.columns if c.startswith("point.")]), plates,
+                      read_plate_setup(toml), offset=offset)  # fmt: skip
+    with pytest.raises(AlignmentError, match="covers none"):
+        attach_plates(est, plates, read_plate_setup(toml), offset=100.0)
+
+
+def test_cli_plates_then_validate(tmp_path: Path) -> None:
+    from castigliano.cli import app
+    from castigliano.io import write_table
+
+    est, c3d, toml, _, offset = _bench(tmp_path, robot_rate=500.0)
+    write_table(est, tmp_path / "est.parquet")
+    runner = CliRunner()
+    out = tmp_path / "est-plates.parquet"
+    res = runner.invoke(app, ["plates", str(c3d), "-e", str(tmp_path / "est.parquet"), "-p", str(toml), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    found = float(re.search(r"offset ([-+][0-9.]+) s", res.output).group(1))
+    assert abs(found - offset) < 1 / 500.0 and "peak correlation" in res.output and out.exists()
+    res = runner.invoke(app, ["validate", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "left.Fz" in res.output and "energy" in res.output
+    # the output may not overwrite the estimate table
+    res = runner.invoke(app, ["plates", str(c3d), "-e", str(tmp_path / "est.parquet"), "-p", str(toml), "-o",
+                              str(tmp_path / "est.parquet")])  # fmt: skip
+    assert res.exit_code != 0 and isinstance(res.exception, InputError)
