@@ -363,10 +363,12 @@ def test_alignment_refuses_weak_ambiguous_and_edge_peaks() -> None:
 # -- into the estimate table and through the CLI --------------------------------------------------------------
 
 
-def _bench(tmp_path: Path, robot_rate: float = 1000.0):  # type: ignore[no-untyped-def]
+def _bench(tmp_path: Path, robot_rate: float = 1000.0, ppm: float = 0.0, declared_shift=(0.0, 0.0, 0.0)):  # type: ignore[no-untyped-def]
     """A planar estimate table (two feet on two plates, a weight shift) and the C3D of its plates, the
     lab turned by a half turn about z and shifted from the world; returns the table, the paths, the
-    true wrenches at the contact points (world axes) and the true offset t_robot = t_c3d + offset."""
+    true wrenches at the contact points (world axes) and the true offset t_robot = t_c3d + offset.
+    ``ppm``: the plates' clock runs slow by this much; ``declared_shift`` [m]: an error of the setup's
+    translation."""
     fx = {"left": lambda t: 15 * np.sin(0.7 * t), "right": lambda t: 15 * np.sin(0.7 * t + 1.0)}
     my = {"left": lambda t: 4 * np.sin(0.5 * t) + 2.0, "right": lambda t: 4 * np.sin(0.5 * t + 1.0) - 1.0}
     point = {"left": lambda t: np.column_stack([0.02 * np.sin(t), 0 * t, 0.01 + 0.001 * np.cos(t)]),
@@ -381,6 +383,7 @@ def _bench(tmp_path: Path, robot_rate: float = 1000.0):  # type: ignore[no-untyp
         table |= {f"point.{c}.x": point[c](tr)[:, 0], f"point.{c}.z": point[c](tr)[:, 2]}
         table |= {f"energy.{c}.Fx": truth[c]["Fx"] + 0.5, f"energy.{c}.My": truth[c]["My"],
                   f"energy.{c}.Fz": truth[c]["Fz"] + noise.normal(0, 1, tr.size)}  # fmt: skip
+        table[f"energy.{c}.cop_x"] = table[f"point.{c}.x"] - table[f"energy.{c}.My"] / table[f"energy.{c}.Fz"]
         table[f"meas.{c}.Fz"] = np.zeros(tr.size)  # the robot's own reference, to be replaced
     table["energy.ok"] = np.ones(tr.size, dtype=bool)
     table["energy.status"] = np.zeros(tr.size, dtype=np.int64)
@@ -392,7 +395,7 @@ def _bench(tmp_path: Path, robot_rate: float = 1000.0):  # type: ignore[no-untyp
               Plate(rectangle(560, 0, 280, 400), np.array([2.0, 1.0, -38.0]), type=4,
                     cal=np.diag([500, 500, 1000, 300, 300, 150.0]))]  # fmt: skip
     offset = -0.6215  # the file's clock starts at 0 at robot time -0.6215 s (on the 2 kHz grid)
-    ti = offset + np.arange(26000) / 2000.0  # the plates' samples in robot time: beyond the table's ends
+    ti = offset + np.arange(26000) / 2000.0 * (1 + 1e-6 * ppm)  # the samples in robot time: beyond the table
     chans = []
     for plate, c in zip(plates, ("left", "right")):
         Fw = np.column_stack([fx[c](ti), 0 * ti, fz[c](ti)])
@@ -400,7 +403,7 @@ def _bench(tmp_path: Path, robot_rate: float = 1000.0):  # type: ignore[no-untyp
         chans.append(channels_for(plate, Fw @ R, Mw @ R, (point[c](ti) - t) @ R, 1e-3, 1e-3))
     write_c3d(tmp_path / "trial.c3d", plates, np.vstack(chans), analog_units=ANALOG_UNITS_MM + ["V"] * 6)
     (tmp_path / "plates.toml").write_text(
-        '[lab_to_world]\nrotation = [[-1, 0, 0], [0, -1, 0], [0, 0, 1]]\ntranslation = [1.0, 0.2, 0.01]\n'
+        f'[lab_to_world]\nrotation = [[-1, 0, 0], [0, -1, 0], [0, 0, 1]]\ntranslation = {(t + declared_shift).tolist()}\n'
         '[[plate]]\nindex = 1\ncontact = "left"\n[[plate]]\nindex = 2\ncontact = "right"\n'
     )
     return est, tmp_path / "trial.c3d", tmp_path / "plates.toml", truth, offset
@@ -457,3 +460,29 @@ def test_cli_plates_then_validate(tmp_path: Path) -> None:
     res = runner.invoke(app, ["plates", str(c3d), "-e", str(tmp_path / "est.parquet"), "-p", str(toml), "-o",
                               str(tmp_path / "est.parquet")])  # fmt: skip
     assert res.exit_code != 0 and isinstance(res.exception, InputError)
+
+
+def test_registration_moves_a_misplaced_lab_onto_the_contact_points(tmp_path: Path) -> None:
+    """A setup whose translation is 4 cm off in x and 2.5 cm in z (a world the user could not know):
+    register moves the plates back, after which the wrenches are the true ones again."""
+    est, c3d, toml, truth, offset = _bench(tmp_path, declared_shift=(0.04, 0.0, 0.025))
+    plates, setup = read_plates(c3d), read_plate_setup(toml)
+    off = attach_plates(est, plates, setup, offset=offset)
+    assert any("surface is" in n for n in off.notes)  # the 2.5 cm is noticed
+    assert rel_err(off.table["meas.left.My"], truth["left"]["My"]) > 0.5  # 4 cm x 250 N
+    run = attach_plates(est, plates, setup, offset=offset, register=True)
+    assert np.abs(run.registration - [-0.04, 0.0, -0.025]).max() < 1e-3  # [m]: the estimate's CoPs carry 1 N noise
+    assert rel_err(run.table["meas.left.My"], truth["left"]["My"]) < 0.01
+    assert any("registered" in n for n in run.notes) and run.table.attrs["c3d"]["registration_m"][0] < 0
+
+
+def test_a_drifting_clock_is_noticed(tmp_path: Path) -> None:
+    est, c3d, toml, _, _ = _bench(tmp_path, ppm=300.0)
+    run = attach_plates(est, read_plates(c3d), read_plate_setup(toml))
+    assert run.drift is not None and run.drift[4] and any("drift" in n for n in run.notes)
+    t1, o1, t2, o2, _ = run.drift
+    assert abs((o2 - o1) / (t2 - t1) - 300e-6) < 100e-6  # the offset grows by 300 ppm of the time
+    (tmp_path / "still").mkdir()
+    est, c3d, toml, _, _ = _bench(tmp_path / "still")
+    run = attach_plates(est, read_plates(c3d), read_plate_setup(toml))
+    assert run.drift is not None and not run.drift[4] and not any("drift" in n for n in run.notes)

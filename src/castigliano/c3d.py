@@ -63,6 +63,10 @@ EDGE_PERIODS = 3.0
 #: the alignment's ambiguity test counts an unexplained variance 1 - rho² below this as this (two
 #: near-perfect fits, e.g. of a noise-free periodic signal, are ambiguous, not told apart by rounding)
 UNEXPLAINED_FLOOR = 1e-4
+#: [s] the drift check (an offset per half of the overlap) needs this much overlap
+DRIFT_MIN_S = 10.0
+#: the registration uses the rows where a plate carries more than this fraction of its peak load
+REGISTER_LOAD = 0.2
 #: alignment signals: the summed vertical force of the plated contacts, or each contact's
 SIGNALS = ("total", "contacts")
 #: methods preferred as the alignment reference when ``reference="auto"`` (any method has the same
@@ -941,6 +945,9 @@ class PlatesRun:
     plates: tuple[PlateInWorld, ...]
     contacts: tuple[str, ...]
     notes: list[str] = field(default_factory=list)
+    registration: np.ndarray = field(default_factory=lambda: np.zeros(3))  #: [m] the plates' world shift
+    #: (t1, offset1, t2, offset2, significant) of the overlap's halves, or None (declared, short, weak)
+    drift: tuple[float, float, float, float, bool] | None = None
 
     def summary(self) -> str:
         lines = [f"plates -> contacts: {', '.join(f'{p.index} -> {p.contact}' for p in self.plates)}",
@@ -962,6 +969,7 @@ def attach_plates(
     min_ratio: float = 2.0,
     max_offset: float | None = None,
     offset_guess: float = 0.0,
+    register: bool = False,
 ) -> PlatesRun:
     """The estimate table with each plated contact's ``meas.<contact>.*`` columns from the plates.
 
@@ -979,6 +987,14 @@ def attach_plates(
     4. moved to the contact point ``p``: ``F`` unchanged, ``M_p = M_O + (O − p) × F``; planar tables
        keep ``Fx, Fz, My``, spatial ones the six components; ``meas.<contact>.cop_x`` (``cop_y``)
        as the pipeline computes it, ``x_p − My/Fz`` (``y_p + Mx/Fz``), NaN below 1 N.
+
+    ``register``: the world frame of a log without ``base.x`` is the odometry's (its origin at the
+    first anchor foot's contact point, docs/signals.md), which the setup's translation may not know;
+    the plates are then moved (one translation for all) so that their surfaces are at the contact
+    points' height and their CoPs on the reference method's on average (:func:`_registration`):
+    the CoP and ``My`` scores then carry no mean offset. When searched, the offset of each half of
+    the overlap is found too (:attr:`PlatesRun.drift`); a significant difference is noted (the clocks
+    drift; one constant offset is used).
 
     Existing ``meas.<contact>.*`` wrench columns of the plated contacts are replaced (said in the
     notes); every other column is kept.
@@ -1044,45 +1060,41 @@ def attach_plates(
                              correlation=al.correlation, offset=al.offset)  # fmt: skip
     if not inside.all():
         notes.append(f"{int((~inside).sum())} of {len(tq)} rows outside the C3D's span: their meas.* are NaN")
+    drift = None
+    if not al.declared:
+        drift = _drift(t_robot, ref, tc, plate_sig, al, inside, cutoff_hz=cutoff_hz)
+        if drift is not None and drift[4]:
+            notes.append(f"the clocks drift: offset {drift[1]:+.6f} s around t = {drift[0]:.1f} s, {drift[3]:+.6f} s "
+                         f"around t = {drift[2]:.1f} s ({1e6 * (drift[3] - drift[1]) / (drift[2] - drift[0]):+.0f} "
+                         "ppm); one constant offset is used")  # fmt: skip
     robot_rate = 1.0 / float(np.median(np.diff(t_robot)))
+    resampled = [(w, _resample(tc, w.force_in_world, tq, robot_rate), _resample(tc, w.moment_at_origin, tq, robot_rate))
+                 for w in world]  # fmt: skip
+    points = {c: np.column_stack([_numeric(df, f"point.{c}.{a}") if f"point.{c}.{a}" in df.columns
+                                  else np.full(len(df), np.nan) for a in "xyz"]) for c in contacts}  # fmt: skip
+    shift = np.zeros(3)
+    if register:
+        method = _reference(df, "auto" if reference in ("auto", "meas") else reference, contacts)
+        shift = _registration(resampled, points, df, method, contacts, spatial, inside)
+        notes.append(f"registered: the plates moved by ({', '.join(f'{v:+.4f}' for v in shift)}) m in the world "
+                     f"(surfaces at the contact points' height, CoPs on {method}'s on average): the scores of "
+                     "cop and My carry no mean offset")  # fmt: skip
+        world = tuple(_shifted(w, shift) for w in world)
+        resampled = [(_shifted(w, shift), F, M) for w, F, M in resampled]
+    cols = _contact_columns(resampled, points, contacts, spatial, inside)
     out = df.copy()
-    replaced = []
-    for c in contacts:
-        mine = [w for w in world if w.contact == c]
-        nan = np.full(len(df), np.nan)
-        p = np.column_stack([_numeric(df, f"point.{c}.{a}") if f"point.{c}.{a}" in df.columns else nan for a in "xyz"])
-        F = np.zeros((len(df), 3))
-        M = np.zeros((len(df), 3))
-        for w in mine:
-            Fi = _resample(tc, w.force_in_world, tq, robot_rate)
-            Mi = _resample(tc, w.moment_at_origin, tq, robot_rate)
-            o = w.origin_in_world
-            if not spatial:
-                p[:, 1] = o[1]  # the planar My does not depend on the point's y
-            F += Fi
-            M += Mi + np.cross(o - p, Fi)
-        F[~inside] = np.nan
-        M[~inside] = np.nan
-        comps = {"Fx": F[:, 0], "Fy": F[:, 1], "Fz": F[:, 2], "Mx": M[:, 0], "My": M[:, 1], "Mz": M[:, 2]}
-        keep = ("Fx", "Fy", "Fz", "Mx", "My", "Mz") if spatial else ("Fx", "Fz", "My")
-        for comp in keep:
-            name = f"meas.{c}.{comp}"
-            if name in out.columns:
-                replaced.append(name)
-            out[name] = comps[comp]
-        fz = F[:, 2]
-        loaded = np.isfinite(fz) & (fz > TABLE_MIN_NORMAL_FORCE)
-        safe = np.where(loaded, fz, 1.0)
-        out[f"meas.{c}.cop_x"] = np.where(loaded, p[:, 0] - M[:, 1] / safe, np.nan)
-        if spatial:
-            out[f"meas.{c}.cop_y"] = np.where(loaded, p[:, 1] + M[:, 0] / safe, np.nan)
-        # the plate's surface against the contact point: a wrong translation shows here
-        heavy = loaded & np.isfinite(p[:, 2]) & (fz > 0.1 * np.nanmax(np.where(loaded, fz, 0.0)))
+    replaced = [name for name in cols if name in out.columns and not name.endswith((".cop_x", ".cop_y"))]
+    for name, v in cols.items():
+        out[name] = v
+    for c in contacts:  # the plate's surface against the contact point: a wrong translation shows here
+        fz = cols[f"meas.{c}.Fz"]
+        pz = points[c][:, 2]
+        heavy = np.isfinite(fz) & np.isfinite(pz) & (fz > 0.1 * np.nanmax(np.where(np.isfinite(fz), fz, 0.0)))
         if heavy.any():
-            gap = float(np.median([w.centre_in_world[2] for w in mine]) - np.median(p[heavy, 2]))
+            gap = float(np.median([w.centre_in_world[2] for w in world if w.contact == c]) - np.median(pz[heavy]))
             if abs(gap) > 0.02:
                 notes.append(f"contact {c}: its plate's surface is {gap:+.3f} m above its contact point (z); "
-                             "check the translation lab -> world")  # fmt: skip
+                             "check the translation lab -> world (or register)")  # fmt: skip
     if replaced:
         notes.append(f"replaced the table's {', '.join(replaced)}")
     out.attrs = dict(df.attrs)
@@ -1092,10 +1104,122 @@ def attach_plates(
         "uncertainty_s": al.uncertainty,
         "correlation": al.correlation,
         "declared": al.declared,
+        "registration_m": [float(v) for v in shift],
         "plates": {str(w.index): w.contact for w in world},
     }
     notes = [*plates.notes, *notes]
-    return PlatesRun(table=out, alignment=al, plates=world, contacts=contacts, notes=notes)
+    return PlatesRun(table=out, alignment=al, plates=world, contacts=contacts, notes=notes, registration=shift,
+                     drift=drift)  # fmt: skip
+
+
+def _contact_columns(
+    resampled: Sequence[tuple[PlateInWorld, np.ndarray, np.ndarray]],
+    points: Mapping[str, np.ndarray],
+    contacts: Sequence[str],
+    spatial: bool,
+    inside: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """The ``meas.<contact>.*`` columns: each plate's resampled wrench moved to its contact point."""
+    cols: dict[str, np.ndarray] = {}
+    for c in contacts:
+        p = points[c].copy()
+        S = len(p)
+        F = np.zeros((S, 3))
+        M = np.zeros((S, 3))
+        for w, Fi, Mi in resampled:
+            if w.contact != c:
+                continue
+            o = w.origin_in_world
+            if not spatial:
+                p[:, 1] = o[1]  # the planar My does not depend on the point's y
+            F += Fi
+            M += Mi + np.cross(o - p, Fi)
+        F[~inside] = np.nan
+        M[~inside] = np.nan
+        comps = {"Fx": F[:, 0], "Fy": F[:, 1], "Fz": F[:, 2], "Mx": M[:, 0], "My": M[:, 1], "Mz": M[:, 2]}
+        for comp in ("Fx", "Fy", "Fz", "Mx", "My", "Mz") if spatial else ("Fx", "Fz", "My"):
+            cols[f"meas.{c}.{comp}"] = comps[comp]
+        fz = F[:, 2]
+        loaded = np.isfinite(fz) & (fz > TABLE_MIN_NORMAL_FORCE)
+        safe = np.where(loaded, fz, 1.0)
+        cols[f"meas.{c}.cop_x"] = np.where(loaded, p[:, 0] - M[:, 1] / safe, np.nan)
+        if spatial:
+            cols[f"meas.{c}.cop_y"] = np.where(loaded, p[:, 1] + M[:, 0] / safe, np.nan)
+    return cols
+
+
+def _shifted(w: PlateInWorld, d: np.ndarray) -> PlateInWorld:
+    from dataclasses import replace
+
+    return replace(w, origin_in_world=w.origin_in_world + d, centre_in_world=w.centre_in_world + d,
+                   cop_in_world=w.cop_in_world + d)  # fmt: skip
+
+
+def _registration(
+    resampled: Sequence[tuple[PlateInWorld, np.ndarray, np.ndarray]],
+    points: Mapping[str, np.ndarray],
+    df: pd.DataFrame,
+    method: str,
+    contacts: Sequence[str],
+    spatial: bool,
+    inside: np.ndarray,
+) -> np.ndarray:
+    """The world translation of all plates that puts their surfaces at the contact points' height
+    (median over the rows where a plate carries more than :data:`REGISTER_LOAD` of its peak) and
+    then their CoPs on ``method``'s (the median difference over those rows, all contacts pooled)."""
+    dz, dx, dy = [], [], []
+    for c in contacts:
+        mine = [(w, F) for w, F, _ in resampled if w.contact == c]
+        fz = sum(F[:, 2] for _, F in mine)
+        heavy = inside & np.isfinite(fz) & (fz > REGISTER_LOAD * np.nanmax(np.where(inside, fz, -np.inf)))
+        heavy &= np.isfinite(points[c][:, 2])
+        if heavy.any():
+            dz.append(points[c][heavy, 2] - np.median([w.centre_in_world[2] for w, _ in mine]))
+    shift = np.array([0.0, 0.0, float(np.median(np.concatenate(dz))) if dz else 0.0])
+    moved = [(_shifted(w, shift), F, M) for w, F, M in resampled]
+    cols = _contact_columns(moved, points, contacts, spatial, inside)
+    for c in contacts:
+        fz = cols[f"meas.{c}.Fz"]
+        heavy = np.isfinite(fz) & (fz > REGISTER_LOAD * np.nanmax(np.where(np.isfinite(fz), fz, -np.inf)))
+        for axis, acc in (("x", dx), ("y", dy)) if spatial else (("x", dx),):
+            name = f"{method}.{c}.cop_{axis}"
+            if name in df.columns:
+                d = _numeric(df, name) - cols[f"meas.{c}.cop_{axis}"]
+                acc.append(d[heavy & np.isfinite(d)])
+    for k, acc in ((0, dx), (1, dy)):
+        vals = np.concatenate(acc) if acc else np.zeros(0)
+        if vals.size:
+            shift[k] = float(np.median(vals))
+    if not dx or not np.concatenate(dx).size:
+        raise InputError(f"cannot register: no loaded rows with {method}'s CoP", parameter="register")
+    return shift
+
+
+def _drift(
+    t_robot: np.ndarray, ref: np.ndarray, tc: np.ndarray, plate: np.ndarray, al: Alignment, inside: np.ndarray,
+    **options: Any,
+) -> tuple[float, float, float, float, bool] | None:
+    """The offset of each half of the overlap (searched within 20 σ + 2 samples of the whole one):
+    ``(t1, offset1, t2, offset2, significant)``, ``significant`` when they differ by more than one
+    sample and 3 σ of the difference; None when the overlap is shorter than 10 s or a half does
+    not align."""
+    rows = np.flatnonzero(inside)
+    if rows.size < 2 or t_robot[rows[-1]] - t_robot[rows[0]] < DRIFT_MIN_S:
+        return None
+    halves = np.array_split(rows, 2)
+    found = []
+    for h in halves:
+        t0, t1 = t_robot[h[0]], t_robot[h[-1]]
+        keep = (tc + al.offset >= t0) & (tc + al.offset <= t1)
+        try:
+            a = align(t_robot[h], ref[h], tc[keep], plate[keep], max_offset=20 * al.uncertainty + 2 * al.dt,
+                      offset_guess=al.offset, min_correlation=0.0, min_ratio=1.0, min_overlap=0.8,
+                      signal=al.signal, **options)  # fmt: skip
+        except (AlignmentError, InputError):
+            return None
+        found.append((0.5 * (t0 + t1), a.offset, a.uncertainty))
+    (ta, oa, sa), (tb, ob, sb) = found
+    return ta, oa, tb, ob, bool(abs(ob - oa) > max(al.dt, 3 * math.hypot(sa, sb)))
 
 
 def _numeric(df: pd.DataFrame, name: str) -> np.ndarray:

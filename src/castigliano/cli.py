@@ -405,6 +405,10 @@ def plates(
     offset_guess: float = typer.Option(0.0, "--offset-guess", help="centre of the --max-offset search [s]"),
     min_correlation: float = typer.Option(0.9, "--min-correlation", help="refuse a weaker peak correlation"),
     cutoff: float = typer.Option(6.0, "--cutoff", help="low-pass of both forces before correlating [Hz]"),
+    register: bool = typer.Option(
+        False, "--register", help="move the plates (one translation) so that their surfaces are at the contact points' "
+        "height and their CoPs on the reference method's on average: for a world the setup cannot know (odometry)"
+    ),
     force: bool = typer.Option(False, "--force", help="allow the output to overwrite the estimate table"),
 ) -> None:
     """Lab force plates (C3D) into an estimate table, aligned in time, as its meas.* columns.
@@ -421,6 +425,7 @@ def plates(
     run = attach_plates_file(
         c3d, estimates, setup, output, overwrite_input=force, reference=reference, signal=signal, offset=offset,
         max_offset=max_offset, offset_guess=offset_guess, min_correlation=min_correlation, cutoff_hz=cutoff,
+        register=register,
     )  # fmt: skip
     typer.echo(run.summary())
     typer.echo(f"wrote {len(run.table)} rows to {output}")
