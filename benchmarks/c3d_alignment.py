@@ -44,6 +44,7 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=1000.0, help="the robot's log rate [Hz]")
     ap.add_argument("--offset", type=float, default=1.23456, help="t_robot = t_c3d + offset [s]")
     ap.add_argument("--noise", type=float, default=2.0, help="plate channel noise [N; N m / 10]")
+    ap.add_argument("--method", default="energy", help="the estimate's method, also the alignment's reference")
     ap.add_argument("--keep", type=Path, default=None, help="keep the files in this folder")
     args = ap.parse_args()
 
@@ -58,7 +59,8 @@ def main() -> None:
     model = cg.load_model("exo2d")
     t0 = time.perf_counter()
     log = simulate_scenario(model, args.scenario, duration=args.duration, rate=args.rate).log
-    est = estimate_log(log, model, ("energy",)).table
+    m = args.method
+    est = estimate_log(log, model, (m,)).table
     print(f"bench {args.scenario} {args.duration:g} s at {args.rate:g} Hz: simulated and estimated in "
           f"{time.perf_counter() - t0:.0f} s")  # fmt: skip
     tr = log["time"].to_numpy()
@@ -73,12 +75,12 @@ def main() -> None:
 
     moving = (log["phase"] != "settle").to_numpy() if "phase" in log.columns else np.ones(len(log), bool)
     for signal in ("total", "contacts"):
-        r = np.column_stack([est[f"energy.{c}.Fz"] for c in model.contact_names])
+        r = np.column_stack([est[f"{m}.{c}.Fz"] for c in model.contact_names])
         q = np.column_stack([log[f"true.{c}.Fz"] for c in model.contact_names])
         if signal == "total":
             r, q = r.sum(axis=1), q.sum(axis=1)
         a = align(tr[moving], r[moving], tr[moving], q[moving], signal=signal, min_correlation=0.0, min_ratio=1.0)
-        print(f"{signal:8s}: the energy estimate vs the true plates on one clock: {a.offset * 1e3:+.2f} ms "
+        print(f"{signal:8s}: the {m} estimate vs the true plates on one clock: {a.offset * 1e3:+.2f} ms "
               f"± {a.uncertainty * 1e3:.2f} (peak correlation {a.correlation:.4f}; moving rows)")
 
     # the lab: x_world = R x_lab + t, a quarter turn about z; plates 0.5 x 0.4 m under each foot
@@ -126,14 +128,29 @@ def main() -> None:
             rows = scored_rows(run.table) & np.isfinite(run.table["meas.left.Fz"].to_numpy())
             v_c3d = validate(run.table, reference="meas", weight=model.weight, rows=rows)
             v_bench = validate(est, reference="meas", weight=model.weight, rows=rows)
-            fz_c3d = max(v_c3d.metric(f"{c}.Fz", "energy", "rmse_pct_bw") for c in model.contact_names)
-            fz_bench = max(v_bench.metric(f"{c}.Fz", "energy", "rmse_pct_bw") for c in model.contact_names)
-            my_c3d = max(v_c3d.metric(f"{c}.My", "energy", "rmse") for c in model.contact_names)
-            my_bench = max(v_bench.metric(f"{c}.My", "energy", "rmse") for c in model.contact_names)
+            fz_c3d = max(v_c3d.metric(f"{c}.Fz", m, "rmse_pct_bw") for c in model.contact_names)
+            fz_bench = max(v_bench.metric(f"{c}.Fz", m, "rmse_pct_bw") for c in model.contact_names)
+            my_c3d = max(v_c3d.metric(f"{c}.My", m, "rmse") for c in model.contact_names)
+            my_bench = max(v_bench.metric(f"{c}.My", m, "rmse") for c in model.contact_names)
             print(f"{signal:8s}: offset error {err:+.3f} samples (reported 1σ {a.uncertainty * args.rate:.3f}), "
                   f"peak correlation {a.correlation:.4f}, next {a.second_correlation:.3f}; {took:.2f} s")
-            print(f"          energy Fz RMSE worst foot [% BW]: vs C3D plates {fz_c3d:.3f}, vs bench plates "
+            print(f"          {m} Fz RMSE worst foot [% BW]: vs C3D plates {fz_c3d:.3f}, vs bench plates "
                   f"{fz_bench:.3f}; My RMSE [N m]: {my_c3d:.3f} / {my_bench:.3f}")  # fmt: skip
+        # a user who declares the lab in the simulator's world (not the odometry's): --register
+        wrong = read_plate_setup({"lab_to_world": {"rotation": R.tolist(), "translation": (t - [shift, 0, 0]).tolist()},
+                                  "plate": [{"index": k + 1, "contact": c} for k, c in enumerate(model.contact_names)]})
+        for register in (False, True):
+            try:
+                run = attach_plates(est, c3d, wrong, signal="total", register=register, max_offset=0.1,
+                                    offset_guess=args.offset)  # fmt: skip
+            except AlignmentError as exc:
+                print(f"register={register}: refused: {exc}")
+                break
+            rows = scored_rows(run.table) & np.isfinite(run.table["meas.left.Fz"].to_numpy())
+            v = validate(run.table, reference="meas", weight=model.weight, rows=rows)
+            my = max(v.metric(f"{c}.My", m, "rmse") for c in model.contact_names)
+            print(f"lab declared {shift:+.3f} m off in x, register={register}: My RMSE {my:.3f} N m, plates moved by "
+                  f"{np.round(run.registration, 4).tolist()} m")  # fmt: skip
 
 
 if __name__ == "__main__":

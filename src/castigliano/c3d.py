@@ -1000,6 +1000,8 @@ def attach_plates(
     notes); every other column is kept.
     """
     df = estimates
+    if signal not in SIGNALS:
+        raise InputError(f"signal must be one of {', '.join(SIGNALS)}, got {signal!r}", parameter="signal")
     if "time" not in df.columns:
         raise LogError("the estimate table has no time column", column="time")
     known = list(dict.fromkeys(c.split(".")[1] for c in df.columns if isinstance(c, str)
