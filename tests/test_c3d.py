@@ -201,6 +201,16 @@ def test_a_file_without_plates_or_not_a_c3d(tmp_path: Path) -> None:
         read_plates(tmp_path / "missing.c3d")
 
 
+def test_without_ezc3d_the_extra_is_named(monkeypatch, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    import sys
+
+    from castigliano.errors import MissingExtraError
+
+    monkeypatch.setitem(sys.modules, "ezc3d", None)  # import ezc3d raises ImportError
+    with pytest.raises(MissingExtraError, match=r"pip install 'castigliano\[c3d\]'"):
+        read_plates(tmp_path / "trial.c3d")
+
+
 # -- the plate setup and the transform ---------------------------------------------------------------------
 
 
