@@ -10,6 +10,7 @@ Examples:
   castigliano report est.parquet -o report/          # HTML page with the seeds' figures
   castigliano sensitivity log.parquet -o sens/       # error growth with a deliberately wrong model
   castigliano calibrate log.parquet --model exo2d -o calibrated.toml   # SEA offsets and stiffness scales
+  castigliano view est.parquet --model exo2d --save view.html          # 3D view: robot, forces, CoPs (viser)
   castigliano model exo2d                            # summary of a model (built-in name or model file)
   castigliano tour                                   # static stances printed as tables (no simulator)
 """
@@ -380,6 +381,67 @@ def calibrate(
     header = f"written by castigliano calibrate from {log.name} and {model}\n" + res.table(m)
     path = write_model_file(m, laws, output, header=header, sources=src)
     typer.echo(f"wrote {path} ({len(laws)} laws corrected" + (f"; kept: {', '.join(weak)}" if weak else "") + ")")
+
+
+@app.command()
+def view(
+    estimates: Path = typer.Argument(..., help="estimate table written by `castigliano estimate`"),
+    model: str = typer.Option("exo2d", "--model", "-m", help=MODEL_HELP),
+    log: Path | None = typer.Option(
+        None, "--log", help="the input log: rebuilds the configurations of a table without state.* columns"
+    ),
+    save: Path | None = typer.Option(
+        None, "--save", help="write a recording: view.html (self-contained, opens offline in a browser) or view.viser"
+    ),
+    serve: bool | None = typer.Option(
+        None, "--serve/--no-serve", help="a live viewer at http://HOST:PORT with a time slider (default: unless --save)"
+    ),
+    host: str = typer.Option("127.0.0.1", help="--serve: the address to listen on (0.0.0.0: the whole network)"),
+    port: int = typer.Option(8080, help="--serve: the port (the next free one if taken)"),
+    method: str | None = typer.Option(None, "--method", help="methods to draw, e.g. energy,fused (default: all)"),
+    reference: str = typer.Option("meas", help="reference arrows: meas (plates) | true (simulator) | none"),
+    force_scale: float = typer.Option(1e-3, "--force-scale", help="arrow length per newton [m/N]"),
+    fps: float = typer.Option(50.0, help="--save: frames per second of log time in the recording"),
+) -> None:
+    """A 3D view: the robot moving, each method's contact forces beside the plates', the centres of
+    pressure, scrubbable in time (viser; extra: pip install 'castigliano[view]'; docs/view.md).
+
+    Example: castigliano view est.parquet --model exo2d --save view.html
+    """
+    from castigliano.io import read_log
+    from castigliano.modelfile import load_model
+    from castigliano.view import build_scene, import_viser, read_view_table, show
+
+    import_viser()  # a missing extra is said first
+    if reference not in ("meas", "true", "none"):
+        raise InputError(f"must be meas, true or none, got {reference!r}", parameter="reference")
+    m = load_model(model)
+    table = read_view_table(estimates, m)
+    meths = None if method is None else [s.strip() for s in method.split(",") if s.strip()]
+    scene = build_scene(
+        m,
+        table,
+        log=None if log is None else read_log(log, gravity=m.gravity),
+        methods=meths,
+        reference=None if reference == "none" else reference,
+        force_scale=force_scale,
+    )
+    for note in scene.notes:
+        typer.echo(f"note: {note}")
+    live = save is None if serve is None else serve
+    if save is not None:
+        show(scene, save=save, fps=fps)
+        typer.echo(f"wrote {save} ({len(scene.time)} rows, {', '.join(scene.sources)}; open it in a browser)")
+    if live:
+        server = show(scene, serve=True, host=host, port=port, block=False)
+        typer.echo(f"serving the view at http://{host}:{server.get_port()} (Ctrl-C to stop)")
+        try:
+            import time
+
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            server.stop()
 
 
 def _run_labels(paths: list[Path]) -> dict[str, Path]:

@@ -29,6 +29,8 @@ METHODS = ("energy", "pinv")
 CONTACT_POLICIES = ("trust", "check", "detect")
 COPIED_PREFIXES = ("meas.", "true.")
 COPIED_COLUMNS = ("time", "phase")
+#: the configuration the estimators used, one column per coordinate (docs/log-format.md, Estimate columns)
+STATE_PREFIX = "state."
 #: [s] the fused estimator's base rows are looser this close to a contact change (docs/design.md (F7))
 IMPACT_WINDOW_S = 0.1
 
@@ -126,6 +128,7 @@ def estimate_table(
         for c in source.columns:
             if c in COPIED_COLUMNS[1:] or c.startswith(COPIED_PREFIXES):
                 cols[c] = source[c].to_numpy()
+    cols.update(state_columns(model, signals.Q))
     idx = np.flatnonzero(estimable_rows(signals))
     point: np.ndarray | None = None  # contact points in the world [m], from the kinematics
     for m in methods:
@@ -152,6 +155,46 @@ def estimate_table(
     if source is not None and point is not None:
         cols.update(reference_cops(model, source, point))
     return pd.DataFrame(cols)
+
+
+def state_names(model: RobotModel) -> tuple[str, ...]:
+    """The ``state.*`` columns of ``model``: the base pose (planar ``state.base.x, z, pitch``; spatial
+    ``state.base.x, y, z, qx, qy, qz, qw``) then ``state.q.<joint>`` of every joint, pelvis slides included."""
+    from castigliano.io import SPATIAL_POSE
+
+    base = ("base.x", "base.z", "base.pitch") if model.base == "planar" else SPATIAL_POSE
+    return (*(STATE_PREFIX + b for b in base), *(f"{STATE_PREFIX}q.{j}" for j in model.joint_names))
+
+
+def state_columns(model: RobotModel, Q: np.ndarray) -> dict[str, np.ndarray]:
+    """The configurations ``Q (S, nq)`` the estimators used as ``state.*`` columns [m, rad]
+    (:func:`state_names`; an unbounded revolute joint's ``(cos, sin)`` as its angle ``atan2(sin, cos)``)."""
+    nq_root = model.pin.joints[1].nq
+    names = state_names(model)
+    out = {names[i]: Q[:, i].copy() for i in range(nq_root)}
+    for i in range(len(model.joint_names)):
+        jm = model.pin.joints[i + 2]
+        a = Q[:, jm.idx_q]
+        out[names[nq_root + i]] = np.arctan2(Q[:, jm.idx_q + 1], a) if jm.nq == 2 else a.copy()
+    return out
+
+
+def state_configurations(model: RobotModel, table: pd.DataFrame) -> np.ndarray:
+    """``(S, nq)`` configurations from the ``state.*`` columns of an estimate table (the inverse of
+    :func:`state_columns`). Raises :class:`LogError` naming the first missing column."""
+    from castigliano.signals import configurations
+
+    names = state_names(model)
+    missing = [c for c in names if c not in table.columns]
+    if missing:
+        raise LogError(
+            f"the estimate table has no {STATE_PREFIX}* configuration columns ({len(missing)} of {len(names)} "
+            "missing); estimate the log again with this version, or give the input log",
+            column=missing[0],
+        )
+    values = np.column_stack([pd.to_numeric(table[c], errors="coerce").to_numpy(dtype=float) for c in names])
+    nq_root = model.pin.joints[1].nq
+    return configurations(model, values[:, :nq_root], values[:, nq_root:])
 
 
 def reference_cops(
