@@ -175,8 +175,8 @@ def main() -> None:
     c, w = _timed(lambda: build_scene(model, table))
     scene = build_scene(model, table)
     span = scene.time[-1] - scene.time[0]
-    print(f"scene: {len(scene.time)} rows ({span:.1f} s), {len(scene.bodies)} bodies, {len(scene.tracks)} force tracks; "
-          f"build_scene {c:.2f} s CPU, {w:.2f} s wall")  # fmt: skip
+    print(f"scene: {len(scene.time)} rows ({span:.1f} s), {len(scene.bodies)} bodies, {len(scene.tracks)} force "
+          f"tracks; build_scene {c:.2f} s CPU, {w:.2f} s wall")  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         for label, fn, out in (
             ("rerun .rrd, every row", rerun_recording, Path(tmp) / "view.rrd"),
