@@ -402,6 +402,7 @@ def view(
     reference: str = typer.Option("meas", help="reference arrows: meas (plates) | true (simulator) | none"),
     force_scale: float = typer.Option(1e-3, "--force-scale", help="arrow length per newton [m/N]"),
     fps: float = typer.Option(50.0, help="--save: frames per second of log time in the recording"),
+    start: float | None = typer.Option(None, help="--serve: the time shown first [s]"),
 ) -> None:
     """A 3D view: the robot moving, each method's contact forces beside the plates', the centres of
     pressure, scrubbable in time (viser; extra: pip install 'castigliano[view]'; docs/view.md).
@@ -433,7 +434,7 @@ def view(
         show(scene, save=save, fps=fps)
         typer.echo(f"wrote {save} ({len(scene.time)} rows, {', '.join(scene.sources)}; open it in a browser)")
     if live:
-        server = show(scene, serve=True, host=host, port=port, block=False)
+        server = show(scene, serve=True, host=host, port=port, block=False, start=start)
         typer.echo(f"serving the view at http://{host}:{server.get_port()} (Ctrl-C to stop)")
         try:
             import time

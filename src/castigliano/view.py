@@ -62,6 +62,9 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "nlp": (23, 190, 207),
     "fused": (148, 103, 189),
 }
+COLOR_NAMES = {(20, 20, 20): "black", (120, 120, 120): "grey", (31, 119, 180): "blue", (255, 127, 14): "orange",
+               (44, 160, 44): "green", (23, 190, 207): "cyan", (148, 103, 189): "purple", (140, 86, 75): "brown",
+               (227, 119, 194): "pink", (188, 189, 34): "olive"}  # fmt: skip
 _OTHER = ((140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207))
 REFERENCES = ("meas", "true")
 _LINK_COLOR = (176, 182, 190)
@@ -679,9 +682,9 @@ def import_viser() -> Any:
 
 
 #: [m] the arrows' shaft and head radii
-_SHAFT, _HEAD = 0.008, 0.02
+_SHAFT, _HEAD = 0.011, 0.026
 #: [m] radius of a centre-of-pressure marker
-_COP_RADIUS = 0.015
+_COP_RADIUS = 0.018
 
 
 class _Drawn:
@@ -723,7 +726,7 @@ class _Drawn:
                     colors=rgb,
                     shaft_radius=_SHAFT,
                     head_radius=_HEAD,
-                    head_length=0.05,
+                    head_length=0.06,
                 )
             )
             self.cops.append(sc.add_icosphere(f"/cop/{t.source}/{t.contact}", radius=_COP_RADIUS, color=rgb))
@@ -746,6 +749,11 @@ class _Drawn:
         self.shown = row
 
 
+def _row(time: np.ndarray, t: float) -> int:
+    """The first row at or after ``t`` [s] (the last row after the end)."""
+    return int(np.clip(np.searchsorted(time, t - 1e-12), 0, len(time) - 1))
+
+
 def _frames_at(time: np.ndarray, fps: float) -> np.ndarray:
     """Rows shown at ``fps`` frames per second of log time: the first row at or after each frame time."""
     t = np.arange(time[0], time[-1] + 0.5 / fps, 1.0 / fps)
@@ -753,13 +761,14 @@ def _frames_at(time: np.ndarray, fps: float) -> np.ndarray:
     return np.unique(np.clip(rows, 0, len(time) - 1))
 
 
-def _camera(cam: Any, scene: ViewScene) -> None:
-    """The robot's right side (from −y, REP-103), a little ahead and above, aimed at its mean position."""
-    c = np.nanmean(scene.position[0], axis=0)
-    target = (float(c[0]), float(c[1]), 0.5 * float(c[2]))
+def _camera(cam: Any, scene: ViewScene, row: int = 0) -> None:
+    """From the robot's right side (−y, REP-103), a little ahead and above, the robot at ``row`` left of centre
+    (the controls take the right of the page)."""
+    c = np.nanmean(scene.position[row], axis=0)
+    target = (float(c[0]) + 0.35, float(c[1]), 0.6 * float(c[2]))
     cam.fov = math.radians(45.0)
     cam.look_at = target
-    cam.position = (target[0] + 0.9, target[1] - 2.2, target[2] + 0.5)
+    cam.position = (target[0] + 1.1, target[1] - 2.9, target[2] + 0.35)
     cam.up = (0.0, 0.0, 1.0)
 
 
@@ -772,6 +781,7 @@ def show(
     port: int = 8080,
     fps: float = 50.0,
     block: bool = True,
+    start: float | None = None,
 ) -> Any:
     """Draw ``scene`` with viser.
 
@@ -779,7 +789,7 @@ def show(
     playback bar to scrub, pause and change speed; opens offline in any browser) or ``.viser`` (the
     raw recording, for viser's own player); the recording holds the rows at ``fps`` frames per
     second of log time. ``serve``: a live server on ``host:port`` (the next free port if taken)
-    with a time slider over every row, play and speed; ``block`` keeps it running until Ctrl-C,
+    with a time slider over every row (at ``start`` [s] first), play and speed; ``block`` keeps it running until Ctrl-C,
     else the server is returned (``server.stop()`` ends it).
     Returns the server when serving without blocking, else the path written (or ``None``)."""
     import contextlib
@@ -805,7 +815,7 @@ def show(
     if not serve:
         return out
     server = viser.ViserServer(host=host, port=port, verbose=False)
-    _serve(server, scene)
+    _serve(server, scene, start)
     if not block:
         return server
     import time as _time
@@ -835,32 +845,38 @@ def _record(server: Any, scene: ViewScene, out: Path, fps: float) -> None:
         out.write_bytes(rec.serialize())
 
 
-def _serve(server: Any, scene: ViewScene) -> None:
-    _camera(server.initial_camera, scene)
-    drawn = _Drawn(server, scene)
+def legend(scene: ViewScene) -> str:
+    """The sources and their colours, and the arrows' scale (markdown)."""
+    items = []
+    for i, s in enumerate(scene.sources):
+        name = COLOR_NAMES.get(color(s, i), "rgb" + str(color(s, i)))
+        items.append(f"**{s}**{' (plates)' if s == 'meas' else ''}: {name}")
+    return "  \n".join([*items, f"arrows: {scene.force_scale * 1e3:g} mm per N, from each CoP (spheres)"])
+
+
+def _serve(server: Any, scene: ViewScene, start: float | None = None) -> None:
     S = len(scene.time)
     t0, t1 = float(scene.time[0]), float(scene.time[-1])
+    _camera(server.initial_camera, scene, 0 if start is None else _row(scene.time, start))
+    drawn = _Drawn(server, scene)
     gui = server.gui
-    gui.add_markdown(
-        "**castigliano view** — "
-        + ", ".join(f"{s} {'(plates)' if s == 'meas' else ''}".strip() for s in scene.sources)
-        + f"; {scene.force_scale * 1e3:g} mm/N"
-    )
+    gui.add_markdown(legend(scene))
     step = float(np.median(np.diff(scene.time))) if S > 1 else 1.0
-    slider = gui.add_slider("time [s]", min=t0, max=max(t1, t0 + step), step=step, initial_value=t0)
+    first = t0 if start is None else float(np.clip(start, t0, t1))
+    slider = gui.add_slider("time [s]", min=t0, max=max(t1, t0 + step), step=step, initial_value=first)
     playing = gui.add_checkbox("play", initial_value=False)
     speed = gui.add_dropdown("speed", options=("0.1x", "0.25x", "0.5x", "1x", "2x"), initial_value="1x")
     label = gui.add_text("row", initial_value="0", disabled=True)
 
     def goto(t: float) -> None:
-        row = int(np.clip(np.searchsorted(scene.time, t - 1e-12), 0, S - 1))
+        row = _row(scene.time, t)
         if row != drawn.shown:
             with server.atomic():
                 drawn.at(row)
             label.value = str(row)
 
     slider.on_update(lambda _: goto(float(slider.value)))
-    goto(t0)
+    goto(first)
 
     import threading
     import time as _time
