@@ -255,3 +255,11 @@ def test_serve_answers_http(scene: view.ViewScene) -> None:
             assert r.status == 200 and b"<html" in r.read(2000).lower()
     finally:
         server.stop()
+
+
+def test_a_missing_viser_names_the_extra(scene: view.ViewScene, tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.setitem(__import__("sys").modules, "viser", None)  # import viser raises ImportError
+    with pytest.raises(cg.MissingExtraError) as e:
+        view.show(scene, save=tmp_path / "v.html")
+    assert e.value.extra == "view" and "castigliano[view]" in str(e.value)
+    assert not (tmp_path / "v.html").exists()

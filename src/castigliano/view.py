@@ -248,9 +248,14 @@ def _load_mesh(path: Path, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _urdf_visuals(xml: str, urdf_dir: Path, notes: list[str]) -> tuple[dict[str, list], dict[str, tuple]]:
-    """Per link: its visuals as ``(vertices, faces)`` in the link frame, and its inertial
-    ``(mass, com (3,), R (3, 3), I_principal... )`` as ``(mass, com, rotation, inertia (3, 3))``."""
-    root = ET.fromstring(xml)
+    """Per link: its visuals as ``(vertices, faces)`` in the link frame (``None`` for one that could
+    not be read, with a note), and its inertial as ``(mass, com (3,), rotation (3, 3), inertia (3, 3))``
+    (the inertia about the centre of mass in the inertial frame, rotated by ``rotation`` into the link's)."""
+    try:
+        root = ET.fromstring(xml)
+    except ET.ParseError as exc:
+        notes.append(f"the URDF could not be read for its visuals ({exc}); simple shapes")
+        return {}, {}
     visuals: dict[str, list] = {}
     inertials: dict[str, tuple] = {}
     for link in root.iter("link"):
@@ -289,7 +294,9 @@ def _urdf_visuals(xml: str, urdf_dir: Path, notes: list[str]) -> tuple[dict[str,
                     v, f = _load_mesh(path, _floats(shape.get("scale"), 3, 1.0))
                 else:
                     continue
-            except (ValueError, OSError) as exc:
+            except MissingExtraError:
+                raise
+            except Exception as exc:  # any reader error of trimesh: the link is drawn with simple shapes
                 notes.append(f"link {name}: visual {shape.tag} unreadable ({exc}); drawn as simple shapes")
                 visuals.setdefault(name, []).append(None)
                 continue
@@ -633,6 +640,11 @@ def build_scene(
         Q = configurations_from_log(model, table, log)
         states = "log"
         notes.append("configurations rebuilt from the input log (default estimate options)")
+    finite = np.isfinite(Q).all(axis=1)
+    if not finite.any():
+        raise LogError(
+            "no row has a finite configuration", column=f"{STATE_PREFIX}base.x" if states == "table" else None
+        )
     Q = _ffill(Q)
     bodies = model_bodies(model, notes)
     frames = list(dict.fromkeys(b.frame for b in bodies))
@@ -814,7 +826,8 @@ def show(
                 rec_server.stop()
     if not serve:
         return out
-    server = viser.ViserServer(host=host, port=port, verbose=False)
+    with contextlib.redirect_stdout(io.StringIO()):  # the caller says where it serves (server.get_port())
+        server = viser.ViserServer(host=host, port=port, verbose=False)
     _serve(server, scene, start)
     if not block:
         return server
