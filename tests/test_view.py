@@ -246,10 +246,14 @@ def test_cli_view_saves_the_html(model: cg.RobotModel, run, tmp_path) -> None:  
 
 
 @needs_viser
-def test_serve_answers_http(scene: view.ViewScene) -> None:
+def test_serve_answers_http(scene: view.ViewScene, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     import urllib.request
 
-    server = view.show(scene, serve=True, port=18480, block=False)
+    shown: list[int] = []
+    at = view._Drawn.at
+    monkeypatch.setattr(view._Drawn, "at", lambda self, row: (shown.append(row), at(self, row)))
+    server = view.show(scene, serve=True, port=18480, block=False, start=0.5)
+    assert shown == [int(np.searchsorted(scene.time, 0.5))]  # the live view opens at --start
     try:
         with urllib.request.urlopen(f"http://127.0.0.1:{server.get_port()}/", timeout=10) as r:
             assert r.status == 200 and b"<html" in r.read(2000).lower()

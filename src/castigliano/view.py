@@ -894,17 +894,16 @@ def _serve(server: Any, scene: ViewScene, start: float | None = None) -> None:
     import threading
     import time as _time
 
-    def player() -> None:
+    def player() -> None:  # runs while "play" is ticked
         last = _time.monotonic()
-        while True:
+        while playing.value:
             _time.sleep(1 / 30)
             now = _time.monotonic()
-            if playing.value:
-                t = float(slider.value) + (now - last) * float(speed.value.rstrip("x"))
-                slider.value = t0 if t > t1 else t
+            t = float(slider.value) + (now - last) * float(speed.value.rstrip("x"))
+            slider.value = t0 if t > t1 else t
             last = now
 
-    threading.Thread(target=player, daemon=True).start()
+    playing.on_update(lambda _: threading.Thread(target=player, daemon=True).start() if playing.value else None)
 
 
 def load_recording(path: str | Path) -> dict[str, Any]:
