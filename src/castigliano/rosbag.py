@@ -287,13 +287,15 @@ def resample(
 class _Layout:
     """The byte layout of one topic's messages (CDR, little-endian), fixed by a reference message.
 
-    ``fixed``: byte offsets (and their values) that every message of this layout must repeat (the
-    encapsulation, string lengths and characters, sequence counts); ``segments``: ``(source offset,
+    ``fixed_*``: the bytes every message of this layout must repeat (the encapsulation, string
+    lengths and characters, sequence counts), as 8-byte words at ``fixed_pos`` compared under
+    ``fixed_mask`` with ``fixed_val``; ``segments``: ``(source offset,
     bytes, destination offset)`` copied into a row of ``row_bytes`` (8 bytes of stamp, then the
     values: float64, a ``Bool`` in one byte); ``fields``: the value names."""
 
     length: int
     fixed_pos: np.ndarray
+    fixed_mask: np.ndarray
     fixed_val: np.ndarray
     segments: np.ndarray
     row_bytes: int
@@ -356,15 +358,24 @@ class _Walk:
     def layout(self, fields: Sequence[str], *, frame_id: str | None, has_stamp: bool, **kw: Any) -> _Layout:
         if self.pos > len(self.b) or len(self.b) - self.pos >= 8:  # at most a trailing alignment pad
             raise ValueError("unexpected length")
-        pos = np.concatenate([np.arange(a, b) for a, b in self.fixed]).astype(np.int64)
-        val = np.frombuffer(self.b, np.uint8)[pos].copy()
+        L = len(self.b)
+        if L < 8:
+            raise ValueError("too short")
+        mask = np.zeros(L, dtype=bool)
+        for a, b in self.fixed:
+            mask[a:b] = True
+        words = sorted({min(8 * (i // 8), L - 8) for i in np.flatnonzero(mask)})
+        raw = np.frombuffer(self.b, np.uint8)
+        pos = np.array(words, dtype=np.int64)
+        wmask = np.array([(mask[w : w + 8] * np.uint8(255)).view("<u8")[0] for w in words], dtype=np.uint64)
+        val = np.array([raw[w : w + 8].copy().view("<u8")[0] for w in words], dtype=np.uint64) & wmask
         segs, dst = [], 0 if has_stamp else 8
         for src, n in self.segments:
             segs.append((src, n, dst))
             dst += n
         row = max(dst, 16) if not has_stamp else dst
         row = -(-row // 8) * 8
-        return _Layout(len(self.b), pos, val, np.array(segs, dtype=np.int64).reshape(-1, 3), row, tuple(fields),
+        return _Layout(len(self.b), pos, wmask, val, np.array(segs, dtype=np.int64).reshape(-1, 3), row, tuple(fields),
                        frame_id, has_stamp, **kw)  # fmt: skip
 
 
@@ -378,8 +389,9 @@ _POSE_FIELDS = ("position.x", "position.y", "position.z", "orientation.x", "orie
                 "orientation.w")  # fmt: skip
 
 
-def _layout(msgtype: str, data: bytes) -> _Layout:
-    """The fixed layout of a message like ``data`` (ValueError if it has none)."""
+def _layout(msgtype: str, data: bytes, velocities: bool = True) -> _Layout:
+    """The fixed layout of a message like ``data`` (ValueError if it has none); ``velocities``:
+    read a ``JointState``'s velocities (when it has one per name)."""
     w = _Walk(data)
     if msgtype == BOOL:
         if len(data) < 5:
@@ -393,15 +405,16 @@ def _layout(msgtype: str, data: bytes) -> _Layout:
         npos = w.u32()
         w.doubles(npos)
         nvel = w.u32()
-        if nvel == len(names):
+        if nvel == len(names) and velocities:
             w.doubles(nvel)
         else:
             w.skip_doubles(nvel)
         w.skip_doubles(w.u32())  # effort: not read
         if npos != len(names) or len(set(names)) != len(names):
             raise ValueError("positions do not match the names")
-        fields = [f"position.{n}" for n in names] + ([f"velocity.{n}" for n in names] if nvel == len(names) else [])
-        return w.layout(fields, frame_id=frame, has_stamp=True, velocities=nvel == len(names))
+        vel = nvel == len(names) and velocities
+        fields = [f"position.{n}" for n in names] + ([f"velocity.{n}" for n in names] if vel else [])
+        return w.layout(fields, frame_id=frame, has_stamp=True, velocities=vel)
     if msgtype == IMU:
         w.align(8)
         base = w.pos
@@ -446,9 +459,18 @@ def _fields_of(msgtype: str, msg: Any) -> tuple[int, str | None, dict[str, float
 
 
 @njit(cache=True)
-def _extract(buf, start, length, ref_len, fixed_pos, fixed_val, segments, out, row0):  # pragma: no cover - numba
+def _u64(buf, p):  # pragma: no cover - numba
+    """The little-endian uint64 at byte ``p`` of ``buf`` (any alignment)."""
+    return (np.uint64(buf[p]) | (np.uint64(buf[p + 1]) << np.uint64(8)) | (np.uint64(buf[p + 2]) << np.uint64(16))
+            | (np.uint64(buf[p + 3]) << np.uint64(24)) | (np.uint64(buf[p + 4]) << np.uint64(32))
+            | (np.uint64(buf[p + 5]) << np.uint64(40)) | (np.uint64(buf[p + 6]) << np.uint64(48))
+            | (np.uint64(buf[p + 7]) << np.uint64(56)))  # fmt: skip
+
+
+@njit(cache=True)
+def _extract(buf, start, length, ref_len, fixed_pos, fixed_mask, fixed_val, segments, out, row0):  # pragma: no cover
     """Copy the value segments of every message of ``ref_len`` bytes whose fixed bytes match into
-    ``out[row0 + i]``; returns a mask of the messages copied."""
+    ``out[row0 + i]``; returns a mask of the messages copied (numba)."""
     n = start.size
     ok = np.zeros(n, dtype=np.bool_)
     nf = fixed_pos.size
@@ -456,29 +478,19 @@ def _extract(buf, start, length, ref_len, fixed_pos, fixed_val, segments, out, r
         if length[i] != ref_len:
             continue
         s = start[i]
-        good = True
+        bad = np.uint64(0)
         for j in range(nf):
-            if buf[s + fixed_pos[j]] != fixed_val[j]:
-                good = False
-                break
-        if not good:
+            bad |= (_u64(buf, s + fixed_pos[j]) & fixed_mask[j]) ^ fixed_val[j]
+        if bad != 0:
             continue
         ok[i] = True
-        r = row0 + i
+        row = out[row0 + i]
         for k in range(segments.shape[0]):
             src = s + segments[k, 0]
             dst = segments[k, 2]
-            for b in range(segments[k, 1]):
-                out[r, dst + b] = buf[src + b]
+            nb = segments[k, 1]
+            row[dst : dst + nb] = buf[src : src + nb]
     return ok
-
-
-@njit(cache=True)
-def _u64(buf, p):  # pragma: no cover - numba
-    v = np.uint64(0)
-    for b in range(8):
-        v |= np.uint64(buf[p + b]) << np.uint64(8 * b)
-    return v
 
 
 @njit(cache=True)
@@ -544,8 +556,9 @@ class _Topic:
 class _Decoder:
     """Accumulates one topic's messages, batch by batch (see the module docstring)."""
 
-    def __init__(self, topic: str, msgtype: str, typestore: Any, expected: int):
+    def __init__(self, topic: str, msgtype: str, typestore: Any, expected: int, velocities: bool = True):
         self.topic, self.msgtype, self.ts = topic, msgtype, typestore
+        self.velocities = velocities
         self.layout: _Layout | None = None
         self.no_layout = False
         self.out = np.zeros((max(expected, 1), 16), dtype=np.uint8)
@@ -577,7 +590,7 @@ class _Decoder:
         if self.layout is None and not self.no_layout:
             first = bytes(buf[start[0] : start[0] + length[0]])
             try:
-                self.layout = _layout(self.msgtype, first)
+                self.layout = _layout(self.msgtype, first, self.velocities)
             except (ValueError, UnicodeDecodeError):
                 self.no_layout = True
             else:
@@ -586,7 +599,8 @@ class _Decoder:
         self._grow(self.n + m)
         if self.layout is not None:
             lay = self.layout
-            ok = _extract(buf, start, length, lay.length, lay.fixed_pos, lay.fixed_val, lay.segments, self.out, self.n)
+            ok = _extract(buf, start, length, lay.length, lay.fixed_pos, lay.fixed_mask, lay.fixed_val, lay.segments,
+                          self.out, self.n)  # fmt: skip
         else:
             ok = np.zeros(m, dtype=bool)
         if self.layout is not None and self.checked < CHECKED_MESSAGES:
@@ -602,6 +616,8 @@ class _Decoder:
                 self.checked += 1
         for i in np.flatnonzero(~ok):
             stamp, frame, vals, vel = self._deserialize(bytes(buf[start[i] : start[i] + length[i]]))
+            if not self.velocities:
+                vals = {f: v for f, v in vals.items() if not f.startswith("velocity.")}
             self.slow.append((self.n + int(i), stamp, frame, vals, vel))
         self.recv.append(np.asarray(recv, dtype=np.int64))
         self.n += m
@@ -618,9 +634,12 @@ class _Decoder:
     def _check(self, data: bytes, row: int) -> bool:
         """Whether the kernel's values of one message equal rosbags'."""
         assert self.layout is not None
-        stamp, frame, vals, _ = self._deserialize(data)
+        stamp, frame, vals, vel = self._deserialize(data)
+        vel = vel and self.velocities
         fstamp, fvals = self._fast_row(row)
         ref = np.array([vals.get(f, np.nan) for f in self.layout.fields])
+        if self.msgtype == JOINT_STATE and self.layout.velocities != vel:
+            return False
         return fstamp == stamp and frame == self.layout.frame_id and np.array_equal(fvals, ref, equal_nan=True)
 
     def finish(self) -> _Topic:
@@ -743,9 +762,11 @@ class _Bag:
         st = self.reader.storage
         return list(st.storages) if hasattr(st, "storages") else [st]
 
-    def decode(self, topics: Sequence[str]) -> dict[str, _Topic]:
-        """Every message of ``topics``, decoded; one pass over the bag's storage."""
-        decs = {t: _Decoder(t, self.topics[t], self.typestore, self.counts.get(t, 0)) for t in topics}
+    def decode(self, topics: Sequence[str], positions_only: Sequence[str] = ()) -> dict[str, _Topic]:
+        """Every message of ``topics``, decoded; one pass over the bag's storage. ``positions_only``:
+        JointState topics whose velocities are not read."""
+        decs = {t: _Decoder(t, self.topics[t], self.typestore, self.counts.get(t, 0), t not in positions_only)
+                for t in topics}  # fmt: skip
         if not decs:
             return {}
         from rosbags.rosbag2.storage_mcap import McapReader
@@ -836,18 +857,35 @@ class _Bag:
 
     def _sqlite(self, st: Any, decs: Mapping[str, _Decoder]) -> None:
         ids = {c.id: c.topic for c in st.connections if c.topic in decs}
-        for cid, topic in ids.items():
-            cur = iter(st.dbconn.execute("SELECT timestamp, data FROM messages WHERE topic_id = ? ORDER BY id", (cid,)))
-            while True:
-                rows = list(itertools.islice(cur, SQLITE_BATCH))
-                if not rows:
-                    break
-                recv = np.fromiter((r[0] for r in rows), dtype=np.int64, count=len(rows))
-                datas = [r[1] for r in rows]
-                lens = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas))
-                starts = np.zeros(len(datas), dtype=np.int64)
-                np.cumsum(lens[:-1], out=starts[1:])
-                decs[topic].feed(np.frombuffer(b"".join(datas), np.uint8), starts, lens, recv)
+        if not ids:
+            return
+        # one scan of the table for every topic (topic_id has no index; the decoder sorts by stamp); the
+        # filter in SQL only when the other topics hold most of the messages (images...), it costs ~1 us a row
+        wanted = sum(int(c.msgcount) for c in st.connections if c.id in ids)
+        if wanted >= 0.5 * sum(int(c.msgcount) for c in st.connections):
+            query, args = "SELECT topic_id, timestamp, data FROM messages", ()
+        else:
+            query = f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({','.join('?' * len(ids))})"
+            args = tuple(ids)
+        cur = iter(st.dbconn.execute(query, args))
+        while True:
+            rows = list(itertools.islice(cur, SQLITE_BATCH))
+            if not rows:
+                break
+            tid, recv, datas = zip(*rows)
+            del rows
+            tid_a, recv_a = np.array(tid, dtype=np.int64), np.array(recv, dtype=np.int64)
+            lens = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas))
+            starts = np.zeros(len(datas), dtype=np.int64)
+            np.cumsum(lens[:-1], out=starts[1:])
+            buf = np.frombuffer(b"".join(datas), np.uint8)
+            del datas
+            for cid, topic in ids.items():
+                sel = tid_a == cid
+                if sel.all():
+                    decs[topic].feed(buf, starts, lens, recv_a)
+                elif sel.any():
+                    decs[topic].feed(buf, starts[sel], lens[sel], recv_a[sel])
 
 
 # -- planning: which topic fills which columns ----------------------------------------------------
@@ -1006,14 +1044,11 @@ def _quat_matrix(q: np.ndarray) -> np.ndarray:
     """``(S, 3, 3)`` rotations of unit quaternions ``(x, y, z, w)`` (normalized first)."""
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
     x, y, z, w = q.T
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1),
-        ],
-        axis=1,
-    )
+    R = np.empty((q.shape[0], 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+    R[:, 1, 0], R[:, 1, 1], R[:, 1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+    R[:, 2, 0], R[:, 2, 1], R[:, 2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+    return R
 
 
 def _matrix_quat(R: np.ndarray) -> np.ndarray:
@@ -1130,7 +1165,8 @@ def read_bag(
         except LogError as exc:
             raise LogError(exc.detail, column=exc.column, path=str(p)) from None
         wanted = [plan.link, plan.motor, plan.imu, plan.pose, *plan.wrench.values(), *plan.contact.values()]
-        data = bag.decode(list(dict.fromkeys(t for t in wanted if t)))
+        motor_only = [plan.motor] if plan.motor else []
+        data = bag.decode(list(dict.fromkeys(t for t in wanted if t)), positions_only=motor_only)
     try:
         df, notes = _assemble(data, plan, model, m)
     except LogError as exc:
