@@ -382,6 +382,51 @@ def calibrate(
     typer.echo(f"wrote {path} ({len(laws)} laws corrected" + (f"; kept: {', '.join(weak)}" if weak else "") + ")")
 
 
+@app.command("import-bag")
+def import_bag(
+    bag: Path = typer.Argument(..., help="ROS 2 bag: a rosbag2 directory (metadata.yaml), a .mcap or a .db3 file"),
+    output: Path = typer.Option(..., "--output", "-o", help="log file (.parquet, .csv or .csv.gz)"),
+    model: str = typer.Option("exo2d", "--model", "-m", help=MODEL_HELP + "; its [log] table maps the topics"),
+    mapping: Path | None = typer.Option(
+        None, "--mapping", help="TOML mapping of topics and joint names to columns (overrides the model's [log])"
+    ),
+    force: bool = typer.Option(False, "--force", help="overwrite an existing output file"),
+) -> None:
+    """Convert a ROS 2 bag (JointState, Imu, WrenchStamped, Bool topics) into a log table on one timeline,
+    the link JointState topic's stamps (docs/log-format.md, ROS 2 bags).
+
+    Example: castigliano import-bag run_0/ -o log.parquet --model robot.toml --mapping bag.toml
+    """
+    import warnings
+
+    import numpy as np
+
+    from castigliano.io import check_table_path, write_table
+    from castigliano.modelfile import load_model
+    from castigliano.rosbag import BagWarning, read_bag
+
+    check_table_path(output)
+    if output.exists() and not force:
+        raise InputError(f"{output} exists (pass --force to overwrite it)", parameter="output")
+    m = load_model(model)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", BagWarning)  # printed below, once
+        df = read_bag(bag, m, mapping)
+    for note in df.attrs.get("notes", []):
+        typer.echo(f"note: {note}")
+    t = df["time"].to_numpy()
+    rate = 1.0 / float(np.median(np.diff(t))) if len(t) > 1 else float("nan")
+    groups = {}
+    for c in df.columns:
+        groups[c.split(".")[0]] = groups.get(c.split(".")[0], 0) + 1
+    path = write_table(df, output)
+    typer.echo(
+        f"wrote {len(df)} rows ({t[-1] - t[0]:.3f} s at {rate:.4g} Hz; columns: "
+        + ", ".join(f"{g} {n}" for g, n in groups.items() if g not in ("time", "stamp_ns"))
+        + f") to {path}"
+    )
+
+
 def _run_labels(paths: list[Path]) -> dict[str, Path]:
     """Report section names: the file stems, prefixed by the parent directory where stems repeat."""
     stems = [p.name.split(".")[0] for p in paths]

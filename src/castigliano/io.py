@@ -353,8 +353,17 @@ def _parquet_units(path: Path) -> dict[str, str]:
     return out
 
 
-def read_log(path: str | Path, *, units: str | Mapping[str, str] | None = None, gravity: float = 9.81) -> pd.DataFrame:
-    """Read a log table (CSV, gzipped CSV or Parquet, chosen by the file name's ending).
+def read_log(
+    path: str | Path,
+    *,
+    units: str | Mapping[str, str] | None = None,
+    gravity: float = 9.81,
+    model: RobotModel | str | None = None,
+    mapping: Any = None,
+) -> pd.DataFrame:
+    """Read a log table (CSV, gzipped CSV or Parquet, chosen by the file name's ending), or a ROS 2
+    bag (a rosbag2 directory, ``.mcap``, ``.db3``: :func:`castigliano.rosbag.read_bag` with ``model``
+    and ``mapping``, whose names make the columns).
 
     Schema columns (``time``, ``q.*``, ``base.*``, ... see :data:`NUMERIC_PREFIXES`) come back as
     float64, other columns as read. Missing entries (empty, ``nan``, ``NA``) are NaN; whether
@@ -370,6 +379,18 @@ def read_log(path: str | Path, *, units: str | Mapping[str, str] | None = None, 
         InputError: a bad units declaration.
     """
     p = Path(path)
+    from castigliano.rosbag import is_bag
+
+    if is_bag(p):
+        if model is None:
+            raise LogError("a ROS 2 bag's columns are named after the model's joints and contacts: convert it with "
+                           "`castigliano import-bag BAG -o log.parquet --model M`, or pass read_log(path, model=...)",
+                           path=str(p))  # fmt: skip
+        from castigliano.rosbag import read_bag
+
+        decl = parse_units(units)
+        df = read_bag(p, model, mapping)
+        return apply_units(df, decl, gravity=gravity) if decl else df
     kind = _format(p)
     if not p.is_file():
         raise LogError("no such file" if not p.exists() else "not a file", path=str(p))

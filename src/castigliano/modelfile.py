@@ -27,6 +27,9 @@ Format (documented in full in ``docs/model-file.md``)::
     k = [0.0, 400.0, 0.0, 1.0e4]
     deflection_range = [-0.3, 0.3]
 
+    [log]                       # optional: ROS 2 bag topics -> log columns (docs/log-format.md)
+    joint_states = "/joint_states"
+
     [imu]                       # optional: where the IMU of the imu.* log columns sits
     frame = "pelvis"            # a frame of the multibody (default: the base body)
     position = [0.0, 0.0, 0.1]  # [m] in that frame (default 0)
@@ -104,7 +107,7 @@ def load_model(name_or_path: str | Path) -> RobotModel:
 
 def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, source: Path | None = None) -> RobotModel:
     """Build a :class:`RobotModel` from a parsed model file."""
-    P.check_keys(spec, {"model", "multibody", "contact", "compliance", "exo2d", "imu"}, "")
+    P.check_keys(spec, {"model", "multibody", "contact", "compliance", "exo2d", "imu", "log"}, "")
     m = P.table(spec, "model", "")
     P.check_keys(m, {"name", "description", "base", "length_scale", "gravity", "passive"}, "model")
     name = P.string(m, "name", "model")
@@ -175,7 +178,7 @@ def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, so
                 viscous=P.number(c, "viscous", path, default=0.0, nonnegative=True),
             )
         )
-    return RobotModel(
+    model = RobotModel(
         name,
         pin_model,
         base,  # type: ignore[arg-type]
@@ -186,6 +189,15 @@ def model_from_spec(spec: Mapping[str, Any], *, base_dir: Path | None = None, so
         spec=spec,
         source=source,
     )
+    if "log" in spec:  # the ROS 2 bag mapping (castigliano.rosbag, docs/log-format.md): checked at load time
+        from castigliano.errors import InputError
+        from castigliano.rosbag import check_mapping, model_mapping
+
+        try:
+            check_mapping(model_mapping(model), model)
+        except InputError as exc:
+            raise ModelError(str(exc).split("] ", 1)[-1], parameter=exc.parameter) from None
+    return model
 
 
 def law_from_spec(c: Mapping[str, Any], path: str) -> ComplianceLaw:

@@ -202,8 +202,8 @@ def _as_mapping(mapping: BagMapping | Mapping[str, Any] | str | Path | None, mod
     return BagMapping.from_table(mapping, "mapping")
 
 
-def _check_mapping(m: BagMapping, model: RobotModel) -> None:
-    """Mapped joints and contacts must exist in the model."""
+def check_mapping(m: BagMapping, model: RobotModel) -> None:
+    """Mapped joints and contacts must exist in the model (:class:`InputError` naming the entry)."""
     joints = list(model.joint_names)
     motor_joints = [e.joint for e in model.elements if e.encoder]
     for key, table, known in (("joints", m.joints, joints), ("motors", m.motors, motor_joints)):
@@ -1158,7 +1158,7 @@ def read_bag(
     if not is_bag(p):
         raise LogError("not a ROS 2 bag: expected a directory with metadata.yaml, a .mcap or a .db3 file", path=str(p))
     m = _as_mapping(mapping, model)
-    _check_mapping(m, model)
+    check_mapping(m, model)
     with _Bag(p) as bag:
         try:
             plan = _plan(bag.topics, model, m)
@@ -1375,6 +1375,7 @@ __all__ = [
     "WRENCH",
     "BagMapping",
     "BagWarning",
+    "check_mapping",
     "is_bag",
     "load_mapping",
     "model_mapping",
