@@ -65,14 +65,14 @@ def write_bag(path: Path, minutes: float, storage: str, imu_rate: float) -> dict
 
     f8 = lambda v: np.float64(v).tobytes()  # noqa: E731
     js = T["sensor_msgs/msg/JointState"]
-    link_msg = js(header=header(1_234_567_890, 987_654_321, ""), name=names,
-                  position=1000.0 + np.arange(k), velocity=2000.0 + np.arange(k), effort=3000.0 + np.arange(k))  # fmt: skip
-    link, lo = _template(ts, js.__msgtype__, link_msg, {"sec": (1_234_567_890).to_bytes(4, "little"),
-                         "nsec": (987_654_321).to_bytes(4, "little"), "pos": f8(1000.0), "vel": f8(2000.0)})  # fmt: skip
-    motor_msg = js(header=header(1_234_567_890, 987_654_321, ""), name=motors,
-                   position=4000.0 + np.arange(k), velocity=5000.0 + np.arange(k), effort=np.zeros(0))  # fmt: skip
-    motor, mo = _template(ts, js.__msgtype__, motor_msg, {"sec": (1_234_567_890).to_bytes(4, "little"),
-                          "nsec": (987_654_321).to_bytes(4, "little"), "pos": f8(4000.0), "vel": f8(5000.0)})  # fmt: skip
+    stamp = {"sec": (1_234_567_890).to_bytes(4, "little"), "nsec": (987_654_321).to_bytes(4, "little")}
+    ar = np.arange(k, dtype=float)
+    link_msg = js(header=header(1_234_567_890, 987_654_321, ""), name=names, position=1000.0 + ar,
+                  velocity=2000.0 + ar, effort=3000.0 + ar)  # fmt: skip
+    link, lo = _template(ts, js.__msgtype__, link_msg, {**stamp, "pos": f8(1000.0), "vel": f8(2000.0)})
+    motor_msg = js(header=header(1_234_567_890, 987_654_321, ""), name=motors, position=4000.0 + ar,
+                   velocity=5000.0 + ar, effort=np.zeros(0))  # fmt: skip
+    motor, mo = _template(ts, js.__msgtype__, motor_msg, {**stamp, "pos": f8(4000.0), "vel": f8(5000.0)})
     V3, Qn = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
     imu_msg = T["sensor_msgs/msg/Imu"](
         header=header(1_234_567_890, 987_654_321, "imu_link"), orientation=Qn(x=0.0, y=6000.0, z=0.0, w=6001.0),
@@ -80,8 +80,7 @@ def write_bag(path: Path, minutes: float, storage: str, imu_rate: float) -> dict
         angular_velocity_covariance=np.zeros(9), linear_acceleration=V3(x=8000.0, y=0.0, z=8001.0),
         linear_acceleration_covariance=np.zeros(9),
     )  # fmt: skip
-    imu, io = _template(ts, imu_msg.__msgtype__, imu_msg, {"sec": (1_234_567_890).to_bytes(4, "little"),
-                        "nsec": (987_654_321).to_bytes(4, "little"), "qy": f8(6000.0), "qw": f8(6001.0),
+    imu, io = _template(ts, imu_msg.__msgtype__, imu_msg, {**stamp, "qy": f8(6000.0), "qw": f8(6001.0),
                         "gy": f8(7000.0), "ax": f8(8000.0), "az": f8(8001.0)})  # fmt: skip
     n = round(minutes * 60_000)
     imu_every = max(1, round(1000.0 / imu_rate))
@@ -140,11 +139,15 @@ def _child(bag: str) -> None:
         warnings.simplefilter("ignore")
         df = read_bag(bag, model)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
     i = np.array([0, 1, len(df) // 2, len(df) - 1])
     want = _signals(i, len(model.joint_names) + len(EXTRA), 0.5)[:, : len(model.joint_names)]
     got = df[[f"q.{j}" for j in model.joint_names]].to_numpy()[i]
     ok = bool(np.array_equal(got, want))
-    print(json.dumps({"wall": wall, "cpu": cpu, "rows": len(df), "columns": len(df.columns), "values_ok": ok}))
+    print(json.dumps({"wall": wall, "cpu": cpu, "rows": len(df), "columns": len(df.columns), "values_ok": ok,
+                      "user": ru.ru_utime, "sys": ru.ru_stime}))  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -153,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--storage", default="mcap,sqlite3", help="storages to measure: mcap, sqlite3")
     p.add_argument("--imu-rate", type=float, default=1000.0, help="IMU rate [Hz]")
     p.add_argument("--repeat", type=int, default=1, help="reads per bag (the median is printed)")
+    p.add_argument("--dir", type=Path, default=None, help="keep the bags in this folder and reuse them (default: a "
+                   "temporary folder, deleted)")  # fmt: skip
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child:
@@ -162,12 +167,16 @@ def main(argv: list[str] | None = None) -> int:
           f"/imu/data at {a.imu_rate:g} Hz")  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="castigliano-bag-") as tmp:
         for storage in a.storage.split(","):
-            bag = Path(tmp) / f"bag-{storage}"
+            bag = (a.dir or Path(tmp)) / f"bag-{a.minutes:g}min-{a.imu_rate:g}Hz-{storage}"
             t0 = time.perf_counter()
-            counts = write_bag(bag, a.minutes, storage, a.imu_rate)
+            if not bag.exists():
+                counts = write_bag(bag, a.minutes, storage, a.imu_rate)
+                (bag / "counts.json").write_text(json.dumps(counts))
+                print(f"  {storage}: wrote the bag in {time.perf_counter() - t0:.0f} s")
+            counts = json.loads((bag / "counts.json").read_text())
             size = sum(f.stat().st_size for f in bag.iterdir()) / 1e9
             total = sum(counts.values())
-            print(f"  {storage}: wrote {total:,} messages ({size:.2f} GB) in {time.perf_counter() - t0:.0f} s")
+            print(f"  {storage}: {bag.name}: {total:,} messages, {size:.2f} GB")
             runs = []
             for _ in range(a.repeat):
                 t1 = time.perf_counter()
@@ -184,15 +193,17 @@ def main(argv: list[str] | None = None) -> int:
                 runs.append(r)
             r = sorted(runs, key=lambda x: x["wall"])[len(runs) // 2]
             print(f"  {storage}: read_bag {r['wall']:.1f} s wall, {r['cpu']:.1f} s CPU ({r['rows']:,} rows x "
-                  f"{r['columns']} columns, {r['rows'] / r['wall']:,.0f} rows/s, "
+                  f"{r['columns']} columns, {r['rows'] / r['wall']:,.0f} rows/s, process user {r['user']:.1f} s + "
+                  f"system {r['sys']:.1f} s, "
                   f"{total / r['wall']:,.0f} messages/s), child process {r['process']:.1f} s incl. imports, "
                   f"peak RSS {r['peak']:,.0f} MB, values {'exact' if r['values_ok'] else 'WRONG'}")  # fmt: skip
             if a.minutes == 60:
                 print(f"  target: an hour read in <= {TARGET_HOUR_S:.0f} s: measured {r['wall']:.1f} s wall — "
                       f"reached: {'yes' if r['wall'] <= TARGET_HOUR_S else 'NO'}")  # fmt: skip
-            for f in bag.iterdir():
-                f.unlink()
-            bag.rmdir()
+            if a.dir is None:
+                for f in bag.iterdir():
+                    f.unlink()
+                bag.rmdir()
     print(f"load average at the end: {os.getloadavg()[0]:.2f} (other processes disturb the wall timings)")
     return 0
 

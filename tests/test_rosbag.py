@@ -18,7 +18,7 @@ from castigliano import exo2d
 from castigliano.errors import InputError, LogError, ModelError
 from castigliano.io import read_log, validate_log, write_table
 from castigliano.pipeline import estimate_log
-from castigliano.rosbag import GAP_PERIODS, BagWarning, is_bag, read_bag, resample
+from castigliano.rosbag import GAP_PERIODS, BagWarning, is_bag, read_bag, resample, topics
 
 pytest.importorskip("rosbags")
 from bagfiles import (
@@ -134,6 +134,21 @@ def test_round_trip_bag_equals_the_csv_path(model, log, csv_estimate, tmp_path, 
             assert rel_err(np.nan_to_num(a), np.nan_to_num(b)) < SOLVER, c
 
 
+@pytest.mark.parametrize("storage", STORAGES)
+def test_the_fast_path_equals_rosbags_iterator(model, log, tmp_path, storage, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """The chunk/row readers and the fixed-layout kernel give what rosbags' own reader and
+    deserializer give, bit for bit."""
+    import castigliano.rosbag as rosbag
+
+    bag = log_to_bag(log.iloc[:80], tmp_path / "bag", model, storage=storage)
+    fast = read_bag(bag, model)
+    monkeypatch.setattr(rosbag, "FAST_PATH", False)
+    pd.testing.assert_frame_equal(read_bag(bag, model), fast)
+    monkeypatch.setattr(rosbag, "CHECKED_MESSAGES", 0)
+    monkeypatch.setattr(rosbag, "_layout", lambda *a: (_ for _ in ()).throw(ValueError("no layout")))
+    pd.testing.assert_frame_equal(read_bag(bag, model), fast)  # every message through deserialize_cdr
+
+
 def test_single_storage_files_and_read_log(model, log, tmp_path) -> None:  # type: ignore[no-untyped-def]
     short = log.iloc[:40].copy()
     ref = None
@@ -164,6 +179,12 @@ def test_cli_import_bag(model, log, tmp_path) -> None:  # type: ignore[no-untype
     assert validate_log(back, model).n_rows == 60
     res = CliRunner().invoke(app, ["import-bag", str(tmp_path / "nothing"), "-o", str(out)])
     assert res.exit_code != 0
+    res = CliRunner().invoke(app, ["estimate", str(bag), "-o", str(tmp_path / "est")])
+    assert res.exit_code != 0 and "import-bag" in str(res.exception)  # a bag is converted first
+    mcap = next(bag.glob("*.mcap"))
+    res = CliRunner().invoke(app, ["estimate", str(mcap), "-o", str(tmp_path / "est.parquet")])
+    assert res.exit_code != 0 and "import-bag" in str(res.exception)
+    assert topics(bag)["/joint_states"] == (JOINT_STATE, 60)
 
 
 # -- names and topics ------------------------------------------------------------------------------

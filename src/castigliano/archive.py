@@ -207,8 +207,10 @@ def expand_inputs(inputs: Iterable[str | Path]) -> tuple[list[Path], list[str]]:
                 )
             found = [c for c in found if not is_output_name(c)]
             if not found:
+                is_bag = (p / "metadata.yaml").is_file()
+                bag = " (a ROS 2 bag: convert it with `castigliano import-bag`)" if is_bag else ""
                 raise InputError(
-                    f"no log files ({', '.join('*' + e for e in LOG_ENDINGS)}) in the folder {str(p)!r}",
+                    f"no log files ({', '.join('*' + e for e in LOG_ENDINGS)}) in the folder {str(p)!r}{bag}",
                     parameter="inputs",
                 )
         elif p.exists():

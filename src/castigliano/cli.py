@@ -390,7 +390,6 @@ def import_bag(
     mapping: Path | None = typer.Option(
         None, "--mapping", help="TOML mapping of topics and joint names to columns (overrides the model's [log])"
     ),
-    force: bool = typer.Option(False, "--force", help="overwrite an existing output file"),
 ) -> None:
     """Convert a ROS 2 bag (JointState, Imu, WrenchStamped, Bool topics) into a log table on one timeline,
     the link JointState topic's stamps (docs/log-format.md, ROS 2 bags).
@@ -406,8 +405,6 @@ def import_bag(
     from castigliano.rosbag import BagWarning, read_bag
 
     check_table_path(output)
-    if output.exists() and not force:
-        raise InputError(f"{output} exists (pass --force to overwrite it)", parameter="output")
     m = load_model(model)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", BagWarning)  # printed below, once
@@ -416,7 +413,7 @@ def import_bag(
         typer.echo(f"note: {note}")
     t = df["time"].to_numpy()
     rate = 1.0 / float(np.median(np.diff(t))) if len(t) > 1 else float("nan")
-    groups = {}
+    groups: dict[str, int] = {}
     for c in df.columns:
         groups[c.split(".")[0]] = groups.get(c.split(".")[0], 0) + 1
     path = write_table(df, output)

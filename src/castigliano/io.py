@@ -92,9 +92,10 @@ def _format(path: Path) -> str:
         return "csv"
     if name.endswith((".parquet", ".pq")):
         return "parquet"
+    bag = " (a ROS 2 bag: convert it with `castigliano import-bag`)" if name.endswith((".mcap", ".db3")) else ""
     raise LogError(
         f"unknown log file extension {''.join(path.suffixes) or '(none)'!r}; supported: "
-        + ", ".join(SUPPORTED_EXTENSIONS),
+        + ", ".join(SUPPORTED_EXTENSIONS) + bag,
         path=str(path),
     )
 

@@ -35,19 +35,23 @@ records scanned by the kernel; SQLite rows are fetched in batches.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
+import gc
 import itertools
 import re
 import warnings
 import zlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 from castigliano.errors import InputError, LogError, MissingExtraError
 from castigliano.model import RobotModel
@@ -68,6 +72,8 @@ LINK_TOPIC = "/joint_states"
 CHECKED_MESSAGES = 16
 #: rows fetched per SQLite batch
 SQLITE_BATCH = 100_000
+#: read MCAP chunks and SQLite rows directly (False: rosbags' message iterator, one message at a time)
+FAST_PATH = True
 
 _MAPPING_KEYS = frozenset(
     {"joint_states", "motor_states", "imu", "base_pose", "joints", "motors", "wrench", "contact", "wrench_frames"}
@@ -236,6 +242,7 @@ def resample(
     *,
     hold: bool = False,
     gap_periods: float = GAP_PERIODS,
+    copy: bool = True,
 ) -> np.ndarray:
     """``values`` sampled at ``t_src`` evaluated at ``t_dst`` (the master clock).
 
@@ -244,15 +251,17 @@ def resample(
     a time equal to a sample's gets that sample exactly. NaN before the first and after the last
     sample (no extrapolation) and where the bracketing samples are more than ``gap_periods``
     median periods apart. ``values`` is ``(n,)`` or ``(n, k)``; the result ``(len(t_dst),)`` or
-    ``(len(t_dst), k)``, float64.
+    ``(len(t_dst), k)``, float64 (``copy=False``: ``values`` itself when ``t_src`` equals ``t_dst``).
     """
     t_src = np.asarray(t_src, dtype=np.int64)
     t_dst = np.asarray(t_dst, dtype=np.int64)
     y = np.asarray(values, dtype=np.float64)
     flat = y.ndim == 1
     y2 = y[:, None] if flat else y
-    out = np.full((t_dst.size, y2.shape[1]), np.nan)
     n = t_src.size
+    if n and n == t_dst.size and np.array_equal(t_src, t_dst):  # on the master's clock already
+        return y.copy() if copy else y
+    out = np.full((t_dst.size, y2.shape[1]), np.nan)
     if n == 0 or t_dst.size == 0:
         return out[:, 0] if flat else out
     if n > 1 and np.any(np.diff(t_src) <= 0):
@@ -458,22 +467,29 @@ def _fields_of(msgtype: str, msg: Any) -> tuple[int, str | None, dict[str, float
     raise ValueError(msgtype)  # pragma: no cover - only the types above are decoded
 
 
-@njit(cache=True)
-def _u64(buf, p):  # pragma: no cover - numba
-    """The little-endian uint64 at byte ``p`` of ``buf`` (any alignment)."""
-    return (np.uint64(buf[p]) | (np.uint64(buf[p + 1]) << np.uint64(8)) | (np.uint64(buf[p + 2]) << np.uint64(16))
-            | (np.uint64(buf[p + 3]) << np.uint64(24)) | (np.uint64(buf[p + 4]) << np.uint64(32))
-            | (np.uint64(buf[p + 5]) << np.uint64(40)) | (np.uint64(buf[p + 6]) << np.uint64(48))
-            | (np.uint64(buf[p + 7]) << np.uint64(56)))  # fmt: skip
+@intrinsic
+def _u64(typingctx, buf, pos):  # pragma: no cover - compiled
+    """The little-endian uint64 at byte ``pos`` of the uint8 array ``buf``: one unaligned load (x86,
+    ARM64 and the other little-endian targets numba supports; no bounds check)."""
+    sig = types.uint64(buf, types.int64)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), ir.IntType(64).as_pointer())
+        return builder.load(ptr, align=1)
+
+    return sig, codegen
 
 
 @njit(cache=True)
 def _extract(buf, start, length, ref_len, fixed_pos, fixed_mask, fixed_val, segments, out, row0):  # pragma: no cover
     """Copy the value segments of every message of ``ref_len`` bytes whose fixed bytes match into
-    ``out[row0 + i]``; returns a mask of the messages copied (numba)."""
+    ``out[row0 + i]`` (uint8 rows, 8-byte aligned); returns a mask of the messages copied (numba)."""
     n = start.size
     ok = np.zeros(n, dtype=np.bool_)
     nf = fixed_pos.size
+    out64 = out.reshape(-1).view(np.uint64)
+    words = out.shape[1] // 8
     for i in range(n):
         if length[i] != ref_len:
             continue
@@ -484,12 +500,18 @@ def _extract(buf, start, length, ref_len, fixed_pos, fixed_mask, fixed_val, segm
         if bad != 0:
             continue
         ok[i] = True
-        row = out[row0 + i]
+        r = row0 + i
         for k in range(segments.shape[0]):
             src = s + segments[k, 0]
-            dst = segments[k, 2]
             nb = segments[k, 1]
-            row[dst : dst + nb] = buf[src : src + nb]
+            dst = segments[k, 2]
+            if nb % 8 == 0 and dst % 8 == 0:
+                w0 = r * words + dst // 8
+                for w in range(nb // 8):
+                    out64[w0 + w] = _u64(buf, src + 8 * w)
+            else:
+                for b in range(nb):
+                    out[r, dst + b] = buf[src + b]
     return ok
 
 
@@ -769,20 +791,25 @@ class _Bag:
                 for t in topics}  # fmt: skip
         if not decs:
             return {}
-        from rosbags.rosbag2.storage_mcap import McapReader
+        import rosbags.rosbag2.storage_mcap as smcap
         from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
         storages = self._storages()
         message_compressed = getattr(self.reader.storage, "metadata", None) is not None and (
             getattr(self.reader.storage.metadata, "compression_mode", None) == "message"
         )
-        fast = not message_compressed and all(
-            (isinstance(s, McapReader) and getattr(s, "chunks", None)) or isinstance(s, Sqlite3Reader) for s in storages
+        # the fast paths use rosbags' storage objects (its MCAP chunk index, its SQLite connection): any
+        # other layout of those internals, or a bag they cannot serve, goes through the message iterator
+        mcap_ok = hasattr(smcap, "DECOMPRESSORS")
+        fast = FAST_PATH and not message_compressed and all(
+            (isinstance(s, smcap.McapReader) and mcap_ok and getattr(s, "chunks", None) and hasattr(s, "bio"))
+            or (isinstance(s, Sqlite3Reader) and getattr(s, "dbconn", None) is not None)
+            for s in storages
         )
         try:
             if fast:
                 for s in storages:
-                    if isinstance(s, McapReader):
+                    if isinstance(s, smcap.McapReader):
                         self._mcap(s, decs)
                     else:
                         self._sqlite(s, decs)
@@ -830,30 +857,50 @@ class _Bag:
             (c for c in st.chunks if any(c.channel_count.get(i, 0) for i in ids) or not c.channel_count),
             key=lambda c: c.message_start_time,
         )
-        bio = st.bio
-        for c in chunks:
-            bio.seek(c.chunk_start_offset + 9 + 24)
-            crc = int.from_bytes(bio.read(4), "little")
-            bio.seek(c.chunk_start_offset + 9 + 40 + len(c.compression))
-            data = bio.read(c.compressed_size)
-            if c.compression not in DECOMPRESSORS:
-                raise LogError(f"unsupported MCAP chunk compression {c.compression!r}")
-            raw = DECOMPRESSORS[c.compression](data, c.uncompressed_size)
-            if len(raw) != c.uncompressed_size or (crc and zlib.crc32(raw) != crc):
-                raise LogError(f"a corrupt MCAP chunk at byte {c.chunk_start_offset} (size or checksum)")
-            buf = np.frombuffer(raw, np.uint8)
-            ch, start, length, recv, bad = _scan_mcap(buf, channels)
-            if bad:
-                raise LogError(f"a malformed record in the MCAP chunk at byte {c.chunk_start_offset}")
-            if ch.size and np.any(np.diff(recv) < 0):  # the records' order in the file; the decoder sorts stamps
-                o = np.argsort(recv, kind="stable")
-                ch, start, length, recv = ch[o], start[o], length[o], recv[o]
-            for cid, topic in ids.items():
-                sel = ch == cid
-                if sel.all():
-                    decs[topic].feed(buf, start, length, recv)
-                elif sel.any():
-                    decs[topic].feed(buf, start[sel], length[sel], recv[sel])
+        if not chunks:
+            return
+        # one reusable buffer, filled by readinto (a fresh 1 MB bytes object per chunk costs page faults)
+        scratch = np.empty(max(c.compressed_size + len(c.compression) for c in chunks) + 16, dtype=np.uint8)
+        with open(st.path, "rb", buffering=0) as f:
+            for c in chunks:
+                if c.compression not in DECOMPRESSORS:
+                    raise LogError(f"unsupported MCAP chunk compression {c.compression!r}")
+                head = 16 + len(c.compression)  # crc u32, compression string (u32 + bytes), records size u64
+                n = head + c.compressed_size
+                f.seek(c.chunk_start_offset + 9 + 24)
+                view, got = memoryview(scratch)[:n], 0
+                while got < n:
+                    k = f.readinto(view[got:])
+                    if not k:
+                        raise LogError(f"the MCAP file ends inside the chunk at byte {c.chunk_start_offset}")
+                    got += k
+                crc = int(scratch[0:4].view("<u4")[0])
+                data = scratch[head:n]
+                if c.compression:
+                    raw = DECOMPRESSORS[c.compression](data, c.uncompressed_size)
+                    buf = np.frombuffer(raw, np.uint8)
+                else:
+                    buf = data
+                if buf.size != c.uncompressed_size or (crc and zlib.crc32(buf) != crc):
+                    raise LogError(f"a corrupt MCAP chunk at byte {c.chunk_start_offset} (size or checksum)")
+                _Bag._mcap_chunk(buf, channels, ids, decs, c.chunk_start_offset)
+
+    @staticmethod
+    def _mcap_chunk(buf: np.ndarray, channels: np.ndarray, ids: Mapping[int, str],
+                    decs: Mapping[str, _Decoder], where: int) -> None:  # fmt: skip
+        """The message records of one decompressed chunk, fed to their topics' decoders."""
+        ch, start, length, recv, bad = _scan_mcap(buf, channels)
+        if bad:
+            raise LogError(f"a malformed record in the MCAP chunk at byte {where}")
+        if ch.size and np.any(np.diff(recv) < 0):  # the records' order in the file; the decoder sorts stamps
+            o = np.argsort(recv, kind="stable")
+            ch, start, length, recv = ch[o], start[o], length[o], recv[o]
+        for cid, topic in ids.items():
+            sel = ch == cid
+            if sel.all():
+                decs[topic].feed(buf, start, length, recv)
+            elif sel.any():
+                decs[topic].feed(buf, start[sel], length[sel], recv[sel])
 
     def _sqlite(self, st: Any, decs: Mapping[str, _Decoder]) -> None:
         ids = {c.id: c.topic for c in st.connections if c.topic in decs}
@@ -1040,52 +1087,29 @@ def _close(name: str, names: Sequence[str]) -> str:
 # -- orientation ----------------------------------------------------------------------------------
 
 
-def _quat_matrix(q: np.ndarray) -> np.ndarray:
-    """``(S, 3, 3)`` rotations of unit quaternions ``(x, y, z, w)`` (normalized first)."""
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products ``a b`` of quaternions ``(x, y, z, w)``, ``(S, 4)`` or ``(4,)`` each."""
+    ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=float), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=float), -1, 0)
+    x = aw * bx + ax * bw + ay * bz - az * by
+    y = aw * by - ax * bz + ay * bw + az * bx
+    z = aw * bz + ax * by - ay * bx + az * bw
+    return np.stack([x, y, z, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def _unit(q: np.ndarray) -> np.ndarray:
+    """Quaternions normalized, ``w >= 0`` (NaN rows stay NaN)."""
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    R = np.empty((q.shape[0], 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
-    R[:, 1, 0], R[:, 1, 1], R[:, 1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
-    R[:, 2, 0], R[:, 2, 1], R[:, 2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
-    return R
-
-
-def _matrix_quat(R: np.ndarray) -> np.ndarray:
-    """``(S, 4)`` unit quaternions ``(x, y, z, w)`` of rotations ``R`` (Shepperd's method), ``w >= 0``."""
-    S = R.shape[0]
-    q = np.empty((S, 4))
-    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
-    diag = np.stack([tr, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], axis=1)
-    k = np.argmax(diag, axis=1)
-    for case in range(4):
-        s = k == case
-        if not s.any():
-            continue
-        Rs = R[s]
-        if case == 0:
-            r = np.sqrt(1.0 + tr[s]) * 2
-            q[s] = np.stack([(Rs[:, 2, 1] - Rs[:, 1, 2]) / r, (Rs[:, 0, 2] - Rs[:, 2, 0]) / r,
-                             (Rs[:, 1, 0] - Rs[:, 0, 1]) / r, 0.25 * r], axis=1)  # fmt: skip
-        else:
-            i = case - 1
-            j, kk = (i + 1) % 3, (i + 2) % 3
-            r = np.sqrt(1.0 + Rs[:, i, i] - Rs[:, j, j] - Rs[:, kk, kk]) * 2
-            v = np.empty((Rs.shape[0], 4))
-            v[:, i] = 0.25 * r
-            v[:, j] = (Rs[:, j, i] + Rs[:, i, j]) / r
-            v[:, kk] = (Rs[:, kk, i] + Rs[:, i, kk]) / r
-            v[:, 3] = (Rs[:, kk, j] - Rs[:, j, kk]) / r
-            q[s] = v
-    q[q[:, 3] < 0] *= -1
+    q[q[:, 3] < 0] *= -1.0
     return q
 
 
-def _pitch(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pitch and roll of ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (REP-103), the pitch independent of the yaw."""
-    pitch = np.arctan2(-R[:, 2, 0], np.hypot(R[:, 2, 1], R[:, 2, 2]))
-    roll = np.arctan2(R[:, 2, 1], R[:, 2, 2])
-    return pitch, roll
+def _pitch_roll(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pitch and roll of ``R(q) = Rz(yaw) Ry(pitch) Rx(roll)`` (REP-103) from unit quaternions: from the
+    rotation's last row ``(2(xz - yw), 2(yz + xw), 1 - 2(x^2 + y^2))``; the pitch does not depend on the yaw."""
+    x, y, z, w = q.T
+    r20, r21, r22 = 2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)
+    return np.arctan2(-r20, np.hypot(r21, r22)), np.arctan2(r21, r22)
 
 
 def _continuous(q: np.ndarray) -> np.ndarray:
@@ -1100,30 +1124,63 @@ def _continuous(q: np.ndarray) -> np.ndarray:
     return q
 
 
-def _base_orientation(
-    R_wi: np.ndarray, model: RobotModel, joint_q: Mapping[str, np.ndarray]
-) -> np.ndarray:
-    """``R_wb`` from the IMU's orientation ``R_wi`` and the ``[imu]`` mount (kinematics when the IMU
-    is not on the base: the joint positions ``joint_q`` at the same samples)."""
+def _base_quaternion(q_wi: np.ndarray, model: RobotModel, joint_q: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The base's orientation ``q_wb = q_wi q_bi^-1`` from the IMU's ``q_wi`` and the ``[imu]`` mount
+    (on another body than the base ``q_bi`` depends on the joints ``joint_q``: Pinocchio, per sample)."""
+    import pinocchio as pin
+
     from castigliano.imu import imu_mount
 
     mount = imu_mount(model)
     if mount.on_base:
-        return R_wi @ mount.rotation.T
-    import pinocchio as pin
-
-    Q = np.tile(model.neutral(), (R_wi.shape[0], 1))
+        c = pin.Quaternion(mount.rotation).coeffs()  # (x, y, z, w)
+        return _qmul(q_wi, np.array([-c[0], -c[1], -c[2], c[3]]))
+    Q = np.tile(model.neutral(), (q_wi.shape[0], 1))
     for j, v in joint_q.items():
         Q[:, model.pin.idx_qs[model.pin.getJointId(j)]] = np.nan_to_num(v)
     d = model.pin.createData()
-    out = np.empty_like(R_wi)
-    for s in range(R_wi.shape[0]):  # R_wb = R_wi (R_bj(q) R_ji)^T, the base at identity
+    inv = np.empty_like(q_wi)
+    for s in range(q_wi.shape[0]):  # R_bi(q) = R_b^T R_j(q) R_ji, the base at identity
         pin.forwardKinematics(model.pin, d, Q[s])
-        out[s] = R_wi[s] @ (d.oMi[1].rotation.T @ d.oMi[mount.joint_id].rotation @ mount.rotation).T
-    return out
+        c = pin.Quaternion(d.oMi[1].rotation.T @ d.oMi[mount.joint_id].rotation @ mount.rotation).coeffs()
+        inv[s] = (-c[0], -c[1], -c[2], c[3])
+    return _qmul(q_wi, inv)
 
 
 # -- read_bag -------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _no_gc() -> Iterator[None]:
+    """The cyclic garbage collector off while the rows are fetched: a SQLite batch makes 100 000 tuples
+    at once, each of which would count towards a collection of the whole heap."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+@contextlib.contextmanager
+def _small_pages() -> Iterator[None]:
+    """numpy's transparent-huge-page advice off while the decoded rows are allocated: their first
+    touch then costs a 4 kB page fault instead of a 2 MB compaction (measured: the system time of an
+    hour's read 3-4x lower on this project's machine). Restored afterwards."""
+    try:
+        from numpy._core import multiarray as ma
+    except ImportError:  # pragma: no cover - numpy < 2
+        from numpy.core import multiarray as ma  # type: ignore[no-redef]
+    setter = getattr(ma, "_set_madvise_hugepage", None)
+    if setter is None:  # pragma: no cover - not every numpy build has it
+        yield
+        return
+    before = setter(False)
+    try:
+        yield
+    finally:
+        setter(before)
 
 
 def read_bag(
@@ -1159,7 +1216,7 @@ def read_bag(
         raise LogError("not a ROS 2 bag: expected a directory with metadata.yaml, a .mcap or a .db3 file", path=str(p))
     m = _as_mapping(mapping, model)
     check_mapping(m, model)
-    with _Bag(p) as bag:
+    with _Bag(p) as bag, _small_pages(), _no_gc():
         try:
             plan = _plan(bag.topics, model, m)
         except LogError as exc:
@@ -1185,6 +1242,8 @@ def _assemble(
 
     schema = LogSchema.for_model(model)
     notes = [n for t in data.values() for n in t.notes]
+    lat = {k: v.latency_ns for k, v in data.items() if v.latency_ns is not None}
+    listing = _listing({k: v.msgtype for k, v in data.items()})
     link = data[plan.link]
     if link.stamp_ns.size == 0:
         raise LogError(f"the link topic {plan.link!r} has no messages", column=plan.link)
@@ -1229,10 +1288,13 @@ def _assemble(
                      + ", ".join(unmapped))  # fmt: skip
     # motor encoders
     if plan.motor is not None:
-        mt = data[plan.motor]
+        mt = data.pop(plan.motor)
         mnames, munmapped = _joint_columns(mt, model, m, link=False)
         if mnames:
-            vals = resample(mt.stamp_ns, np.stack([mt.column(f"position.{n}") for n in mnames], axis=1), t)
+            idx = [mt.fields.index(f"position.{n}") for n in mnames]
+            same = idx == list(range(idx[0], idx[0] + len(idx)))  # a slice: a view of the decoded rows
+            vals = resample(mt.stamp_ns, mt.values[:, idx[0] : idx[0] + len(idx)] if same else mt.values[:, idx], t,
+                            copy=False)  # fmt: skip
             for k, col in enumerate(mnames.values()):
                 put(col, vals[:, k], plan.motor)
         if munmapped:
@@ -1250,27 +1312,25 @@ def _assemble(
     base = model.base
     base_cols = [c for c in schema.required if c.startswith("base.")]
     if plan.pose is not None:
-        ps = data[plan.pose]
+        ps = data.pop(plan.pose)
         xyz = resample(ps.stamp_ns, ps.values[:, [ps.fields.index(f"position.{a}") for a in "xyz"]], t)
         quat = _continuous(ps.values[:, [ps.fields.index(f"orientation.{a}") for a in "xyzw"]])
-        q_t = resample(ps.stamp_ns, quat, t)
-        R = _quat_matrix(np.where(np.isfinite(q_t), q_t, 1.0))
+        q_t = _unit(resample(ps.stamp_ns, quat, t))  # normalized linear interpolation
+        del ps
         if base == "planar":
             cols["base.x"], cols["base.z"] = xyz[:, 0], xyz[:, 2]
-            pitch, _ = _pitch(R)
-            cols["base.pitch"] = np.where(np.all(np.isfinite(q_t), axis=1), pitch, np.nan)
+            cols["base.pitch"] = _pitch_roll(q_t)[0]
         else:
-            qn = _matrix_quat(R)
-            qn[~np.all(np.isfinite(q_t), axis=1)] = np.nan
             for k, a in enumerate("xyz"):
                 cols[f"base.{a}"] = xyz[:, k]
             for k, a in enumerate("xyzw"):
-                cols[f"base.q{a}"] = qn[:, k]
+                cols[f"base.q{a}"] = q_t[:, k]
     if plan.imu is not None:
-        im = data[plan.imu]
+        im = data.pop(plan.imu)
+        im_stamp = im.stamp_ns
 
         def avail(cov: str) -> np.ndarray:
-            return im.column(cov) != -1.0  # REP-145 / sensor_msgs: covariance[0] = -1: not provided
+            return im.column(cov) != -1.0  # sensor_msgs/Imu: covariance[0] = -1: not provided
 
         acc_ok, gyro_ok, ori_ok = avail("linear_acceleration_covariance0"), avail(
             "angular_velocity_covariance0"), avail("orientation_covariance0")  # fmt: skip
@@ -1280,7 +1340,7 @@ def _assemble(
             if not ok.any():
                 notes.append(f"IMU topic {plan.imu!r}: {what} not provided (covariance[0] = -1): no {prefix}* columns")
                 continue
-            v = np.stack([im.column(f"{what}.{a}") for a in axes], axis=1)
+            v = im.values[:, [im.fields.index(f"{what}.{a}") for a in axes]]
             v[~ok] = np.nan
             vals = resample(im.stamp_ns, v, t)
             for k, a in enumerate(axes):
@@ -1291,25 +1351,23 @@ def _assemble(
                     f"the IMU topic {plan.imu!r} provides no orientation (orientation_covariance[0] = -1) and the "
                     f"{base} model needs the base orientation ({', '.join(base_cols)}): "
                     "map a geometry_msgs/msg/PoseStamped topic as [log] base_pose",
-                    column=schema.required[-1],
+                    column=base_cols[-1],
                 )
-            quat = _continuous(np.stack([im.column(f"orientation.{a}") for a in "xyzw"], axis=1))
+            quat = _continuous(im.values[:, [im.fields.index(f"orientation.{a}") for a in "xyzw"]])
             quat[~ori_ok] = np.nan
-            q_t = resample(im.stamp_ns, quat, t)
-            good = np.all(np.isfinite(q_t), axis=1)
-            R_wb = _base_orientation(_quat_matrix(np.where(good[:, None], q_t, [0.0, 0.0, 0.0, 1.0])), model, joint_q)
+            del im
+            q_wb = _base_quaternion(_unit(resample(im_stamp, quat, t)), model, joint_q)
             if base == "planar":
-                pitch, roll = _pitch(R_wb)
-                cols["base.pitch"] = np.where(good, pitch, np.nan)
-                big = np.nanmax(np.abs(np.where(good, roll, np.nan))) if good.any() else 0.0
+                pitch, roll = _pitch_roll(q_wb)
+                cols["base.pitch"] = pitch
+                big = float(np.nanmax(np.abs(roll))) if np.isfinite(roll).any() else 0.0
                 if big > 0.2:
                     notes.append(f"IMU topic {plan.imu!r}: the base's roll reaches {big:.2f} rad; the planar model "
                                  "ignores it (is the [imu] mount right?)")  # fmt: skip
             else:
-                qn = _matrix_quat(R_wb)
-                qn[~good] = np.nan
+                q_wb = _unit(q_wb)
                 for k, a in enumerate("xyzw"):
-                    cols[f"base.q{a}"] = qn[:, k]
+                    cols[f"base.q{a}"] = q_wb[:, k]
         else:
             notes.append(f"the base orientation comes from the pose topic {plan.pose!r}, not the IMU's")
     missing_base = [c for c in schema.required if c.startswith("base.") and c not in cols]
@@ -1321,17 +1379,17 @@ def _assemble(
                 if base == "spatial" or plan.imu
                 else f"the bag has no {IMU} topic (for the base pitch) and no [log] base_pose"
             )
-            + f"; topics: {_listing({k: v.msgtype for k, v in data.items()})}",
+            + f"; topics read: {listing}",
             column=missing_base[0],
         )
     # contact flags, measured wrenches
     for c, topic in plan.contact.items():
-        ct = data[topic]
+        ct = data.pop(topic)
         cols[f"contact.{c}"] = resample(ct.stamp_ns, ct.column("data"), t, hold=True)
     comps = model.wrench_components
     src = {"Fx": "force.x", "Fy": "force.y", "Fz": "force.z", "Mx": "torque.x", "My": "torque.y", "Mz": "torque.z"}
     for c, topic in plan.wrench.items():
-        wt = data[topic]
+        wt = data.pop(topic)
         bad = sorted(wt.frames - set(m.wrench_frames))
         if bad:
             raise LogError(
@@ -1340,11 +1398,10 @@ def _assemble(
                 f"list it in [log] wrench_frames (now {list(m.wrench_frames)})",
                 column=f"meas.{c}",
             )
-        vals = resample(wt.stamp_ns, np.stack([wt.column(src[k]) for k in comps], axis=1), t)
+        vals = resample(wt.stamp_ns, wt.values[:, [wt.fields.index(src[k]) for k in comps]], t)
         for k, comp in enumerate(comps):
             cols[f"meas.{c}.{comp}"] = vals[:, k]
     # clocks
-    lat = {k: v.latency_ns for k, v in data.items() if v.latency_ns is not None}
     if plan.contact and lat.get(plan.link) is not None and abs(lat[plan.link]) > 1e9:
         notes.append(
             f"the link topic's header stamps and the bag's receive times differ by {lat[plan.link] * 1e-9:.3g} s "
