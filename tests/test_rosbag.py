@@ -146,7 +146,9 @@ def test_the_fast_path_equals_rosbags_iterator(model, log, tmp_path, storage, mo
     pd.testing.assert_frame_equal(read_bag(bag, model), fast)
     monkeypatch.setattr(rosbag, "CHECKED_MESSAGES", 0)
     monkeypatch.setattr(rosbag, "_layout", lambda *a: (_ for _ in ()).throw(ValueError("no layout")))
-    pd.testing.assert_frame_equal(read_bag(bag, model), fast)  # every message through deserialize_cdr
+    with pytest.warns(BagWarning, match="no fixed layout"):
+        slow = read_bag(bag, model)
+    pd.testing.assert_frame_equal(slow, fast)  # every message through deserialize_cdr
 
 
 def test_single_storage_files_and_read_log(model, log, tmp_path) -> None:  # type: ignore[no-untyped-def]

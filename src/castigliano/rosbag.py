@@ -298,7 +298,8 @@ class _Layout:
 
     ``fixed_*``: the bytes every message of this layout must repeat (the encapsulation, string
     lengths and characters, sequence counts), as 8-byte words at ``fixed_pos`` compared under
-    ``fixed_mask`` with ``fixed_val``; ``segments``: ``(source offset,
+    ``fixed_mask`` with ``fixed_val`` (a message shorter than 8 bytes, a ``Bool``: byte by byte,
+    ``fixed_bpos``, ``fixed_bval``); ``segments``: ``(source offset,
     bytes, destination offset)`` copied into a row of ``row_bytes`` (8 bytes of stamp, then the
     values: float64, a ``Bool`` in one byte); ``fields``: the value names."""
 
@@ -306,6 +307,8 @@ class _Layout:
     fixed_pos: np.ndarray
     fixed_mask: np.ndarray
     fixed_val: np.ndarray
+    fixed_bpos: np.ndarray
+    fixed_bval: np.ndarray
     segments: np.ndarray
     row_bytes: int
     fields: tuple[str, ...]
@@ -368,24 +371,24 @@ class _Walk:
         if self.pos > len(self.b) or len(self.b) - self.pos >= 8:  # at most a trailing alignment pad
             raise ValueError("unexpected length")
         L = len(self.b)
-        if L < 8:
-            raise ValueError("too short")
         mask = np.zeros(L, dtype=bool)
         for a, b in self.fixed:
             mask[a:b] = True
-        words = sorted({min(8 * (i // 8), L - 8) for i in np.flatnonzero(mask)})
         raw = np.frombuffer(self.b, np.uint8)
+        words = sorted({min(8 * (i // 8), L - 8) for i in np.flatnonzero(mask)}) if L >= 8 else []
         pos = np.array(words, dtype=np.int64)
         wmask = np.array([(mask[w : w + 8] * np.uint8(255)).view("<u8")[0] for w in words], dtype=np.uint64)
         val = np.array([raw[w : w + 8].copy().view("<u8")[0] for w in words], dtype=np.uint64) & wmask
+        bpos = np.flatnonzero(mask).astype(np.int64) if L < 8 else np.zeros(0, dtype=np.int64)
+        bval = raw[bpos].copy()
         segs, dst = [], 0 if has_stamp else 8
         for src, n in self.segments:
             segs.append((src, n, dst))
             dst += n
         row = max(dst, 16) if not has_stamp else dst
         row = -(-row // 8) * 8
-        return _Layout(len(self.b), pos, wmask, val, np.array(segs, dtype=np.int64).reshape(-1, 3), row, tuple(fields),
-                       frame_id, has_stamp, **kw)  # fmt: skip
+        segments = np.array(segs, dtype=np.int64).reshape(-1, 3)
+        return _Layout(L, pos, wmask, val, bpos, bval, segments, row, tuple(fields), frame_id, has_stamp, **kw)
 
 
 _IMU_FIELDS = (
@@ -482,7 +485,8 @@ def _u64(typingctx, buf, pos):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _extract(buf, start, length, ref_len, fixed_pos, fixed_mask, fixed_val, segments, out, row0):  # pragma: no cover
+def _extract(buf, start, length, ref_len, fixed_pos, fixed_mask, fixed_val, fixed_bpos, fixed_bval, segments, out,
+             row0):  # pragma: no cover
     """Copy the value segments of every message of ``ref_len`` bytes whose fixed bytes match into
     ``out[row0 + i]`` (uint8 rows, 8-byte aligned); returns a mask of the messages copied (numba)."""
     n = start.size
@@ -497,6 +501,8 @@ def _extract(buf, start, length, ref_len, fixed_pos, fixed_mask, fixed_val, segm
         bad = np.uint64(0)
         for j in range(nf):
             bad |= (_u64(buf, s + fixed_pos[j]) & fixed_mask[j]) ^ fixed_val[j]
+        for j in range(fixed_bpos.size):
+            bad |= np.uint64(buf[s + fixed_bpos[j]] ^ fixed_bval[j])
         if bad != 0:
             continue
         ok[i] = True
@@ -621,8 +627,8 @@ class _Decoder:
         self._grow(self.n + m)
         if self.layout is not None:
             lay = self.layout
-            ok = _extract(buf, start, length, lay.length, lay.fixed_pos, lay.fixed_mask, lay.fixed_val, lay.segments,
-                          self.out, self.n)  # fmt: skip
+            ok = _extract(buf, start, length, lay.length, lay.fixed_pos, lay.fixed_mask, lay.fixed_val, lay.fixed_bpos,
+                          lay.fixed_bval, lay.segments, self.out, self.n)  # fmt: skip
         else:
             ok = np.zeros(m, dtype=bool)
         if self.layout is not None and self.checked < CHECKED_MESSAGES:
@@ -725,6 +731,9 @@ class _Decoder:
         if self.mismatch:  # pragma: no cover - a layout rosbags reads otherwise
             notes.append(f"topic {self.topic!r}: the fixed-layout decoder disagreed with rosbags on the first "
                          "message: every message was deserialized by rosbags (slow)")  # fmt: skip
+        elif lay is None and n:
+            notes.append(f"topic {self.topic!r}: its first message has no fixed layout (big-endian CDR, positions not "
+                         f"matching the names, ...): {n} messages deserialized one by one (slow)")  # fmt: skip
         if len(self.slow) and lay is not None:
             notes.append(
                 f"topic {self.topic!r}: {len(self.slow)} of {n} messages differ from the first one's layout "
