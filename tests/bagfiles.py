@@ -68,12 +68,18 @@ def pose(stamp_ns: int, position: Sequence[float], quat_xyzw: Sequence[float], f
 
 
 def write_bag(path: str | Path, topics: Mapping[str, tuple[str, Sequence[tuple[int, Any]]]],
-              storage: str = "mcap") -> Path:  # fmt: skip
+              storage: str = "mcap", compression: str | None = None) -> Path:  # fmt: skip
     """A rosbag2 directory at ``path``: ``{topic: (msgtype, [(receive time [ns], message), ...])}``,
-    the messages written in receive-time order across topics (as a recorder does)."""
+    the messages written in receive-time order across topics (as a recorder does). ``compression``:
+    zstd ``"file"``, ``"message"`` or ``"storage"`` (MCAP chunks)."""
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode
+
     plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
     p = Path(path)
-    with Writer(p, version=9, storage_plugin=plugin) as w:
+    w = Writer(p, version=9, storage_plugin=plugin)
+    if compression:
+        w.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
+    with w:
         conns = {t: w.add_connection(t, ty, typestore=TS) for t, (ty, _) in topics.items()}
         items = [(recv, i, t, msg) for t, (ty, msgs) in topics.items() for i, (recv, msg) in enumerate(msgs)]
         items.sort(key=lambda x: (x[0], x[2], x[1]))

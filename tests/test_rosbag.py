@@ -151,6 +151,17 @@ def test_the_fast_path_equals_rosbags_iterator(model, log, tmp_path, storage, mo
     pd.testing.assert_frame_equal(slow, fast)  # every message through deserialize_cdr
 
 
+@pytest.mark.parametrize(("storage", "compression"), [("mcap", "storage"), ("mcap", "file"), ("mcap", "message"),
+                                                     ("sqlite3", "file"), ("sqlite3", "message")])  # fmt: skip
+def test_compressed_bags(model, tmp_path, storage, compression) -> None:  # type: ignore[no-untyped-def]
+    stamps, q, link = link_topic(model, 30)
+    topics = {"/joint_states": link, "/imu": imu_topic(stamps, np.full(30, 0.01))}
+    plain = read_bag(write_bag(tmp_path / "plain", topics, storage), model)
+    packed = read_bag(write_bag(tmp_path / "packed", topics, storage, compression), model)
+    pd.testing.assert_frame_equal(packed, plain)
+    assert np.array_equal(packed["q.right_knee"], q[:, 4])
+
+
 def test_single_storage_files_and_read_log(model, log, tmp_path) -> None:  # type: ignore[no-untyped-def]
     short = log.iloc[:40].copy()
     ref = None
