@@ -1245,8 +1245,9 @@ def read_bag(
 
 
 def _assemble(
-    data: Mapping[str, _Topic], plan: _Plan, model: RobotModel, m: BagMapping
+    data: dict[str, _Topic], plan: _Plan, model: RobotModel, m: BagMapping
 ) -> tuple[pd.DataFrame, list[str]]:
+    """The log table from the decoded topics (each large one dropped from ``data`` once used)."""
     from castigliano.io import LogSchema
 
     schema = LogSchema.for_model(model)
@@ -1362,8 +1363,9 @@ def _assemble(
                     "map a geometry_msgs/msg/PoseStamped topic as [log] base_pose",
                     column=base_cols[-1],
                 )
-            quat = _continuous(im.values[:, [im.fields.index(f"orientation.{a}") for a in "xyzw"]])
+            quat = im.values[:, [im.fields.index(f"orientation.{a}") for a in "xyzw"]]
             quat[~ori_ok] = np.nan
+            quat = _continuous(quat)
             del im
             q_wb = _base_quaternion(_unit(resample(im_stamp, quat, t)), model, joint_q)
             if base == "planar":
@@ -1393,12 +1395,12 @@ def _assemble(
         )
     # contact flags, measured wrenches
     for c, topic in plan.contact.items():
-        ct = data.pop(topic)
+        ct = data[topic]
         cols[f"contact.{c}"] = resample(ct.stamp_ns, ct.column("data"), t, hold=True)
     comps = model.wrench_components
     src = {"Fx": "force.x", "Fy": "force.y", "Fz": "force.z", "Mx": "torque.x", "My": "torque.y", "Mz": "torque.z"}
     for c, topic in plan.wrench.items():
-        wt = data.pop(topic)
+        wt = data[topic]
         bad = sorted(wt.frames - set(m.wrench_frames))
         if bad:
             raise LogError(
