@@ -373,6 +373,60 @@ def test_resample_properties(steps, values, queries, hold) -> None:  # type: ign
     assert np.array_equal(both[:, 0], out, equal_nan=True) and np.array_equal(both[:, 1], -out, equal_nan=True)
 
 
+_NAME = st.text(st.characters(codec="utf-8", exclude_characters="\x00"), min_size=0, max_size=12)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    names=st.lists(_NAME, min_size=0, max_size=6, unique=True),
+    frame=_NAME,
+    nvel=st.sampled_from(["all", "none", "one"]),
+    neff=st.integers(0, 3),
+    messages=st.lists(st.tuples(st.integers(1, 2**31 - 1), st.integers(0, 999_999_999),
+                                st.lists(st.floats(allow_nan=True, width=64), min_size=12, max_size=12),
+                                st.booleans()), min_size=1, max_size=6),
+)  # fmt: skip
+def test_the_fixed_layout_decoder_equals_rosbags(names, frame, nvel, neff, messages) -> None:  # type: ignore[no-untyped-def]
+    """Hypothesis on the CDR parser: any names (UTF-8), frame id, velocity and effort lengths, and
+    messages whose names are reversed (another layout): the kernel and the slow path together give
+    what rosbags' deserializer gives, and JointState velocities only when every message has them."""
+    from bagfiles import TS
+
+    from castigliano.rosbag import _Decoder
+
+    k = len(names)
+    datas, want = [], []
+    for sec, nsec, vals, flip in messages:
+        nm = names[::-1] if flip else names
+        pos = np.array(vals[:k])
+        vel = {"all": np.array(vals[6 : 6 + k]), "none": np.zeros(0), "one": np.array(vals[:1])}[nvel]
+        msg = joint_state(sec * 1_000_000_000 + nsec, nm, pos, vel, np.array(vals[:neff]), frame_id=frame)
+        datas.append(bytes(TS.serialize_cdr(msg, JOINT_STATE)))
+        want.append(msg)
+    lens = np.array([len(d) for d in datas], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64) + 3  # unaligned starts
+    buf = np.frombuffer(b"xyz" + b"".join(datas), np.uint8)
+    dec = _Decoder("/js", JOINT_STATE, TS, len(datas))
+    dec.feed(buf, starts, lens, np.arange(len(datas), dtype=np.int64) + 1)
+    topic = dec.finish()
+    assert topic.frames == {frame}
+    order = np.argsort([int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec) for m in want], kind="stable")
+    stamps = [int(want[i].header.stamp.sec) * 10**9 + int(want[i].header.stamp.nanosec) for i in order]
+    keep = [0] + [j for j in range(1, len(stamps)) if stamps[j] != stamps[j - 1]]
+    assert list(topic.stamp_ns) == [stamps[j] for j in keep]
+    has_vel = nvel == "all" or (nvel == "one" and k == 1)
+    assert topic.velocities == has_vel or k == 0
+    for row, j in enumerate(keep):
+        m = want[order[j]]
+        for n, v in zip(m.name, m.position):
+            got = topic.values[row, topic.fields.index(f"position.{n}")]
+            assert got == v or (np.isnan(got) and np.isnan(v))
+        if has_vel:
+            for n, v in zip(m.name, m.velocity):
+                got = topic.values[row, topic.fields.index(f"velocity.{n}")]
+                assert got == v or (np.isnan(got) and np.isnan(v))
+
+
 def test_resample_refuses_unsorted_times() -> None:
     with pytest.raises(InputError, match="strictly increasing"):
         resample(np.array([0, 2, 1]), np.zeros(3), np.array([1]))
