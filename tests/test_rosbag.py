@@ -391,7 +391,6 @@ def test_the_fixed_layout_decoder_equals_rosbags(names, frame, nvel, neff, messa
     messages whose names are reversed (another layout): the kernel and the slow path together give
     what rosbags' deserializer gives, and JointState velocities only when every message has them."""
     from bagfiles import TS
-
     from castigliano.rosbag import _Decoder
 
     k = len(names)
