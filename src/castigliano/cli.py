@@ -10,6 +10,7 @@ Examples:
   castigliano report est.parquet -o report/          # HTML page with the seeds' figures
   castigliano sensitivity log.parquet -o sens/       # error growth with a deliberately wrong model
   castigliano calibrate log.parquet --model exo2d -o calibrated.toml   # SEA offsets and stiffness scales
+  castigliano import-bag run_0/ -o log.parquet --model robot.toml          # a ROS 2 bag (MCAP, SQLite) as a log
   castigliano plates trial.c3d -e est.parquet -p plates.toml -o est-plates.parquet   # lab force plates as meas.*
   castigliano view est.parquet --model exo2d --save view.html          # 3D view: robot, forces, CoPs (viser)
   castigliano model exo2d                            # summary of a model (built-in name or model file)
@@ -382,6 +383,48 @@ def calibrate(
     header = f"written by castigliano calibrate from {log.name} and {model}\n" + res.table(m)
     path = write_model_file(m, laws, output, header=header, sources=src)
     typer.echo(f"wrote {path} ({len(laws)} laws corrected" + (f"; kept: {', '.join(weak)}" if weak else "") + ")")
+
+
+@app.command("import-bag")
+def import_bag(
+    bag: Path = typer.Argument(..., help="ROS 2 bag: a rosbag2 directory (metadata.yaml), a .mcap or a .db3 file"),
+    output: Path = typer.Option(..., "--output", "-o", help="log file (.parquet, .csv or .csv.gz)"),
+    model: str = typer.Option("exo2d", "--model", "-m", help=MODEL_HELP + "; its [log] table maps the topics"),
+    mapping: Path | None = typer.Option(
+        None, "--mapping", help="TOML mapping of topics and joint names to columns (overrides the model's [log])"
+    ),
+) -> None:
+    """Convert a ROS 2 bag (JointState, Imu, WrenchStamped, Bool topics) into a log table on one timeline,
+    the link JointState topic's stamps (docs/log-format.md, ROS 2 bags).
+
+    Example: castigliano import-bag run_0/ -o log.parquet --model robot.toml --mapping bag.toml
+    """
+    import warnings
+
+    import numpy as np
+
+    from castigliano.io import check_table_path, write_table
+    from castigliano.modelfile import load_model
+    from castigliano.rosbag import BagWarning, read_bag
+
+    check_table_path(output)
+    m = load_model(model)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", BagWarning)  # printed below, once
+        df = read_bag(bag, m, mapping)
+    for note in df.attrs.get("notes", []):
+        typer.echo(f"note: {note}")
+    t = df["time"].to_numpy()
+    rate = 1.0 / float(np.median(np.diff(t))) if len(t) > 1 else float("nan")
+    groups: dict[str, int] = {}
+    for c in df.columns:
+        groups[c.split(".")[0]] = groups.get(c.split(".")[0], 0) + 1
+    path = write_table(df, output)
+    typer.echo(
+        f"wrote {len(df)} rows ({t[-1] - t[0]:.3f} s at {rate:.4g} Hz; columns: "
+        + ", ".join(f"{g} {n}" for g, n in groups.items() if g not in ("time", "stamp_ns"))
+        + f") to {path}"
+    )
 
 
 @app.command()
