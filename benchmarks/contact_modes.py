@@ -1,6 +1,6 @@
 """Figures of docs/contact-modes.md: contact modes from evidence on the bench logs.
 
-    PYTHONPATH=src python benchmarks/contact_modes.py /work/logs/step.parquet [more logs] [--fused]
+    PYTHONPATH=src python benchmarks/contact_modes.py LOG [more logs] [--fused] [--misses] [--no-check]
 
 Per log: (1) agreement of the modes detected without any flag (``contacts="detect"``) with the
 simulator's truth ``true.contact.*`` and with the plates (``meas.<c>.Fz`` above 5 N and 20 N), in %
@@ -8,7 +8,8 @@ of samples, overall (settle phase and filter edge rows excluded, as the scores) 
 a change of the true contact state; (2) ``--fused``: the Fz RMSE [% BW] of ``fused`` with the
 detected contacts vs with the log's flags; (3) the ``check`` policy on corrupted flags: a loaded
 foot's flag cleared for 0.3 s, and a foot more than 3 cm in the air flagged in contact (0.3 s):
-rows caught (``CONTACT_MISMATCH``) in each window, and the rows flagged outside them.
+rows caught (``CONTACT_MISMATCH``) in each window, and the rows flagged outside them (skipped with
+``--no-check``); ``--misses``: the table of the disagreeing samples (:func:`miss_table`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,47 @@ def near_changes(truth: np.ndarray, half: int) -> np.ndarray:
     return out
 
 
+def miss_table(det: np.ndarray, truth: np.ndarray, true_fz: np.ndarray, keep: np.ndarray, rate: float) -> list[str]:
+    """The disagreeing (row, contact) samples by the true normal force's band, the distance to the
+    nearest change of the true contact state, how often the truth changes within ±50 ms, and the
+    direction (``missed``: truth on, detected off; ``false``: the reverse), in % of the scored rows."""
+    import collections
+
+    S, k = truth.shape
+    w = round(0.05 * rate)
+    tab: collections.Counter = collections.Counter()
+    idx = np.arange(S)
+    for c in range(k):
+        tr = truth[:, c]
+        ch = np.flatnonzero(np.diff(tr.astype(np.int8))) + 0.5
+        dist = np.full(S, np.inf)
+        if len(ch):
+            pos = np.clip(np.searchsorted(ch, idx), 1, len(ch)) - 1
+            dist = np.minimum(np.abs(ch[pos] - idx), np.abs(ch[np.minimum(pos + 1, len(ch) - 1)] - idx))
+        dist *= 1000.0 / rate
+        cs = np.concatenate([[0], np.cumsum(np.abs(np.diff(tr.astype(int))))])
+        flick = cs[np.clip(idx + w, 0, S - 1)] - cs[np.clip(idx - w, 0, S - 1)]
+        for i in np.flatnonzero((det[:, c] != tr) & keep):
+            f = true_fz[i, c]
+            band = next(lab for lo, lab in ((30, ">30 N"), (15, "15-30 N"), (5, "5-15 N"), (0.5, "0.5-5 N"),
+                                            (-np.inf, "<0.5 N")) if f >= lo)  # fmt: skip
+            near = next(lab for hi, lab in ((10, "0-10 ms"), (50, "10-50 ms"), (200, "50-200 ms"), (np.inf, ">200 ms"))
+                        if dist[i] < hi)  # fmt: skip
+            fl = "0-1" if flick[i] <= 1 else ("2-5" if flick[i] <= 5 else ">5")
+            tab[("missed" if tr[i] else "false", band, near, fl)] += 1
+    n = max(int(keep.sum()), 1)
+    head = f"{'dir':6s} {'true Fz':8s} {'to change':9s} {'truth changes in ±50 ms':>24s} {'samples':>8s} {'% rows':>7s}"
+    lines = ["    " + head]
+    for key, v in sorted(tab.items(), key=lambda kv: -kv[1]):
+        lines.append(f"    {key[0]:6s} {key[1]:8s} {key[2]:9s} {key[3]:>24s} {v:8d} {100 * v / n:7.3f}")
+    for j, name in enumerate(("direction", "true Fz", "distance to a change", "truth changes in ±50 ms")):
+        marg: collections.Counter = collections.Counter()
+        for key, v in tab.items():
+            marg[key[j]] += v
+        lines.append(f"    by {name}: " + ", ".join(f"{a} {100 * b / n:.3f} %" for a, b in sorted(marg.items())))
+    return lines
+
+
 def fz_rmse(table: pd.DataFrame, model: cg.RobotModel, m: str, rows: np.ndarray) -> float:
     err = np.concatenate(
         [(table[f"{m}.{c}.Fz"] - table[f"meas.{c}.Fz"]).to_numpy()[rows] for c in model.contact_names]
@@ -40,7 +82,7 @@ def fz_rmse(table: pd.DataFrame, model: cg.RobotModel, m: str, rows: np.ndarray)
     return float(100 * np.sqrt(np.mean(err**2)) / model.weight)
 
 
-def main(paths: list[str], fused: bool) -> None:
+def main(paths: list[str], fused: bool, misses: bool = False, check: bool = True) -> None:
     model = cg.load_model("exo2d")
     names = model.contact_names
     for path in paths:
@@ -65,6 +107,12 @@ def main(paths: list[str], fused: bool) -> None:
             )
         flags = np.stack([df[f"contact.{c}"].to_numpy() > 0.5 for c in names], axis=1)
         print(f"  (the log's own flags vs truth: {100 * (flags == truth).all(axis=1)[keep].mean():.3f} %)")
+        if misses:
+            true_fz = np.stack([df[f"true.{c}.Fz"].to_numpy() for c in names], axis=1)
+            print("  the disagreeing samples (contact x row) vs truth:")
+            print("\n".join(miss_table(det, truth, true_fz, keep, run.signals.rate)))
+        if not check:
+            continue
         if fused:
             trust = estimate_log(df, model, "fused", contacts="trust")
             rows = keep & scored_rows(trust.table)
@@ -113,4 +161,5 @@ def main(paths: list[str], fused: bool) -> None:
 
 if __name__ == "__main__":
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
-    main(args or ["/work/logs/step.parquet"], "--fused" in sys.argv)
+    flags = set(sys.argv[1:])
+    main(args or ["/work/logs/step.parquet"], "--fused" in flags, "--misses" in flags, "--no-check" not in flags)
