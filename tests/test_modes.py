@@ -366,3 +366,170 @@ def test_the_compiled_gaussian_evidence_equals_the_dense_formula():
     R[0] = -np.eye(n)
     H[0] = 0.0
     assert _gaussian_evidence(y, R, H, pv)[0][0] == -np.inf
+
+
+# -- the switching model (E4): the contact wrenches as a state ------------------------------------------
+
+
+def test_information_rows_are_the_gaussian_sufficient_statistics() -> None:
+    """``[yᵀR⁻¹y, HᵀR⁻¹y, upper(HᵀR⁻¹H)]`` per row, zeros on a row without finite terms."""
+    rng = np.random.default_rng(7)
+    S, n_y, D = 6, 5, 4
+    A = rng.normal(size=(S, n_y, n_y))
+    R = A @ np.swapaxes(A, 1, 2) + 0.3 * np.eye(n_y)
+    H, y = rng.normal(size=(S, n_y, D)), rng.normal(size=(S, n_y))
+    obs = _obs(y, H, R, np.ones(D))
+    obs = MD.Observations(obs.y, obs.H, obs.R, obs.prior_var, obs.rows, np.array([True] * 5 + [False]))
+    info = MD.information_rows(obs)
+    iu = np.triu_indices(D)
+    for s in range(5):
+        Ri = np.linalg.inv(R[s])
+        want = np.concatenate([[y[s] @ Ri @ y[s]], H[s].T @ Ri @ y[s], (H[s].T @ Ri @ H[s])[iu]])
+        assert rel_err(info[s], want) < 1e-10
+    assert not info[5].any()
+
+
+def _one_mode_model(F: np.ndarray, Q: np.ndarray, onset: np.ndarray, stationary: np.ndarray) -> MD.SwitchingModel:
+    """One contact with one (normal) component, always on."""
+    return MD.SwitchingModel(on=np.array([[True]]), active=np.array([[True]]), normal=np.array([0]),
+                             transition=F[None], noise=Q[None], stationary=stationary[None], onset=onset[None],
+                             switch_probability=1e-3, weight=1.0)  # fmt: skip
+
+
+def test_switching_filter_with_one_mode_is_a_kalman_filter() -> None:
+    """One mode: the per-row log-likelihood is the Kalman filter's predictive density of the row
+    (up to the row's constant), times the unilateral factor Φ(m_post/σ_post) / Φ(m_pred/σ_pred)."""
+    from scipy.stats import norm
+
+    rng = np.random.default_rng(2)
+    F, Q = MD._gauss_markov(2.0, 50.0, 0.01)
+    sm = _one_mode_model(F, Q, np.array([4.0, 9.0]), np.array([30.0, 80.0]))
+    S, n_y = 40, 2
+    H = rng.normal(size=(S, n_y, 1))
+    R = np.tile(np.diag([0.5, 0.8]), (S, 1, 1))
+    y = H[:, :, 0] * (3.0 + np.linspace(0, 2, S))[:, None] + rng.normal(size=(S, n_y)) * 0.7
+    info = MD.information_rows(_obs(y, H, R, np.ones(1)))
+    ll, alpha, surv, _ = MD.switching_forward(sm, info, np.zeros((S, 1)), MD.SwitchingState.initial(sm))
+    m, P = np.zeros(2), np.diag([30.0, 80.0])
+    G = np.array([[1.0, 0.0]])
+    for t in range(S):
+        if t:
+            m, P = F @ m, F @ P @ F.T + Q
+        Ht = H[t] @ G
+        C = Ht @ P @ Ht.T + R[t]
+        want = multivariate_normal(Ht @ m, C).logpdf(y[t])
+        const = multivariate_normal(np.zeros(n_y), R[t]).logpdf(np.zeros(n_y))  # the row's constant
+        K = P @ Ht.T @ np.linalg.inv(C)
+        mp, Pp = m + K @ (y[t] - Ht @ m), P - K @ Ht @ P
+        want += norm.logcdf(mp[0] / math.sqrt(Pp[0, 0])) - norm.logcdf(m[0] / math.sqrt(P[0, 0]))
+        assert abs(ll[t, 0] + const - want) < 1e-8, t
+        m, P = mp, Pp
+    assert np.allclose(alpha, 1.0)
+
+
+@pytest.mark.parametrize(("m", "P"), [((5.0, -40.0), ((4.0, 3.0), (3.0, 900.0))), ((0.5, 10.0), ((1.0, 0.0), (0.0, 100.0))),
+                                      ((-1.0, 0.0), ((2.0, -1.0), (-1.0, 50.0))), ((200.0, 0.0), ((1e4, 0.0), (0.0, 1e4)))])
+def test_lift_off_survival_is_the_bivariate_normal_probability(m, P) -> None:  # type: ignore[no-untyped-def]
+    """``P(x_t >= 0 | x_{t−1} >= 0)`` by quadrature against scipy's bivariate normal CDF of (x_{t−1}, x_t)."""
+    F, Q = MD._gauss_markov(3.0, 2e5, 0.002)
+    m, P = np.array(m), np.array(P)
+    got = MD._survival(m, P, 0, 1, F, Q, MD._GL_X, MD._GL_W)
+    # (x_{t−1}, x_t): x_t = F[0] (x, ẋ) + u, u ~ N(0, Q[0, 0])
+    a = F[0]
+    mean = np.array([m[0], a @ m])
+    cov = np.array([[P[0, 0], a @ P[:, 0]], [a @ P[:, 0], a @ P @ a + Q[0, 0]]])
+    from scipy.stats import norm
+
+    p_prev = norm.sf(0.0, m[0], math.sqrt(P[0, 0]))
+    both_neg = multivariate_normal(mean, cov).cdf(np.zeros(2))  # P(x_{t−1} < 0, x_t < 0)
+    p_cross = norm.cdf(0.0, mean[1], math.sqrt(cov[1, 1])) - both_neg  # P(x_{t−1} >= 0, x_t < 0)
+    want = 1.0 - p_cross / p_prev
+    assert abs(got - want) < 1e-5
+
+
+def test_the_switching_smoother_in_blocks_equals_the_whole_log(model: cg.RobotModel) -> None:
+    """The forward filter over blocks carrying its state, the backward pass over them carrying the next
+    row's likelihood, survival and beta: bitwise the one-pass probabilities of ``modes_from_terms``."""
+    rng = np.random.default_rng(5)
+    modes = MD.enumerate_modes(2)
+    sm = MD.switching_model(model, modes, MD.ModeOptions(), 1000.0)
+    S, n_y, D = 600, 9, sm.active.shape[1]
+    A = rng.normal(size=(S, n_y, n_y)) * 0.2
+    R = A @ np.swapaxes(A, 1, 2) + np.eye(n_y)
+    H = rng.normal(size=(S, n_y, D))
+    load = np.where(np.arange(S)[:, None] < 300, 200.0, 0.0) * np.array([0, 1, 0, 0, 1, 0])[None]
+    y = np.einsum("sij,sj->si", H, load) + rng.normal(size=(S, n_y))
+    info = MD.information_rows(_obs(y, H, R, np.ones(D)))
+    info[100:110] = 0.0  # rows without information
+    kin = rng.normal(size=(S, 4))
+    ll, alpha, surv, _ = MD.switching_forward(sm, info, kin, MD.SwitchingState.initial(sm))
+    lik = MD._likelihoods(ll + kin)
+    beta = MD._backward_block_tv(lik, surv, sm.on, sm.switch_probability, np.ones(4), np.ones((4, 2)), np.ones(4), True)
+    post = MD.posterior(alpha, beta)
+    cuts = [0, 1, 99, 100, 105, 299, 300, 301, 599, S]
+    st = MD.SwitchingState.initial(sm)
+    parts = []
+    for a, b in itertools.pairwise(cuts):
+        out = MD.switching_forward(sm, info[a:b], kin[a:b], st)
+        st = out[3]
+        parts.append(out[:3])
+    for i, whole in enumerate((ll, alpha, surv)):
+        assert np.array_equal(np.concatenate([p[i] for p in parts]), whole)
+    bb = np.empty_like(beta)
+    for a, b in reversed(list(itertools.pairwise(cuts))):
+        nxt = min(b, S - 1)
+        last = b == S
+        bb[a:b] = MD._backward_block_tv(lik[a:b], surv[a:b], sm.on, sm.switch_probability, lik[nxt],
+                                        surv[nxt] if not last else np.ones((4, 2)), bb[nxt] if not last else np.ones(4),
+                                        last)  # fmt: skip
+    assert np.array_equal(MD.posterior(alpha, bb), post)
+    assert (MD.enumerate_modes(2)[np.argmax(post, axis=1)][:290] == [True, True]).all()
+
+
+def _static_loads(model: cg.RobotModel, left_fz: float, S: int = 2000):  # type: ignore[no-untyped-def]
+    """A static double stance of exo2d with ``left_fz`` [N] on the left foot (no tangential force, no
+    moment), the rest on the right foot (from the base rows), as measured SEA deflections."""
+    from conftest import stance_q
+
+    q = stance_q(model, (0.0, 0.88, 0.0), -0.1, 0.1)
+    z = np.zeros(model.nv)
+    t = cg.Dynamics(model)(q, z, z)
+    JT = t.jacobian.T  # (nv, k d)
+    nb, d = model.n_base, model.wrench_dim
+    w = np.zeros(2 * d)
+    w[model.wrench_components.index("Fz")] = left_fz
+    w[d:] = np.linalg.solve(JT[:nb, d:], t.tau[:nb] - JT[:nb, :d] @ w[:d])
+    tau = t.tau - JT @ w
+    defl = np.array([e.law.deflection(tau[nb + int(model.element_indices[i])]) if e.encoder else np.nan
+                     for i, e in enumerate(model.elements)], dtype=float)  # fmt: skip
+    return np.tile(q, (S, 1)), np.zeros((S, model.nv)), np.zeros((S, model.nv)), np.tile(defl, (S, 1))
+
+
+def test_a_light_load_pays_the_price_of_its_unknowns_once(model: cg.RobotModel) -> None:
+    """A foot resting with 12 N for 2 s (within ~1.5 claimed std of one sample's load): the per-sample
+    evidence pays the Occam price of its wrench at every independent sample and calls it off; the
+    switching model pays it once and keeps the contact. Unloaded, both call it off."""
+    Q, QD, QDD, defl = _static_loads(model, 12.0)
+    on = MD.contact_modes(model, Q, QD, QDD, 1000.0, defl)
+    per_sample = MD.contact_modes(model, Q, QD, QDD, 1000.0, defl, MD.ModeOptions(wrench_state=False))
+    assert (on.active[200:] == [True, True]).all()
+    assert (per_sample.active == [False, True]).all()
+    Q, QD, QDD, defl = _static_loads(model, 0.0)
+    assert (MD.contact_modes(model, Q, QD, QDD, 1000.0, defl).active[200:] == [False, True]).all()
+
+
+def test_the_losses_enter_the_measured_loads(model: cg.RobotModel) -> None:
+    """The SEA rows carry ``law(a) + c ȧ − F tanh(q̇ / v) − b q̇`` (castigliano.measurement), with
+    the losses' variance: a sliding bearing ``(σ_F F)²``, one at rest ``F²/3``."""
+    from castigliano.measurement import FRICTION_SIGMA, loss_load
+
+    el = next(e for e in model.elements if e.friction > 0 and e.viscous > 0)
+    v = np.array([-1.0, -1e-4, 0.0, 0.3, 2.0])
+    load, var = MD.loss_terms(el, None, v)
+    e = model.elements.index(el)
+    vel = np.zeros((len(v), len(model.elements)))
+    vel[:, e] = v
+    assert rel_err(load, loss_load(model, None, vel)[:, e]) < EXACT
+    assert abs(var[2] - el.friction**2 / 3) < EXACT
+    sliding = (FRICTION_SIGMA * el.friction) ** 2 + (0.25 * el.viscous * 2.0) ** 2
+    assert abs(var[4] - sliding) < 1e-6 * sliding

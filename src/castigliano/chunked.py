@@ -517,20 +517,24 @@ class _ModesState:
         self.modes = enumerate_modes(len(model.contacts), self.opts.max_modes)
         k, M = len(model.contacts), self.modes.shape[0]
         self.n_lin = sum(1 for c in model.wrench_components if c.startswith("F"))
-        self.ev = _RowState(folder, "ev", n_rows, M)
+        self.switching = self.opts.wrench_state and self.opts.use_dynamics  # the rows' information (E4)
+        D = k * len(model.wrench_components)
+        self.ev = _RowState(folder, "ev", n_rows, 1 + D + D * (D + 1) // 2 if self.switching else M)
         self.h = _RowState(folder, "h", n_rows, k)
         self.V = _RowState(folder, "V", n_rows, k * self.n_lin)
         self.flags = _RowState(folder, "flags", n_rows, k)
 
     def add(self, df: Any, sig: Signals, w: Window, part: Any) -> None:
         """The kept rows' evidence and contact kinematics, and their ``contact_mode`` column."""
-        from castigliano.modes import log_deflections, mode_labels, mode_terms
+        from castigliano.modes import deflection_rates, log_deflections, mode_labels, mode_terms
 
         kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
         defl = log_deflections(df, self.model, sig.rate, self.opts.deflection_cutoff_hz)
+        rates = None if defl is None else deflection_rates(self.model, defl, sig.rate)  # on the window, then kept
         mt = mode_terms(self.model, sig.Q[kept], sig.QD[kept], sig.QDD[kept],
-                        None if defl is None else defl[kept], self.opts)  # fmt: skip
-        self.ev.write(w.keep_start, mt.log_evidence)
+                        None if defl is None else defl[kept], self.opts,
+                        measured_deflection_rate=None if rates is None else rates[kept])  # fmt: skip
+        self.ev.write(w.keep_start, mt.information if self.switching else mt.log_evidence)
         self.h.write(w.keep_start, mt.height)
         self.V.write(w.keep_start, mt.velocity.reshape(mt.velocity.shape[0], -1))
         self.flags.write(w.keep_start, sig.contacts[kept].astype(float))
@@ -543,7 +547,9 @@ class _ModesState:
 
         from castigliano.io import TableWriter
         from castigliano.modes import (
+            SwitchingState,
             _backward_block,
+            _backward_block_tv,
             _forward_block,
             _likelihoods,
             flag_contradictions,
@@ -551,6 +557,8 @@ class _ModesState:
             kinematic_log_likelihood,
             posterior,
             switch_probability,
+            switching_forward,
+            switching_model,
             transition_matrix,
         )
         from castigliano.results import Status
@@ -573,17 +581,27 @@ class _ModesState:
         width = sum(m for m, _ in chains)
         L = _RowState(self.folder, "lik", S, width)
         A = _RowState(self.folder, "alpha", S, width)
+        sm = switching_model(self.model, modes, o, float(rate)) if self.switching else None
+        Sv = _RowState(self.folder, "survival", S, M * k) if sm is not None else None  # the rows' transitions (E4)
+        sw_state = SwitchingState.initial(sm) if sm is not None else None
         prev = [np.full(m, 1.0 / m) for m, _ in chains]
         first = True
         for a, ev in self.ev.blocks():
             b = a + ev.shape[0]
             h, V = self.h.read(a, b), self.V.read(a, b).reshape(b - a, k, self.n_lin)
-            kin = kinematic_log_likelihood(h, V, modes, o, g) if o.use_kinematics else np.zeros_like(ev)
-            lls = [w_dyn * ev + w_kin * kin]
+            kin = kinematic_log_likelihood(h, V, modes, o, g) if o.use_kinematics else np.zeros((b - a, M))
+            sw_alpha = None
+            if sm is not None and sw_state is not None and Sv is not None:
+                ll_dyn, sw_alpha, surv, sw_state = switching_forward(sm, ev, w_kin * kin, sw_state)
+                Sv.write(a, surv.reshape(b - a, M * k))
+                lls = [ll_dyn + w_kin * kin]
+            else:
+                lls = [w_dyn * ev + w_kin * kin]
             if o.use_kinematics:
                 lls += [kinematic_log_likelihood(h[:, c : c + 1], V[:, c : c + 1], two, o, g) for c in range(k)]
             lik = [_likelihoods(np.ascontiguousarray(np.where(np.isnan(x), 0.0, x))) for x in lls]
-            alpha = [_forward_block(li, Tc, p, first) for li, (_, Tc), p in zip(lik, chains, prev, strict=True)]
+            alpha = [sw_alpha if c == 0 and sw_alpha is not None else _forward_block(li, Tc, p, first)
+                     for c, (li, (_, Tc), p) in enumerate(zip(lik, chains, prev, strict=True))]  # fmt: skip
             L.write(a, np.concatenate(lik, axis=1))
             A.write(a, np.concatenate(alpha, axis=1))
             prev = [al[-1].copy() for al in alpha]
@@ -591,6 +609,7 @@ class _ModesState:
         P = _RowState(self.folder, "post", S, width)
         starts = range(0, S, 1 << 18)  # the blocks of _RowState.blocks()
         nxt_lik = nxt_beta = None
+        nxt_surv = np.ones((M, k))
         for a in reversed(starts):
             b = min(a + (1 << 18), S)
             lik_all, alpha_all = L.read(a, b), A.read(a, b)
@@ -599,7 +618,13 @@ class _ModesState:
                 li = np.ascontiguousarray(lik_all[:, o0 : o0 + m])
                 ln = nxt_lik[c] if nxt_lik is not None else np.ones(m)
                 bn = nxt_beta[c] if nxt_beta is not None else np.ones(m)
-                betas.append(_backward_block(li, Tc, ln, bn, b == S))
+                if c == 0 and sm is not None and Sv is not None:
+                    surv = np.ascontiguousarray(Sv.read(a, b).reshape(b - a, M, k))
+                    betas.append(_backward_block_tv(li, surv, sm.on, float(sm.switch_probability), ln, nxt_surv,
+                                                    bn, b == S))  # fmt: skip
+                    nxt_surv = surv[0].copy()
+                else:
+                    betas.append(_backward_block(li, Tc, ln, bn, b == S))
                 o0 += m
             post = []
             o0 = 0

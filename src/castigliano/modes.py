@@ -17,9 +17,17 @@ density (the Occam factor). Kinematics add per-contact likelihoods of the sole h
 (a foot in contact is on the ground and still), and a hidden Markov model over the modes smooths
 both in time: :func:`forward_backward` offline, :class:`ModeFilter` streaming.
 
+By default (``ModeOptions.wrench_state``, E4) the wrenches are a state of the chain: a switching
+linear-Gaussian model whose modes each carry a Gaussian of their contacts' wrenches (a smooth
+Gauss–Markov process per component), mixed through the transitions (an interacting-multiple-model
+filter, :func:`switching_forward`) and smoothed backward with the row-dependent transitions: the
+Occam price of a contact's unknowns is paid once per contact phase, and a contact lifts off with the
+probability that its normal force crosses zero (:func:`_survival`).
+
 Public API: :class:`ModeOptions`, :func:`enumerate_modes`, :func:`dynamic_log_evidence`,
 :func:`kinematic_log_likelihood`, :func:`transition_matrix`, :func:`forward_backward`,
-:class:`ModeFilter`, :func:`contact_modes` (all of it on a state batch) → :class:`ContactModes`.
+:class:`ModeFilter`, :class:`SwitchingModel`, :func:`switching_forward`, :func:`contact_modes` (all
+of it on a state batch) → :class:`ContactModes`.
 """
 
 from __future__ import annotations
@@ -35,7 +43,7 @@ from numba import njit
 
 from castigliano.dynamics import Dynamics, DynamicsTerms
 from castigliano.errors import InputError
-from castigliano.model import RobotModel
+from castigliano.model import CompliantElement, RobotModel
 
 FloatArray = np.ndarray
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -81,7 +89,16 @@ class ModeOptions:
             the dynamic log-likelihoods by those fractions (E3; ``None``: the full band, weight 1).
         cone_prior: the contacts' tangential forces and moments scale with their normal force,
             which is unilateral (E1', :func:`wrench_cone`); ``False``: every component has the
-            fixed broad prior (E1).
+            fixed broad prior (E1). Used by the per-sample evidence (``wrench_state=False``).
+        wrench_state: the contact wrenches are a state of the chain (E4, :class:`SwitchingModel`):
+            each mode's wrenches are predicted from the past, so a contact pays the price of its
+            unknowns once per contact phase, and a contact lifts off when its normal force
+            crosses zero; ``False``: the per-sample evidence (E1') of independent wrenches.
+        load_acceleration_bw: [BW/s^1.5] (E4) density of the white noise that drives the second
+            derivative of a normal force (tangential forces and moments: times their cone ratios):
+            the wrench's smoothness prior; its std over a time ``τ`` grows as ``q^½ τ^{3/2} / √3``.
+        onset_load_bw, onset_rate_bw: [BW], [BW/s] (E4) std of a contact's normal force and of its
+            rate at the sample it starts (a contact starts unloaded).
         use_kinematics, use_dynamics: switch either likelihood off (diagnostics, tests).
     """
 
@@ -100,6 +117,10 @@ class ModeOptions:
     deflection_cutoff_hz: float | None = 50.0
     kinematics_cutoff_hz: float | None = 6.0
     cone_prior: bool = True
+    wrench_state: bool = True
+    load_acceleration_bw: float = 5.0
+    onset_load_bw: float = 0.01
+    onset_rate_bw: float = 0.3
     use_kinematics: bool = True
     use_dynamics: bool = True
 
@@ -113,6 +134,9 @@ class ModeOptions:
             "speed_sigma",
             "swing_speed",
             "switch_rate_hz",
+            "load_acceleration_bw",
+            "onset_load_bw",
+            "onset_rate_bw",
         ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v > 0):
@@ -251,6 +275,7 @@ def observations(
     options: ModeOptions | None = None,
     *,
     terms: DynamicsTerms | None = None,
+    measured_deflection_rate: FloatArray | None = None,
 ) -> Observations:
     """The observations of (E1) for a batch of states (arrays ``(S, nq)``, ``(S, nv)``, ``(S, nv)``).
 
@@ -258,7 +283,10 @@ def observations(
     NaN where not measured (``None``: no motor encoders: the base and passive rows only). Noise:
     ``R = (M Σ_q̈ M)_{obs}`` (``Σ_q̈ = diag(σ_acc²)`` per coordinate kind) plus, on each SEA row,
     ``k(a)² σ_a² + (σ_law τ_meas)² + σ_floor²`` (``σ_a²`` the two encoders' counts,
-    ``CompliantElement.measurement_variance``; ``k = law'``, ``σ_law`` = ``law_sigma``)."""
+    ``CompliantElement.measurement_variance``; ``k = law'``, ``σ_law`` = ``law_sigma``). The measured
+    load is the joint load of docs/design.md (F2), ``τ_meas = law(a) + c ȧ − F tanh(q̇ / v) − b q̇``,
+    its losses' variance added (:func:`loss_terms`; ``q̇`` from ``QD``, ``ȧ`` from
+    ``measured_deflection_rate``, ``None``: no damper term)."""
     opts = options or ModeOptions()
     Q, QD, QDD = (np.ascontiguousarray(np.asarray(x, dtype=float)) for x in (Q, QD, QDD))
     S = Q.shape[0]
@@ -293,7 +321,7 @@ def observations(
     Mm = _mass_matrices(model, Qs)[:, obs_v, :]  # (S, n_y, nv)
     R = np.einsum("sik,k,sjk->sij", Mm, sig**2, Mm)
     n0 = nb + len(model.passive)
-    for r, (e, _) in enumerate(sea):
+    for r, (e, v_e) in enumerate(sea):
         el = model.elements[e]
         a = A[:, e]
         ok = np.isfinite(a)
@@ -301,6 +329,10 @@ def observations(
         tau = np.asarray(el.law.load(a0), dtype=float)
         stiff = np.asarray(el.law.stiffness(a0), dtype=float)
         var = stiff**2 * el.measurement_variance + (el.law_sigma * tau) ** 2 + opts.torque_sigma_floor**2
+        rate_e = None if measured_deflection_rate is None else np.asarray(measured_deflection_rate, dtype=float)[:, e]
+        loss, loss_var = loss_terms(el, rate_e, QDs[:, v_e])
+        tau = tau + loss
+        var = var + loss_var
         y[:, n0 + r] -= np.where(ok, tau, 0.0)
         R[:, n0 + r, n0 + r] += np.where(ok, var, _UNOBSERVED_VARIANCE)
         y[~ok, n0 + r] = 0.0
@@ -312,6 +344,34 @@ def observations(
     y[~finite] = 0.0
     normal, ratio = wrench_cone(model) if opts.cone_prior else (None, None)
     return Observations(y, H, R, prior_var, tuple(names), finite, normal, ratio)
+
+
+def loss_terms(element: CompliantElement, deflection_rate: FloatArray | None,
+               joint_velocity: FloatArray) -> tuple[FloatArray, FloatArray]:  # fmt: skip
+    """The losses' part of an SEA's measured joint load and its variance, per sample (docs/design.md (F2),
+    :mod:`castigliano.measurement`): ``c ȧ − F tanh(q̇ / v) − b q̇`` [N m | N] with the variance
+    ``(σ_d c ȧ)² + (σ_d b q̇)² + (1 − s) F²/3 + s (σ_F F)²``, ``s = tanh²(q̇ / v)`` (at rest the bearing
+    holds anything in ``[−F, F]``; sliding, ``±F`` known to ``σ_F``). ``deflection_rate`` ``None`` or NaN:
+    the damper is left out; a NaN joint velocity: the friction terms are."""
+    from castigliano.measurement import DAMPING_SIGMA, FRICTION_SIGMA
+
+    v = np.asarray(joint_velocity, dtype=float)
+    load = np.zeros(v.shape)
+    var = np.zeros(v.shape)
+    if element.damping > 0 and deflection_rate is not None:
+        d = element.damping * np.nan_to_num(np.asarray(deflection_rate, dtype=float))
+        load += d
+        var += (DAMPING_SIGMA * d) ** 2
+    vf = np.nan_to_num(v)
+    if element.viscous > 0:
+        load -= element.viscous * vf
+        var += (DAMPING_SIGMA * element.viscous * vf) ** 2
+    if element.friction > 0:
+        th = np.tanh(vf / element.friction_velocity)
+        load -= element.friction * th
+        sq = th * th
+        var += (1.0 - sq) * element.friction**2 / 3.0 + sq * (FRICTION_SIGMA * element.friction) ** 2
+    return load, var
 
 
 def wrench_cone(model: RobotModel) -> tuple[np.ndarray, FloatArray]:
@@ -687,6 +747,549 @@ class ModeFilter:
         return self.probability
 
 
+# -- the switching model: the contact wrenches as a state (E4) ---------------------------------------
+
+
+def information_rows(obs: Observations) -> FloatArray:
+    """``(S, 1 + D + D(D+1)/2)`` the per-row sufficient statistics of ``y = H w + ε`` for any mode:
+    ``[yᵀR⁻¹y, Hᵀ R⁻¹ y, the upper triangle of Hᵀ R⁻¹ H (row by row)]`` (``D = k d`` stacked
+    wrench components), so that ``log N(y; H w, R) = −(yᵀR⁻¹y − 2 wᵀHᵀR⁻¹y + wᵀHᵀR⁻¹H w)/2 +``
+    a constant of the row. Zeros on the rows whose terms are not finite (no information)."""
+    S, D = obs.H.shape[0], obs.H.shape[2]
+    out = np.zeros((S, 1 + D + D * (D + 1) // 2))
+    _information_into(np.ascontiguousarray(obs.y), np.ascontiguousarray(obs.R), np.ascontiguousarray(obs.H), out)
+    out[~obs.finite] = 0.0
+    return out
+
+
+@njit(cache=True)
+def _information_into(y, R, H, out):  # pragma: no cover - numba
+    """Per row: ``R = L Lᵀ``, ``u = L⁻¹ y``, ``G = L⁻¹ H``; ``[uᵀu, Gᵀu, upper(GᵀG)]``; a row whose ``R``
+    is not positive definite keeps zeros."""
+    S, n, D = H.shape
+    L = np.empty((n, n))
+    u = np.empty(n)
+    G = np.empty((n, D))
+    for s in range(S):
+        ok = True
+        for j in range(n):
+            for i in range(j, n):
+                acc = R[s, i, j]
+                for k in range(j):
+                    acc -= L[i, k] * L[j, k]
+                if i == j:
+                    if not (acc > 0.0):
+                        ok = False
+                        break
+                    L[j, j] = math.sqrt(acc)
+                else:
+                    L[i, j] = acc / L[j, j]
+            if not ok:
+                break
+        if not ok:
+            continue
+        for i in range(n):
+            acc = y[s, i]
+            for k in range(i):
+                acc -= L[i, k] * u[k]
+            u[i] = acc / L[i, i]
+            for c in range(D):
+                acc = H[s, i, c]
+                for k in range(i):
+                    acc -= L[i, k] * G[k, c]
+                G[i, c] = acc / L[i, i]
+        acc = 0.0
+        for i in range(n):
+            acc += u[i] * u[i]
+        out[s, 0] = acc
+        for c in range(D):
+            acc = 0.0
+            for i in range(n):
+                acc += G[i, c] * u[i]
+            out[s, 1 + c] = acc
+        p = 1 + D
+        for a in range(D):
+            for b in range(a, D):
+                acc = 0.0
+                for i in range(n):
+                    acc += G[i, a] * G[i, b]
+                out[s, p] = acc
+                p += 1
+
+
+@dataclass(frozen=True)
+class SwitchingModel:
+    """The switching linear-Gaussian model of (E4) for one robot, option set and sample rate.
+
+    Every wrench component ``d`` of an active contact is a second-order Gauss–Markov process
+    (``ẍ = −ω² x − 2ω ẋ + white noise of density q_d``, critically damped), sampled at ``1/fs``:
+    state ``(x, ẋ)``, transition ``transition[d]`` and noise ``noise[d]`` (2×2 each, exact
+    discretization); ``stationary[d]`` its stationary ``(Var x, Var ẋ)``; a contact that starts
+    gets ``onset[d]`` (variances of ``x`` and ``ẋ`` about 0).
+
+    Attributes:
+        on: ``(M, k)`` bool, the contacts of each mode; active: ``(M, D)`` the wrench components
+            that are unknowns of each mode (a point contact's moments are not).
+        normal: ``(k,)`` the column of each contact's normal force.
+        switch_probability: ``p`` per sample and contact (the background rate of :func:`transition_matrix`).
+        weight: the evidence's independent fraction ``w_d`` (its information is multiplied by it).
+    """
+
+    on: np.ndarray
+    active: np.ndarray
+    normal: np.ndarray
+    transition: FloatArray
+    noise: FloatArray
+    stationary: FloatArray
+    onset: FloatArray
+    switch_probability: float
+    weight: float
+
+
+def _gauss_markov(omega: float, q: float, dt: float) -> tuple[FloatArray, FloatArray]:
+    """Exact discretization over ``dt`` of ``d(x, ẋ) = A (x, ẋ) dt + (0, 1) dW``, ``A = [[0, 1], [−ω², −2ω]]``,
+    ``E dW² = q dt``: ``(F, Q)`` with ``F = e^{A dt}`` and ``Q = ∫₀^dt e^{As} (0,1)(0,1)ᵀ q e^{Aᵀs} ds`` (Van Loan)."""
+    from scipy.linalg import expm
+
+    A = np.array([[0.0, 1.0], [-(omega**2), -2.0 * omega]])
+    Gq = np.array([[0.0, 0.0], [0.0, q]])
+    big = np.zeros((4, 4))
+    big[:2, :2] = -A
+    big[:2, 2:] = Gq
+    big[2:, 2:] = A.T
+    E = expm(big * dt)
+    F = E[2:, 2:].T
+    Q = F @ E[:2, 2:]
+    return F, 0.5 * (Q + Q.T)
+
+
+def switching_model(model: RobotModel, modes: np.ndarray, options: ModeOptions, rate: float) -> SwitchingModel:
+    """The :class:`SwitchingModel` of a robot: the normal forces' acceleration noise density ``q =
+    (load_acceleration_bw W)²`` [N²/s³], their stationary std ``force_sigma_bw W`` (which sets ``ω =
+    (q / 4σ²)^{1/3}``), the onset stds ``onset_load_bw W`` and ``onset_rate_bw W``; tangential forces
+    and moments scaled by their cone ratios (:func:`wrench_cone`: ``μ``, the sole's reach; 0: not
+    an unknown)."""
+    o = options
+    comps = model.wrench_components
+    k, d = len(model.contacts), len(comps)
+    normal_col, ratio = wrench_cone(model)
+    scale = np.where(normal_col < 0, 1.0, ratio)  # per stacked component
+    W = float(model.weight)
+    q = (o.load_acceleration_bw * W) ** 2
+    sig = o.force_sigma_bw * W
+    omega = (q / (4.0 * sig**2)) ** (1.0 / 3.0)
+    F, Q = _gauss_markov(omega, q, 1.0 / float(rate))
+    D = k * d
+    trans = np.tile(F, (D, 1, 1))
+    noise = scale[:, None, None] ** 2 * Q[None]
+    stationary = scale[:, None] ** 2 * np.array([sig**2, q / (4.0 * omega)])[None]
+    onset = scale[:, None] ** 2 * np.array([(o.onset_load_bw * W) ** 2, (o.onset_rate_bw * W) ** 2])[None]
+    active = np.repeat(modes, d, axis=1) & (scale > 0)[None, :]
+    normal = np.array([c * d + comps.index("Fz") for c in range(k)], dtype=np.int64)
+    return SwitchingModel(
+        on=np.ascontiguousarray(modes, dtype=np.bool_),
+        active=np.ascontiguousarray(active),
+        normal=normal,
+        transition=np.ascontiguousarray(trans),
+        noise=np.ascontiguousarray(noise),
+        stationary=np.ascontiguousarray(stationary),
+        onset=np.ascontiguousarray(onset),
+        switch_probability=switch_probability(o.switch_rate_hz, float(rate)),
+        weight=independent_fraction(o.deflection_cutoff_hz, float(rate)),
+    )
+
+
+@dataclass
+class SwitchingState:
+    """What :func:`switching_forward` carries from one block of rows to the next: the filtered mode
+    probabilities ``alpha (M,)`` and, per mode, the mean ``(M, 2D)`` and covariance ``(M, 2D, 2D)`` of
+    the wrench state (components, then their rates); ``first``: no row seen yet."""
+
+    alpha: FloatArray
+    mean: FloatArray
+    cov: FloatArray
+    first: bool = True
+
+    @classmethod
+    def initial(cls, sm: SwitchingModel) -> SwitchingState:
+        """The uniform mode prior; every mode's active components at their stationary prior."""
+        M, D = sm.active.shape
+        mean = np.zeros((M, 2 * D))
+        cov = np.zeros((M, 2 * D, 2 * D))
+        for j in range(M):
+            for c in np.flatnonzero(sm.active[j]):
+                cov[j, c, c] = sm.stationary[c, 0]
+                cov[j, D + c, D + c] = sm.stationary[c, 1]
+        return cls(np.full(M, 1.0 / M), mean, cov, True)
+
+    def copy(self) -> SwitchingState:
+        return SwitchingState(self.alpha.copy(), self.mean.copy(), self.cov.copy(), self.first)
+
+
+#: Gauss–Legendre nodes and weights on [−1, 1] of the lift-off hazard's integral
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(32)
+
+
+def switching_forward(sm: SwitchingModel, information: FloatArray, kinematic: FloatArray,
+                      state: SwitchingState) -> tuple[FloatArray, FloatArray, FloatArray, SwitchingState]:  # fmt: skip
+    """The forward pass of (E4) over a block of rows, continuing from ``state`` (an interacting-
+    multiple-model filter: per mode a Gaussian of the wrench state, mixed through the transitions).
+
+    ``information (S, n_info)``: :func:`information_rows`; ``kinematic (S, M)``: the weighted
+    kinematic log-likelihoods. Returns the per-row dynamic log-likelihood of each mode (the
+    predictive density of the row under that mode, its wrench predicted from the past), the
+    filtered mode probabilities, the contacts' survival probabilities ``(S, M, k)`` (of each
+    source mode, the transitions' factor, :func:`transition_rows`) and the state after the block."""
+    st = state.copy()
+    S = information.shape[0]
+    M, k = sm.on.shape
+    ll = np.zeros((S, M))
+    alpha = np.zeros((S, M))
+    surv = np.ones((S, M, k))
+    first = _switching_block(
+        np.ascontiguousarray(information, dtype=float),
+        np.ascontiguousarray(np.where(np.isnan(kinematic), 0.0, kinematic), dtype=float),
+        sm.on, sm.active, sm.normal, sm.transition, sm.noise, sm.onset,
+        float(sm.switch_probability), float(sm.weight), _GL_X, _GL_W,
+        st.alpha, st.mean, st.cov, bool(st.first), ll, alpha, surv,
+    )  # fmt: skip
+    st.first = bool(first)
+    return ll, alpha, surv, st
+
+
+@njit(cache=True, inline="always")
+def _log_ndtr(x):  # pragma: no cover - numba
+    """``log Φ(x)``, accurate in the far left tail (asymptotic series below −8)."""
+    if x > -8.0:
+        return math.log(0.5 * math.erfc(-x / math.sqrt(2.0)))
+    x2 = x * x
+    return -0.5 * x2 - math.log(-x) - 0.5 * math.log(2.0 * math.pi) + math.log(1.0 - 1.0 / x2 + 3.0 / (x2 * x2))
+
+
+@njit(cache=True)
+def _survival(m, P, z, r, F, Q, gx, gw):  # pragma: no cover - numba
+    """``P(x_t >= 0 | x_{t−1} >= 0)`` of a normal force with posterior ``(m, P)`` at ``t − 1`` (the
+    Gaussian read as restricted to ``x >= 0``) through one step of its 2×2 ``F`` and ``Q``: one minus
+    ``∫_0^∞ p(x) P(x + Δ < 0 | x) dx / P(x >= 0)`` (``Δ | x`` Gaussian), by Gauss–Legendre quadrature
+    over the part of ``x`` where the integrand is not negligible."""
+    mz = m[z]
+    vz = P[z, z]
+    if not (vz > 0.0):
+        return 1.0 if mz > 0.0 else 0.0
+    sz = math.sqrt(vz)
+    mass = 0.5 * math.erfc(-mz / (sz * math.sqrt(2.0)))  # P(x >= 0)
+    if mass < 1e-300:
+        return 0.0
+    a0 = F[0, 0] - 1.0
+    a1 = F[0, 1]
+    mu_d = a0 * mz + a1 * m[r]
+    cov_dx = a0 * vz + a1 * P[z, r]
+    var_d = a0 * a0 * vz + 2.0 * a0 * a1 * P[z, r] + a1 * a1 * P[r, r] + Q[0, 0]
+    g = cov_dx / vz
+    v = var_d - g * cov_dx
+    if not (v > 0.0):
+        v = Q[0, 0]
+    sv = math.sqrt(v)
+    lo = max(0.0, mz - 8.0 * sz)
+    hi = mz + 8.0 * sz
+    if 1.0 + g > 1e-6:
+        hi = min(hi, (8.0 * sv - mu_d + g * mz) / (1.0 + g))
+    if not (hi > lo):
+        return 1.0
+    half = 0.5 * (hi - lo)
+    mid = 0.5 * (hi + lo)
+    acc = 0.0
+    for i in range(gx.shape[0]):
+        x = mid + half * gx[i]
+        u = (x - mz) / sz
+        dens = math.exp(-0.5 * u * u) / (sz * math.sqrt(2.0 * math.pi))
+        acc += gw[i] * dens * 0.5 * math.erfc((x + mu_d + g * (x - mz)) / (sv * math.sqrt(2.0)))
+    out = 1.0 - half * acc / mass
+    return min(1.0, max(0.0, out))
+
+
+@njit(cache=True)
+def _transition_at(surv, on, p, T):  # pragma: no cover - numba
+    """``T[i, j] ∝ Π_c f_c``: a contact on in ``i`` and ``j`` stays with ``(1 − p) s_ic``, lifts off
+    with ``p + (1 − p)(1 − s_ic)``; off in ``i``: on with ``p``, off with ``1 − p`` (rows renormalized
+    over the enumerated modes)."""
+    M, k = on.shape
+    for i in range(M):
+        tot = 0.0
+        for j in range(M):
+            f = 1.0
+            for c in range(k):
+                if on[i, c]:
+                    s = surv[i, c]
+                    f *= (1.0 - p) * s if on[j, c] else p + (1.0 - p) * (1.0 - s)
+                else:
+                    f *= p if on[j, c] else 1.0 - p
+            T[i, j] = f
+            tot += f
+        for j in range(M):
+            T[i, j] = T[i, j] / tot if tot > 0.0 else 1.0 / M
+
+
+@njit(cache=True)
+def _switching_block(info, kin, on, active, normal, trans, noise, onset, p, w, gx, gw,
+                     alpha0, mean, cov, first, ll_out, alpha_out, surv_out):  # pragma: no cover - numba  # fmt: skip
+    """The compiled core of :func:`switching_forward`; ``alpha0``, ``mean``, ``cov`` are updated in place
+    (the state carried to the next block); returns whether no row has been seen yet."""
+    S = info.shape[0]
+    M, D = active.shape
+    k = on.shape[1]
+    X = 2 * D
+    surv = np.ones((M, k))
+    T = np.empty((M, M))
+    new_mean = np.zeros((M, X))
+    new_cov = np.zeros((M, X, X))
+    pred = np.empty(M)
+    lam = np.zeros((D, D))
+    eta = np.zeros(D)
+    Fs = np.empty((2, 2))
+    Qs = np.empty((2, 2))
+    for t in range(S):
+        # the row's information
+        s0 = w * info[t, 0]
+        q = 1 + D
+        for a in range(D):
+            eta[a] = w * info[t, 1 + a]
+            for b in range(a, D):
+                lam[a, b] = w * info[t, q]
+                lam[b, a] = lam[a, b]
+                q += 1
+        # the transitions: each source mode's contacts survive with their lift-off hazard
+        if first:
+            for i in range(M):
+                pred[i] = alpha0[i]
+                for c in range(k):
+                    surv[i, c] = 1.0
+        else:
+            for i in range(M):
+                for c in range(k):
+                    surv[i, c] = 1.0
+                    if on[i, c]:
+                        z = normal[c]
+                        for a in range(2):
+                            for b in range(2):
+                                Fs[a, b] = trans[z, a, b]
+                                Qs[a, b] = noise[z, a, b]
+                        surv[i, c] = _survival(mean[i], cov[i], z, D + z, Fs, Qs, gx, gw)
+            _transition_at(surv, on, p, T)
+            for j in range(M):
+                acc = 0.0
+                for i in range(M):
+                    acc += alpha0[i] * T[i, j]
+                pred[j] = acc
+        for c in range(k):
+            for i in range(M):
+                surv_out[t, i, c] = surv[i, c]
+        # per target mode: mix, predict, update
+        for j in range(M):
+            mj = np.zeros(X)
+            Pj = np.zeros((X, X))
+            if first:
+                for a in range(X):
+                    mj[a] = mean[j, a]
+                    for b in range(X):
+                        Pj[a, b] = cov[j, a, b]
+            else:
+                mus = np.zeros(M)
+                for i in range(M):
+                    mus[i] = alpha0[i] * T[i, j] / pred[j] if pred[j] > 0.0 else 1.0 / M
+                for i in range(M):
+                    if mus[i] == 0.0:
+                        continue
+                    for c in range(D):
+                        if active[j, c] and active[i, c]:
+                            mj[c] += mus[i] * mean[i, c]
+                            mj[D + c] += mus[i] * mean[i, D + c]
+                for i in range(M):
+                    mu = mus[i]
+                    if mu == 0.0:
+                        continue
+                    for a in range(X):
+                        ca = a if a < D else a - D
+                        if not active[j, ca]:
+                            continue
+                        xa = mean[i, a] if active[i, ca] else 0.0
+                        for b in range(X):
+                            cb = b if b < D else b - D
+                            if not active[j, cb]:
+                                continue
+                            xb = mean[i, b] if active[i, cb] else 0.0
+                            if active[i, ca] and active[i, cb]:
+                                pij = cov[i, a, b]
+                            elif a == b:
+                                pij = onset[ca, 0] if a < D else onset[ca, 1]
+                            else:
+                                pij = 0.0
+                            Pj[a, b] += mu * (pij + (xa - mj[a]) * (xb - mj[b]))
+                # predict: each active component's (x, ẋ) through its 2×2 transition
+                for c in range(D):
+                    if not active[j, c]:
+                        continue
+                    x0, x1 = mj[c], mj[D + c]
+                    mj[c] = trans[c, 0, 0] * x0 + trans[c, 0, 1] * x1
+                    mj[D + c] = trans[c, 1, 0] * x0 + trans[c, 1, 1] * x1
+                for c in range(D):  # rows: P <- F P
+                    if not active[j, c]:
+                        continue
+                    for b in range(X):
+                        r0, r1 = Pj[c, b], Pj[D + c, b]
+                        Pj[c, b] = trans[c, 0, 0] * r0 + trans[c, 0, 1] * r1
+                        Pj[D + c, b] = trans[c, 1, 0] * r0 + trans[c, 1, 1] * r1
+                for c in range(D):  # columns: P <- P Fᵀ
+                    if not active[j, c]:
+                        continue
+                    for a in range(X):
+                        c0, c1 = Pj[a, c], Pj[a, D + c]
+                        Pj[a, c] = trans[c, 0, 0] * c0 + trans[c, 0, 1] * c1
+                        Pj[a, D + c] = trans[c, 1, 0] * c0 + trans[c, 1, 1] * c1
+                for c in range(D):
+                    if active[j, c]:
+                        Pj[c, c] += noise[c, 0, 0]
+                        Pj[c, D + c] += noise[c, 0, 1]
+                        Pj[D + c, c] += noise[c, 1, 0]
+                        Pj[D + c, D + c] += noise[c, 1, 1]
+            # update with the row's information (on the components; their rates follow)
+            n = 0
+            for c in range(D):
+                if active[j, c]:
+                    n += 1
+            if n == 0:
+                ll_out[t, j] = -0.5 * s0
+                for a in range(X):
+                    new_mean[j, a] = 0.0
+                    for b in range(X):
+                        new_cov[j, a, b] = 0.0
+                continue
+            idx = np.empty(2 * n, dtype=np.int64)
+            h = 0
+            for c in range(D):
+                if active[j, c]:
+                    idx[h] = c
+                    idx[n + h] = D + c
+                    h += 1
+            nn = 2 * n
+            Pa = np.empty((nn, nn))
+            Lm = np.zeros((nn, nn))
+            m = np.empty(nn)
+            e = np.zeros(nn)
+            for a in range(nn):
+                m[a] = mj[idx[a]]
+                for b in range(nn):
+                    Pa[a, b] = Pj[idx[a], idx[b]]
+            for a in range(n):
+                e[a] = eta[idx[a]]
+                for b in range(n):
+                    Lm[a, b] = lam[idx[a], idx[b]]
+            r = e - Lm @ m
+            quad = s0 - 2.0 * (m @ e) + m @ (Lm @ m)
+            Lc = np.linalg.cholesky(Pa)
+            B = np.eye(nn) + Lc.T @ Lm @ Lc
+            U = np.linalg.cholesky(B)
+            zv = np.linalg.solve(U, Lc.T @ r)
+            logdet = 0.0
+            for a in range(nn):
+                logdet += 2.0 * math.log(U[a, a])
+            val = -0.5 * (quad - zv @ zv + logdet)
+            Ainv = Lc @ np.linalg.solve(B, Lc.T)
+            Ainv = 0.5 * (Ainv + Ainv.T)
+            mp = m + Ainv @ r
+            # the normal forces are unilateral: the part of the posterior with x >= 0 against the prediction's
+            for c in range(k):
+                if on[j, c]:
+                    z = normal[c]
+                    for a in range(n):
+                        if idx[a] == z:
+                            sp = math.sqrt(max(Pa[a, a], 1e-300))
+                            sq = math.sqrt(max(Ainv[a, a], 1e-300))
+                            val += _log_ndtr(mp[a] / sq) - _log_ndtr(m[a] / sp)
+            ll_out[t, j] = val
+            for a in range(X):
+                new_mean[j, a] = 0.0
+                for b in range(X):
+                    new_cov[j, a, b] = 0.0
+            for a in range(nn):
+                new_mean[j, idx[a]] = mp[a]
+                for b in range(nn):
+                    new_cov[j, idx[a], idx[b]] = Ainv[a, b]
+        # the modes: alpha_t ∝ (alpha_{t−1} T_t) ⊙ exp(ll + kin)
+        mx = -np.inf
+        for j in range(M):
+            v = ll_out[t, j] + kin[t, j]
+            if v > mx:
+                mx = v
+        tot = 0.0
+        for j in range(M):
+            a_ = pred[j] * (math.exp(ll_out[t, j] + kin[t, j] - mx) if np.isfinite(mx) else 1.0)
+            alpha0[j] = a_
+            tot += a_
+        if not (tot > 0.0):
+            tot = 0.0
+            for j in range(M):
+                alpha0[j] = pred[j]
+                tot += pred[j]
+        for j in range(M):
+            alpha0[j] /= tot
+            alpha_out[t, j] = alpha0[j]
+        for j in range(M):
+            for a in range(X):
+                mean[j, a] = new_mean[j, a]
+                for b in range(X):
+                    cov[j, a, b] = new_cov[j, a, b]
+        first = False
+    return first
+
+
+def transition_rows(sm: SwitchingModel, survival: FloatArray) -> FloatArray:
+    """``(S, M, M)`` the transition matrices ``T_t`` of (E4) from the survivals of :func:`switching_forward`."""
+    S = survival.shape[0]
+    M = sm.on.shape[0]
+    out = np.empty((S, M, M))
+    for t in range(S):
+        _transition_at(survival[t], sm.on, float(sm.switch_probability), out[t])
+    return out
+
+
+@njit(cache=True)
+def _backward_block_tv(lik, surv, on, p, lik_next, surv_next, beta_next, last):  # pragma: no cover - numba
+    """:func:`_backward_block` with the row-dependent transitions of (E4): ``β_t ∝ T_{t+1} (ℓ_{t+1} ⊙
+    β_{t+1})``, ``T_{t+1}`` from the survivals of row ``t + 1`` (the next block's first row: ``lik_next``,
+    ``surv_next``, ``beta_next``; ``last``: this block ends the log)."""
+    S, M = lik.shape
+    beta = np.empty((S, M))
+    T = np.empty((M, M))
+    for t in range(S - 1, -1, -1):
+        if t == S - 1 and last:
+            for j in range(M):
+                beta[t, j] = 1.0
+            continue
+        if t < S - 1:
+            _transition_at(surv[t + 1], on, p, T)
+            ln = lik[t + 1]
+            bn = beta[t + 1]
+        else:
+            _transition_at(surv_next, on, p, T)
+            ln = lik_next
+            bn = beta_next
+        tot = 0.0
+        for i in range(M):
+            s = 0.0
+            for j in range(M):
+                s += T[i, j] * ln[j] * bn[j]
+            beta[t, i] = s
+            tot += s
+        if not (tot > 0.0):
+            for i in range(M):
+                beta[t, i] = 1.0
+            tot = M
+        for i in range(M):
+            beta[t, i] /= tot
+    return beta
+
+
 # -- from a log -------------------------------------------------------------------------------------
 
 
@@ -753,7 +1356,9 @@ class ContactModes:
 
     Attributes:
         modes: ``(M, k)`` bool, the enumerated modes; ``labels`` their names.
-        log_evidence: ``(S, M)`` dynamics' log evidence (E1) (zeros when switched off).
+        log_evidence: ``(S, M)`` dynamics' log evidence per row: with ``wrench_state`` the
+            predictive density of the row under each mode, its wrench predicted from the past rows
+            (E4, weighted), else the per-sample evidence (E1', unweighted) (zeros when switched off).
         log_kinematic: ``(S, M)`` kinematic log-likelihood.
         filtered, posterior: ``(S, M)`` forward-filtered and smoothed mode probabilities.
         contact_probability: ``(S, k)`` smoothed probability that each contact is in contact.
@@ -762,8 +1367,9 @@ class ContactModes:
         observation_rows: names of the rows of (E1).
         kinematic_contact_probability: ``(S, k)`` per contact, smoothed by a two-state chain on its
             kinematic likelihood alone, unweighted (used by :func:`contact_flag_check`).
-        weights: the chain's weights of ``log_evidence`` and ``log_kinematic`` (their independent
-            fractions, :func:`independent_fraction`); the chain runs on their weighted sum.
+        weights: the chain's weights of the evidence and of ``log_kinematic`` (their independent
+            fractions, :func:`independent_fraction`); the chain runs on their weighted sum (E4: the
+            evidence's weight multiplies the rows' information, inside ``log_evidence``).
     """
 
     modes: np.ndarray
@@ -799,9 +1405,13 @@ def contact_modes(
     rate: float,
     measured_deflection: FloatArray | None = None,
     options: ModeOptions | None = None,
+    measured_deflection_rate: FloatArray | None = None,
 ) -> ContactModes:
     """Per-sample contact-mode probabilities of a time series of states sampled at ``rate`` [Hz]:
-    dynamics' evidence (E1) × kinematic likelihoods, smoothed by the hidden Markov model."""
+    dynamics' evidence × kinematic likelihoods through the switching model (E4; or the per-sample
+    evidence E1' in a hidden Markov model). ``measured_deflection_rate``: the deflections' rates for
+    the SEA dampers (``None``: :func:`deflection_rates` of ``measured_deflection`` when a damper is
+    declared)."""
     opts = options or ModeOptions()
     if not (isinstance(rate, int | float) and math.isfinite(rate) and rate > 0):
         raise InputError(f"must be a sample rate > 0 [Hz], got {rate!r}", parameter="rate")
@@ -811,7 +1421,21 @@ def contact_modes(
             f"need Q (S, {model.nq}), QD and QDD (S, {model.nv}); got {Q.shape}, {QD.shape}, {QDD.shape}",
             parameter="Q",
         )
-    return modes_from_terms(model, mode_terms(model, Q, QD, QDD, measured_deflection, opts), rate, opts)
+    if measured_deflection_rate is None and measured_deflection is not None:
+        measured_deflection_rate = deflection_rates(model, measured_deflection, float(rate))
+    mt = mode_terms(model, Q, QD, QDD, measured_deflection, opts, measured_deflection_rate=measured_deflection_rate)
+    return modes_from_terms(model, mt, rate, opts)
+
+
+def deflection_rates(model: RobotModel, measured_deflection: FloatArray, rate: float) -> FloatArray | None:
+    """``(S, m)`` central-difference rates [rad/s | m/s] of the measured deflections, for the SEA
+    dampers of the evidence's joint loads (:func:`loss_terms`); ``None`` when no element declares one."""
+    if not any(e.damping > 0 for e in model.elements):
+        return None
+    A = np.asarray(measured_deflection, dtype=float)
+    if A.shape[0] < 2:
+        return np.zeros_like(A)
+    return np.gradient(A, axis=0) * float(rate)
 
 
 #: rows per batch of :func:`mode_terms` (its observation arrays take ~5 kB per row)
@@ -824,10 +1448,13 @@ class ModeTerms:
 
     Attributes:
         modes: ``(M, k)`` the enumerated modes.
-        log_evidence: ``(S, M)`` dynamics' log evidence (E1) (zeros when switched off or not finite).
+        log_evidence: ``(S, M)`` dynamics' per-sample log evidence (E1') (zeros when switched off,
+            not finite, or with ``wrench_state``: the switching model needs ``information``).
         height: ``(S, k)`` [m] contact heights (NaN where the state is not finite).
         velocity: ``(S, k, n_lin)`` [m/s] contact point velocities.
         rows: names of the observation rows.
+        information: ``(S, n_info)`` the rows' sufficient statistics for (E4)
+            (:func:`information_rows`; ``None`` without ``wrench_state`` or dynamics).
     """
 
     modes: np.ndarray
@@ -835,6 +1462,7 @@ class ModeTerms:
     height: FloatArray
     velocity: FloatArray
     rows: tuple[str, ...]
+    information: FloatArray | None = None
 
 
 def mode_terms(
@@ -844,13 +1472,18 @@ def mode_terms(
     QDD: FloatArray,
     measured_deflection: FloatArray | None = None,
     options: ModeOptions | None = None,
+    *,
+    measured_deflection_rate: FloatArray | None = None,
 ) -> ModeTerms:
-    """The evidence and contact kinematics of each row, in batches of :data:`TERMS_BATCH_ROWS`
-    rows (bounded memory; the result does not depend on the batching)."""
+    """The evidence (or, with ``wrench_state``, the information) and contact kinematics of each
+    row, in batches of :data:`TERMS_BATCH_ROWS` rows (bounded memory; the result does not depend on
+    the batching). ``measured_deflection_rate``: for the SEA dampers (``None``: left out)."""
     opts = options or ModeOptions()
     modes = enumerate_modes(len(model.contacts), opts.max_modes)
     S, M = Q.shape[0], modes.shape[0]
     ev = np.zeros((S, M))
+    switching = opts.wrench_state and opts.use_dynamics
+    info: FloatArray | None = None
     h = np.full((S, len(model.contacts)), np.nan)
     V: FloatArray | None = None
     rows: tuple[str, ...] = ()
@@ -864,10 +1497,17 @@ def mode_terms(
         terms = dyn.batch(np.ascontiguousarray(Qs), np.ascontiguousarray(QDs), np.ascontiguousarray(QDDs), check=False)
         if opts.use_dynamics:
             defl = None if measured_deflection is None else measured_deflection[a:b]
-            obs = observations(model, Qs, QDs, QDDs, defl, opts, terms=terms)
-            e = dynamic_log_evidence(obs, modes)
-            e[~finite] = 0.0
-            ev[a:b] = e
+            rdefl = None if measured_deflection_rate is None else measured_deflection_rate[a:b]
+            obs = observations(model, Qs, QDs, QDDs, defl, opts, terms=terms, measured_deflection_rate=rdefl)
+            if switching:
+                ib = information_rows(obs)
+                if info is None:
+                    info = np.zeros((S, ib.shape[1]))
+                info[a:b] = ib
+            else:
+                e = dynamic_log_evidence(obs, modes)
+                e[~finite] = 0.0
+                ev[a:b] = e
             rows = obs.rows
         hb, Vb = contact_kinematics(model, terms, QDs)
         hb[~finite] = np.nan
@@ -877,7 +1517,7 @@ def mode_terms(
         V[a:b] = Vb
     if V is None:
         V = np.empty((S, len(model.contacts), 0))
-    return ModeTerms(modes, ev, h, V, rows)
+    return ModeTerms(modes, ev, h, V, rows, info)
 
 
 def ground_height(height: FloatArray) -> float:
@@ -903,7 +1543,16 @@ def modes_from_terms(model: RobotModel, mt: ModeTerms, rate: float, options: Mod
     T = transition_matrix(modes, p_switch)
     w_dyn = independent_fraction(opts.deflection_cutoff_hz, float(rate))
     w_kin = independent_fraction(opts.kinematics_cutoff_hz, float(rate))
-    filt, post = forward_backward(w_dyn * ev + w_kin * kin, T)
+    if mt.information is not None:  # the switching model (E4)
+        sm = switching_model(model, modes, opts, float(rate))
+        ev, filt, surv, _ = switching_forward(sm, mt.information, w_kin * kin, SwitchingState.initial(sm))
+        lik = _likelihoods(ev + w_kin * kin)
+        M = modes.shape[0]
+        beta = _backward_block_tv(lik, surv, sm.on, float(sm.switch_probability), np.ones(M),
+                                  np.ones((M, modes.shape[1])), np.ones(M), True)  # fmt: skip
+        post = posterior(filt, beta)
+    else:
+        filt, post = forward_backward(w_dyn * ev + w_kin * kin, T)
     k = len(model.contacts)
     kin_p = np.full((S, k), 0.5)
     if opts.use_kinematics:
@@ -937,21 +1586,29 @@ __all__ = [
     "ModeOptions",
     "ModeTerms",
     "Observations",
+    "SwitchingModel",
+    "SwitchingState",
     "contact_flag_check",
     "contact_kinematics",
     "contact_modes",
+    "deflection_rates",
     "dynamic_log_evidence",
     "enumerate_modes",
     "forward_backward",
     "independent_fraction",
+    "information_rows",
     "kinematic_log_likelihood",
     "log_deflections",
+    "loss_terms",
     "mode_index",
     "mode_labels",
     "mode_terms",
     "modes_from_terms",
     "observations",
     "switch_probability",
+    "switching_forward",
+    "switching_model",
     "transition_matrix",
+    "transition_rows",
     "wrench_cone",
 ]
