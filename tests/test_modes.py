@@ -533,3 +533,20 @@ def test_the_losses_enter_the_measured_loads(model: cg.RobotModel) -> None:
     assert abs(var[2] - el.friction**2 / 3) < EXACT
     sliding = (FRICTION_SIGMA * el.friction) ** 2 + (0.25 * el.viscous * 2.0) ** 2
     assert abs(var[4] - sliding) < 1e-6 * sliding
+
+
+def test_absurd_model_numbers_give_a_clear_error_or_no_information(model: cg.RobotModel, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A sole corner at 1e300 m: the wrench-state model says which contact (InputError); a bearing
+    friction of 1e300 N m: that SEA row carries no information (no overflow, finite probabilities)."""
+    from castigliano import reliability as R
+
+    text = R._model_text()
+    Q, QD, QDD, defl = _static_loads(model, 50.0, S=20)
+    bad_sole = tmp_path / "sole.toml"
+    bad_sole.write_text(text.replace("[[-0.07, -0.05], [0.19, -0.05]", "[[-0.07, -0.05], [1e300, -0.05]", 1))
+    with pytest.raises(cg.InputError, match="left"):
+        MD.contact_modes(cg.load_model(bad_sole), Q, QD, QDD, 1000.0, defl)
+    bad_friction = tmp_path / "friction.toml"
+    bad_friction.write_text(text.replace("friction = 0.4", "friction = 1e300", 1))
+    cm = MD.contact_modes(cg.load_model(bad_friction), Q, QD, QDD, 1000.0, defl)
+    assert np.isfinite(cm.posterior).all() and np.allclose(cm.posterior.sum(axis=1), 1.0)

@@ -333,6 +333,7 @@ def observations(
         loss, loss_var = loss_terms(el, rate_e, QDs[:, v_e])
         tau = tau + loss
         var = var + loss_var
+        ok = ok & np.isfinite(tau) & np.isfinite(var)  # a load the model cannot bound: no information
         y[:, n0 + r] -= np.where(ok, tau, 0.0)
         R[:, n0 + r, n0 + r] += np.where(ok, var, _UNOBSERVED_VARIANCE)
         y[~ok, n0 + r] = 0.0
@@ -358,19 +359,21 @@ def loss_terms(element: CompliantElement, deflection_rate: FloatArray | None,
     v = np.asarray(joint_velocity, dtype=float)
     load = np.zeros(v.shape)
     var = np.zeros(v.shape)
-    if element.damping > 0 and deflection_rate is not None:
-        d = element.damping * np.nan_to_num(np.asarray(deflection_rate, dtype=float))
-        load += d
-        var += (DAMPING_SIGMA * d) ** 2
-    vf = np.nan_to_num(v)
-    if element.viscous > 0:
-        load -= element.viscous * vf
-        var += (DAMPING_SIGMA * element.viscous * vf) ** 2
-    if element.friction > 0:
-        th = np.tanh(vf / element.friction_velocity)
-        load -= element.friction * th
-        sq = th * th
-        var += (1.0 - sq) * element.friction**2 / 3.0 + sq * (FRICTION_SIGMA * element.friction) ** 2
+    c, b, fc = (np.float64(x) for x in (element.damping, element.viscous, element.friction))
+    with np.errstate(over="ignore", invalid="ignore"):  # absurd coefficients give inf: the row is left out
+        if c > 0 and deflection_rate is not None:
+            d = c * np.nan_to_num(np.asarray(deflection_rate, dtype=float))
+            load += d
+            var += (DAMPING_SIGMA * d) ** 2
+        vf = np.nan_to_num(v)
+        if b > 0:
+            load -= b * vf
+            var += (DAMPING_SIGMA * b * vf) ** 2
+        if fc > 0:
+            th = np.tanh(vf / np.float64(element.friction_velocity))
+            load -= fc * th
+            sq = th * th
+            var += (1.0 - sq) * fc**2 / 3.0 + sq * (FRICTION_SIGMA * fc) ** 2
     return load, var
 
 
@@ -874,18 +877,31 @@ def switching_model(model: RobotModel, modes: np.ndarray, options: ModeOptions, 
     k, d = len(model.contacts), len(comps)
     normal_col, ratio = wrench_cone(model)
     scale = np.where(normal_col < 0, 1.0, ratio)  # per stacked component
-    W = float(model.weight)
-    q = (o.load_acceleration_bw * W) ** 2
-    sig = o.force_sigma_bw * W
-    omega = (q / (4.0 * sig**2)) ** (1.0 / 3.0)
-    F, Q = _gauss_markov(omega, q, 1.0 / float(rate))
+    W = np.float64(model.weight)
+    with np.errstate(over="ignore", invalid="ignore"):
+        q = (o.load_acceleration_bw * W) ** 2
+        sig = o.force_sigma_bw * W
+        omega = (q / (4.0 * sig**2)) ** (1.0 / 3.0)
+    if not (np.isfinite(q) and np.isfinite(omega) and q > 0 and omega > 0):
+        raise InputError(f"the contact loads' model needs a finite body weight, got {float(W):g} N", parameter="model")
+    F, Q = _gauss_markov(float(omega), float(q), 1.0 / float(rate))
     D = k * d
     trans = np.tile(F, (D, 1, 1))
-    noise = scale[:, None, None] ** 2 * Q[None]
-    stationary = scale[:, None] ** 2 * np.array([sig**2, q / (4.0 * omega)])[None]
-    onset = scale[:, None] ** 2 * np.array([(o.onset_load_bw * W) ** 2, (o.onset_rate_bw * W) ** 2])[None]
+    with np.errstate(over="ignore", invalid="ignore"):
+        noise = scale[:, None, None] ** 2 * Q[None]
+        stationary = scale[:, None] ** 2 * np.array([sig**2, q / (4.0 * omega)])[None]
+        onset = scale[:, None] ** 2 * np.array([(o.onset_load_bw * W) ** 2, (o.onset_rate_bw * W) ** 2])[None]
     active = np.repeat(modes, d, axis=1) & (scale > 0)[None, :]
     normal = np.array([c * d + comps.index("Fz") for c in range(k)], dtype=np.int64)
+    for arr in (trans, noise, stationary, onset):
+        bad = ~np.isfinite(arr.reshape(D, -1)).all(axis=1)
+        if bad.any():
+            c = int(np.flatnonzero(bad)[0]) // d
+            raise InputError(
+                f"the wrench-state model of contact {model.contacts[c].name!r} is not finite (body weight "
+                f"{W:g} N, cone ratios {ratio[c * d : (c + 1) * d].tolist()}): check its sole, friction and the masses",
+                parameter=f"contacts.{model.contacts[c].name}",
+            )
     return SwitchingModel(
         on=np.ascontiguousarray(modes, dtype=np.bool_),
         active=np.ascontiguousarray(active),
@@ -1006,6 +1022,26 @@ def _survival(m, P, z, r, F, Q, gx, gw):  # pragma: no cover - numba
         acc += gw[i] * dens * 0.5 * math.erfc((x + mu_d + g * (x - mz)) / (sv * math.sqrt(2.0)))
     out = 1.0 - half * acc / mass
     return min(1.0, max(0.0, out))
+
+
+@njit(cache=True)
+def _cholesky_into(A, L):  # pragma: no cover - numba
+    """``A = L Lᵀ`` into ``L`` (lower); ``False`` when ``A`` is not (finite and) positive definite."""
+    n = A.shape[0]
+    for j in range(n):
+        for i in range(j, n):
+            acc = A[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                if not (acc > 0.0 and acc < np.inf):
+                    return False
+                L[j, j] = math.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+                if not np.isfinite(L[i, j]):
+                    return False
+    return True
 
 
 @njit(cache=True)
@@ -1186,9 +1222,20 @@ def _switching_block(info, kin, on, active, normal, trans, noise, onset, p, w, g
                     Lm[a, b] = lam[idx[a], idx[b]]
             r = e - Lm @ m
             quad = s0 - 2.0 * (m @ e) + m @ (Lm @ m)
-            Lc = np.linalg.cholesky(Pa)
-            B = np.eye(nn) + Lc.T @ Lm @ Lc
-            U = np.linalg.cholesky(B)
+            Lc = np.zeros((nn, nn))
+            U = np.zeros((nn, nn))
+            B = np.eye(nn)
+            ok = _cholesky_into(Pa, Lc)
+            if ok:
+                B = np.eye(nn) + Lc.T @ Lm @ Lc
+                ok = _cholesky_into(B, U)
+            if not ok:  # not positive definite (absurd inputs): the mode cannot explain the row
+                ll_out[t, j] = -np.inf
+                for a in range(X):
+                    new_mean[j, a] = mj[a]
+                    for b in range(X):
+                        new_cov[j, a, b] = Pj[a, b]
+                continue
             zv = np.linalg.solve(U, Lc.T @ r)
             logdet = 0.0
             for a in range(nn):
