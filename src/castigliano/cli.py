@@ -10,6 +10,7 @@ Examples:
   castigliano report est.parquet -o report/          # HTML page with the seeds' figures
   castigliano sensitivity log.parquet -o sens/       # error growth with a deliberately wrong model
   castigliano calibrate log.parquet --model exo2d -o calibrated.toml   # SEA offsets and stiffness scales
+  castigliano export est.parquet --opensim grf.mot --mcap est.mcap     # OpenSim external loads, Foxglove
   castigliano model exo2d                            # summary of a model (built-in name or model file)
   castigliano tour                                   # static stances printed as tables (no simulator)
 """
@@ -380,6 +381,53 @@ def calibrate(
     header = f"written by castigliano calibrate from {log.name} and {model}\n" + res.table(m)
     path = write_model_file(m, laws, output, header=header, sources=src)
     typer.echo(f"wrote {path} ({len(laws)} laws corrected" + (f"; kept: {', '.join(weak)}" if weak else "") + ")")
+
+
+@app.command("export")
+def export_cmd(
+    estimates: Path = typer.Argument(..., help="estimate table written by `castigliano estimate` (.parquet, .csv)"),
+    opensim: Path | None = typer.Option(
+        None, "--opensim", help="OpenSim external loads (.mot), with its ExternalLoads XML beside it (<stem>.xml)"
+    ),
+    mcap: Path | None = typer.Option(
+        None, "--mcap", help="every column as MCAP for Foxglove (.mcap; extra: pip install 'castigliano[mcap]')"
+    ),
+    method: str | None = typer.Option(
+        None, "--method", help="the estimate in the .mot (default: fused, else energy, ... the first the table holds)"
+    ),
+    bodies: str | None = typer.Option(
+        None, "--bodies", help="OpenSim body of each contact (default: left=calcn_l,right=calcn_r)"
+    ),
+    xml: Path | None = typer.Option(None, "--xml", help="ExternalLoads XML path (default: the .mot's, .xml)"),
+    ground_height: float = typer.Option(
+        0.0, "--ground-height", help="world height of the ground [m]: the points of application's z"
+    ),
+) -> None:
+    """Export an estimate table: OpenSim external loads (force at the CoP, free moment) and/or MCAP
+    for Foxglove (docs/lab-data.md).
+
+    Example: castigliano export est.parquet --opensim grf.mot --mcap est.mcap --method fused
+    """
+    from castigliano.export import export_mcap, export_opensim
+
+    if opensim is None and mcap is None:
+        raise InputError("nothing to write: give --opensim OUT.mot and/or --mcap OUT.mcap", parameter="opensim")
+    if opensim is None:
+        for name, value in (("method", method), ("bodies", bodies), ("xml", xml)):
+            if value is not None:
+                raise InputError(f"--{name} applies to the OpenSim export: give --opensim OUT.mot", parameter=name)
+    if opensim is not None:
+        with _progress("writing the .mot", 100.0) as update:
+            res = export_opensim(estimates, opensim, method=method, bodies=bodies, xml_path=xml,
+                                 ground_height_m=ground_height,
+                                 progress=lambda done, total: update(100.0 * done / max(total, 1)))  # fmt: skip
+        typer.echo(res.summary())
+        typer.echo(f"wrote {res.mot} and {res.xml}")
+    if mcap is not None:
+        with _progress("writing the MCAP file", 100.0) as update:
+            out = export_mcap(estimates, mcap, progress=lambda done, total: update(100.0 * done / max(total, 1)))
+        typer.echo(out.summary())
+        typer.echo(f"wrote {out.path}")
 
 
 def _run_labels(paths: list[Path]) -> dict[str, Path]:
