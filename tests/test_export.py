@@ -353,6 +353,17 @@ def test_mcap_from_a_parquet_file_streams_the_same(tmp_path: Path) -> None:
     assert json.loads(meta["castigliano"]["weight"]) == 482.6
 
 
+def test_mcap_topic_selection(tmp_path: Path) -> None:
+    df = rich_table(5)
+    res = export_mcap(df, tmp_path / "x.mcap", topics="/castigliano/fused/*, /castigliano/status")
+    msgs, _, _ = read_mcap(tmp_path / "x.mcap")
+    want = [t.topic for t in mcap_topics(list(df.columns)) if t.topic.startswith("/castigliano/fused/")]
+    assert set(msgs) == set(res.topics) == {*want, "/castigliano/status"} and res.messages == 5 * len(res.topics)
+    with pytest.raises(cg.InputError, match="'/castigliano/enrgy/.' matches no topic") as e:
+        export_mcap(df, tmp_path / "x.mcap", topics=["/castigliano/enrgy/*"])
+    assert e.value.parameter == "topics"
+
+
 def test_mcap_missing_extra(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     import sys
 

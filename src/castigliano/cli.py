@@ -399,6 +399,11 @@ def export_cmd(
         None, "--bodies", help="OpenSim body of each contact (default: left=calcn_l,right=calcn_r)"
     ),
     xml: Path | None = typer.Option(None, "--xml", help="ExternalLoads XML path (default: the .mot's, .xml)"),
+    topics: str | None = typer.Option(
+        None,
+        "--topics",
+        help="MCAP: only the topics matching these globs, e.g. '/castigliano/fused/*,/castigliano/status'",
+    ),
     ground_height: float = typer.Option(
         0.0, "--ground-height", help="world height of the ground [m]: the points of application's z"
     ),
@@ -412,6 +417,8 @@ def export_cmd(
 
     if opensim is None and mcap is None:
         raise InputError("nothing to write: give --opensim OUT.mot and/or --mcap OUT.mcap", parameter="opensim")
+    if mcap is None and topics is not None:
+        raise InputError("--topics applies to the MCAP export: give --mcap OUT.mcap", parameter="topics")
     if opensim is None:
         for name, value in (("method", method), ("bodies", bodies), ("xml", xml)):
             if value is not None:
@@ -425,7 +432,8 @@ def export_cmd(
         typer.echo(f"wrote {res.mot} and {res.xml}")
     if mcap is not None:
         with _progress("writing the MCAP file", 100.0) as update:
-            out = export_mcap(estimates, mcap, progress=lambda done, total: update(100.0 * done / max(total, 1)))
+            out = export_mcap(estimates, mcap, topics=topics,
+                              progress=lambda done, total: update(100.0 * done / max(total, 1)))  # fmt: skip
         typer.echo(out.summary())
         typer.echo(f"wrote {out.path}")
 

@@ -691,6 +691,7 @@ def export_mcap(
     *,
     block_rows: int = MCAP_BLOCK_ROWS,
     compression: str = "zstd",
+    topics: str | Sequence[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> McapExport:
     """Write every column of an estimate table as MCAP messages for Foxglove.
@@ -699,8 +700,11 @@ def export_mcap(
     channel, its log and publish time the row's ``time`` in nanoseconds (``round(time · 1e9)``; the
     exact float is the ``time`` field of ``/castigliano/status``). Floats are written as the shortest
     decimal that reads back to them, NaN as ``null``: read back, the messages equal the table.
-    The table is read and written in blocks of ``block_rows`` rows (messages in time order);
-    ``progress(rows_done, rows)`` is called after each.
+    ``topics``: glob patterns (a list, or comma-separated) of the topics to write, e.g.
+    ``"/castigliano/fused/*"``; default all. The mcap package's writer costs a few µs per message
+    (docs/lab-data.md § Foxglove, *Speed*): fewer topics, proportionally faster. The table is read
+    and written in blocks of ``block_rows`` rows (messages in time order); ``progress(rows_done,
+    rows)`` is called after each.
     """
     import time as _time
 
@@ -721,7 +725,7 @@ def export_mcap(
             raise LogError("missing: MCAP messages need the time of every row", column="time", path=table.where)
         if table.n_rows == 0:
             raise LogError("empty table: no rows to export", path=table.where)
-        topics = mcap_topics(table.names)
+        topics = _select_topics(mcap_topics(table.names), topics)
         schema_types = _column_types(table)
         tmp = _temporary_beside(p)
         messages = 0
@@ -744,7 +748,8 @@ def export_mcap(
                 meta.update({str(k): json.dumps(v) if not isinstance(v, str) else v for k, v in table.attrs.items()})
                 w.add_metadata("castigliano", meta)
                 add = w.add_message
-                for block in table.blocks(table.names, block_rows):
+                used = ["time", *(c for tp in topics for _, c in tp.fields if c is not None)]
+                for block in table.blocks(used, block_rows):
                     t = _floats(block, "time")
                     assert t is not None
                     check(t)
@@ -767,6 +772,24 @@ def export_mcap(
                 tmp.unlink()
     return McapExport(path=p, rows=table.n_rows, messages=messages, topics=tuple(tp.topic for tp in topics),
                       seconds=_time.perf_counter() - t0)  # fmt: skip
+
+
+def _select_topics(topics: list[McapTopic], patterns: str | Sequence[str] | None) -> list[McapTopic]:
+    """The topics matching any of the glob ``patterns`` (all when None); InputError for a pattern that
+    matches none."""
+    from fnmatch import fnmatchcase
+
+    if patterns is None:
+        return topics
+    pats = [x.strip() for x in patterns.split(",")] if isinstance(patterns, str) else [str(x) for x in patterns]
+    pats = [x for x in pats if x]
+    if not pats:
+        raise InputError("no topic pattern given", parameter="topics")
+    for pat in pats:
+        if not any(fnmatchcase(tp.topic, pat) for tp in topics):
+            raise InputError(f"pattern {pat!r} matches no topic; the table's topics: "
+                             + ", ".join(tp.topic for tp in topics), parameter="topics")  # fmt: skip
+    return [tp for tp in topics if any(fnmatchcase(tp.topic, pat) for pat in pats)]
 
 
 def _column_types(table: _Table) -> dict[str, str]:
