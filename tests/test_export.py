@@ -359,7 +359,7 @@ def test_mcap_topic_selection(tmp_path: Path) -> None:
     msgs, _, _ = read_mcap(tmp_path / "x.mcap")
     want = [t.topic for t in mcap_topics(list(df.columns)) if t.topic.startswith("/castigliano/fused/")]
     assert set(msgs) == set(res.topics) == {*want, "/castigliano/status"} and res.messages == 5 * len(res.topics)
-    with pytest.raises(cg.InputError, match="'/castigliano/enrgy/.' matches no topic") as e:
+    with pytest.raises(cg.InputError, match=r"'/castigliano/enrgy/\*' matches no topic") as e:
         export_mcap(df, tmp_path / "x.mcap", topics=["/castigliano/enrgy/*"])
     assert e.value.parameter == "topics"
 
