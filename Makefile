@@ -22,6 +22,7 @@ bench: $(STAMP)  ## speed benchmarks (prints its figures)
 	$(PY) benchmarks/speed.py
 	$(PY) benchmarks/long_log.py
 	$(PY) benchmarks/validate_long.py
+	$(PY) benchmarks/export_mcap.py --minutes 6
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks

@@ -1,6 +1,7 @@
 """``castigliano export --mcap`` (and ``--opensim``) on 1 h of a 1 kHz estimate table (issue 10).
 
-Run with ``make bench`` or ``.venv/bin/python benchmarks/export_mcap.py [--minutes 60] [--table EST]``.
+Run with ``.venv/bin/python benchmarks/export_mcap.py [--minutes 60] [--table EST]`` (``make bench``
+runs 6 min: the hour takes tens of minutes, most of it in the mcap package's writer).
 
 The table is made as in ``validate_long.py``: a ``config2`` bench run (``castigliano simulate``)
 estimated once with ``--method energy,fused,pinv`` (every column kind: three methods, the fused

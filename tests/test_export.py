@@ -148,21 +148,36 @@ def test_random_wrench_round_trips_through_the_mot(tmp_path: Path, wrench, fz, p
 
 
 def test_rows_without_contact_hold_the_point(tmp_path: Path) -> None:
-    """No contact (CoP NaN), a NaN wrench (a row not estimated): zero force at the last point of
-    application, the first one before it; across block boundaries."""
-    cop = [np.nan, np.nan, 0.10, 0.12, 0.13, np.nan, 0.15, np.nan]
-    fz = [0.4, 0.0, 300.0, 310.0, np.nan, 0.2, 320.0, 0.0]
-    df = planar_table(np.ones(8), fz, np.zeros(8), cop)
+    """No contact (CoP NaN), a NaN wrench (a row not estimated): zero force at a held point, the
+    first point before the first loaded row, the last after the last one, and between two loaded
+    rows the previous point over the first half of the gap, the next over the second (a tie: the
+    previous); the same in blocks of any size."""
+    nan = np.nan
+    cop = [nan, nan, 0.10, 0.12, 0.13, nan, 0.15, nan, nan, nan, nan, nan, nan, 0.40, nan]
+    fz = [0.4, 0.0, 300.0, 310.0, nan, 0.2, 320.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 290.0, 0.0]
+    n = len(fz)
+    df = planar_table(np.ones(n), fz, np.zeros(n), cop)
     df.loc[4, "energy.ok"] = False
     df.loc[4, "energy.status"] = int(cg.Status.BAD_INPUT)
-    for block_rows in (1, 3, 100):
+    held = [0.10, 0.10, 0.10, 0.12, 0.12, 0.15, 0.15, 0.15, 0.15, 0.15, 0.40, 0.40, 0.40, 0.40, 0.40]
+    for block_rows in (1, 3, 4, 100):
         res = export_opensim(df, tmp_path / "grf.mot", block_rows=block_rows)
         _, labels, data = read_mot(tmp_path / "grf.mot")
         f, p, t = mot_vectors(labels, data, "left")
-        assert np.array_equal(p[:, 0], [0.10, 0.10, 0.10, 0.12, 0.12, 0.12, 0.15, 0.15]), block_rows
-        assert np.array_equal(f[:, 1], [0, 0, 300, 310, 0, 0, 320, 0]) and np.array_equal(f[:, 0] != 0, f[:, 1] != 0)
+        assert np.array_equal(p[:, 0], held), block_rows
+        loaded = np.isfinite(cop) & np.isfinite(fz)
+        assert np.array_equal(f[:, 1], np.where(loaded, fz, 0.0)) and np.array_equal(f[:, 0] != 0, loaded)
         assert np.isfinite(data).all() and not t.any()
-        assert res.zero_rows["left"] == 5 and res.not_ok_rows == 1
+        # the point moves only between two rows without force
+        moves = np.flatnonzero(np.diff(p[:, 0]) != 0)
+        assert all(f[i, 1] == 0 and f[i + 1, 1] == 0 for i in moves if not (loaded[i] and loaded[i + 1]))
+        assert res.zero_rows["left"] == n - 4 and res.not_ok_rows == 1
+    # a plate-like threshold: the light rows are unloaded too (row 13's 290 N is not)
+    res = export_opensim(df, tmp_path / "grf.mot", min_force_n=305.0)
+    _, labels, data = read_mot(tmp_path / "grf.mot")
+    f, p, _ = mot_vectors(labels, data, "left")
+    assert np.array_equal(np.flatnonzero(f[:, 1]), [3, 6]) and res.zero_rows["left"] == n - 2
+    assert np.array_equal(p[:, 0], [0.12] * 5 + [0.15] * 10)  # gap 4..5: prev 0.12 / next 0.15 (row 5)
 
 
 def test_external_loads_xml(tmp_path: Path) -> None:

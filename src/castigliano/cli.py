@@ -407,6 +407,9 @@ def export_cmd(
     ground_height: float = typer.Option(
         0.0, "--ground-height", help="world height of the ground [m]: the points of application's z"
     ),
+    min_force: float = typer.Option(
+        0.0, "--min-force", help="write rows with Fz below this [N] as zero force, e.g. 20 (gait labs' plate threshold)"
+    ),
 ) -> None:
     """Export an estimate table: OpenSim external loads (force at the CoP, free moment) and/or MCAP
     for Foxglove (docs/lab-data.md).
@@ -426,7 +429,7 @@ def export_cmd(
     if opensim is not None:
         with _progress("writing the .mot", 100.0) as update:
             res = export_opensim(estimates, opensim, method=method, bodies=bodies, xml_path=xml,
-                                 ground_height_m=ground_height,
+                                 ground_height_m=ground_height, min_force_n=min_force,
                                  progress=lambda done, total: update(100.0 * done / max(total, 1)))  # fmt: skip
         typer.echo(res.summary())
         typer.echo(f"wrote {res.mot} and {res.xml}")

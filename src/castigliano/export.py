@@ -204,10 +204,11 @@ class OpenSimExport:
         bodies: contact → OpenSim body the force is applied to (the .mot columns are ``<contact>_...``).
         rows: data rows (``nRows``); columns: ``nColumns``, time included.
         zero_rows: per contact, rows written as zero force at the held point (no contact, CoP
-            undefined, a NaN wrench).
+            undefined, a NaN wrench, ``Fz`` below ``min_force_n``).
         not_ok_rows: rows whose ``<method>.ok`` is false (written as estimated when finite).
         spatial: whether the table had the spatial components (else they were written as zero).
         ground_height_m: the world height given to the points of application [m].
+        min_force_n: the load below which a row was written as zero force [N] (0: the CoP's own rule).
     """
 
     mot: Path
@@ -220,12 +221,14 @@ class OpenSimExport:
     not_ok_rows: int
     spatial: bool
     ground_height_m: float
+    min_force_n: float = 0.0
 
     def summary(self) -> str:
         zeros = ", ".join(f"{c} {n}" for c, n in self.zero_rows.items())
+        below = f" / Fz < {self.min_force_n:g} N" if self.min_force_n > 0 else ""
         return (f"OpenSim external loads from {self.method}: {self.rows} rows x {self.columns} columns, "
                 + ", ".join(f"{c} -> {b}" for c, b in self.bodies.items())
-                + f"; zero-force rows (no contact / CoP undefined / NaN): {zeros}"
+                + f"; zero-force rows (no contact / CoP undefined / NaN{below}): {zeros}"
                 + (f"; {self.not_ok_rows} rows not ok (written as estimated)" if self.not_ok_rows else "")
                 + ("" if self.spatial else "; planar table: Fy, Mx, Mz and the CoP's y written as zero"))  # fmt: skip
 
@@ -278,6 +281,39 @@ def _identifiers(c: str) -> tuple[str, str, str]:
     return f"{c}_force_v", f"{c}_force_p", f"{c}_torque_"
 
 
+class _Gaps:
+    """The point of application over the rows of a contact without a wrench (docs/lab-data.md):
+    within a run of such rows between two loaded rows, its first half holds the previous point, its
+    second half the next one (the point moves where the force is zero on both sides, not at a
+    touch-down or a lift-off); before the first loaded row the first point, after the last the
+    last; a contact never loaded: ``origin``."""
+
+    def __init__(self, valid: np.ndarray, edge_points: Mapping[int, np.ndarray], origin: np.ndarray) -> None:
+        pad = np.diff(np.r_[0, valid.astype(np.int8), 0])
+        self.starts = np.flatnonzero(pad == 1)  # first rows of the loaded runs
+        self.ends = np.flatnonzero(pad == -1) - 1  # their last rows
+        self.start_points = np.array([edge_points[int(r)] for r in self.starts]).reshape(-1, 3)
+        self.end_points = np.array([edge_points[int(r)] for r in self.ends]).reshape(-1, 3)
+        self.origin = origin
+        self.n_missing = valid.size - int(valid.sum())
+
+    def points(self, rows: np.ndarray) -> np.ndarray:
+        """The held points of ``rows`` (table rows without a wrench), (len(rows), 3)."""
+        out = np.tile(self.origin, (rows.size, 1))
+        if rows.size == 0 or self.starts.size == 0:
+            return out
+        k = np.searchsorted(self.starts, rows)  # the next loaded run; k - 1 the previous one
+        has_next = k < self.starts.size
+        has_prev = k > 0
+        nxt = np.where(has_next, self.starts[np.minimum(k, self.starts.size - 1)], 0)
+        prv = np.where(has_prev, self.ends[np.maximum(k - 1, 0)], 0)
+        use_next = has_next & (~has_prev | (nxt - rows < rows - prv))  # a tie: the previous point
+        use_prev = has_prev & ~use_next
+        out[use_next] = self.start_points[k[use_next]]
+        out[use_prev] = self.end_points[k[use_prev] - 1]
+        return out
+
+
 def export_opensim(
     estimates: str | Path | pd.DataFrame,
     mot_path: str | Path,
@@ -286,6 +322,7 @@ def export_opensim(
     bodies: str | Mapping[str, str] | None = None,
     xml_path: str | Path | None = None,
     ground_height_m: float = 0.0,
+    min_force_n: float = 0.0,
     block_rows: int = MOT_BLOCK_ROWS,
     progress: Callable[[int, int], None] | None = None,
 ) -> OpenSimExport:
@@ -300,9 +337,12 @@ def export_opensim(
     (the table's moment ``M`` is about the contact point; the CoP lies on the horizontal plane
     through it, where the horizontal moments vanish). ``F``, ``p``, ``T`` go to OpenSim's ground by
     :data:`R_OPENSIM_FROM_WORLD`. A row without a CoP (no contact, ``Fz`` below the estimator's
-    ``min_normal_force``) or with a NaN component writes zero force and torque at the contact's last
-    point of application (before the first one: the first; never any: the origin at ``h``), so
-    OpenSim's splines see no NaN and no jump of the point.
+    ``min_normal_force``) or with a NaN component writes zero force and torque at a held point
+    (:class:`_Gaps`: the previous point of application over the first half of a run of such rows,
+    the next one over the second half), so OpenSim's splines see no NaN and the point does not jump
+    at a touch-down or a lift-off. ``min_force_n`` > 0 treats the rows whose ``Fz`` is below it the
+    same way (gait labs threshold plates at 10-20 N: the CoP of a light load wanders). The table is
+    read twice (the runs first), in blocks.
 
     The XML (``xml_path``, default: the ``.mot`` path with ``.xml``) holds one ``ExternalForce`` per
     contact (``applied_to_body`` from ``bodies``, force and point expressed in ground, identifiers
@@ -319,6 +359,8 @@ def export_opensim(
         ground_height_m
     ):
         raise InputError(f"must be a finite height [m], got {ground_height_m!r}", parameter="ground_height_m")
+    if isinstance(min_force_n, bool) or not isinstance(min_force_n, int | float) or not min_force_n >= 0:
+        raise InputError(f"must be a force >= 0 [N], got {min_force_n!r}", parameter="min_force_n")
     if isinstance(block_rows, bool) or not isinstance(block_rows, int) or block_rows < 1:
         raise InputError(f"must be an integer >= 1, got {block_rows!r}", parameter="block_rows")
     h = float(ground_height_m)
@@ -363,8 +405,8 @@ def export_opensim(
         if table.n_rows == 0:
             raise LogError("empty table: no rows to export", path=table.where)
 
-        def arrays(block: Any, c: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-            """Force, moment about the contact point, CoP (world, (n, 3)) and the rows with a wrench."""
+        def wrench(block: Any, c: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            """Force, point of application, free moment (world, (n, 3)) and the rows that have them."""
             n = block.num_rows
             zero = np.zeros(n)
             v = {k: _floats(block, comps[c][k]) for k in WRENCH_COMPONENTS}
@@ -372,23 +414,30 @@ def export_opensim(
             M = np.stack([zero if v[k] is None else v[k] for k in ("Mx", "My", "Mz")], axis=1)
             cx, cy = (_floats(block, n_) for n_ in cops[c])
             P = np.stack([cx, zero if cy is None else cy, np.full(n, h)], axis=1)
-            valid = np.isfinite(F).all(axis=1) & np.isfinite(M).all(axis=1) & np.isfinite(P).all(axis=1)
-            return F, M, P, valid
+            T = np.zeros_like(F)
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                T[:, 2] = M[:, 2] + (M[:, 0] * F[:, 0] + M[:, 1] * F[:, 1]) / F[:, 2]
+            valid = np.isfinite(F).all(axis=1) & np.isfinite(P).all(axis=1) & np.isfinite(T[:, 2])
+            if min_force_n > 0:
+                valid &= F[:, 2] >= min_force_n
+            return F, P, T, valid
 
-        # the first point of application of each contact, held over the rows before it
-        held = {c: np.array([0.0, 0.0, h]) for c in contacts}
-        todo = set(contacts)
+        # first pass: the runs of rows with a wrench and their end points, per contact
+        masks: dict[str, list[np.ndarray]] = {c: [] for c in contacts}
+        edge_points: dict[str, dict[int, np.ndarray]] = {c: {} for c in contacts}
+        row = 0
         for block in table.blocks(wcols, block_rows):
-            for c in list(todo):
-                _, _, P, valid = arrays(block, c)
-                if valid.any():
-                    held[c] = P[int(np.argmax(valid))]
-                    todo.discard(c)
-            if not todo:
-                break
+            for c in contacts:
+                _, P, _, valid = wrench(block, c)
+                masks[c].append(valid)
+                ends = np.flatnonzero(valid & ~(np.r_[False, valid[:-1]] & np.r_[valid[1:], False]))
+                edge_points[c].update({row + int(i): P[i] for i in ends})  # a run's first and last rows
+            row += block.num_rows
+        gaps = {c: _Gaps(np.concatenate(masks[c]), edge_points[c], np.array([0.0, 0.0, h])) for c in contacts}
+        del masks, edge_points
 
         tmp = _temporary_beside(mot)
-        zero_rows = dict.fromkeys(contacts, 0)
+        zero_rows = {c: int(g.n_missing) for c, g in gaps.items()}
         not_ok = 0
         check = _TimeCheck(table.where)
         try:
@@ -398,29 +447,18 @@ def export_opensim(
                 for block in table.blocks(cols, block_rows):
                     t = _floats(block, "time")
                     assert t is not None
+                    a = check.row
                     check(t)
                     if ok_col is not None:
                         okv = block.column(ok_col).to_numpy(zero_copy_only=False)
                         not_ok += int(np.sum(~np.asarray(okv, dtype=bool)))
                     out = [t]
                     for c in contacts:
-                        F, M, P, valid = arrays(block, c)
-                        tz = np.zeros(F.shape[0])
-                        with np.errstate(divide="ignore", invalid="ignore"):
-                            tz[valid] = M[valid, 2] + (M[valid, 0] * F[valid, 0] + M[valid, 1] * F[valid, 1]) / F[
-                                valid, 2
-                            ]
-                        T = np.zeros_like(F)
-                        T[:, 2] = tz
-                        valid &= np.isfinite(tz)
+                        F, P, T, valid = wrench(block, c)
                         F[~valid] = 0.0
                         T[~valid] = 0.0
-                        # the point of application held over the rows without a wrench
-                        last = np.maximum.accumulate(np.where(valid, np.arange(valid.size), -1))
-                        P = np.where((last >= 0)[:, None], P[np.maximum(last, 0)], held[c])
-                        if valid.any():
-                            held[c] = P[-1].copy()
-                        zero_rows[c] += int(np.sum(~valid))
+                        miss = np.flatnonzero(~valid)
+                        P[miss] = gaps[c].points(a + miss)
                         for v in (F, P, T):
                             os_v = v @ R_OPENSIM_FROM_WORLD.T
                             out += [os_v[:, 0], os_v[:, 1], os_v[:, 2]]
@@ -433,8 +471,8 @@ def export_opensim(
                 tmp.unlink()
     write_external_loads_xml(xml, mot, body_of, name=f"castigliano_{m}")
     return OpenSimExport(mot=mot, xml=xml, method=m, bodies=body_of, rows=table.n_rows, columns=len(labels),
-                         zero_rows=zero_rows, not_ok_rows=not_ok, spatial=spatial,
-                         ground_height_m=h)  # fmt: skip
+                         zero_rows=zero_rows, not_ok_rows=not_ok, spatial=spatial, ground_height_m=h,
+                         min_force_n=float(min_force_n))  # fmt: skip
 
 
 def _pick_method(method: str | None, methods: Sequence[str]) -> str:
