@@ -599,9 +599,10 @@ def mcap_topics(columns: Sequence[str]) -> list[McapTopic]:
             path = (col or ".".join(path),)
         fields[path] = col
 
+    wrenches = {tuple(c.split(".")[:2]) for c in names if c.count(".") == 2 and c.split(".")[2] in WRENCH_COMPONENTS}
     for c in names:
         parts = c.split(".")
-        if len(parts) == 3 and parts[2] in wrench_keys:
+        if len(parts) == 3 and parts[2] in wrench_keys and (parts[0], parts[1]) in wrenches:
             src, contact, k = parts
             topic = f"/castigliano/{src}/{contact}/wrench"
             if topic not in topics:  # force and torque complete, in order
@@ -783,7 +784,8 @@ def export_mcap(
                     channels.append(w.register_channel(topic=tp.topic, message_encoding="json",
                                                        schema_id=schema_ids[key]))  # fmt: skip
                 meta = {"source": "" if table.path is None else table.path.name, "rows": str(table.n_rows)}
-                meta.update({str(k): json.dumps(v) if not isinstance(v, str) else v for k, v in table.attrs.items()})
+                for k, v in table.attrs.items():  # the table's attributes (model, weight), as text
+                    meta[str(k)] = v if isinstance(v, str) else json.dumps(v, default=str)
                 w.add_metadata("castigliano", meta)
                 add = w.add_message
                 used = ["time", *(c for tp in topics for _, c in tp.fields if c is not None)]
