@@ -13,6 +13,7 @@ Examples:
   castigliano import-bag run_0/ -o log.parquet --model robot.toml          # a ROS 2 bag (MCAP, SQLite) as a log
   castigliano plates trial.c3d -e est.parquet -p plates.toml -o est-plates.parquet   # lab force plates as meas.*
   castigliano view est.parquet --model exo2d --save view.html          # 3D view: robot, forces, CoPs (viser)
+  castigliano export est.parquet --opensim grf.mot --mcap est.mcap     # OpenSim external loads, Foxglove
   castigliano model exo2d                            # summary of a model (built-in name or model file)
   castigliano tour                                   # static stances printed as tables (no simulator)
 """
@@ -535,6 +536,65 @@ def view(
                 time.sleep(3600)
         except KeyboardInterrupt:
             server.stop()
+
+
+@app.command("export")
+def export_cmd(
+    estimates: Path = typer.Argument(..., help="estimate table written by `castigliano estimate` (.parquet, .csv)"),
+    opensim: Path | None = typer.Option(
+        None, "--opensim", help="OpenSim external loads (.mot), with its ExternalLoads XML beside it (<stem>.xml)"
+    ),
+    mcap: Path | None = typer.Option(
+        None, "--mcap", help="every column as MCAP for Foxglove (.mcap; extra: pip install 'castigliano[mcap]')"
+    ),
+    method: str | None = typer.Option(
+        None, "--method", help="the estimate in the .mot (default: fused, else energy, ... the first the table holds)"
+    ),
+    bodies: str | None = typer.Option(
+        None, "--bodies", help="OpenSim body of each contact (default: left=calcn_l,right=calcn_r)"
+    ),
+    xml: Path | None = typer.Option(None, "--xml", help="ExternalLoads XML path (default: the .mot's, .xml)"),
+    topics: str | None = typer.Option(
+        None,
+        "--topics",
+        help="MCAP: only the topics matching these globs, e.g. '/castigliano/fused/*,/castigliano/status'",
+    ),
+    ground_height: float | None = typer.Option(
+        None, "--ground-height", help="the points of application's world z [m] (default: each contact point's own "
+        "height, the table's point.<contact>.z; 0 for a table without them)"
+    ),
+    min_force: float = typer.Option(
+        0.0, "--min-force", help="write rows with Fz below this [N] as zero force, e.g. 20 (gait labs' plate threshold)"
+    ),
+) -> None:
+    """Export an estimate table: OpenSim external loads (force at the CoP, free moment) and/or MCAP
+    for Foxglove (docs/lab-data.md).
+
+    Example: castigliano export est.parquet --opensim grf.mot --mcap est.mcap --method fused
+    """
+    from castigliano.export import export_mcap, export_opensim
+
+    if opensim is None and mcap is None:
+        raise InputError("nothing to write: give --opensim OUT.mot and/or --mcap OUT.mcap", parameter="opensim")
+    if mcap is None and topics is not None:
+        raise InputError("--topics applies to the MCAP export: give --mcap OUT.mcap", parameter="topics")
+    if opensim is None:
+        for name, value in (("method", method), ("bodies", bodies), ("xml", xml)):
+            if value is not None:
+                raise InputError(f"--{name} applies to the OpenSim export: give --opensim OUT.mot", parameter=name)
+    if opensim is not None:
+        with _progress("writing the .mot", 100.0) as update:
+            res = export_opensim(estimates, opensim, method=method, bodies=bodies, xml_path=xml,
+                                 ground_height_m=ground_height, min_force_n=min_force,
+                                 progress=lambda done, total: update(100.0 * done / max(total, 1)))  # fmt: skip
+        typer.echo(res.summary())
+        typer.echo(f"wrote {res.mot} and {res.xml}")
+    if mcap is not None:
+        with _progress("writing the MCAP file", 100.0) as update:
+            out = export_mcap(estimates, mcap, topics=topics,
+                              progress=lambda done, total: update(100.0 * done / max(total, 1)))  # fmt: skip
+        typer.echo(out.summary())
+        typer.echo(f"wrote {out.path}")
 
 
 def _run_labels(paths: list[Path]) -> dict[str, Path]:
