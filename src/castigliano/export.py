@@ -388,7 +388,8 @@ def export_opensim(
             if cy not in have and (comps[c]["Mx"] is not None or comps[c]["Fy"] is not None):
                 raise LogError("missing: a spatial wrench needs the CoP's y", column=cy, path=table.where)
             cops[c] = (cx, cy if cy in have else None)
-        heights = {c: (f"point.{c}.z" if ground_height_m is None and f"point.{c}.z" in have else None) for c in contacts}
+        from_table = ground_height_m is None
+        heights = {c: (f"point.{c}.z" if from_table and f"point.{c}.z" in have else None) for c in contacts}
         spatial = any(comps[c][k] is not None for c in contacts for k in ("Fy", "Mx", "Mz"))
         for c in contacts:
             if any(ch.isspace() for ch in c):

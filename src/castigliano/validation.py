@@ -42,7 +42,9 @@ METRIC_COLUMNS = (
 #: columns that are not quantities (per method)
 _METHOD_META = frozenset({"status", "ok", "energy"})
 #: top-level columns that are neither a reference nor a method prefix
-_NOT_METHODS = frozenset({"time", "phase", "meas", "true", "q", "qd", "qdd", "motor", "base", "contact", "state", "point"})
+_NOT_METHODS = frozenset(
+    {"time", "phase", "meas", "true", "q", "qd", "qdd", "motor", "base", "contact", "state", "point"}
+)
 _WRENCH = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 _COP = ("cop_x", "cop_y")
 _SLIDE = re.compile(r"_(x|y|z)$")
