@@ -1,6 +1,6 @@
 """Figures of docs/contact-modes.md: contact modes from evidence on the bench logs.
 
-    PYTHONPATH=src python benchmarks/contact_modes.py LOG [more logs] [--fused] [--misses] [--no-check]
+    PYTHONPATH=src python benchmarks/contact_modes.py LOG [more logs] [--fused] [--misses] [--no-check] [--per-sample]
 
 Per log: (1) agreement of the modes detected without any flag (``contacts="detect"``) with the
 simulator's truth ``true.contact.*`` and with the plates (``meas.<c>.Fz`` above 5 N and 20 N), in %
@@ -9,7 +9,8 @@ a change of the true contact state; (2) ``--fused``: the Fz RMSE [% BW] of ``fus
 detected contacts vs with the log's flags; (3) the ``check`` policy on corrupted flags: a loaded
 foot's flag cleared for 0.3 s, and a foot more than 3 cm in the air flagged in contact (0.3 s):
 rows caught (``CONTACT_MISMATCH``) in each window, and the rows flagged outside them (skipped with
-``--no-check``); ``--misses``: the table of the disagreeing samples (:func:`miss_table`).
+``--no-check``); ``--misses``: the table of the disagreeing samples (:func:`miss_table`); ``--per-sample``: the
+per-sample evidence (``ModeOptions(wrench_state=False)``) instead of the switching model (E4).
 """
 
 from __future__ import annotations
@@ -82,14 +83,17 @@ def fz_rmse(table: pd.DataFrame, model: cg.RobotModel, m: str, rows: np.ndarray)
     return float(100 * np.sqrt(np.mean(err**2)) / model.weight)
 
 
-def main(paths: list[str], fused: bool, misses: bool = False, check: bool = True) -> None:
+def main(paths: list[str], fused: bool, misses: bool = False, check: bool = True, per_sample: bool = False) -> None:
+    from castigliano.modes import ModeOptions
+
     model = cg.load_model("exo2d")
+    mode_options = ModeOptions(wrench_state=not per_sample)
     names = model.contact_names
     for path in paths:
         df = pd.read_parquet(path)
         truth = np.stack([df[f"true.contact.{c}"].to_numpy() > 0.5 for c in names], axis=1)
         t0 = time.perf_counter()
-        run = estimate_log(df, model, "fused" if fused else "energy", contacts="detect")
+        run = estimate_log(df, model, "fused" if fused else "energy", contacts="detect", mode_options=mode_options)
         print(f"== {path}: {len(df)} rows, detect in {time.perf_counter() - t0:.1f} s")
         det = run.signals.contacts
         keep = scored_rows(run.table)
@@ -162,4 +166,5 @@ def main(paths: list[str], fused: bool, misses: bool = False, check: bool = True
 if __name__ == "__main__":
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
     flags = set(sys.argv[1:])
-    main(args or ["/work/logs/step.parquet"], "--fused" in flags, "--misses" in flags, "--no-check" not in flags)
+    main(args or ["/work/logs/step.parquet"], "--fused" in flags, "--misses" in flags, "--no-check" not in flags,
+         "--per-sample" in flags)
