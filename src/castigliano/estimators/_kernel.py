@@ -753,22 +753,31 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
 
 
 @njit(cache=True, inline="always")
-def _quadratic_form(v, n, cov, factor, y):  # pragma: no cover - compiled
-    """``vᵀ Σ v`` over the first ``n`` entries: with ``factor``, ``cov`` holds the Cholesky factor ``L``
-    of ``Σ⁻¹``'s normal matrix and the form is ``|L⁻¹ v|²`` (``y`` a work vector); else ``cov`` is ``Σ``."""
-    out = 0.0
+def _quadratic_forms(V, n, cov, factor, Y, out):  # pragma: no cover - compiled
+    """``out[r] = v_r^T Sigma v_r`` for each row ``v_r`` of ``V`` over its first ``n`` entries: with
+    ``factor``, ``cov`` holds the Cholesky factor ``L`` of ``Sigma^-1`` and the form is
+    ``|L^-1 v_r|^2`` (the forward substitutions of all rows side by side, ``Y`` their work rows; for
+    each row the operations of one substitution, in its order); else ``cov`` is ``Sigma``."""
+    R = V.shape[0]
+    for q in range(R):
+        out[q] = 0.0
     if factor:
         for i in range(n):
-            s_ = v[i]
-            for k in range(i):
-                s_ -= cov[i, k] * y[k]
-            y[i] = s_ / cov[i, i]
-            out += y[i] * y[i]
+            d = cov[i, i]
+            for q in range(R):
+                s_ = V[q, i]
+                for k in range(i):
+                    s_ -= cov[i, k] * Y[q, k]
+                y = s_ / d
+                Y[q, i] = y
+                out[q] += y * y
     else:
-        for k in range(n):
-            for q in range(n):
-                out += v[k] * cov[k, q] * v[q]
-    return out
+        for q in range(R):
+            o = 0.0
+            for k in range(n):
+                for c in range(n):
+                    o += V[q, k] * cov[k, c] * V[q, c]
+            out[q] = o
 
 
 @njit(cache=True)
@@ -791,17 +800,20 @@ def _fused_outputs(
     for k in range(n_z):
         if not np.isfinite(cov[k, k]):
             factor = False  # singular: inf, as the quadratic form below has it
-    y = np.empty(n_z)
+    R = max(p, m)
+    Y = np.empty((R, n_z))
+    forms = np.empty(R)
     for i in range(wrench_std_out.shape[0]):
         wrench_std_out[i] = 0.0
+    _quadratic_forms(N, n_z, cov, factor, Y, forms)
     for j in range(p):
-        v = _quadratic_form(N[j], n_z, cov, factor, y)
-        wrench_std_out[cols[j]] = np.sqrt(max(v, 0.0)) * wrench_scale[cols[j]]
+        wrench_std_out[cols[j]] = np.sqrt(max(forms[j], 0.0)) * wrench_scale[cols[j]]
         for k in range(N_unresolved.shape[1]):
             if abs(N_unresolved[j, k]) > UNRESOLVED_COMPONENT_TOL:  # no information along it
                 wrench_std_out[cols[j]] = np.inf
+    _quadratic_forms(B, n_z, cov, factor, Y, forms)
     for e in range(m):
-        load_std_out[e] = np.sqrt(max(_quadratic_form(B[e], n_z, cov, factor, y), 0.0))
+        load_std_out[e] = np.sqrt(max(forms[e], 0.0))
     chi2 = prior_chi2
     dof = 0
     for e in range(m):
