@@ -649,18 +649,57 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
     o += 3 * n_z
     z_eval, zero = buf[o : o + n_z], buf[o + n_z : o + 2 * n_z]
     # ^ z_eval: where the residuals were last evaluated (for the carry)
+    # the residuals are evaluated at one place below, the matrices built and factorized at one place
+    # (each copy of that code would be read from memory on each sample: docs/design.md §5, *Speed*);
+    # ev: the evaluation pending, 0 none, 1 the start z (the laws inverted from the deflections in
+    # a, the start point's), 2 the line search's trial zt, 3 z again after a failed line search
+    ev = 1
+    cost = 0.0
     if _carry_matches(carry, l0, B):
         cost = _carry_restart(carry, B, z, measured, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval)
-    else:  # the laws inverted from the deflections in a (the start point's)
-        cost = _fused_residuals(
-            l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval, False
-        )
-    z_eval[:] = z
+        z_eval[:] = z
+        ev = 0
     converged = False
     iters = 0
     have_factor = False  # H holds the Cholesky factor of the last step's matrix
-    for it in range(FUSED_MAX_ITER):
-        iters = it + 1
+    t = 1.0
+    halvings = 0
+    while True:
+        if ev != 0:
+            pt = zt if ev == 2 else z
+            cost_t = _fused_residuals(
+                l0, B, pt, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval, ev != 1
+            )
+            z_eval[:] = pt
+            if ev == 2:  # the line search
+                if not cost_t <= cost * (1.0 + 1e-12) + 1e-300:
+                    t *= 0.5
+                    halvings += 1
+                    if halvings == LINE_SEARCH_MAX_HALVINGS:  # no descent: back to z
+                        ev = 3
+                    else:
+                        for k in range(n_z):
+                            zt[k] = z[k] + t * dz[k]
+                    continue
+                ev = 0
+                step = 0.0
+                size = 1.0
+                for k in range(n_z):
+                    step = max(step, abs(zt[k] - z[k]))
+                    size = max(size, abs(zt[k]))
+                    z[k] = zt[k]
+                cost = cost_t
+                if step <= FUSED_STEP_TOL * size:
+                    converged = True
+                    break
+            else:
+                cost = cost_t
+                if ev == 3:
+                    break
+                ev = 0
+        if iters == FUSED_MAX_ITER:
+            break
+        iters += 1
         for i in range(n_z):
             s_ = 0.0
             for q in range(m + n_z):
@@ -678,25 +717,26 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
                     z[k] += dz[k]
                 converged = True
                 break
-        _normal_matrix(Jr, H)
         solved = False
-        if newton:
-            for e in range(m):
-                se = r[e] * weight[e] if not np.isnan(measured[e]) else 0.0
-                for k in range(n_c):
-                    se += B[e, k] * r[m + k] / prestress_sigma
-                se *= curv[e]
-                if se != 0.0:
-                    for i in range(n_z):
-                        for j in range(i + 1):
-                            H[i, j] += se * B[e, i] * B[e, j]
-            for i in range(n_z):
-                for j in range(i):
-                    H[j, i] = H[i, j]
+        for attempt in range(2):  # newton: the exact Hessian, then (not positive definite) Jr^T Jr
+            _normal_matrix(Jr, H)
+            if newton and attempt == 0:
+                for e in range(m):
+                    se = r[e] * weight[e] if not np.isnan(measured[e]) else 0.0
+                    for k in range(n_c):
+                        se += B[e, k] * r[m + k] / prestress_sigma
+                    se *= curv[e]
+                    if se != 0.0:
+                        for i in range(n_z):
+                            for j in range(i + 1):
+                                H[i, j] += se * B[e, i] * B[e, j]
+                for i in range(n_z):
+                    for j in range(i):
+                        H[j, i] = H[i, j]
             solved = _cholesky_solve(H, g, dz)
-            if not solved:  # not positive definite here: the Gauss-Newton matrix
-                _normal_matrix(Jr, H)
-        if not solved and not _cholesky_solve(H, g, dz):
+            if solved or not newton:
+                break
+        if not solved:
             break
         have_factor = True
         step = 0.0
@@ -710,34 +750,10 @@ def _fused_newton(l0, B, z, laws, measured, weight, prestress_sigma, gap, cov, n
             converged = True
             break
         t = 1.0
-        accepted = False
-        for _ in range(LINE_SEARCH_MAX_HALVINGS):
-            for k in range(n_z):
-                zt[k] = z[k] + t * dz[k]
-            cost_t = _fused_residuals(
-                l0, B, zt, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval, True
-            )
-            z_eval[:] = zt
-            if cost_t <= cost * (1.0 + 1e-12) + 1e-300:
-                accepted = True
-                break
-            t *= 0.5
-        if not accepted:
-            cost = _fused_residuals(
-                l0, B, z, laws, measured, weight, prestress_sigma, gap, r, Jr, a, cinv, curv, l_eval, True
-            )
-            z_eval[:] = z
-            break
-        step = 0.0
-        size = 1.0
+        halvings = 0
         for k in range(n_z):
-            step = max(step, abs(zt[k] - z[k]))
-            size = max(size, abs(zt[k]))
-            z[k] = zt[k]
-        cost = cost_t
-        if step <= FUSED_STEP_TOL * size:
-            converged = True
-            break
+            zt[k] = z[k] + dz[k]
+        ev = 2
     _carry_store(carry, l0, B, z_eval, r, Jr, a, cinv, curv, l_eval)
     # posterior covariance at z (Jr is current: the last evaluation was at z), as its Cholesky
     # factor L (Sigma = L^-T L^-1): the stds are |L^-1 v| (_fused_outputs), no inverse formed
