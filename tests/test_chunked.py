@@ -90,13 +90,20 @@ def test_a_window_with_the_carried_odometry_has_the_whole_logs_signals(model, lo
         assert np.array_equal(sig.flags[kept], whole.flags[rows])
 
 
+def _tolerance(column: str) -> float:
+    """Round-off for every column but the fused estimator's and the contact-mode posterior's: the
+    fixed point's solve runs in chains aligned on the log's rows (pipeline.CHAIN_S), so a row solves
+    from the same start in any block. The fused estimator's answer depends on where its running
+    statistics and its energy warm starts begin (one second before the block), the posterior on
+    the HMM's sweeps over blocks: both to the solver's tolerance."""
+    return SOLVER if column.startswith("fused.") or column.endswith(".p") else EXACT
+
+
 @pytest.mark.parametrize("contacts", ["trust", "check"])
 def test_chunked_estimates_equal_the_one_shot(model, long_log, tmp_path, contacts):
     """Blocks of 347 rows (and cuts on a handover, after a NaN gap, at the hole): the same table as
     the one-shot pipeline, the deflection fixed point and the fused estimator (its running
-    statistics) included. Floats agree to the solver's
-    tolerance: the energy solve is warm-started from the previous row, and its converged answer
-    depends on that start at ~1e-9 (the one-shot pipeline started one row later differs as much)."""
+    statistics) included, to round-off (see _tolerance)."""
     path, big = long_log
     meths = "energy,pinv,fused"
     fo = {"dynamics_window": 20.0}  # the fused memory in samples (the halo covers 30 of them): a short test log
@@ -114,7 +121,7 @@ def test_chunked_estimates_equal_the_one_shot(model, long_log, tmp_path, contact
                 assert np.array_equal(np.isnan(x), np.isnan(y)), c
                 fin = np.isfinite(x)
                 if fin.any():
-                    assert rel_err(y[fin], x[fin]) < SOLVER, c
+                    assert rel_err(y[fin], x[fin]) < _tolerance(c), c
             else:
                 assert np.array_equal(x, y), c
         assert res.rows_ok == one.rows_ok
@@ -174,3 +181,67 @@ def test_check_without_flags_is_refused_in_blocks(model, long_log, tmp_path):
     with pytest.raises(InputError) as exc:
         estimate_file_chunked(tmp_path / "bare.parquet", tmp_path / "x.parquet", model, "pinv", block_rows=300)
     assert exc.value.parameter == "contacts" and "detect" in str(exc.value)
+
+
+def test_the_last_pass_kept_is_the_final_solve(model, long_log, tmp_path, monkeypatch):
+    """A fixed point that converges in its second pass: the driver's columns kept from that pass
+    (chunked._Stored) are the table the final sweep makes when it solves the rows again."""
+    import castigliano.chunked as ch
+
+    path, big = long_log
+    small = tmp_path / "small.parquet"
+    big.iloc[:1400].to_parquet(small, index=False)
+    probe = estimate_file_chunked(small, tmp_path / "p.parquet", model, "energy", contacts="trust", block_rows=400,
+                                  tol=0.0, max_passes=2)  # fmt: skip
+    note = next(n for n in probe.notes if "odometry fixed point" in n)
+    c1, c2 = (float(x) for x in note.split("rows: ")[1].split(";")[0].split(", "))
+    assert c2 < c1
+    tol = 0.5 * (c1 + c2)  # converged in pass 2
+    kept = estimate_file_chunked(small, tmp_path / "k.parquet", model, "energy,pinv", contacts="trust",
+                                 block_rows=400, tol=tol)  # fmt: skip
+    monkeypatch.setattr(ch._Stored, "MARGIN", 0.0)  # nothing kept: the final sweep solves again
+    again = estimate_file_chunked(small, tmp_path / "a.parquet", model, "energy,pinv", contacts="trust",
+                                  block_rows=400, tol=tol)  # fmt: skip
+    assert any("converged in 2 passes" in n for n in kept.notes)
+    a, b = pd.read_parquet(kept.output), pd.read_parquet(again.output)
+    assert list(a.columns) == list(b.columns)
+    for c in a.columns:
+        x, y = a[c].to_numpy(), b[c].to_numpy()
+        assert np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), c
+
+
+def test_independent_chains_solve_as_separate_batches(model):
+    """``estimate_batch(chains=)``: each chain is solved as a batch of its own rows (its first row
+    cold), whatever the number of threads; one chain is the plain batch."""
+    import numba
+
+    from castigliano.errors import InputError
+    from castigliano.estimators import EnergyEstimator, FusedEstimator
+    from conftest import random_stances
+
+    Q, QD, QDD = random_stances(model, 60, seed=3)
+    C = np.ones((60, 2), dtype=bool)
+    C[25:31, 1] = False  # a contact change inside a chain
+    est = EnergyEstimator(model)
+    whole = est.estimate_batch(Q, QD, QDD, contacts=C)
+    one = est.estimate_batch(Q, QD, QDD, contacts=C, chains=[])
+    assert np.array_equal(one.wrench, whole.wrench) and np.array_equal(one.status, whole.status)
+    cuts = [0, 17, 40]
+    threads = numba.get_num_threads()
+    try:
+        results = []
+        for n in sorted({1, threads}):
+            numba.set_num_threads(n)
+            results.append(est.estimate_batch(Q, QD, QDD, contacts=C, chains=cuts))
+    finally:
+        numba.set_num_threads(threads)
+    for r in results[1:]:
+        assert np.array_equal(r.wrench, results[0].wrench) and np.array_equal(r.deflection, results[0].deflection)
+    for a, b in zip(cuts, [*cuts[1:], 60], strict=True):
+        alone = est.estimate_batch(Q[a:b], QD[a:b], QDD[a:b], contacts=C[a:b])
+        assert np.array_equal(results[0].wrench[a:b], alone.wrench)
+        assert np.array_equal(results[0].iterations[a:b], alone.iterations)
+    with pytest.raises(InputError) as exc:
+        est.estimate_batch(Q, QD, QDD, contacts=C, chains=[0, 30, 20])
+    assert exc.value.parameter == "chains"
+    assert not FusedEstimator(model).supports_chains

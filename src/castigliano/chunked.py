@@ -299,8 +299,10 @@ def estimate_file_chunked(
 
         infos: dict[int, Any] = {}  # each window's validation, made in the first sweep (it does not change)
 
-        def sweep() -> Iterator[tuple[Window, Any, Any, Window | None]]:
-            rd = LogWindows(source, units=units, gravity=model.gravity)
+        def sweep(signals_only: bool = False) -> Iterator[tuple[Window, Any, Any, Window | None]]:
+            # the fixed point's passes after the first read only the columns the signals need
+            rd = _signal_windows(source, units, model.gravity) if signals_only and infos else (
+                LogWindows(source, units=units, gravity=model.gravity))  # fmt: skip
             for i, w in enumerate(windows):
                 df = rd.read(w.start, w.stop)
                 if i not in infos:
@@ -319,6 +321,8 @@ def estimate_file_chunked(
         changes: list[float] = []
         largest: list[float] = []
         report = None
+        stored: _Stored | None = None  # the driver's columns of the last pass, when they are the final ones
+        chained: tuple[str, ...] = ()
         window_notes: list[str] = []
         if iterate:
             assert q_u is not None
@@ -329,10 +333,12 @@ def estimate_file_chunked(
             moved_f = _RowState(folder, "moved", S, 1, fill=np.nan)
             relax, have_prev = 1.0, False
             margin = max(round(rate), 4 * opts.max_nan_gap)  # rows estimated beyond the block (see below)
+            store = _Stored(folder, model, driver, S)
             for k in range(max_passes):
                 dot_sp = dot_pp = 0.0
                 anchors_fixed = k > 0
-                for w, df, info, nxt in sweep():
+                keep = store.worth(changes, tol, k, max_passes)  # this pass may be the last: keep its columns
+                for w, df, info, nxt in sweep(signals_only=k > 0):
                     qu = q_u.read(w.start, w.stop)
                     anchors = _window_anchors(odo, w) if anchors_fixed else None
                     carry = _carry(odo, w, segments)
@@ -341,7 +347,9 @@ def estimate_file_chunked(
                     _record_odometry(odo, sig, w, None if nxt is None else nxt.keep_start, first_sweep=k == 0)
                     kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
                     step = np.zeros((w.keep_stop - w.keep_start, len(names)))
-                    est, idx, good, new = _fixed_point_estimate(estimator, model, sig, kept, margin)
+                    est, idx, good, new = _fixed_point_estimate(estimator, model, sig, kept, margin, w.start)
+                    if keep:
+                        store.add(sig, est, idx, kept, w)
                     if est is not None:
                         if good.any():
                             tg = sig.time[idx[good]]
@@ -365,8 +373,10 @@ def estimate_file_chunked(
                 changes.append(float(np.percentile(sel, CHANGE_PERCENTILE)))
                 largest.append(float(np.nanmax(moved_all)) if inner_all.any() else 0.0)
                 del moved_all, inner_all, sel
+                store.valid = keep
                 if changes[-1] <= tol:
                     break
+                store.valid = False  # the signals change: the last pass's columns are not the final ones
                 if len(changes) > 1 and changes[-1] > changes[-2]:
                     relax, gain = max(0.25, 0.5 * relax), 1.0
                 else:
@@ -379,6 +389,8 @@ def estimate_file_chunked(
                 have_prev = True
             report = OdometryReport(len(changes), tuple(changes), bool(changes) and changes[-1] <= tol,
                                     estimator.method, tuple(largest))  # fmt: skip
+            stored = store if store.valid and report.converged and driver in meths else None
+            chained = (driver,)
 
         # -- the final sweep: every method, the table block by block ------------------------------
         # rows estimated around a block: the fused estimator's memory before it and its impact window
@@ -406,8 +418,12 @@ def estimate_file_chunked(
                 _record_odometry(odo, sig, w, None if nxt is None else nxt.keep_start, first_sweep=not iterate)
                 kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
                 a, b = max(0, kept.start - pre), min(sig.n_samples, kept.stop + post)  # the rows the estimators need
+                laid = None
+                if stored is not None:
+                    laid = {stored.method: stored.read(w.start + a, w.start + b)}
                 table, _, more = finish_table(df.iloc[a:b].reset_index(drop=True), model, _slice_signals(sig, a, b),
-                                              meths, "trust", estimator_options=estimator_options)  # fmt: skip
+                                              meths, "trust", estimator_options=estimator_options, columns=laid,
+                                              chained=chained, first_row=w.start + a)  # fmt: skip
                 part = table.iloc[kept.start - a : kept.stop - a].reset_index(drop=True)
                 if modes_state is not None:
                     modes_state.add(df, sig, w, part)
@@ -453,24 +469,28 @@ def _slice_signals(sig: Signals, a: int, b: int) -> Signals:
     return replace(sig, **changes)
 
 
-def _fixed_point_estimate(estimator: Any, model: RobotModel, sig: Signals, kept: slice, margin: int) -> tuple:
-    """The fixed point's estimate of a window: only the block's rows and ``margin`` rows on each
-    side (its step is taken on the block; the rows beyond bridge the rows that cannot be trusted
-    near the block's ends by interpolation in time, as over the whole log). If no trusted row falls
-    within the margin on a side, the whole window is estimated. Returns the estimate, the window
-    rows it is of, which of them can be trusted and the unencoded joints' positions they imply
-    (``None`` four times: no estimable row)."""
-    from castigliano.odometry import unencoded_positions
-    from castigliano.pipeline import estimable_rows
+def _fixed_point_estimate(estimator: Any, model: RobotModel, sig: Signals, kept: slice, margin: int,
+                          first_row: int = 0) -> tuple:  # fmt: skip
+    """The fixed point's estimate of a window (whose first row is the log's row ``first_row``): only
+    the block's rows and ``margin`` rows on each side (its step is taken on the block; the rows beyond
+    bridge the rows that cannot be trusted near the block's ends by interpolation in time, as over the
+    whole log), from the start of the solve's chain there (:func:`castigliano.odometry.solve_pass`:
+    the rows solve as in the whole log). If no trusted row falls within the margin on a side, the
+    whole window is estimated. Returns the estimate, the window rows it is of, which of them can be
+    trusted and the unencoded joints' positions they imply (``None`` four times: no estimable row)."""
+    from castigliano.odometry import solve_pass, unencoded_positions
+    from castigliano.pipeline import CHAIN_S, estimable_rows
     from castigliano.results import Status
 
     every = np.flatnonzero(estimable_rows(sig))
     n = sig.n_samples
+    chain = max(1, round(CHAIN_S * sig.rate))
     lo, hi = max(0, kept.start - margin), min(n, kept.stop + margin)
+    lo = max(0, (first_row + lo) // chain * chain - first_row)  # back to the start of its chain
     for rows in (every[(every >= lo) & (every < hi)], every):
         if not rows.size:
             continue
-        est = estimator.estimate_batch(sig.Q[rows], sig.QD[rows], sig.QDD[rows], contacts=sig.contacts[rows])
+        est = solve_pass(estimator, sig, rows, first_row)
         new = unencoded_positions(model, est.deflection)
         good = np.isfinite(new).all(axis=1) & np.asarray(est.ok) & ((est.status & int(Status.TENSILE_CONTACT)) == 0)
         trusted = rows[good]
@@ -478,6 +498,88 @@ def _fixed_point_estimate(estimator: Any, model: RobotModel, sig: Signals, kept:
         if covered or rows.size == every.size:
             return est, rows, good, new
     return None, None, None, None
+
+
+def _signal_windows(source: Path, units: Any, gravity: float) -> Any:
+    """:class:`castigliano.io.LogWindows` of the columns the signals need: not the copied ones
+    (``meas.*``, ``true.*``, ``phase``), which only the estimate table takes (and their units)."""
+    from castigliano.io import LogWindows, _unit_targets, is_numeric_column
+    from castigliano.pipeline import COPIED_COLUMNS, COPIED_PREFIXES
+
+    rd = LogWindows(source, units=units, gravity=gravity)
+    raw = rd._file.schema_arrow.names
+    names = [c for c in raw if not (c.strip() in COPIED_COLUMNS[1:] or c.strip().startswith(COPIED_PREFIXES))]
+    if len(names) == len(raw):
+        return rd
+    from castigliano.io import BatchWindows
+
+    kept = [c.strip() for c in names]
+    numeric = [c for c in kept if is_numeric_column(c) and not c.startswith("contact.")]
+    rd._units = {k: u for k, u in rd._units.items() if _unit_targets(k, numeric)}
+    rd._rows = BatchWindows(rd._file.iter_batches(batch_size=16_384, columns=names, use_threads=False))
+    return rd
+
+
+class _Stored:
+    """The fixed point driver's estimate table columns (:func:`castigliano.pipeline.method_columns`,
+    with the contact points) of the kept rows of a pass, in a file: when that pass turns out to be
+    the last (converged), the final sweep lays them out instead of solving the rows again (the
+    one-shot pipeline does the same with the last pass's estimate). Kept only in a pass predicted to
+    be the last (:meth:`worth`): 8 bytes per row per column."""
+
+    #: keep a pass's columns when the change it is predicted to make is below this times the tolerance
+    MARGIN = 10.0
+
+    def __init__(self, folder: Path, model: RobotModel, method: str, n_rows: int) -> None:
+        self.folder, self.model, self.method, self.S = folder, model, method, n_rows
+        self.names: list[str] = []
+        self.file: _RowState | None = None
+        self.valid = False  # the columns are those of the last pass, complete
+
+    def worth(self, changes: Sequence[float], tol: float, k: int, max_passes: int) -> bool:
+        """Whether pass ``k`` (0-based) may converge: its change predicted from the last two, which
+        shrink geometrically (a pass that cannot be the last, or the first, is not kept)."""
+        if k == 0 or k >= max_passes:
+            return k == 0 and max_passes == 1
+        last = changes[-1]
+        ratio = min(1.0, last / changes[-2]) if len(changes) > 1 and changes[-2] > 0 else 1.0
+        return last * ratio <= self.MARGIN * tol
+
+    def add(self, sig: Signals, est: Any, idx: np.ndarray | None, kept: slice, w: Window) -> None:
+        """The kept rows' columns of this window's estimate (``idx``: its rows in the window)."""
+        from castigliano.pipeline import method_columns
+
+        n = kept.stop - kept.start
+        if est is None or idx is None:
+            sub, rows = None, np.empty(0, dtype=np.int64)
+        else:
+            inside = (idx >= kept.start) & (idx < kept.stop)
+            sub, rows = est[inside], idx[inside] - kept.start
+        qs = None if sig.quasi_static is None else sig.quasi_static[kept]
+        cols = method_columns(self.model, self.method, sub, rows, n, qs, point=True)
+        flat = {c: np.asarray(v, dtype=float).reshape(n, -1) for c, v in cols.items()}
+        if self.file is None:
+            self.names = list(flat)
+            self.widths = [v.shape[1] for v in flat.values()]
+            self.file = _RowState(self.folder, "stored", self.S, sum(self.widths), fill=np.nan)
+        self.file.write(w.keep_start, np.concatenate([flat[c] for c in self.names], axis=1))
+
+    def read(self, a: int, b: int) -> dict[str, np.ndarray]:
+        """The columns of the log's rows ``a:b`` (the types of :func:`method_columns`)."""
+        assert self.file is not None
+        block = self.file.read(a, b)
+        out: dict[str, np.ndarray] = {}
+        o = 0
+        for c, wdt in zip(self.names, self.widths, strict=True):
+            v = block[:, o : o + wdt]
+            o += wdt
+            if c.endswith(".status"):
+                out[c] = np.where(np.isnan(v[:, 0]), 0, v[:, 0]).astype(np.int64)
+            elif c.endswith(".ok"):
+                out[c] = v[:, 0] > 0.5
+            else:
+                out[c] = v[:, 0].copy() if wdt == 1 else v.copy()
+        return out
 
 
 def _release_memory() -> None:

@@ -426,6 +426,26 @@ def _aitken_gain(step: np.ndarray, prev_step: np.ndarray | None) -> float:
     return 1.0 / (1.0 - rho) if 0.0 < rho < 0.9 else 1.0
 
 
+def solve_pass(
+    estimator: Estimator,
+    sig: Signals,
+    rows: np.ndarray,
+    first_row: int = 0,
+    progress: Callable[[int], Any] | None = None,
+) -> Estimate:
+    """One pass of (O4): the estimate of ``rows`` of ``sig`` (a window whose first row is the log's row
+    ``first_row``), in the warm-started chains of :func:`castigliano.pipeline.chain_starts` on all
+    cores (``Estimator.estimate_batch(chains=)``; one chain for an estimator that
+    cannot): a row's answer depends on its chain only, the same in any window of the log."""
+    from castigliano.pipeline import chain_starts
+
+    state = (sig.Q[rows], sig.QD[rows], sig.QDD[rows])
+    if not getattr(estimator, "supports_chains", False):
+        return estimator.estimate_batch(*state, contacts=sig.contacts[rows], progress=progress)
+    return estimator.estimate_batch(*state, contacts=sig.contacts[rows], progress=progress,
+                                    chains=chain_starts(rows, sig.rate, first_row))  # fmt: skip
+
+
 def deflection_consistent_signals(
     log: pd.DataFrame,
     model: RobotModel,
@@ -439,10 +459,11 @@ def deflection_consistent_signals(
 ) -> tuple[Signals, OdometryReport, Estimate | None]:
     """Signals whose base and unencoded joints agree with the estimated deflections (O4).
 
-    Iterates: signals with the unencoded joints at ``q_e`` -> ``estimator.estimate_batch`` on
-    the estimable rows -> ``q_e = -a_e`` (rows not estimated, failed or with a tensile contact:
-    interpolated in time) until the change of ``q_e`` is below ``tol`` [m | rad] (1 um: a tenth
-    of what one link-encoder count moves a foot) in 99.9 % of the rows outside the filters'
+    Iterates: signals with the unencoded joints at ``q_e`` -> the estimate of the estimable rows
+    (:func:`solve_pass`: in chains of :data:`castigliano.pipeline.CHAIN_S` on all cores) ->
+    ``q_e = -a_e`` (rows not estimated, failed or with a tensile contact: interpolated in time)
+    until the change of ``q_e`` is below ``tol`` [m | rad] (1 um: a tenth of what one link-encoder
+    count moves a foot) in 99.9 % of the rows outside the filters'
     edge zones or after ``max_passes`` estimates. Steps are extrapolated along their dominant mode
     (Aitken, :func:`_aitken_gain`: the exo2d pelvis five times softer contracts by ~0.7 per
     plain pass); a pass whose change grows halves the steps instead (under-relaxation, down to
@@ -482,9 +503,7 @@ def deflection_consistent_signals(
         est = None
         if idx.size:
             cb = None if progress is None else (lambda n, k=k: progress(k + 1, n))  # type: ignore[misc]
-            est = estimator.estimate_batch(
-                sig.Q[idx], sig.QD[idx], sig.QDD[idx], contacts=sig.contacts[idx], progress=cb
-            )
+            est = solve_pass(estimator, sig, idx, progress=cb)
         if est is None:
             break
         new = unencoded_positions(model, est.deflection)
@@ -670,6 +689,7 @@ __all__ = [
     "deflection_consistent_signals",
     "feet_in_base",
     "odometry_applies",
+    "solve_pass",
     "unencoded_joints",
     "unencoded_positions",
 ]

@@ -31,6 +31,10 @@ COPIED_PREFIXES = ("meas.", "true.")
 COPIED_COLUMNS = ("time", "phase")
 #: [s] the fused estimator's base rows are looser this close to a contact change (docs/design.md (F7))
 IMPACT_WINDOW_S = 0.1
+#: [s] the deflection fixed point's solve runs in warm-started chains that begin (cold) at the log rows
+#: passing a multiple of this many seconds of samples: a pass solves on all cores, and a row of a long
+#: log gets the same chain, hence the same answer, in any window of it (docs/long-logs.md)
+CHAIN_S = 1.0
 
 
 @dataclass
@@ -106,6 +110,15 @@ def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:
     return tuple(out)
 
 
+def chain_starts(rows: np.ndarray, rate: float, first_row: int = 0) -> np.ndarray:
+    """Where the solve's chains begin among ``rows`` (increasing rows of a window that starts at the
+    log's row ``first_row``): positions of the first row and of every row that passes a multiple of
+    :data:`CHAIN_S` of samples (``round(CHAIN_S * rate)`` rows; ``Estimator.estimate_batch(chains=)``)."""
+    n = max(1, round(CHAIN_S * rate)) if np.isfinite(rate) and rate > 0 else max(1, len(rows))
+    block = (np.asarray(rows, dtype=np.int64) + int(first_row)) // n
+    return np.flatnonzero(np.concatenate([[True], block[1:] != block[:-1]])) if block.size else block
+
+
 def estimate_table(
     model: RobotModel,
     signals: Signals,
@@ -115,11 +128,17 @@ def estimate_table(
     estimator_options: Mapping[str, Any] | None = None,
     progress: Callable[[str, int], None] | None = None,
     estimates: Mapping[str, Estimate] | None = None,
+    columns: Mapping[str, Mapping[str, np.ndarray]] | None = None,
+    chained: Sequence[str] = (),
+    first_row: int = 0,
 ) -> pd.DataFrame:
     """Estimate every valid row of ``signals`` with each method and lay the results out as columns.
 
     ``estimates``: results already made on these signals' estimable rows (e.g. the odometry fixed
-    point's last pass), used instead of estimating that method again."""
+    point's last pass), used instead of estimating that method again; ``columns``: a method's columns
+    already laid out (:func:`method_columns`, the chunked pipeline's stored last pass).
+    ``chained``: methods solved as the deflection fixed point's passes, in chains aligned on the
+    log's rows (:func:`chain_starts`; the window's first row is the log's row ``first_row``)."""
     S = signals.time.shape[0]
     cols: dict[str, Any] = {"time": signals.time, "signal_flags": np.asarray(signals.flags, dtype=np.int64)}
     if source is not None:
@@ -129,6 +148,12 @@ def estimate_table(
     idx = np.flatnonzero(estimable_rows(signals))
     point: np.ndarray | None = None  # contact points in the world [m], from the kinematics
     for m in methods:
+        laid = (columns or {}).get(m)
+        if laid is not None:
+            cols.update({c: v for c, v in laid.items() if c != POINT_COLUMN})
+            if point is None and POINT_COLUMN in laid:
+                point = np.asarray(laid[POINT_COLUMN], dtype=float).reshape(S, len(model.contacts), 3)
+            continue
         res: Estimate | None = (estimates or {}).get(m)
         options = method_options(m, estimator_options)
         if m == "fused":  # (F7) the impact window is 0.1 s of this log's samples
@@ -142,10 +167,12 @@ def estimate_table(
                 # base rows soft, the SEAs are the faster and more precise sensor)
                 extra["measured_deflection"] = signals.full_band_deflection[idx]
                 extra["measured_deflection_rate"] = signals.full_band_deflection_rate[idx]
+            if m in chained and est.supports_chains:
+                extra["chains"] = chain_starts(idx, signals.rate, first_row)
             res = est.estimate_batch(
                 signals.Q[idx], signals.QD[idx], signals.QDD[idx], contacts=signals.contacts[idx], progress=cb, **extra
             )
-        cols.update(_method_columns(model, m, res, idx, S, signals.quasi_static))
+        cols.update(method_columns(model, m, res, idx, S, signals.quasi_static))
         if res is not None and point is None:
             point = np.full((S, len(model.contacts), 3), np.nan)
             point[idx] = res.contact_point
@@ -209,9 +236,23 @@ def scored_rows(table: pd.DataFrame) -> np.ndarray:
 WEIGHT_TOLERANCE = 0.10
 
 
-def _method_columns(
-    model: RobotModel, m: str, res: Estimate | None, idx: np.ndarray, S: int, quasi_static: np.ndarray | None = None
+#: the key of :func:`method_columns`'s contact points ``(S, k * 3)`` [m] (with ``point=True``; not a table column)
+POINT_COLUMN = "contact_point"
+
+
+def method_columns(
+    model: RobotModel,
+    m: str,
+    res: Estimate | None,
+    idx: np.ndarray,
+    S: int,
+    quasi_static: np.ndarray | None = None,
+    *,
+    point: bool = False,
 ) -> dict[str, Any]:
+    """The estimate table's columns of method ``m`` (``docs/log-format.md``) for ``S`` rows, of which
+    ``res`` estimated rows ``idx`` (the others NaN, ``BAD_INPUT``); the weight check on the
+    ``quasi_static`` rows. ``point``: also the contact points under :data:`POINT_COLUMN`."""
     def full(values: np.ndarray | None) -> np.ndarray:
         out = np.full(S, np.nan)
         if values is not None:
@@ -252,6 +293,11 @@ def _method_columns(
             ok[off] = False
     cols[f"{m}.status"] = status
     cols[f"{m}.ok"] = ok
+    if point:
+        pts = np.full((S, len(model.contacts) * 3), np.nan)
+        if res is not None:
+            pts[idx] = res.contact_point.reshape(idx.size, -1)
+        cols[POINT_COLUMN] = pts
     return cols
 
 
@@ -298,6 +344,7 @@ def estimate_log(
         policy_notes.append(f"contacts: detected from the evidence ({_mode_counts(cm)})")
     report: OdometryReport | None = None
     done: dict[str, Estimate] = {}
+    chained: tuple[str, ...] = ()
     if odometry and odometry_applies(model, info):
         driver = next((m for m in meths if m.startswith("energy")), "energy")
         cb = (lambda k, n: progress(f"odometry pass {k} ({driver})", n)) if progress else None
@@ -311,6 +358,7 @@ def estimate_log(
         )
         if report.converged and last is not None and driver in meths:
             done[driver] = last  # made on the final signals: no second pass for the driver
+        chained = (driver,)  # else solved as the passes were (chains on the log's rows)
     else:
         sig = prepare(log, model, opts, info=info)
     table, cm, more = finish_table(
@@ -324,6 +372,7 @@ def estimate_log(
         estimates=done,
         mode_options=mode_options,
         modes=cm,
+        chained=chained,
     )
     notes = list(sig.notes) + policy_notes + more
     if report is not None and report.passes > 1:
@@ -346,13 +395,16 @@ def finish_table(
     estimates: Mapping[str, Estimate] | None = None,
     mode_options: Any = None,
     modes: Any = None,
+    columns: Mapping[str, Mapping[str, np.ndarray]] | None = None,
+    chained: Sequence[str] = (),
+    first_row: int = 0,
 ) -> tuple[pd.DataFrame, Any, list[str]]:
     """The estimate table of final signals: every method, then the contact policy's check and
     columns (``check``: :mod:`castigliano.modes` on these signals; ``detect``: ``modes`` already made).
+    ``estimates``, ``columns``, ``chained``, ``first_row``: see :func:`estimate_table`.
     Returns the table, the contact modes (or ``None``) and notes."""
-    table = estimate_table(
-        model, sig, meths, source=log, estimator_options=estimator_options, progress=progress, estimates=estimates
-    )
+    table = estimate_table(model, sig, meths, source=log, estimator_options=estimator_options, progress=progress,
+                           estimates=estimates, columns=columns, chained=chained, first_row=first_row)  # fmt: skip
     table.attrs["weight"] = model.weight
     table.attrs["model"] = model.name
     notes: list[str] = []

@@ -100,6 +100,7 @@ class Estimator:
         self._deflection_range = np.ascontiguousarray(np.stack([lt.range_lo, lt.range_hi], axis=1))
         self._prev_active: np.ndarray | None = None
         self._stream: Stream | None = None
+        self._chains: np.ndarray | None = None  # estimate_batch's chains, during its call
         mw, m = k * self._dim, self._eidx.size
         self._start = np.zeros(mw + m)  # [w, a] of the previous streaming sample
         # exact geometry: compiled forward kinematics of the contact frames, and the last closure gap
@@ -232,18 +233,45 @@ class Estimator:
         contacts: ContactSpec = None,
         *,
         progress: Callable[[int], None] | None = None,
+        chains: np.ndarray | Sequence[int] | None = None,
     ) -> Estimate:
         """Estimate ``S`` samples (arrays ``(S, nq), (S, nv), (S, nv)``).
 
         ``contacts``: ``None`` (all in contact), a sequence of names (same for all samples), an
         ``(S, k)`` boolean array, or a mapping ``{contact name: (S,) booleans}``.
+
+        Each sample warm-starts from the one before (``warm_start``), so its answer depends on
+        where the batch begins (at the solver's tolerance). ``chains``: the rows (increasing; row 0
+        always) where an independent chain of warm starts begins, cold; the chains are solved on
+        all cores (numba threads) and a row's answer depends only on its chain (the deflection fixed
+        point's passes, ``docs/long-logs.md``). Only where :attr:`supports_chains`.
+        ``progress(n)``: called every 1000 samples of the dynamics terms with the number done.
         """
         Q, QD, QDD = check_state(self.model, Q, QD, QDD)
         if Q.ndim != 2:
             raise InputError("estimate_batch() takes arrays of samples (S, n)", parameter="q")
-        active = self._active(contacts, Q.shape[0])
+        S = Q.shape[0]
+        active = self._active(contacts, S)
+        first = None
+        if chains is not None:
+            if not self.supports_chains:
+                raise InputError(f"the {self.method!r} estimator cannot solve in independent chains",
+                                 parameter="chains")  # fmt: skip
+            given = np.asarray(chains, dtype=np.int64).ravel()
+            if given.size and (given[0] < 0 or given[-1] >= max(S, 1) or np.any(np.diff(given) <= 0)):
+                raise InputError(f"must be increasing rows in [0, {S}), got {given}", parameter="chains")
+            first = np.unique(np.concatenate([[0], given, [S]])).astype(np.int64) if S else np.zeros(1, np.int64)
         terms = self.dynamics.batch(Q, QD, QDD, check=False, progress=progress)
-        return self._solve_states(Q, terms, active)
+        self._chains = first
+        try:
+            return self._solve_states(Q, terms, active)
+        finally:
+            self._chains = None
+
+    @property
+    def supports_chains(self) -> bool:
+        """Whether :meth:`estimate_batch` takes ``chains``: a compiled solve without running statistics."""
+        return self._compiled and self._code != K.METHOD_FUSED
 
     def _solve_states(self, Q: np.ndarray, terms: DynamicsTerms, active: np.ndarray) -> Estimate:
         """Solve a batch whose configurations ``Q`` are known (hook for methods that need them)."""
@@ -355,40 +383,38 @@ class Estimator:
         int_params[K.IP_N_BASE] = t.n_base
         use_start = single and self.warm_start and prev is not None and bool((prev == active[0]).all())
         int_params[K.IP_USE_START] = use_start
+        rest = (
+            self._tree,
+            self._contact_frames,
+            self._wrench_rows,
+        )
+        tail = (
+            self._measured,
+            self._measurement_model,
+            self._initial_dynamics_state(),  # a batch starts its running statistics afresh (F6, F7)
+            self._base_scale(active),
+            t.contact_position,
+            t.contact_rotation,
+            self._soles,
+            self._nsole,
+            self._contact_model,
+            self._sole_hull,
+            self._layout.offsets,
+            values,
+            counts,
+            cop,
+            cop_inside_sole,
+        )
+        head = (t.jacobian, t.tau, self._pidx, active, self._wscale, self._eidx, self._laws, self._deflection_range,
+                int_params, self._float_params)  # fmt: skip
+        conf = self._no_configuration if configuration is None else configuration
         try:
-            K.solve_batch(
-                t.jacobian,
-                t.tau,
-                self._pidx,
-                active,
-                self._wscale,
-                self._eidx,
-                self._laws,
-                self._deflection_range,
-                int_params,
-                self._float_params,
-                self._start if single else self._start.copy(),
-                self._no_configuration if configuration is None else configuration,
-                self._tree,
-                self._contact_frames,
-                self._wrench_rows,
-                self._gap_state if single else self._gap_state.copy(),
-                self._measured,
-                self._measurement_model,
-                self._initial_dynamics_state(),  # a batch starts its running statistics afresh (F6, F7)
-                self._base_scale(active),
-                t.contact_position,
-                t.contact_rotation,
-                self._soles,
-                self._nsole,
-                self._contact_model,
-                self._sole_hull,
-                self._layout.offsets,
-                values,
-                counts,
-                cop,
-                cop_inside_sole,
-            )
+            if self._chains is not None:  # estimate_batch(chains=): independent chains on all cores
+                K.solve_chains(self._chains, *head, conf, *rest, *tail)
+            else:
+                start = self._start if single else self._start.copy()
+                gap_state = self._gap_state if single else self._gap_state.copy()
+                K.solve_batch(*head, start, conf, *rest, gap_state, *tail)
         except np.linalg.LinAlgError as exc:  # finite terms that overflow inside the solve (absurd model numbers)
             raise ModelError(
                 f"the solve overflowed ({exc}): the model's masses, inertias or stiffnesses are out of any "
