@@ -31,6 +31,7 @@ import math
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -104,11 +105,16 @@ class _RowState:
 
     def __init__(self, folder: Path, name: str, n_rows: int, width: int, fill: float = 0.0) -> None:
         self.path = folder / f"{name}.npy"
-        arr = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.float64, shape=(n_rows, width))
-        arr[:] = fill
-        arr.flush()
-        del arr
         self.shape = (n_rows, width)
+        with open(self.path, "wb") as f:  # written, not mapped: a mapping would count the whole file as resident
+            np.lib.format.write_array_header_1_0(f, {"descr": "<f8", "fortran_order": False, "shape": self.shape})
+            if fill == 0.0:
+                f.truncate(f.tell() + 8 * n_rows * width)  # a sparse file of zeros
+            else:
+                rows = max(1, (1 << 21) // max(width, 1))
+                chunk = np.full((rows, width), fill, dtype="<f8").tobytes()
+                for a in range(0, n_rows, rows):
+                    f.write(chunk if a + rows <= n_rows else chunk[: 8 * (n_rows - a) * width])
 
     def read(self, a: int, b: int) -> np.ndarray:
         arr = np.load(self.path, mmap_mode="r")
@@ -303,14 +309,22 @@ def estimate_file_chunked(
             # the fixed point's passes after the first read only the columns the signals need
             rd = _signal_windows(source, units, model.gravity) if signals_only and infos else (
                 LogWindows(source, units=units, gravity=model.gravity))  # fmt: skip
-            for i, w in enumerate(windows):
-                df = rd.read(w.start, w.stop)
-                if i not in infos:
-                    infos[i] = _window_info(df, model, opts, w, rate, dt, segments, irregular)
-                info = infos[i]
-                yield w, df, info, windows[i + 1] if i + 1 < len(windows) else None
-                del df, info  # one window in memory at a time
-                _release_memory()
+            # the passes read the next window (Parquet decoding releases the GIL) while this one is
+            # processed; the final sweep, whose windows have every column, holds one at a time
+            with ThreadPoolExecutor(1, thread_name_prefix="castigliano-read") as pool:
+                ahead = pool.submit(rd.read, windows[0].start, windows[0].stop)
+                for i, w in enumerate(windows):
+                    df = ahead.result()
+                    if i + 1 < len(windows) and signals_only:
+                        ahead = pool.submit(rd.read, windows[i + 1].start, windows[i + 1].stop)
+                    elif i + 1 < len(windows):
+                        ahead = _Ready(windows[i + 1], rd)
+                    if i not in infos:
+                        infos[i] = _window_info(df, model, opts, w, rate, dt, segments, irregular)
+                    info = infos[i]
+                    yield w, df, info, windows[i + 1] if i + 1 < len(windows) else None
+                    del df, info  # one window in memory at a time (and the next one being read)
+                    _release_memory()
 
         # -- the deflection fixed point (O4), one sweep per pass ----------------------------------
         first = next(sweep(), None)
@@ -498,6 +512,16 @@ def _fixed_point_estimate(estimator: Any, model: RobotModel, sig: Signals, kept:
         if covered or rows.size == every.size:
             return est, rows, good, new
     return None, None, None, None
+
+
+class _Ready:
+    """A window read when its result is asked for (the future of a read not made ahead)."""
+
+    def __init__(self, w: Window, reader: Any) -> None:
+        self.w, self.reader = w, reader
+
+    def result(self) -> Any:
+        return self.reader.read(self.w.start, self.w.stop)
 
 
 def _signal_windows(source: Path, units: Any, gravity: float) -> Any:
