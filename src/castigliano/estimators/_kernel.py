@@ -2024,215 +2024,6 @@ def solve_batch(
     still moving after ``IP_GEOMETRY_MAX_ITER`` is solved once more with the last gap and flagged
     MAX_ITER. Determinate samples have nothing to close.
     """
-    _solve_range(
-        0,
-        jacobian.shape[0],
-        jacobian,
-        tau_dyn,
-        passive_index,
-        active,
-        wrench_scale,
-        element_index,
-        laws,
-        deflection_range,
-        int_params,
-        float_params,
-        start,
-        configuration,
-        tree,
-        contact_frames,
-        wrench_rows,
-        gap_state,
-        measured_deflection,
-        measurement_model,
-        dynamics_state,
-        base_scale,
-        contact_position,
-        rotation_contact_to_world,
-        sole_vertices,
-        n_sole_vertices,
-        contact_model,
-        sole_hull,
-        offsets,
-        values,
-        counts,
-        cop,
-        cop_inside_sole,
-    )
-
-
-@njit(cache=True)
-def _inside_polygon(x, y, poly, n):  # pragma: no cover - compiled
-    """Point in polygon (crossing number), boundary included."""
-    inside = False
-    for i in range(n):
-        x1 = poly[i, 0]
-        y1 = poly[i, 1]
-        x2 = poly[(i + 1) % n, 0]
-        y2 = poly[(i + 1) % n, 1]
-        cross = (x2 - x1) * (y - y1) - (y2 - y1) * (x - x1)
-        if (
-            min(x1, x2) - SOLE_EDGE_TOL <= x <= max(x1, x2) + SOLE_EDGE_TOL
-            and min(y1, y2) - SOLE_EDGE_TOL <= y <= max(y1, y2) + SOLE_EDGE_TOL
-            and abs(cross) <= SOLE_EDGE_TOL * max(1.0, abs(x2 - x1) + abs(y2 - y1))
-        ):
-            return True
-        if (y1 > y) != (y2 > y):
-            if x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
-                inside = not inside
-    return inside
-
-
-@njit(cache=True)
-def _contact_sample(
-    wrench,
-    contact_position,
-    rotation_contact_to_world,
-    active,
-    dim,
-    i_fz,
-    i_my,
-    i_mx,
-    sole_vertices,
-    n_sole_vertices,
-    min_normal_force,
-    cop,
-    cop_inside_sole,
-):  # pragma: no cover - compiled
-    """Centres of pressure of one sample on the horizontal plane through each contact point,
-    ``p_x = c_x - M_y / F_z``, ``p_y = c_y + M_x / F_z``; sole test in the contact frame.
-    Returns the COP_OUTSIDE_SOLE and TENSILE_CONTACT flags."""
-    flags = 0
-    for c in range(active.shape[0]):
-        fz = wrench[c * dim + i_fz]
-        cop_inside_sole[c] = True
-        if active[c] and fz < -min_normal_force:
-            flags |= TENSILE_CONTACT
-        if not (active[c] and fz > min_normal_force):
-            cop[c, 0] = np.nan
-            cop[c, 1] = np.nan
-            cop[c, 2] = np.nan
-            continue
-        my = wrench[c * dim + i_my]
-        mx = wrench[c * dim + i_mx] if i_mx >= 0 else 0.0
-        dx = -my / fz
-        dy = mx / fz
-        cop[c, 0] = contact_position[c, 0] + dx
-        cop[c, 1] = contact_position[c, 1] + dy
-        cop[c, 2] = contact_position[c, 2]
-        if n_sole_vertices[c] >= 3:
-            # offset in the contact frame: R^T (p - c)
-            lx = rotation_contact_to_world[c, 0, 0] * dx + rotation_contact_to_world[c, 1, 0] * dy
-            ly = rotation_contact_to_world[c, 0, 1] * dx + rotation_contact_to_world[c, 1, 1] * dy
-            if not _inside_polygon(lx, ly, sole_vertices[c], n_sole_vertices[c]):
-                cop_inside_sole[c] = False
-                flags |= COP_OUTSIDE_SOLE
-                if _polygon_distance(lx, ly, sole_vertices[c], n_sole_vertices[c]) > COP_MARGIN_REL * _polygon_size(
-                    sole_vertices[c], n_sole_vertices[c]
-                ):
-                    flags |= COP_BEYOND_MARGIN
-    return flags
-
-
-@njit(cache=True)
-def _polygon_distance(x, y, poly, n):  # pragma: no cover - compiled
-    """Distance from ``(x, y)`` to the boundary of a polygon (to its nearest edge)."""
-    best = np.inf
-    for i in range(n):
-        x1 = poly[i, 0]
-        y1 = poly[i, 1]
-        ex = poly[(i + 1) % n, 0] - x1
-        ey = poly[(i + 1) % n, 1] - y1
-        L2 = ex * ex + ey * ey
-        u = 0.0 if L2 == 0.0 else min(1.0, max(0.0, ((x - x1) * ex + (y - y1) * ey) / L2))
-        d = np.sqrt((x - x1 - u * ex) ** 2 + (y - y1 - u * ey) ** 2)
-        best = min(best, d)
-    return best
-
-
-@njit(cache=True)
-def _polygon_size(poly, n):  # pragma: no cover - compiled
-    """The largest distance between two vertices of a polygon."""
-    size = 0.0
-    for i in range(n):
-        for j in range(i + 1, n):
-            size = max(size, np.sqrt((poly[i, 0] - poly[j, 0]) ** 2 + (poly[i, 1] - poly[j, 1]) ** 2))
-    return size
-
-
-@njit(cache=True)
-def contact_outputs(
-    wrench,
-    contact_position,
-    rotation_contact_to_world,
-    active,
-    int_params,
-    float_params,
-    sole_vertices,
-    n_sole_vertices,
-    cop,
-    cop_inside_sole,
-    status,
-):  # pragma: no cover - compiled
-    """:func:`_contact_sample` over a batch (for estimators that solve elsewhere): fills ``cop``,
-    ``cop_inside_sole`` and adds the contact flags to ``status``; arguments as :func:`solve_batch`'s,
-    ``wrench (S, m_w)``."""
-    for i in range(active.shape[0]):
-        status[i] |= _contact_sample(
-            wrench[i],
-            contact_position[i],
-            rotation_contact_to_world[i],
-            active[i],
-            int_params[IP_WRENCH_DIM],
-            int_params[IP_FZ],
-            int_params[IP_MY],
-            int_params[IP_MX],
-            sole_vertices,
-            n_sole_vertices,
-            float_params[FP_MIN_NORMAL_FORCE],
-            cop[i],
-            cop_inside_sole[i],
-        )
-
-
-@njit(cache=True)
-def _solve_range(
-    i0,
-    i1,
-    jacobian,
-    tau_dyn,
-    passive_index,
-    active,
-    wrench_scale,
-    element_index,
-    laws,
-    deflection_range,
-    int_params,
-    float_params,
-    start,
-    configuration,
-    tree,
-    contact_frames,
-    wrench_rows,
-    gap_state,
-    measured_deflection,
-    measurement_model,
-    dynamics_state,
-    base_scale,
-    contact_position,
-    rotation_contact_to_world,
-    sole_vertices,
-    n_sole_vertices,
-    contact_model,
-    sole_hull,
-    offsets,
-    values,
-    counts,
-    cop,
-    cop_inside_sole,
-):  # pragma: no cover - compiled
-    """:func:`solve_batch` on its rows ``i0:i1`` (the first of them starts as its first sample does;
-    ``start`` and ``gap_state`` carry in and out)."""
     n_base = int_params[IP_N_BASE]
     dim = int_params[IP_WRENCH_DIM]
     method = int_params[IP_METHOD]
@@ -2279,6 +2070,7 @@ def _solve_range(
     no_base = np.zeros(0)
     base_correction = dynamics_state[0, element_index.shape[0] : element_index.shape[0] + n_base]
     # ^ a view: the stream carries the warm start of the base corrections (F7)
+    S = jacobian.shape[0]
     mw = jacobian.shape[1]
     nj = tau_dyn.shape[1] - n_base
     m = element_index.shape[0]
@@ -2320,9 +2112,9 @@ def _solve_range(
         np.empty(configuration.shape[1]),
         np.empty((tree[0].shape[0], 3, 4)),
     )
-    for i in range(i0, i1):
+    for i in range(S):
         cols = kept_columns(active[i], dim, contact_model)
-        if i == i0:
+        if i == 0:
             use_start = int_params[IP_USE_START] != 0
         else:
             use_start = warm and not after_bad  # a bad row may hide a change of the contact set
@@ -2600,6 +2392,140 @@ def _solve_range(
     gap_state[1] = gap_before
 
 
+@njit(cache=True)
+def _inside_polygon(x, y, poly, n):  # pragma: no cover - compiled
+    """Point in polygon (crossing number), boundary included."""
+    inside = False
+    for i in range(n):
+        x1 = poly[i, 0]
+        y1 = poly[i, 1]
+        x2 = poly[(i + 1) % n, 0]
+        y2 = poly[(i + 1) % n, 1]
+        cross = (x2 - x1) * (y - y1) - (y2 - y1) * (x - x1)
+        if (
+            min(x1, x2) - SOLE_EDGE_TOL <= x <= max(x1, x2) + SOLE_EDGE_TOL
+            and min(y1, y2) - SOLE_EDGE_TOL <= y <= max(y1, y2) + SOLE_EDGE_TOL
+            and abs(cross) <= SOLE_EDGE_TOL * max(1.0, abs(x2 - x1) + abs(y2 - y1))
+        ):
+            return True
+        if (y1 > y) != (y2 > y):
+            if x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
+                inside = not inside
+    return inside
+
+
+@njit(cache=True)
+def _contact_sample(
+    wrench,
+    contact_position,
+    rotation_contact_to_world,
+    active,
+    dim,
+    i_fz,
+    i_my,
+    i_mx,
+    sole_vertices,
+    n_sole_vertices,
+    min_normal_force,
+    cop,
+    cop_inside_sole,
+):  # pragma: no cover - compiled
+    """Centres of pressure of one sample on the horizontal plane through each contact point,
+    ``p_x = c_x - M_y / F_z``, ``p_y = c_y + M_x / F_z``; sole test in the contact frame.
+    Returns the COP_OUTSIDE_SOLE and TENSILE_CONTACT flags."""
+    flags = 0
+    for c in range(active.shape[0]):
+        fz = wrench[c * dim + i_fz]
+        cop_inside_sole[c] = True
+        if active[c] and fz < -min_normal_force:
+            flags |= TENSILE_CONTACT
+        if not (active[c] and fz > min_normal_force):
+            cop[c, 0] = np.nan
+            cop[c, 1] = np.nan
+            cop[c, 2] = np.nan
+            continue
+        my = wrench[c * dim + i_my]
+        mx = wrench[c * dim + i_mx] if i_mx >= 0 else 0.0
+        dx = -my / fz
+        dy = mx / fz
+        cop[c, 0] = contact_position[c, 0] + dx
+        cop[c, 1] = contact_position[c, 1] + dy
+        cop[c, 2] = contact_position[c, 2]
+        if n_sole_vertices[c] >= 3:
+            # offset in the contact frame: R^T (p - c)
+            lx = rotation_contact_to_world[c, 0, 0] * dx + rotation_contact_to_world[c, 1, 0] * dy
+            ly = rotation_contact_to_world[c, 0, 1] * dx + rotation_contact_to_world[c, 1, 1] * dy
+            if not _inside_polygon(lx, ly, sole_vertices[c], n_sole_vertices[c]):
+                cop_inside_sole[c] = False
+                flags |= COP_OUTSIDE_SOLE
+                if _polygon_distance(lx, ly, sole_vertices[c], n_sole_vertices[c]) > COP_MARGIN_REL * _polygon_size(
+                    sole_vertices[c], n_sole_vertices[c]
+                ):
+                    flags |= COP_BEYOND_MARGIN
+    return flags
+
+
+@njit(cache=True)
+def _polygon_distance(x, y, poly, n):  # pragma: no cover - compiled
+    """Distance from ``(x, y)`` to the boundary of a polygon (to its nearest edge)."""
+    best = np.inf
+    for i in range(n):
+        x1 = poly[i, 0]
+        y1 = poly[i, 1]
+        ex = poly[(i + 1) % n, 0] - x1
+        ey = poly[(i + 1) % n, 1] - y1
+        L2 = ex * ex + ey * ey
+        u = 0.0 if L2 == 0.0 else min(1.0, max(0.0, ((x - x1) * ex + (y - y1) * ey) / L2))
+        d = np.sqrt((x - x1 - u * ex) ** 2 + (y - y1 - u * ey) ** 2)
+        best = min(best, d)
+    return best
+
+
+@njit(cache=True)
+def _polygon_size(poly, n):  # pragma: no cover - compiled
+    """The largest distance between two vertices of a polygon."""
+    size = 0.0
+    for i in range(n):
+        for j in range(i + 1, n):
+            size = max(size, np.sqrt((poly[i, 0] - poly[j, 0]) ** 2 + (poly[i, 1] - poly[j, 1]) ** 2))
+    return size
+
+
+@njit(cache=True)
+def contact_outputs(
+    wrench,
+    contact_position,
+    rotation_contact_to_world,
+    active,
+    int_params,
+    float_params,
+    sole_vertices,
+    n_sole_vertices,
+    cop,
+    cop_inside_sole,
+    status,
+):  # pragma: no cover - compiled
+    """:func:`_contact_sample` over a batch (for estimators that solve elsewhere): fills ``cop``,
+    ``cop_inside_sole`` and adds the contact flags to ``status``; arguments as :func:`solve_batch`'s,
+    ``wrench (S, m_w)``."""
+    for i in range(active.shape[0]):
+        status[i] |= _contact_sample(
+            wrench[i],
+            contact_position[i],
+            rotation_contact_to_world[i],
+            active[i],
+            int_params[IP_WRENCH_DIM],
+            int_params[IP_FZ],
+            int_params[IP_MY],
+            int_params[IP_MX],
+            sole_vertices,
+            n_sole_vertices,
+            float_params[FP_MIN_NORMAL_FORCE],
+            cop[i],
+            cop_inside_sole[i],
+        )
+
+
 @njit(cache=True, parallel=True)
 def solve_chains(
     first,
@@ -2635,49 +2561,49 @@ def solve_chains(
 ):  # pragma: no cover - compiled
     """:func:`solve_batch` in independent chains of rows, on all cores (a batch only: no stream).
 
-    Chain ``c`` is rows ``first[c]:first[c + 1]``, solved as :func:`solve_batch` solves a batch
-    (each row warm-started from the one before, the first cold); the chains share nothing, so a
+    Chain ``c`` is rows ``first[c]:first[c + 1]``, solved as :func:`solve_batch` solves a batch of
+    them (each row warm-started from the one before, the first cold); the chains share nothing, so a
     row's result depends on its chain only, never on the threads. ``dynamics_state`` is copied per
     chain (a method with running statistics, the fused one, would restart them at every chain).
-    Other arguments as :func:`solve_batch`'s."""
+    Other arguments as :func:`solve_batch`'s (without ``start`` and ``gap_state``)."""
     mw = jacobian.shape[1]
     for c in prange(first.shape[0] - 1):
+        a, b = first[c], first[c + 1]
         ip = int_params.copy()
         ip[IP_USE_START] = 0
-        start = np.zeros(mw + element_index.shape[0])
-        gap_state = np.full((2, mw), np.nan)
-        _solve_range(
-            first[c],
-            first[c + 1],
-            jacobian,
-            tau_dyn,
+        conf = configuration[a:b] if configuration.shape[0] > 0 else configuration
+        meas = measured_deflection[a:b] if measured_deflection.shape[0] > 0 else measured_deflection
+        scale = base_scale[a:b] if base_scale.shape[0] > 0 else base_scale
+        solve_batch(
+            jacobian[a:b],
+            tau_dyn[a:b],
             passive_index,
-            active,
+            active[a:b],
             wrench_scale,
             element_index,
             laws,
             deflection_range,
             ip,
             float_params,
-            start,
-            configuration,
+            np.zeros(mw + element_index.shape[0]),
+            conf,
             tree,
             contact_frames,
             wrench_rows,
-            gap_state,
-            measured_deflection,
+            np.full((2, mw), np.nan),
+            meas,
             measurement_model,
             dynamics_state.copy(),
-            base_scale,
-            contact_position,
-            rotation_contact_to_world,
+            scale,
+            contact_position[a:b],
+            rotation_contact_to_world[a:b],
             sole_vertices,
             n_sole_vertices,
             contact_model,
             sole_hull,
             offsets,
-            values,
-            counts,
-            cop,
-            cop_inside_sole,
+            values[a:b],
+            counts[a:b],
+            cop[a:b],
+            cop_inside_sole[a:b],
         )
