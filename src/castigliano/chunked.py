@@ -15,7 +15,10 @@ signal) or carried from the block before:
 * the deflection fixed point (O4, :func:`castigliano.odometry.deflection_consistent_signals`): one
   pass is one sweep over all windows; the positions of the unencoded joints, the steps and the
   per-row changes live in files (:class:`_RowState`), and the convergence test and the Aitken
-  extrapolation use the same whole-log statistics as the one-shot pipeline;
+  extrapolation use the same whole-log statistics as the one-shot pipeline; the passes solve in
+  chains aligned on the log's rows (:func:`castigliano.odometry.solve_pass`: a row solves as in the
+  whole log, on both cores), read only the signal columns, and the last pass's columns of the
+  driver are kept (:class:`_Stored`) instead of being solved again in the final sweep;
 * the sample rate and the holes in time: from the whole ``time`` column, read first.
 
 What differs from the one-shot pipeline: the contact-mode posterior (the ``check``/``detect``
@@ -227,7 +230,6 @@ def estimate_file_chunked(
     from castigliano.estimators import make_estimator
     from castigliano.io import _IRREGULAR, SEGMENT_GAP_STEPS, LogWindows, TableWriter, csv_to_parquet, segments_of
     from castigliano.odometry import (
-        CHANGE_PERCENTILE,
         OdometryReport,
         odometry_applies,
         unencoded_joints,
@@ -381,12 +383,9 @@ def estimate_file_chunked(
                     _add_notes(window_notes, sig.notes, w)
                     del df, info, sig, qu, step, moved
                     est = new = q_new = None
-                moved_all = np.concatenate([m[:, 0] for _, m in moved_f.blocks()])
-                inner_all = np.isfinite(moved_all)
-                sel = moved_all[inner_all] if inner_all.any() else np.nan_to_num(moved_all)
-                changes.append(float(np.percentile(sel, CHANGE_PERCENTILE)))
-                largest.append(float(np.nanmax(moved_all)) if inner_all.any() else 0.0)
-                del moved_all, inner_all, sel
+                change, most = _change_statistics(moved_f)
+                changes.append(change)
+                largest.append(most)
                 store.valid = keep
                 if changes[-1] <= tol:
                     break
@@ -467,6 +466,21 @@ def estimate_file_chunked(
         summary = _summary(S, meths, rows_ok, summary_counts, notes)
         return FileResult(log=str(log), output=str(output), rows=S, methods=meths, rows_ok=rows_ok, summary=summary,
                           notes=tuple(notes))  # fmt: skip
+
+
+def _change_statistics(moved: _RowState) -> tuple[float, float]:
+    """The fixed point's convergence statistics from the per-row changes (NaN: in an edge zone):
+    their :data:`castigliano.odometry.CHANGE_PERCENTILE` and their largest, as the one-shot pipeline
+    takes them, with one array of the log's length (8 bytes per row) and no copy of it."""
+    from castigliano.odometry import CHANGE_PERCENTILE
+
+    values = np.empty(moved.shape[0])
+    for a, block in moved.blocks():
+        values[a : a + block.shape[0]] = block[:, 0]
+    if not np.isfinite(values).any():  # every row in an edge zone: the one-shot takes them all, as 0
+        return float(np.percentile(np.nan_to_num(values), CHANGE_PERCENTILE, overwrite_input=True)), 0.0
+    most = float(np.nanmax(values))
+    return float(np.nanpercentile(values, CHANGE_PERCENTILE, overwrite_input=True)), most
 
 
 def _slice_signals(sig: Signals, a: int, b: int) -> Signals:
@@ -562,9 +576,9 @@ class _Stored:
 
     def worth(self, changes: Sequence[float], tol: float, k: int, max_passes: int) -> bool:
         """Whether pass ``k`` (0-based) may converge: its change predicted from the last two, which
-        shrink geometrically (a pass that cannot be the last, or the first, is not kept)."""
-        if k == 0 or k >= max_passes:
-            return k == 0 and max_passes == 1
+        shrink geometrically (the first pass is kept only when it is the only one)."""
+        if k == 0:
+            return max_passes == 1
         last = changes[-1]
         ratio = min(1.0, last / changes[-2]) if len(changes) > 1 and changes[-2] > 0 else 1.0
         return last * ratio <= self.MARGIN * tol
