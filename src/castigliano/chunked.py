@@ -15,7 +15,10 @@ signal) or carried from the block before:
 * the deflection fixed point (O4, :func:`castigliano.odometry.deflection_consistent_signals`): one
   pass is one sweep over all windows; the positions of the unencoded joints, the steps and the
   per-row changes live in files (:class:`_RowState`), and the convergence test and the Aitken
-  extrapolation use the same whole-log statistics as the one-shot pipeline;
+  extrapolation use the same whole-log statistics as the one-shot pipeline; the passes solve in
+  chains aligned on the log's rows (:func:`castigliano.odometry.solve_pass`: a row solves as in the
+  whole log, on both cores), read only the signal columns, and the last pass's columns of the
+  driver are kept (:class:`_Stored`) instead of being solved again in the final sweep;
 * the sample rate and the holes in time: from the whole ``time`` column, read first.
 
 What differs from the one-shot pipeline: the contact-mode posterior (the ``check``/``detect``
@@ -31,6 +34,7 @@ import math
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -104,11 +108,16 @@ class _RowState:
 
     def __init__(self, folder: Path, name: str, n_rows: int, width: int, fill: float = 0.0) -> None:
         self.path = folder / f"{name}.npy"
-        arr = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.float64, shape=(n_rows, width))
-        arr[:] = fill
-        arr.flush()
-        del arr
         self.shape = (n_rows, width)
+        with open(self.path, "wb") as f:  # written, not mapped: a mapping would count the whole file as resident
+            np.lib.format.write_array_header_1_0(f, {"descr": "<f8", "fortran_order": False, "shape": self.shape})
+            if fill == 0.0:
+                f.truncate(f.tell() + 8 * n_rows * width)  # a sparse file of zeros
+            else:
+                rows = max(1, (1 << 21) // max(width, 1))
+                chunk = np.full((rows, width), fill, dtype="<f8").tobytes()
+                for a in range(0, n_rows, rows):
+                    f.write(chunk if a + rows <= n_rows else chunk[: 8 * (n_rows - a) * width])
 
     def read(self, a: int, b: int) -> np.ndarray:
         arr = np.load(self.path, mmap_mode="r")
@@ -221,7 +230,6 @@ def estimate_file_chunked(
     from castigliano.estimators import make_estimator
     from castigliano.io import _IRREGULAR, SEGMENT_GAP_STEPS, LogWindows, TableWriter, csv_to_parquet, segments_of
     from castigliano.odometry import (
-        CHANGE_PERCENTILE,
         OdometryReport,
         odometry_applies,
         unencoded_joints,
@@ -299,16 +307,26 @@ def estimate_file_chunked(
 
         infos: dict[int, Any] = {}  # each window's validation, made in the first sweep (it does not change)
 
-        def sweep() -> Iterator[tuple[Window, Any, Any, Window | None]]:
-            rd = LogWindows(source, units=units, gravity=model.gravity)
-            for i, w in enumerate(windows):
-                df = rd.read(w.start, w.stop)
-                if i not in infos:
-                    infos[i] = _window_info(df, model, opts, w, rate, dt, segments, irregular)
-                info = infos[i]
-                yield w, df, info, windows[i + 1] if i + 1 < len(windows) else None
-                del df, info  # one window in memory at a time
-                _release_memory()
+        def sweep(signals_only: bool = False) -> Iterator[tuple[Window, Any, Any, Window | None]]:
+            # the fixed point's passes after the first read only the columns the signals need
+            rd = _signal_windows(source, units, model.gravity) if signals_only and infos else (
+                LogWindows(source, units=units, gravity=model.gravity))  # fmt: skip
+            # the passes read the next window (Parquet decoding releases the GIL) while this one is
+            # processed; the final sweep, whose windows have every column, holds one at a time
+            with ThreadPoolExecutor(1, thread_name_prefix="castigliano-read") as pool:
+                ahead = pool.submit(rd.read, windows[0].start, windows[0].stop)
+                for i, w in enumerate(windows):
+                    df = ahead.result()
+                    if i + 1 < len(windows) and signals_only:
+                        ahead = pool.submit(rd.read, windows[i + 1].start, windows[i + 1].stop)
+                    elif i + 1 < len(windows):
+                        ahead = _Ready(windows[i + 1], rd)
+                    if i not in infos:
+                        infos[i] = _window_info(df, model, opts, w, rate, dt, segments, irregular)
+                    info = infos[i]
+                    yield w, df, info, windows[i + 1] if i + 1 < len(windows) else None
+                    del df, info  # one window in memory at a time (and the next one being read)
+                    _release_memory()
 
         # -- the deflection fixed point (O4), one sweep per pass ----------------------------------
         first = next(sweep(), None)
@@ -319,6 +337,8 @@ def estimate_file_chunked(
         changes: list[float] = []
         largest: list[float] = []
         report = None
+        stored: _Stored | None = None  # the driver's columns of the last pass, when they are the final ones
+        chained: tuple[str, ...] = ()
         window_notes: list[str] = []
         if iterate:
             assert q_u is not None
@@ -329,10 +349,12 @@ def estimate_file_chunked(
             moved_f = _RowState(folder, "moved", S, 1, fill=np.nan)
             relax, have_prev = 1.0, False
             margin = max(round(rate), 4 * opts.max_nan_gap)  # rows estimated beyond the block (see below)
+            store = _Stored(folder, model, driver, S)
             for k in range(max_passes):
                 dot_sp = dot_pp = 0.0
                 anchors_fixed = k > 0
-                for w, df, info, nxt in sweep():
+                keep = store.worth(changes, tol, k, max_passes)  # this pass may be the last: keep its columns
+                for w, df, info, nxt in sweep(signals_only=k > 0):
                     qu = q_u.read(w.start, w.stop)
                     anchors = _window_anchors(odo, w) if anchors_fixed else None
                     carry = _carry(odo, w, segments)
@@ -341,7 +363,9 @@ def estimate_file_chunked(
                     _record_odometry(odo, sig, w, None if nxt is None else nxt.keep_start, first_sweep=k == 0)
                     kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
                     step = np.zeros((w.keep_stop - w.keep_start, len(names)))
-                    est, idx, good, new = _fixed_point_estimate(estimator, model, sig, kept, margin)
+                    est, idx, good, new = _fixed_point_estimate(estimator, model, sig, kept, margin, w.start)
+                    if keep:
+                        store.add(sig, est, idx, kept, w)
                     if est is not None:
                         if good.any():
                             tg = sig.time[idx[good]]
@@ -359,14 +383,13 @@ def estimate_file_chunked(
                     _add_notes(window_notes, sig.notes, w)
                     del df, info, sig, qu, step, moved
                     est = new = q_new = None
-                moved_all = np.concatenate([m[:, 0] for _, m in moved_f.blocks()])
-                inner_all = np.isfinite(moved_all)
-                sel = moved_all[inner_all] if inner_all.any() else np.nan_to_num(moved_all)
-                changes.append(float(np.percentile(sel, CHANGE_PERCENTILE)))
-                largest.append(float(np.nanmax(moved_all)) if inner_all.any() else 0.0)
-                del moved_all, inner_all, sel
+                change, most = _change_statistics(moved_f)
+                changes.append(change)
+                largest.append(most)
+                store.valid = keep
                 if changes[-1] <= tol:
                     break
+                store.valid = False  # the signals change: the last pass's columns are not the final ones
                 if len(changes) > 1 and changes[-1] > changes[-2]:
                     relax, gain = max(0.25, 0.5 * relax), 1.0
                 else:
@@ -379,6 +402,8 @@ def estimate_file_chunked(
                 have_prev = True
             report = OdometryReport(len(changes), tuple(changes), bool(changes) and changes[-1] <= tol,
                                     estimator.method, tuple(largest))  # fmt: skip
+            stored = store if store.valid and report.converged and driver in meths else None
+            chained = (driver,)
 
         # -- the final sweep: every method, the table block by block ------------------------------
         # rows estimated around a block: the fused estimator's memory before it and its impact window
@@ -406,8 +431,12 @@ def estimate_file_chunked(
                 _record_odometry(odo, sig, w, None if nxt is None else nxt.keep_start, first_sweep=not iterate)
                 kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
                 a, b = max(0, kept.start - pre), min(sig.n_samples, kept.stop + post)  # the rows the estimators need
+                laid = None
+                if stored is not None:
+                    laid = {stored.method: stored.read(w.start + a, w.start + b)}
                 table, _, more = finish_table(df.iloc[a:b].reset_index(drop=True), model, _slice_signals(sig, a, b),
-                                              meths, "trust", estimator_options=estimator_options)  # fmt: skip
+                                              meths, "trust", estimator_options=estimator_options, columns=laid,
+                                              chained=chained, first_row=w.start + a)  # fmt: skip
                 part = table.iloc[kept.start - a : kept.stop - a].reset_index(drop=True)
                 if modes_state is not None:
                     modes_state.add(df, sig, w, part)
@@ -439,6 +468,21 @@ def estimate_file_chunked(
                           notes=tuple(notes))  # fmt: skip
 
 
+def _change_statistics(moved: _RowState) -> tuple[float, float]:
+    """The fixed point's convergence statistics from the per-row changes (NaN: in an edge zone):
+    their :data:`castigliano.odometry.CHANGE_PERCENTILE` and their largest, as the one-shot pipeline
+    takes them, with one array of the log's length (8 bytes per row) and no copy of it."""
+    from castigliano.odometry import CHANGE_PERCENTILE
+
+    values = np.empty(moved.shape[0])
+    for a, block in moved.blocks():
+        values[a : a + block.shape[0]] = block[:, 0]
+    if not np.isfinite(values).any():  # every row in an edge zone: the one-shot takes them all, as 0
+        return float(np.percentile(np.nan_to_num(values), CHANGE_PERCENTILE, overwrite_input=True)), 0.0
+    most = float(np.nanmax(values))
+    return float(np.nanpercentile(values, CHANGE_PERCENTILE, overwrite_input=True)), most
+
+
 def _slice_signals(sig: Signals, a: int, b: int) -> Signals:
     """Rows ``a:b`` of ``sig`` (every per-row array; the anchors as their window)."""
     S = sig.n_samples
@@ -453,24 +497,28 @@ def _slice_signals(sig: Signals, a: int, b: int) -> Signals:
     return replace(sig, **changes)
 
 
-def _fixed_point_estimate(estimator: Any, model: RobotModel, sig: Signals, kept: slice, margin: int) -> tuple:
-    """The fixed point's estimate of a window: only the block's rows and ``margin`` rows on each
-    side (its step is taken on the block; the rows beyond bridge the rows that cannot be trusted
-    near the block's ends by interpolation in time, as over the whole log). If no trusted row falls
-    within the margin on a side, the whole window is estimated. Returns the estimate, the window
-    rows it is of, which of them can be trusted and the unencoded joints' positions they imply
-    (``None`` four times: no estimable row)."""
-    from castigliano.odometry import unencoded_positions
-    from castigliano.pipeline import estimable_rows
+def _fixed_point_estimate(estimator: Any, model: RobotModel, sig: Signals, kept: slice, margin: int,
+                          first_row: int = 0) -> tuple:  # fmt: skip
+    """The fixed point's estimate of a window (whose first row is the log's row ``first_row``): only
+    the block's rows and ``margin`` rows on each side (its step is taken on the block; the rows beyond
+    bridge the rows that cannot be trusted near the block's ends by interpolation in time, as over the
+    whole log), from the start of the solve's chain there (:func:`castigliano.odometry.solve_pass`:
+    the rows solve as in the whole log). If no trusted row falls within the margin on a side, the
+    whole window is estimated. Returns the estimate, the window rows it is of, which of them can be
+    trusted and the unencoded joints' positions they imply (``None`` four times: no estimable row)."""
+    from castigliano.odometry import solve_pass, unencoded_positions
+    from castigliano.pipeline import CHAIN_S, estimable_rows
     from castigliano.results import Status
 
     every = np.flatnonzero(estimable_rows(sig))
     n = sig.n_samples
+    chain = max(1, round(CHAIN_S * sig.rate))
     lo, hi = max(0, kept.start - margin), min(n, kept.stop + margin)
+    lo = max(0, (first_row + lo) // chain * chain - first_row)  # back to the start of its chain
     for rows in (every[(every >= lo) & (every < hi)], every):
         if not rows.size:
             continue
-        est = estimator.estimate_batch(sig.Q[rows], sig.QD[rows], sig.QDD[rows], contacts=sig.contacts[rows])
+        est = solve_pass(estimator, sig, rows, first_row)
         new = unencoded_positions(model, est.deflection)
         good = np.isfinite(new).all(axis=1) & np.asarray(est.ok) & ((est.status & int(Status.TENSILE_CONTACT)) == 0)
         trusted = rows[good]
@@ -478,6 +526,98 @@ def _fixed_point_estimate(estimator: Any, model: RobotModel, sig: Signals, kept:
         if covered or rows.size == every.size:
             return est, rows, good, new
     return None, None, None, None
+
+
+class _Ready:
+    """A window read when its result is asked for (the future of a read not made ahead)."""
+
+    def __init__(self, w: Window, reader: Any) -> None:
+        self.w, self.reader = w, reader
+
+    def result(self) -> Any:
+        return self.reader.read(self.w.start, self.w.stop)
+
+
+def _signal_windows(source: Path, units: Any, gravity: float) -> Any:
+    """:class:`castigliano.io.LogWindows` of the columns the signals need: not the copied ones
+    (``meas.*``, ``true.*``, ``phase``), which only the estimate table takes (and their units)."""
+    from castigliano.io import LogWindows, _unit_targets, is_numeric_column
+    from castigliano.pipeline import COPIED_COLUMNS, COPIED_PREFIXES
+
+    rd = LogWindows(source, units=units, gravity=gravity)
+    raw = rd._file.schema_arrow.names
+    names = [c for c in raw if not (c.strip() in COPIED_COLUMNS[1:] or c.strip().startswith(COPIED_PREFIXES))]
+    if len(names) == len(raw):
+        return rd
+    from castigliano.io import BatchWindows
+
+    kept = [c.strip() for c in names]
+    numeric = [c for c in kept if is_numeric_column(c) and not c.startswith("contact.")]
+    rd._units = {k: u for k, u in rd._units.items() if _unit_targets(k, numeric)}
+    rd._rows = BatchWindows(rd._file.iter_batches(batch_size=16_384, columns=names, use_threads=False))
+    return rd
+
+
+class _Stored:
+    """The fixed point driver's estimate table columns (:func:`castigliano.pipeline.method_columns`,
+    with the contact points) of the kept rows of a pass, in a file: when that pass turns out to be
+    the last (converged), the final sweep lays them out instead of solving the rows again (the
+    one-shot pipeline does the same with the last pass's estimate). Kept only in a pass predicted to
+    be the last (:meth:`worth`): 8 bytes per row per column."""
+
+    #: keep a pass's columns when the change it is predicted to make is below this times the tolerance
+    MARGIN = 10.0
+
+    def __init__(self, folder: Path, model: RobotModel, method: str, n_rows: int) -> None:
+        self.folder, self.model, self.method, self.S = folder, model, method, n_rows
+        self.names: list[str] = []
+        self.file: _RowState | None = None
+        self.valid = False  # the columns are those of the last pass, complete
+
+    def worth(self, changes: Sequence[float], tol: float, k: int, max_passes: int) -> bool:
+        """Whether pass ``k`` (0-based) may converge: its change predicted from the last two, which
+        shrink geometrically (the first pass is kept only when it is the only one)."""
+        if k == 0:
+            return max_passes == 1
+        last = changes[-1]
+        ratio = min(1.0, last / changes[-2]) if len(changes) > 1 and changes[-2] > 0 else 1.0
+        return last * ratio <= self.MARGIN * tol
+
+    def add(self, sig: Signals, est: Any, idx: np.ndarray | None, kept: slice, w: Window) -> None:
+        """The kept rows' columns of this window's estimate (``idx``: its rows in the window)."""
+        from castigliano.pipeline import method_columns
+
+        n = kept.stop - kept.start
+        if est is None or idx is None:
+            sub, rows = None, np.empty(0, dtype=np.int64)
+        else:
+            inside = (idx >= kept.start) & (idx < kept.stop)
+            sub, rows = est[inside], idx[inside] - kept.start
+        qs = None if sig.quasi_static is None else sig.quasi_static[kept]
+        cols = method_columns(self.model, self.method, sub, rows, n, qs, point=True)
+        flat = {c: np.asarray(v, dtype=float).reshape(n, -1) for c, v in cols.items()}
+        if self.file is None:
+            self.names = list(flat)
+            self.widths = [v.shape[1] for v in flat.values()]
+            self.file = _RowState(self.folder, "stored", self.S, sum(self.widths), fill=np.nan)
+        self.file.write(w.keep_start, np.concatenate([flat[c] for c in self.names], axis=1))
+
+    def read(self, a: int, b: int) -> dict[str, np.ndarray]:
+        """The columns of the log's rows ``a:b`` (the types of :func:`method_columns`)."""
+        assert self.file is not None
+        block = self.file.read(a, b)
+        out: dict[str, np.ndarray] = {}
+        o = 0
+        for c, wdt in zip(self.names, self.widths, strict=True):
+            v = block[:, o : o + wdt]
+            o += wdt
+            if c.endswith(".status"):
+                out[c] = np.where(np.isnan(v[:, 0]), 0, v[:, 0]).astype(np.int64)
+            elif c.endswith(".ok"):
+                out[c] = v[:, 0] > 0.5
+            else:
+                out[c] = v[:, 0].copy() if wdt == 1 else v.copy()
+        return out
 
 
 def _release_memory() -> None:

@@ -38,7 +38,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from castigliano._flags import (
     BAD_INPUT,
@@ -2551,4 +2551,87 @@ def contact_outputs(
             float_params[FP_MIN_NORMAL_FORCE],
             cop[i],
             cop_inside_sole[i],
+        )
+
+
+@njit(cache=True, parallel=True)
+def solve_chains(
+    first,
+    jacobian,
+    tau_dyn,
+    passive_index,
+    active,
+    wrench_scale,
+    element_index,
+    laws,
+    deflection_range,
+    int_params,
+    float_params,
+    configuration,
+    tree,
+    contact_frames,
+    wrench_rows,
+    measured_deflection,
+    measurement_model,
+    dynamics_state,
+    base_scale,
+    contact_position,
+    rotation_contact_to_world,
+    sole_vertices,
+    n_sole_vertices,
+    contact_model,
+    sole_hull,
+    offsets,
+    values,
+    counts,
+    cop,
+    cop_inside_sole,
+):  # pragma: no cover - compiled
+    """:func:`solve_batch` in independent chains of rows, on all cores (a batch only: no stream).
+
+    Chain ``c`` is rows ``first[c]:first[c + 1]``, solved as :func:`solve_batch` solves a batch of
+    them (each row warm-started from the one before, the first cold); the chains share nothing, so a
+    row's result depends on its chain only, never on the threads. ``dynamics_state`` is copied per
+    chain (a method with running statistics, the fused one, would restart them at every chain).
+    Other arguments as :func:`solve_batch`'s (without ``start`` and ``gap_state``)."""
+    mw = jacobian.shape[1]
+    for c in prange(first.shape[0] - 1):
+        a, b = first[c], first[c + 1]
+        ip = int_params.copy()
+        ip[IP_USE_START] = 0
+        conf = configuration[a:b] if configuration.shape[0] > 0 else configuration
+        meas = measured_deflection[a:b] if measured_deflection.shape[0] > 0 else measured_deflection
+        scale = base_scale[a:b] if base_scale.shape[0] > 0 else base_scale
+        solve_batch(
+            jacobian[a:b],
+            tau_dyn[a:b],
+            passive_index,
+            active[a:b],
+            wrench_scale,
+            element_index,
+            laws,
+            deflection_range,
+            ip,
+            float_params,
+            np.zeros(mw + element_index.shape[0]),
+            conf,
+            tree,
+            contact_frames,
+            wrench_rows,
+            np.full((2, mw), np.nan),
+            meas,
+            measurement_model,
+            dynamics_state.copy(),
+            scale,
+            contact_position[a:b],
+            rotation_contact_to_world[a:b],
+            sole_vertices,
+            n_sole_vertices,
+            contact_model,
+            sole_hull,
+            offsets,
+            values[a:b],
+            counts[a:b],
+            cop[a:b],
+            cop_inside_sole[a:b],
         )
