@@ -99,6 +99,14 @@ def _tolerance(column: str) -> float:
     return SOLVER if column.startswith("fused.") or column.endswith(".p") else EXACT
 
 
+def _scale(column: str, x: np.ndarray) -> float:
+    """The magnitude round-off is relative to. A ``state.*`` column is a configuration, closed from the
+    legs' lengths [m] and angles [rad] (~1): the fixed point's pelvis slide (~1e-4 m) is the difference
+    of positions of ~1 m and carries their ulps (measured 2e-16 m, i.e. 1.5e-12 of its own size)."""
+    peak = float(np.max(np.abs(x)))
+    return max(peak, 1.0) if column.startswith("state.") else peak
+
+
 @pytest.mark.parametrize("contacts", ["trust", "check"])
 def test_chunked_estimates_equal_the_one_shot(model, long_log, tmp_path, contacts):
     """Blocks of 347 rows (and cuts on a handover, after a NaN gap, at the hole): the same table as
@@ -121,7 +129,8 @@ def test_chunked_estimates_equal_the_one_shot(model, long_log, tmp_path, contact
                 assert np.array_equal(np.isnan(x), np.isnan(y)), c
                 fin = np.isfinite(x)
                 if fin.any():
-                    assert rel_err(y[fin], x[fin]) < _tolerance(c), c
+                    err = float(np.max(np.abs(y[fin] - x[fin]))) / max(_scale(c, x[fin]), 1e-300)
+                    assert err < _tolerance(c), (c, err)
             else:
                 assert np.array_equal(x, y), c
         assert res.rows_ok == one.rows_ok
