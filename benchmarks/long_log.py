@@ -58,8 +58,9 @@ def tile(src: Path, out: Path, seconds: float) -> int:
     return need
 
 
-def run(cmd: list[str]) -> tuple[float, float]:
-    """Wall time [s] and peak RSS [MB] of one child process (its own ``rusage``, ``os.wait4``)."""
+def run(cmd: list[str]) -> tuple[float, float, float]:
+    """Wall time [s], peak RSS [MB] and CPU time [s] (user + system) of one child process (its own
+    ``rusage``, ``os.wait4``)."""
     t0 = time.perf_counter()
     child = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
     _, status, usage = os.wait4(child.pid, 0)
@@ -67,14 +68,17 @@ def run(cmd: list[str]) -> tuple[float, float]:
     child.returncode = os.waitstatus_to_exitcode(status)
     if child.returncode:
         raise subprocess.CalledProcessError(child.returncode, cmd)
-    return wall, usage.ru_maxrss / 1024.0
+    return wall, usage.ru_maxrss / 1024.0, usage.ru_utime + usage.ru_stime
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", default="6,60", help="log lengths [min], comma-separated")
     p.add_argument("--log", type=Path, default=None, help="a bench log to tile (default: simulate config2)")
+    p.add_argument("--lean", default="6", help="lengths [min] also run --no-odometry --contacts trust, the "
+                   "estimate without the fixed point and the check, to show what they cost ('' for none)")  # fmt: skip
     a = p.parse_args(argv)
+    lean = {float(m) for m in a.lean.split(",") if m}
     exe = str(Path(sys.executable).with_name("castigliano"))
     print("long logs: castigliano estimate --method energy (defaults: odometry, contact check), 1 kHz")
     with tempfile.TemporaryDirectory(prefix="castigliano-bench-") as tmp:
@@ -89,9 +93,15 @@ def main(argv: list[str] | None = None) -> int:
         for minutes in (float(m) for m in a.minutes.split(",")):
             log = folder / f"log-{minutes:g}min.parquet"
             n = tile(src, log, 60.0 * minutes)
-            wall, peak = run([exe, "estimate", str(log), "-o", str(folder / "est.parquet"), "--method", "energy"])
+            cmd = [exe, "estimate", str(log), "-o", str(folder / "est.parquet"), "--method", "energy"]
+            wall, peak, cpu = run(cmd)
             rows_line.append((minutes, n, wall, peak))
-            print(f"  {minutes:g} min ({n:,} rows): {wall:.1f} s, {n / wall:,.0f} rows/s, peak RSS {peak:,.0f} MB")
+            print(f"  {minutes:g} min ({n:,} rows): {wall:.1f} s ({cpu:.1f} s CPU), {n / wall:,.0f} rows/s, "
+                  f"peak RSS {peak:,.0f} MB")  # fmt: skip
+            if minutes in lean:
+                wall, peak, cpu = run([*cmd, "--no-odometry", "--contacts", "trust"])
+                print(f"  {minutes:g} min, --no-odometry --contacts trust: {wall:.1f} s ({cpu:.1f} s CPU), "
+                      f"{n / wall:,.0f} rows/s, peak RSS {peak:,.0f} MB")  # fmt: skip
             os.remove(log)
         for minutes, _, wall, _ in rows_line:
             if minutes == 60:

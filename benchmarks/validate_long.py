@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         figures = []
         runs = (("defaults", []), ("--reference-cutoff 6 --by-phase", ["--reference-cutoff", "6", "--by-phase"]))
         for label, extra in runs:
-            wall, peak = run([exe, "validate", str(table), *extra])
+            wall, peak, _ = run([exe, "validate", str(table), *extra])
             figures.append((wall, peak))
             print(f"  {label} ({n:,} rows): {wall:.1f} s, peak RSS {peak:,.0f} MB")
         if a.minutes == 60:
