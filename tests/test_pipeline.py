@@ -11,7 +11,7 @@ import castigliano as cg
 from castigliano import exo2d
 from castigliano.cli import app
 from castigliano.io import read_log
-from castigliano.pipeline import estimate_log, parse_methods
+from castigliano.pipeline import chain_starts, estimate_log, parse_methods
 from castigliano.signals import prepare
 from conftest import stance_q
 from tolerances import SOLVER, rel_err
@@ -78,7 +78,10 @@ def test_pipeline_lays_out_the_batch_estimate(model: cg.RobotModel) -> None:
     log = weight_shift_log(model)
     run = estimate_log(log, model, "all")
     sig = prepare(log, model)
-    ref = cg.EnergyEstimator(model).estimate_batch(sig.Q, sig.QD, sig.QDD, contacts=sig.contacts)
+    # solved as the pipeline does, in warm-start chains aligned on the log's rows (the exact geometry's
+    # converged answer depends on its start at ~1e-8 relative: a reference in one chain is that far off)
+    chains = chain_starts(np.arange(len(log)), sig.rate)
+    ref = cg.EnergyEstimator(model).estimate_batch(sig.Q, sig.QD, sig.QDD, contacts=sig.contacts, chains=chains)
     t = run.table
     assert list(t["time"]) == list(log["time"])
     assert rel_err(t["energy.right.Fx"].to_numpy(), ref.component("right", "Fx")) < SOLVER

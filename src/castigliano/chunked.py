@@ -338,7 +338,7 @@ def estimate_file_chunked(
         largest: list[float] = []
         report = None
         stored: _Stored | None = None  # the driver's columns of the last pass, when they are the final ones
-        chained: tuple[str, ...] = ()
+        chained = tuple(meths)  # as in the one-shot pipeline: chains aligned on the log's rows
         window_notes: list[str] = []
         if iterate:
             assert q_u is not None
@@ -403,7 +403,6 @@ def estimate_file_chunked(
             report = OdometryReport(len(changes), tuple(changes), bool(changes) and changes[-1] <= tol,
                                     estimator.method, tuple(largest))  # fmt: skip
             stored = store if store.valid and report.converged and driver in meths else None
-            chained = (driver,)
 
         # -- the final sweep: every method, the table block by block ------------------------------
         # rows estimated around a block: the fused estimator's memory before it and its impact window

@@ -139,8 +139,9 @@ def estimate_table(
     ``estimates``: results already made on these signals' estimable rows (e.g. the odometry fixed
     point's last pass), used instead of estimating that method again; ``columns``: a method's columns
     already laid out (:func:`method_columns`, the chunked pipeline's stored last pass).
-    ``chained``: methods solved as the deflection fixed point's passes, in chains aligned on the
-    log's rows (:func:`chain_starts`; the window's first row is the log's row ``first_row``)."""
+    ``chained``: methods solved in warm-start chains aligned on the log's rows, on all cores, as the
+    deflection fixed point's passes are (:func:`chain_starts`; the window's first row is the log's
+    row ``first_row``; :func:`estimate_log` chains every method that supports it)."""
     S = signals.time.shape[0]
     cols: dict[str, Any] = {"time": signals.time, "signal_flags": np.asarray(signals.flags, dtype=np.int64)}
     if source is not None:
@@ -401,7 +402,9 @@ def estimate_log(
         policy_notes.append(f"contacts: detected from the evidence ({_mode_counts(cm)})")
     report: OdometryReport | None = None
     done: dict[str, Estimate] = {}
-    chained: tuple[str, ...] = ()
+    # every method that can is solved in chains aligned on the log's rows: on all cores, and the same
+    # answer for a row in the whole log as in any block of the chunked pipeline (docs/long-logs.md)
+    chained = tuple(meths)
     if odometry and odometry_applies(model, info):
         driver = next((m for m in meths if m.startswith("energy")), "energy")
         cb = (lambda k, n: progress(f"odometry pass {k} ({driver})", n)) if progress else None
@@ -415,7 +418,6 @@ def estimate_log(
         )
         if report.converged and last is not None and driver in meths:
             done[driver] = last  # made on the final signals: no second pass for the driver
-        chained = (driver,)  # else solved as the passes were (chains on the log's rows)
     else:
         sig = prepare(log, model, opts, info=info)
     table, cm, more = finish_table(
