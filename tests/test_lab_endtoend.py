@@ -215,7 +215,7 @@ def test_a_shared_trigger_scores_the_estimates_as_the_truth_does(trial) -> None:
             a, b = plates.loc[(m, q)], truth.loc[(m, q)]
             assert a["n"] == b["n"] == plated.sum(), (m, q)  # every plated row (the edge rows are not plated)
             # |RMSE(e - meas) - RMSE(e - true)| <= max |meas - true| (the triangle inequality)
-            assert abs(a["rmse"] - b["rmse"]) < 2 * FLOAT32 * fz_max, (m, q, a["rmse"], b["rmse"])
+            assert abs(a["rmse"] - b["rmse"]) < FLOAT32 * fz_max, (m, q, a["rmse"], b["rmse"])
     # the scores are the estimates' (not a trivially small number): fused within 2 % BW, pinv's split off
     assert plates.loc[("fused", "left.Fz"), "rmse_pct_bw"] < 2.0 < plates.loc[("pinv", "left.Fz"), "rmse_pct_bw"]
     # and the README's run (the offset found) scores the same estimates against the displaced plates
