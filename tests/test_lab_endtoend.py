@@ -162,7 +162,7 @@ def test_the_recovered_offset_is_the_true_one_plus_the_estimates_own_lag(trial) 
     truth = sum(log[f"true.{c}.Fz"].to_numpy() for c in CONTACTS)
     own = align(t[span], fused[span], t[span], truth[span]).offset  # the estimate against the truth, one clock
     assert abs(offset - (OFFSET + own)) < 1.0 / RATE  # within one sample
-    assert abs(offset - OFFSET) < 5.0 / RATE  # and the lag itself is a few samples (2.1 ms measured)
+    assert abs(offset - OFFSET) < 5.0 / RATE  # a few samples early (measured: 2.13 ms, the lag 1.85 ms)
 
 
 def test_the_plates_are_the_truth_at_the_found_offset(trial) -> None:  # type: ignore[no-untyped-def]
