@@ -11,6 +11,15 @@ foot's flag cleared for 0.3 s, and a foot more than 3 cm in the air flagged in c
 rows caught (``CONTACT_MISMATCH``) in each window, and the rows flagged outside them (skipped with
 ``--no-check``); ``--misses``: the table of the disagreeing samples (:func:`miss_table`); ``--per-sample``: the
 per-sample evidence (``ModeOptions(wrench_state=False)``) instead of the switching model (E4).
+
+    PYTHONPATH=src python benchmarks/contact_modes.py --timing [WALK_LOG] [--seconds 120] [--quadruped-rows 20000]
+
+``--timing``: the cost of the ``check`` policy in µs per row (CPU time, median of 3 runs), stage by
+stage — the per-row terms (:func:`castigliano.modes.mode_terms`), the switching chain and smoother
+(:func:`castigliano.modes.modes_from_terms`), the flag check and the ``contact_mode`` labels — on
+exo2d (a ``castigliano simulate walk`` log mirror-tiled to ``--seconds`` of 1 kHz, its signal stage
+done once beforehand) and on the 16-mode quadruped of ``tests/quadruped.py`` (a synthetic trot: the
+SEA deflections of static loads on the stance feet, changing every 0.25 s, with encoder-size noise).
 """
 
 from __future__ import annotations
@@ -163,8 +172,104 @@ def main(paths: list[str], fused: bool, misses: bool = False, check: bool = True
         )
 
 
+def _cpu_median(fn, repeats: int = 3) -> tuple[float, object]:  # type: ignore[no-untyped-def]
+    """Median CPU time [s] of ``fn()`` over ``repeats`` runs (after one warm-up run: numba's compilation)
+    and its last result."""
+    out = fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        out = fn()
+        times.append(time.process_time() - t0)
+    return float(np.median(times)), out
+
+
+def _check_stages(model: cg.RobotModel, Q, QD, QDD, defl, flags, rate: float) -> dict[str, float]:  # type: ignore[no-untyped-def]
+    """CPU seconds (medians) of each stage of the ``check`` policy on given signals."""
+    from castigliano import modes as MD
+
+    o = MD.ModeOptions()
+    rates = None if defl is None else MD.deflection_rates(model, defl, rate)
+    t_terms, mt = _cpu_median(lambda: MD.mode_terms(model, Q, QD, QDD, defl, o, measured_deflection_rate=rates))
+    t_chain, cm = _cpu_median(lambda: MD.modes_from_terms(model, mt, rate, o))
+    t_flags, _ = _cpu_median(lambda: MD.contact_flag_check(cm, flags, o.mismatch_threshold))
+    t_labels, _ = _cpu_median(lambda: MD.mode_labels(model, flags))
+    return {"terms": t_terms, "chain": t_chain, "flag check": t_flags, "labels": t_labels}
+
+
+def quadruped_trot(S: int, seed: int = 0):  # type: ignore[no-untyped-def]
+    """The quadruped of ``tests/quadruped.py`` standing still while its load moves between the feet
+    in a trot pattern (all four, one diagonal pair, all four, the other pair; 0.25 s each at 1 kHz):
+    ``(model, Q, QD, QDD, deflections, flags)``, the deflections those of the static loads plus
+    noise of 1e-4 rad."""
+    import tempfile
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from quadruped import standing_configuration, write_quadruped
+
+    model = cg.load_model(write_quadruped(Path(tempfile.mkdtemp(prefix="castigliano-quadruped-")), kind="point"))
+    q = standing_configuration(model)
+    z = np.zeros(model.nv)
+    names = list(model.contact_names)
+    phases = [names, [names[0], names[3]], names, [names[1], names[2]]]
+    est = cg.EnergyEstimator(model)
+    defl_of = []
+    for on in phases:
+        load = est.estimate(q, z, z, contacts=on).spring_load
+        defl_of.append([e.law.deflection(load[i]) for i, e in enumerate(model.elements)])
+    phase = (np.arange(S) // 250) % len(phases)
+    rng = np.random.default_rng(seed)
+    defl = np.asarray(defl_of, dtype=float)[phase] + 1e-4 * rng.standard_normal((S, len(model.elements)))
+    flags = np.array([[n in phases[p] for n in names] for p in range(len(phases))])[phase]
+    return model, np.tile(q, (S, 1)), np.zeros((S, model.nv)), np.zeros((S, model.nv)), defl, flags
+
+
+def timing(log: str, seconds: float, quadruped_rows: int) -> None:
+    """The ``--timing`` figures: µs per row of each stage of the ``check`` policy."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from castigliano import modes as MD
+    from castigliano.signals import prepare
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from long_log import tile
+
+    print(f"load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f}; "
+          "CPU time, medians of 3 runs after a warm-up")  # fmt: skip
+    model = cg.load_model("exo2d")
+    with tempfile.TemporaryDirectory(prefix="castigliano-modes-") as tmp:
+        path = Path(tmp) / "tiled.parquet"
+        S = tile(Path(log), path, seconds)
+        df = pd.read_parquet(path)
+    sig = prepare(df, model)
+    defl = MD.log_deflections(df, model, sig.rate, MD.ModeOptions().deflection_cutoff_hz)
+    cases = [(f"exo2d, {log} tiled to {S} rows", model, sig.Q, sig.QD, sig.QDD, defl, sig.contacts, sig.rate)]
+    qm, Q, QD, QDD, qdefl, qflags = quadruped_trot(quadruped_rows)
+    cases.append((f"quadruped (16 modes), synthetic trot of {quadruped_rows} rows", qm, Q, QD, QDD, qdefl, qflags,
+                  1000.0))  # fmt: skip
+    for name, m, *arrays, rate in cases:
+        n = arrays[0].shape[0]
+        t = _check_stages(m, *arrays, rate)
+        per = ", ".join(f"{k} {1e6 * v / n:.2f}" for k, v in t.items())
+        print(f"  {name}: check {1e6 * sum(t.values()) / n:.1f} µs/row ({per})")
+
+
 if __name__ == "__main__":
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
     flags = set(sys.argv[1:])
+    if "--timing" in flags:
+        import argparse
+
+        ap = argparse.ArgumentParser()
+        ap.add_argument("--timing", action="store_true")
+        ap.add_argument("log", nargs="?", default="/work/logs/walk.parquet")
+        ap.add_argument("--seconds", type=float, default=120.0)
+        ap.add_argument("--quadruped-rows", type=int, default=20000)
+        a = ap.parse_args()
+        timing(a.log, a.seconds, a.quadruped_rows)
+        sys.exit(0)
     main(args or ["/work/logs/step.parquet"], "--fused" in flags, "--misses" in flags, "--no-check" not in flags,
          "--per-sample" in flags)

@@ -1070,21 +1070,71 @@ def _transition_at(surv, on, p, T):  # pragma: no cover - numba
 def _switching_block(info, kin, on, active, normal, trans, noise, onset, p, w, gx, gw,
                      alpha0, mean, cov, first, ll_out, alpha_out, surv_out):  # pragma: no cover - numba  # fmt: skip
     """The compiled core of :func:`switching_forward`; ``alpha0``, ``mean``, ``cov`` are updated in place
-    (the state carried to the next block); returns whether no row has been seen yet."""
+    (the state carried to the next block); returns whether no row has been seen yet.
+
+    Each mode's state is held compact (its ``n`` active components, then their rates: ``2n`` values)
+    in preallocated buffers. The row's information touches the components only, so with ``P = L Lᵀ``
+    (lower, components first) ``I + Lᵀ Λ L = blockdiag(B, I)``, ``B = I + L₁₁ᵀ Λ L₁₁`` (``n × n``,
+    ``L₁₁`` the components' block): the update is ``B = U Uᵀ``, ``z = U⁻¹ L₁₁ᵀ r``, ``Y = L[:, :n] U⁻ᵀ``,
+    posterior covariance ``Y Yᵀ + L[:, n:] L[:, n:]ᵀ`` and mean ``m + Y z`` — the ``2n × 2n`` update
+    of docs/contact-modes.md (E4) without its ``n`` trivial dimensions."""
     S = info.shape[0]
     M, D = active.shape
     k = on.shape[1]
     X = 2 * D
+    # each mode's compact layout: index a < n its components, n + a their rates
+    nc = np.zeros(M, dtype=np.int64)
+    gidx = np.zeros((M, X), dtype=np.int64)  # the global index of compact index a
+    pos = np.full((M, X), -1, dtype=np.int64)  # the compact index of global index g (−1: not a state)
+    for j in range(M):
+        n = 0
+        for c in range(D):
+            if active[j, c]:
+                n += 1
+        nc[j] = n
+        h = 0
+        for c in range(D):
+            if active[j, c]:
+                gidx[j, h] = c
+                gidx[j, n + h] = D + c
+                pos[j, c] = h
+                pos[j, D + c] = n + h
+                h += 1
+    cm = np.zeros((2, M, X))
+    cc = np.zeros((2, M, X, X))
+    for j in range(M):
+        for a in range(2 * nc[j]):
+            cm[0, j, a] = mean[j, gidx[j, a]]
+            for b in range(2 * nc[j]):
+                cc[0, j, a, b] = cov[j, gidx[j, a], gidx[j, b]]
+    cur = 0
+    Fz = np.empty((k, 2, 2))
+    Qz = np.empty((k, 2, 2))
+    for c in range(k):
+        for a in range(2):
+            for b in range(2):
+                Fz[c, a, b] = trans[normal[c], a, b]
+                Qz[c, a, b] = noise[normal[c], a, b]
     surv = np.ones((M, k))
     T = np.empty((M, M))
-    new_mean = np.zeros((M, X))
-    new_cov = np.zeros((M, X, X))
     pred = np.empty(M)
+    mus = np.empty(M)
     lam = np.zeros((D, D))
     eta = np.zeros(D)
-    Fs = np.empty((2, 2))
-    Qs = np.empty((2, 2))
+    m = np.empty(X)
+    Pa = np.empty((X, X))
+    dv = np.empty(X)
+    sp = np.empty(X, dtype=np.int64)
+    Lc = np.empty((X, X))
+    Lm = np.empty((D, D))
+    T1 = np.empty((D, D))
+    B = np.empty((D, D))
+    U = np.empty((D, D))
+    r = np.empty(D)
+    zv = np.empty(D)
+    Y = np.empty((X, D))
     for t in range(S):
+        nxt = 1 - cur
         # the row's information
         s0 = w * info[t, 0]
         q = 1 + D
@@ -1106,11 +1156,7 @@ def _switching_block(info, kin, on, active, normal, trans, noise, onset, p, w, g
                     surv[i, c] = 1.0
                     if on[i, c]:
                         z = normal[c]
-                        for a in range(2):
-                            for b in range(2):
-                                Fs[a, b] = trans[z, a, b]
-                                Qs[a, b] = noise[z, a, b]
-                        surv[i, c] = _survival(mean[i], cov[i], z, D + z, Fs, Qs, gx, gw)
+                        surv[i, c] = _survival(cm[cur, i], cc[cur, i], pos[i, z], pos[i, D + z], Fz[c], Qz[c], gx, gw)
             _transition_at(surv, on, p, T)
             for j in range(M):
                 acc = 0.0
@@ -1122,146 +1168,144 @@ def _switching_block(info, kin, on, active, normal, trans, noise, onset, p, w, g
                 surv_out[t, i, c] = surv[i, c]
         # per target mode: mix, predict, update
         for j in range(M):
-            mj = np.zeros(X)
-            Pj = np.zeros((X, X))
+            n = nc[j]
+            nn = 2 * n
+            if n == 0:
+                ll_out[t, j] = -0.5 * s0
+                continue
             if first:
-                for a in range(X):
-                    mj[a] = mean[j, a]
-                    for b in range(X):
-                        Pj[a, b] = cov[j, a, b]
+                for a in range(nn):
+                    m[a] = cm[cur, j, a]
+                    for b in range(nn):
+                        Pa[a, b] = cc[cur, j, a, b]
             else:
-                mus = np.zeros(M)
                 for i in range(M):
                     mus[i] = alpha0[i] * T[i, j] / pred[j] if pred[j] > 0.0 else 1.0 / M
+                for a in range(nn):
+                    m[a] = 0.0
+                    for b in range(nn):
+                        Pa[a, b] = 0.0
                 for i in range(M):
                     if mus[i] == 0.0:
                         continue
-                    for c in range(D):
-                        if active[j, c] and active[i, c]:
-                            mj[c] += mus[i] * mean[i, c]
-                            mj[D + c] += mus[i] * mean[i, D + c]
+                    for a in range(nn):
+                        s = pos[i, gidx[j, a]]
+                        if s >= 0:
+                            m[a] += mus[i] * cm[cur, i, s]
                 for i in range(M):
                     mu = mus[i]
                     if mu == 0.0:
                         continue
-                    for a in range(X):
-                        ca = a if a < D else a - D
-                        if not active[j, ca]:
-                            continue
-                        xa = mean[i, a] if active[i, ca] else 0.0
-                        for b in range(X):
-                            cb = b if b < D else b - D
-                            if not active[j, cb]:
-                                continue
-                            xb = mean[i, b] if active[i, cb] else 0.0
-                            if active[i, ca] and active[i, cb]:
-                                pij = cov[i, a, b]
+                    for a in range(nn):
+                        s = pos[i, gidx[j, a]]
+                        sp[a] = s
+                        dv[a] = (cm[cur, i, s] if s >= 0 else 0.0) - m[a]
+                    for a in range(nn):
+                        sa = sp[a]
+                        for b in range(nn):
+                            sb = sp[b]
+                            if sa >= 0 and sb >= 0:
+                                pij = cc[cur, i, sa, sb]
                             elif a == b:
-                                pij = onset[ca, 0] if a < D else onset[ca, 1]
+                                pij = onset[gidx[j, a], 0] if a < n else onset[gidx[j, a - n], 1]
                             else:
                                 pij = 0.0
-                            Pj[a, b] += mu * (pij + (xa - mj[a]) * (xb - mj[b]))
-                # predict: each active component's (x, ẋ) through its 2×2 transition
-                for c in range(D):
-                    if not active[j, c]:
-                        continue
-                    x0, x1 = mj[c], mj[D + c]
-                    mj[c] = trans[c, 0, 0] * x0 + trans[c, 0, 1] * x1
-                    mj[D + c] = trans[c, 1, 0] * x0 + trans[c, 1, 1] * x1
-                for c in range(D):  # rows: P <- F P
-                    if not active[j, c]:
-                        continue
-                    for b in range(X):
-                        r0, r1 = Pj[c, b], Pj[D + c, b]
-                        Pj[c, b] = trans[c, 0, 0] * r0 + trans[c, 0, 1] * r1
-                        Pj[D + c, b] = trans[c, 1, 0] * r0 + trans[c, 1, 1] * r1
-                for c in range(D):  # columns: P <- P Fᵀ
-                    if not active[j, c]:
-                        continue
-                    for a in range(X):
-                        c0, c1 = Pj[a, c], Pj[a, D + c]
-                        Pj[a, c] = trans[c, 0, 0] * c0 + trans[c, 0, 1] * c1
-                        Pj[a, D + c] = trans[c, 1, 0] * c0 + trans[c, 1, 1] * c1
-                for c in range(D):
-                    if active[j, c]:
-                        Pj[c, c] += noise[c, 0, 0]
-                        Pj[c, D + c] += noise[c, 0, 1]
-                        Pj[D + c, c] += noise[c, 1, 0]
-                        Pj[D + c, D + c] += noise[c, 1, 1]
+                            Pa[a, b] += mu * (pij + dv[a] * dv[b])
+                # predict: each component's (x, ẋ) through its 2×2 transition
+                for a in range(n):
+                    c = gidx[j, a]
+                    x0, x1 = m[a], m[n + a]
+                    m[a] = trans[c, 0, 0] * x0 + trans[c, 0, 1] * x1
+                    m[n + a] = trans[c, 1, 0] * x0 + trans[c, 1, 1] * x1
+                for a in range(n):  # rows: P <- F P
+                    c = gidx[j, a]
+                    for b in range(nn):
+                        r0, r1 = Pa[a, b], Pa[n + a, b]
+                        Pa[a, b] = trans[c, 0, 0] * r0 + trans[c, 0, 1] * r1
+                        Pa[n + a, b] = trans[c, 1, 0] * r0 + trans[c, 1, 1] * r1
+                for a in range(n):  # columns: P <- P Fᵀ
+                    c = gidx[j, a]
+                    for b in range(nn):
+                        c0, c1 = Pa[b, a], Pa[b, n + a]
+                        Pa[b, a] = trans[c, 0, 0] * c0 + trans[c, 0, 1] * c1
+                        Pa[b, n + a] = trans[c, 1, 0] * c0 + trans[c, 1, 1] * c1
+                for a in range(n):
+                    c = gidx[j, a]
+                    Pa[a, a] += noise[c, 0, 0]
+                    Pa[a, n + a] += noise[c, 0, 1]
+                    Pa[n + a, a] += noise[c, 1, 0]
+                    Pa[n + a, n + a] += noise[c, 1, 1]
             # update with the row's information (on the components; their rates follow)
-            n = 0
-            for c in range(D):
-                if active[j, c]:
-                    n += 1
-            if n == 0:
-                ll_out[t, j] = -0.5 * s0
-                for a in range(X):
-                    new_mean[j, a] = 0.0
-                    for b in range(X):
-                        new_cov[j, a, b] = 0.0
-                continue
-            idx = np.empty(2 * n, dtype=np.int64)
-            h = 0
-            for c in range(D):
-                if active[j, c]:
-                    idx[h] = c
-                    idx[n + h] = D + c
-                    h += 1
-            nn = 2 * n
-            Pa = np.empty((nn, nn))
-            Lm = np.zeros((nn, nn))
-            m = np.empty(nn)
-            e = np.zeros(nn)
-            for a in range(nn):
-                m[a] = mj[idx[a]]
-                for b in range(nn):
-                    Pa[a, b] = Pj[idx[a], idx[b]]
+            quad = s0
             for a in range(n):
-                e[a] = eta[idx[a]]
+                ga = gidx[j, a]
+                acc = 0.0
                 for b in range(n):
-                    Lm[a, b] = lam[idx[a], idx[b]]
-            r = e - Lm @ m
-            quad = s0 - 2.0 * (m @ e) + m @ (Lm @ m)
-            Lc = np.zeros((nn, nn))
-            U = np.zeros((nn, nn))
-            B = np.eye(nn)
-            ok = _cholesky_into(Pa, Lc)
+                    Lm[a, b] = lam[ga, gidx[j, b]]
+                    acc += Lm[a, b] * m[b]
+                r[a] = eta[ga] - acc
+                quad += m[a] * acc - 2.0 * (m[a] * eta[ga])
+            ok = _cholesky_into(Pa[:nn, :nn], Lc[:nn, :nn])
             if ok:
-                B = np.eye(nn) + Lc.T @ Lm @ Lc
-                ok = _cholesky_into(B, U)
+                for b in range(n):  # T1 = Λ L₁₁
+                    for c in range(n):
+                        acc = 0.0
+                        for e in range(c, n):
+                            acc += Lm[b, e] * Lc[e, c]
+                        T1[b, c] = acc
+                for a in range(n):  # B = I + L₁₁ᵀ T1 (lower triangle)
+                    for c in range(a + 1):
+                        acc = 1.0 if a == c else 0.0
+                        for b in range(a, n):
+                            acc += Lc[b, a] * T1[b, c]
+                        B[a, c] = acc
+                ok = _cholesky_into(B[:n, :n], U[:n, :n])
             if not ok:  # not positive definite (absurd inputs): the mode cannot explain the row
                 ll_out[t, j] = -np.inf
-                for a in range(X):
-                    new_mean[j, a] = mj[a]
-                    for b in range(X):
-                        new_cov[j, a, b] = Pj[a, b]
+                for a in range(nn):
+                    cm[nxt, j, a] = m[a]
+                    for b in range(nn):
+                        cc[nxt, j, a, b] = Pa[a, b]
                 continue
-            zv = np.linalg.solve(U, Lc.T @ r)
+            zz = 0.0
             logdet = 0.0
-            for a in range(nn):
+            for a in range(n):  # z = U⁻¹ L₁₁ᵀ r
+                acc = 0.0
+                for b in range(a, n):
+                    acc += Lc[b, a] * r[b]
+                for b in range(a):
+                    acc -= U[a, b] * zv[b]
+                zv[a] = acc / U[a, a]
+                zz += zv[a] * zv[a]
                 logdet += 2.0 * math.log(U[a, a])
-            val = -0.5 * (quad - zv @ zv + logdet)
-            Ainv = Lc @ np.linalg.solve(B, Lc.T)
-            Ainv = 0.5 * (Ainv + Ainv.T)
-            mp = m + Ainv @ r
+            val = -0.5 * (quad - zz + logdet)
+            for g in range(nn):  # Y = L[:, :n] U⁻ᵀ, row by row
+                for a in range(n):
+                    acc = Lc[g, a] if a <= g else 0.0
+                    for b in range(a):
+                        acc -= U[a, b] * Y[g, b]
+                    Y[g, a] = acc / U[a, a]
+            for g in range(nn):  # the posterior: mean m + Y z, covariance Y Yᵀ + L[:, n:] L[:, n:]ᵀ
+                acc = m[g]
+                for a in range(n):
+                    acc += Y[g, a] * zv[a]
+                cm[nxt, j, g] = acc
+                for h in range(g + 1):
+                    acc = 0.0
+                    for a in range(n):
+                        acc += Y[g, a] * Y[h, a]
+                    for a in range(n, h + 1):
+                        acc += Lc[g, a] * Lc[h, a]
+                    cc[nxt, j, g, h] = acc
+                    cc[nxt, j, h, g] = acc
             # the normal forces are unilateral: the part of the posterior with x >= 0 against the prediction's
             for c in range(k):
                 if on[j, c]:
-                    z = normal[c]
-                    for a in range(n):
-                        if idx[a] == z:
-                            sp = math.sqrt(max(Pa[a, a], 1e-300))
-                            sq = math.sqrt(max(Ainv[a, a], 1e-300))
-                            val += _log_ndtr(mp[a] / sq) - _log_ndtr(m[a] / sp)
+                    a = pos[j, normal[c]]
+                    sp_ = math.sqrt(max(Pa[a, a], 1e-300))
+                    sq = math.sqrt(max(cc[nxt, j, a, a], 1e-300))
+                    val += _log_ndtr(cm[nxt, j, a] / sq) - _log_ndtr(m[a] / sp_)
             ll_out[t, j] = val
-            for a in range(X):
-                new_mean[j, a] = 0.0
-                for b in range(X):
-                    new_cov[j, a, b] = 0.0
-            for a in range(nn):
-                new_mean[j, idx[a]] = mp[a]
-                for b in range(nn):
-                    new_cov[j, idx[a], idx[b]] = Ainv[a, b]
         # the modes: alpha_t ∝ (alpha_{t−1} T_t) ⊙ exp(ll + kin)
         mx = -np.inf
         for j in range(M):
@@ -1281,12 +1325,18 @@ def _switching_block(info, kin, on, active, normal, trans, noise, onset, p, w, g
         for j in range(M):
             alpha0[j] /= tot
             alpha_out[t, j] = alpha0[j]
+        cur = nxt
+        first = False
+    if S > 0:  # the state after the block, in the full layout (zeros off each mode's states)
         for j in range(M):
             for a in range(X):
-                mean[j, a] = new_mean[j, a]
+                mean[j, a] = 0.0
                 for b in range(X):
-                    cov[j, a, b] = new_cov[j, a, b]
-        first = False
+                    cov[j, a, b] = 0.0
+            for a in range(2 * nc[j]):
+                mean[j, gidx[j, a]] = cm[cur, j, a]
+                for b in range(2 * nc[j]):
+                    cov[j, gidx[j, a], gidx[j, b]] = cc[cur, j, a, b]
     return first
 
 
