@@ -10,6 +10,7 @@ import pandas as pd
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from numba import njit
 from scipy import integrate
 from scipy.stats import multivariate_normal
 
@@ -18,7 +19,7 @@ from castigliano import bench
 from castigliano import modes as MD
 from castigliano.pipeline import estimate_log
 from castigliano.results import Status
-from tolerances import EXACT, FD, rel_err
+from tolerances import EXACT, FD, SOLVER, rel_err
 
 
 def _obs(y, H, R, prior_var) -> MD.Observations:  # type: ignore[no-untyped-def]
@@ -550,3 +551,319 @@ def test_absurd_model_numbers_give_a_clear_error_or_no_information(model: cg.Rob
     bad_friction.write_text(text.replace("friction = 0.4", "friction = 1e300", 1))
     cm = MD.contact_modes(cg.load_model(bad_friction), Q, QD, QDD, 1000.0, defl)
     assert np.isfinite(cm.posterior).all() and np.allclose(cm.posterior.sum(axis=1), 1.0)
+
+
+# -- the switching chain's reference implementation (the cost's equality tests) ---------------------------
+
+
+@njit(cache=True)
+def _reference_switching_block(info, kin, on, active, normal, trans, noise, onset, p, w, gx, gw,
+                     alpha0, mean, cov, first, ll_out, alpha_out, surv_out):  # pragma: no cover - numba  # fmt: skip
+    """``castigliano.modes._switching_block`` as it was before its update was reduced to the components
+    (git 23bf124^): the mixing, prediction and update on every mode's ``2n`` states with dense solves."""
+    S = info.shape[0]
+    M, D = active.shape
+    k = on.shape[1]
+    X = 2 * D
+    surv = np.ones((M, k))
+    T = np.empty((M, M))
+    new_mean = np.zeros((M, X))
+    new_cov = np.zeros((M, X, X))
+    pred = np.empty(M)
+    lam = np.zeros((D, D))
+    eta = np.zeros(D)
+    Fs = np.empty((2, 2))
+    Qs = np.empty((2, 2))
+    for t in range(S):
+        # the row's information
+        s0 = w * info[t, 0]
+        q = 1 + D
+        for a in range(D):
+            eta[a] = w * info[t, 1 + a]
+            for b in range(a, D):
+                lam[a, b] = w * info[t, q]
+                lam[b, a] = lam[a, b]
+                q += 1
+        # the transitions: each source mode's contacts survive with their lift-off hazard
+        if first:
+            for i in range(M):
+                pred[i] = alpha0[i]
+                for c in range(k):
+                    surv[i, c] = 1.0
+        else:
+            for i in range(M):
+                for c in range(k):
+                    surv[i, c] = 1.0
+                    if on[i, c]:
+                        z = normal[c]
+                        for a in range(2):
+                            for b in range(2):
+                                Fs[a, b] = trans[z, a, b]
+                                Qs[a, b] = noise[z, a, b]
+                        surv[i, c] = MD._survival(mean[i], cov[i], z, D + z, Fs, Qs, gx, gw)
+            MD._transition_at(surv, on, p, T)
+            for j in range(M):
+                acc = 0.0
+                for i in range(M):
+                    acc += alpha0[i] * T[i, j]
+                pred[j] = acc
+        for c in range(k):
+            for i in range(M):
+                surv_out[t, i, c] = surv[i, c]
+        # per target mode: mix, predict, update
+        for j in range(M):
+            mj = np.zeros(X)
+            Pj = np.zeros((X, X))
+            if first:
+                for a in range(X):
+                    mj[a] = mean[j, a]
+                    for b in range(X):
+                        Pj[a, b] = cov[j, a, b]
+            else:
+                mus = np.zeros(M)
+                for i in range(M):
+                    mus[i] = alpha0[i] * T[i, j] / pred[j] if pred[j] > 0.0 else 1.0 / M
+                for i in range(M):
+                    if mus[i] == 0.0:
+                        continue
+                    for c in range(D):
+                        if active[j, c] and active[i, c]:
+                            mj[c] += mus[i] * mean[i, c]
+                            mj[D + c] += mus[i] * mean[i, D + c]
+                for i in range(M):
+                    mu = mus[i]
+                    if mu == 0.0:
+                        continue
+                    for a in range(X):
+                        ca = a if a < D else a - D
+                        if not active[j, ca]:
+                            continue
+                        xa = mean[i, a] if active[i, ca] else 0.0
+                        for b in range(X):
+                            cb = b if b < D else b - D
+                            if not active[j, cb]:
+                                continue
+                            xb = mean[i, b] if active[i, cb] else 0.0
+                            if active[i, ca] and active[i, cb]:
+                                pij = cov[i, a, b]
+                            elif a == b:
+                                pij = onset[ca, 0] if a < D else onset[ca, 1]
+                            else:
+                                pij = 0.0
+                            Pj[a, b] += mu * (pij + (xa - mj[a]) * (xb - mj[b]))
+                # predict: each active component's (x, ẋ) through its 2×2 transition
+                for c in range(D):
+                    if not active[j, c]:
+                        continue
+                    x0, x1 = mj[c], mj[D + c]
+                    mj[c] = trans[c, 0, 0] * x0 + trans[c, 0, 1] * x1
+                    mj[D + c] = trans[c, 1, 0] * x0 + trans[c, 1, 1] * x1
+                for c in range(D):  # rows: P <- F P
+                    if not active[j, c]:
+                        continue
+                    for b in range(X):
+                        r0, r1 = Pj[c, b], Pj[D + c, b]
+                        Pj[c, b] = trans[c, 0, 0] * r0 + trans[c, 0, 1] * r1
+                        Pj[D + c, b] = trans[c, 1, 0] * r0 + trans[c, 1, 1] * r1
+                for c in range(D):  # columns: P <- P Fᵀ
+                    if not active[j, c]:
+                        continue
+                    for a in range(X):
+                        c0, c1 = Pj[a, c], Pj[a, D + c]
+                        Pj[a, c] = trans[c, 0, 0] * c0 + trans[c, 0, 1] * c1
+                        Pj[a, D + c] = trans[c, 1, 0] * c0 + trans[c, 1, 1] * c1
+                for c in range(D):
+                    if active[j, c]:
+                        Pj[c, c] += noise[c, 0, 0]
+                        Pj[c, D + c] += noise[c, 0, 1]
+                        Pj[D + c, c] += noise[c, 1, 0]
+                        Pj[D + c, D + c] += noise[c, 1, 1]
+            # update with the row's information (on the components; their rates follow)
+            n = 0
+            for c in range(D):
+                if active[j, c]:
+                    n += 1
+            if n == 0:
+                ll_out[t, j] = -0.5 * s0
+                for a in range(X):
+                    new_mean[j, a] = 0.0
+                    for b in range(X):
+                        new_cov[j, a, b] = 0.0
+                continue
+            idx = np.empty(2 * n, dtype=np.int64)
+            h = 0
+            for c in range(D):
+                if active[j, c]:
+                    idx[h] = c
+                    idx[n + h] = D + c
+                    h += 1
+            nn = 2 * n
+            Pa = np.empty((nn, nn))
+            Lm = np.zeros((nn, nn))
+            m = np.empty(nn)
+            e = np.zeros(nn)
+            for a in range(nn):
+                m[a] = mj[idx[a]]
+                for b in range(nn):
+                    Pa[a, b] = Pj[idx[a], idx[b]]
+            for a in range(n):
+                e[a] = eta[idx[a]]
+                for b in range(n):
+                    Lm[a, b] = lam[idx[a], idx[b]]
+            r = e - Lm @ m
+            quad = s0 - 2.0 * (m @ e) + m @ (Lm @ m)
+            Lc = np.zeros((nn, nn))
+            U = np.zeros((nn, nn))
+            B = np.eye(nn)
+            ok = MD._cholesky_into(Pa, Lc)
+            if ok:
+                B = np.eye(nn) + Lc.T @ Lm @ Lc
+                ok = MD._cholesky_into(B, U)
+            if not ok:  # not positive definite (absurd inputs): the mode cannot explain the row
+                ll_out[t, j] = -np.inf
+                for a in range(X):
+                    new_mean[j, a] = mj[a]
+                    for b in range(X):
+                        new_cov[j, a, b] = Pj[a, b]
+                continue
+            zv = np.linalg.solve(U, Lc.T @ r)
+            logdet = 0.0
+            for a in range(nn):
+                logdet += 2.0 * math.log(U[a, a])
+            val = -0.5 * (quad - zv @ zv + logdet)
+            Ainv = Lc @ np.linalg.solve(B, Lc.T)
+            Ainv = 0.5 * (Ainv + Ainv.T)
+            mp = m + Ainv @ r
+            # the normal forces are unilateral: the part of the posterior with x >= 0 against the prediction's
+            for c in range(k):
+                if on[j, c]:
+                    z = normal[c]
+                    for a in range(n):
+                        if idx[a] == z:
+                            sp = math.sqrt(max(Pa[a, a], 1e-300))
+                            sq = math.sqrt(max(Ainv[a, a], 1e-300))
+                            val += MD._log_ndtr(mp[a] / sq) - MD._log_ndtr(m[a] / sp)
+            ll_out[t, j] = val
+            for a in range(X):
+                new_mean[j, a] = 0.0
+                for b in range(X):
+                    new_cov[j, a, b] = 0.0
+            for a in range(nn):
+                new_mean[j, idx[a]] = mp[a]
+                for b in range(nn):
+                    new_cov[j, idx[a], idx[b]] = Ainv[a, b]
+        # the modes: alpha_t ∝ (alpha_{t−1} T_t) ⊙ exp(ll + kin)
+        mx = -np.inf
+        for j in range(M):
+            v = ll_out[t, j] + kin[t, j]
+            if v > mx:
+                mx = v
+        tot = 0.0
+        for j in range(M):
+            a_ = pred[j] * (math.exp(ll_out[t, j] + kin[t, j] - mx) if np.isfinite(mx) else 1.0)
+            alpha0[j] = a_
+            tot += a_
+        if not (tot > 0.0):
+            tot = 0.0
+            for j in range(M):
+                alpha0[j] = pred[j]
+                tot += pred[j]
+        for j in range(M):
+            alpha0[j] /= tot
+            alpha_out[t, j] = alpha0[j]
+        for j in range(M):
+            for a in range(X):
+                mean[j, a] = new_mean[j, a]
+                for b in range(X):
+                    cov[j, a, b] = new_cov[j, a, b]
+        first = False
+    return first
+
+
+def _reference_forward(sm: MD.SwitchingModel, info: np.ndarray, kin: np.ndarray):  # type: ignore[no-untyped-def]
+    st = MD.SwitchingState.initial(sm)
+    S = info.shape[0]
+    M, k = sm.on.shape
+    ll, alpha, surv = np.zeros((S, M)), np.zeros((S, M)), np.ones((S, M, k))
+    _reference_switching_block(info, kin, sm.on, sm.active, sm.normal, sm.transition, sm.noise, sm.onset,
+                               float(sm.switch_probability), float(sm.weight), MD._GL_X, MD._GL_W,
+                               st.alpha, st.mean, st.cov, True, ll, alpha, surv)  # fmt: skip
+    return ll, alpha, surv, st
+
+
+def _switching_case(model: cg.RobotModel, S: int, seed: int):  # type: ignore[no-untyped-def]
+    """Information rows of loads that move between the contacts (every 60 rows one of the modes, a
+    normal force per active contact), rows without information, and kinematic log-likelihoods."""
+    rng = np.random.default_rng(seed)
+    modes = MD.enumerate_modes(len(model.contacts))
+    sm = MD.switching_model(model, modes, MD.ModeOptions(), 1000.0)
+    D = sm.active.shape[1]
+    n_y = D + 3
+    A = rng.normal(size=(S, n_y, n_y)) * 0.2
+    R = A @ np.swapaxes(A, 1, 2) + np.eye(n_y)
+    H = rng.normal(size=(S, n_y, D))
+    which = rng.integers(1, modes.shape[0], size=S // 60 + 1)[np.arange(S) // 60]
+    load = np.zeros((S, D))
+    for c, z in enumerate(sm.normal):
+        load[:, z] = np.where(modes[which, c], rng.uniform(20.0, 200.0), 0.0)
+    y = np.einsum("sij,sj->si", H, load) + rng.normal(size=(S, n_y))
+    info = MD.information_rows(_obs(y, H, R, np.ones(D)))
+    info[100:110] = 0.0
+    kin = rng.normal(size=(S, modes.shape[0]))
+    return sm, np.ascontiguousarray(info), kin
+
+
+@pytest.mark.parametrize("robot", ["exo2d", "quadruped"])
+def test_the_switching_chain_equals_its_reference_implementation(robot: str, model: cg.RobotModel, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The reduced update (the components' ``n × n`` factor instead of the ``2n × 2n`` one, triangular
+    solves instead of dense ones, negligible sources left out of the mixing) gives the reference's
+    log-likelihoods, survivals and state to round-off (EXACT): the same model, other roundings. The
+    probabilities to SOLVER: they are ``exp`` of log-likelihoods of up to ~10³ nats, whose round-off
+    ``ε |ℓ|`` moves a probability ``p`` by ``ε |ℓ| p (1 − p)`` (here up to 2e-12)."""
+    from quadruped import write_quadruped
+
+    m = model if robot == "exo2d" else cg.load_model(write_quadruped(tmp_path, kind="point"))
+    sm, info, kin = _switching_case(m, 400, 11)
+    ref = _reference_forward(sm, info, kin)
+    new = MD.switching_forward(sm, info, kin, MD.SwitchingState.initial(sm))
+    fin = np.isfinite(ref[0])
+    assert fin.all() and np.isfinite(new[0]).all()
+    assert rel_err(new[0], ref[0]) < EXACT
+    assert np.max(np.abs(new[1] - ref[1])) < SOLVER  # filtered probabilities
+    assert np.max(np.abs(new[2] - ref[2])) < EXACT  # survival probabilities
+    assert rel_err(new[3].mean, ref[3].mean) < EXACT and rel_err(new[3].cov, ref[3].cov) < EXACT
+    M, k = sm.on.shape
+    post = []
+    for ll, alpha, surv, _ in (ref, new):
+        lik = MD._likelihoods(ll + kin)
+        beta = MD._backward_block_tv(lik, surv, sm.on, sm.switch_probability, np.ones(M), np.ones((M, k)), np.ones(M),
+                                     True)  # fmt: skip
+        post.append(MD.posterior(alpha, beta))
+    assert np.max(np.abs(post[1] - post[0])) < SOLVER
+    assert np.array_equal(np.argmax(post[1], axis=1), np.argmax(post[0], axis=1))
+
+
+def test_labels_and_flag_check_by_set_codes(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """``mode_labels`` (a lookup by set code) and ``flag_contradictions`` (subsets by bit masks) equal
+    their per-row definitions: the join per row, the subset test per contact."""
+    from quadruped import write_quadruped
+
+    rng = np.random.default_rng(3)
+    for m in (cg.load_model("exo2d"), cg.load_model(write_quadruped(tmp_path, kind="point"))):
+        k = len(m.contacts)
+        names = m.contact_names
+        modes = MD.enumerate_modes(k)
+        flags = rng.random((500, k)) < 0.5
+        want = ["+".join(n for n, a in zip(names, row, strict=True) if a) or "none" for row in flags]
+        assert MD.mode_labels(m, flags) == want
+        assert MD.mode_labels(m, modes) == ["+".join(n for n, a in zip(names, row, strict=True) if a) or "none"
+                                            for row in modes]  # fmt: skip
+        assert MD.mode_labels(m, np.zeros((0, k), dtype=bool)) == []
+        post = rng.random((500, modes.shape[0]))
+        post /= post.sum(axis=1, keepdims=True)
+        kin_p = rng.random((500, k))
+        bad, mass = MD.flag_contradictions(modes, post, kin_p, flags, 0.2)
+        allowed = ~(modes[None, :, :] & ~flags[:, None, :]).any(axis=2)
+        want_mass = (post * allowed).sum(axis=1)
+        assert np.array_equal(mass, want_mass)
+        assert np.array_equal(bad, (want_mass < 0.2) | (flags & (kin_p < 0.2)).any(axis=1))

@@ -192,10 +192,37 @@ def enumerate_modes(k: int, max_modes: int = 256) -> np.ndarray:
     return np.array(rows)
 
 
+#: contacts up to which a contact set is coded as the bits of one int64 (:func:`_set_codes`)
+_MAX_CODED_CONTACTS = 62
+
+
+def _set_codes(active: np.ndarray) -> np.ndarray:
+    """``(S,)`` int64: each row of ``active (S, k)`` as the bits ``Σ_c 2^c`` of its set (``k`` up to
+    :data:`_MAX_CODED_CONTACTS`)."""
+    a = np.asarray(active, dtype=bool)
+    return a.astype(np.int64) @ (np.int64(1) << np.arange(a.shape[1], dtype=np.int64))
+
+
+def _join_label(names: tuple[str, ...] | list[str], row: np.ndarray) -> str:
+    return "+".join(n for n, a in zip(names, row, strict=True) if a) or "none"
+
+
 def mode_labels(model: RobotModel, modes: np.ndarray) -> list[str]:
-    """``"none"`` or the active contacts' names joined by ``+`` (``"left+right"``)."""
-    names = model.contact_names
-    return ["+".join(n for n, a in zip(names, m, strict=True) if a) or "none" for m in modes]
+    """``"none"`` or the active contacts' names joined by ``+`` (``"left+right"``), per row of
+    ``modes (S, k)``. Each distinct set is joined once and the rows look theirs up by its code."""
+    names = list(model.contact_names)
+    m = np.asarray(modes, dtype=bool)
+    if m.ndim != 2 or m.shape[1] != len(names):
+        raise InputError(f"must have shape (rows, {len(names)}), got {m.shape}", parameter="modes")
+    if m.shape[0] == 0:
+        return []
+    if m.shape[1] > _MAX_CODED_CONTACTS:
+        uniq, inv = np.unique(m, axis=0, return_inverse=True)
+    else:
+        codes, inv = np.unique(_set_codes(m), return_inverse=True)
+        uniq = ((codes[:, None] >> np.arange(m.shape[1], dtype=np.int64)[None, :]) & 1).astype(bool)
+    table = np.array([_join_label(names, u) for u in uniq], dtype=object)
+    return table[np.asarray(inv).reshape(-1)].tolist()
 
 
 def mode_index(modes: np.ndarray, active: np.ndarray) -> np.ndarray:
@@ -1066,6 +1093,11 @@ def _transition_at(surv, on, p, T):  # pragma: no cover - numba
             T[i, j] = T[i, j] / tot if tot > 0.0 else 1.0 / M
 
 
+#: (E4) a source mode's share of a target's mixed covariance that is left out: all its terms below this
+#: times the smallest mixed variance (together < M times it: below the summation's own rounding)
+_MIX_NEGLIGIBLE = 1e-17
+
+
 @njit(cache=True)
 def _switching_block(info, kin, on, active, normal, trans, noise, onset, p, w, gx, gw,
                      alpha0, mean, cov, first, ll_out, alpha_out, surv_out):  # pragma: no cover - numba  # fmt: skip
@@ -1123,8 +1155,10 @@ def _switching_block(info, kin, on, active, normal, trans, noise, onset, p, w, g
     eta = np.zeros(D)
     m = np.empty(X)
     Pa = np.empty((X, X))
-    dv = np.empty(X)
-    sp = np.empty(X, dtype=np.int64)
+    dvm = np.empty((M, X))
+    spm = np.empty((M, X), dtype=np.int64)
+    dg = np.empty(X)
+    size = np.empty(M)
     Lc = np.empty((X, X))
     Lm = np.empty((D, D))
     T1 = np.empty((D, D))
@@ -1192,25 +1226,54 @@ def _switching_block(info, kin, on, active, normal, trans, noise, onset, p, w, g
                         s = pos[i, gidx[j, a]]
                         if s >= 0:
                             m[a] += mus[i] * cm[cur, i, s]
+                # the covariance Σ_i μ_i (P_i + d_i d_iᵀ), d_i = x_i − m (a new contact: its onset variances), on the
+                # lower triangle (every stored covariance is exactly symmetric); a source whose every term is below
+                # _MIX_NEGLIGIBLE times the smallest mixed variance is left out (docs/contact-modes.md § Cost)
+                for a in range(nn):
+                    dg[a] = 0.0
                 for i in range(M):
                     mu = mus[i]
+                    size[i] = -1.0
                     if mu == 0.0:
                         continue
+                    dmax = 0.0
+                    pmax = 0.0
                     for a in range(nn):
                         s = pos[i, gidx[j, a]]
-                        sp[a] = s
-                        dv[a] = (cm[cur, i, s] if s >= 0 else 0.0) - m[a]
+                        spm[i, a] = s
+                        d = (cm[cur, i, s] if s >= 0 else 0.0) - m[a]
+                        dvm[i, a] = d
+                        if s >= 0:
+                            pd = cc[cur, i, s, s]
+                        else:
+                            pd = onset[gidx[j, a], 0] if a < n else onset[gidx[j, a - n], 1]
+                        dg[a] += mu * (pd + d * d)
+                        dmax = max(dmax, d * d)
+                        pmax = max(pmax, pd)
+                    size[i] = mu * (pmax + dmax)
+                floor = np.inf
+                for a in range(nn):
+                    floor = min(floor, dg[a])
+                floor *= _MIX_NEGLIGIBLE
+                for i in range(M):
+                    mu = mus[i]
+                    if mu == 0.0 or size[i] < floor:
+                        continue
                     for a in range(nn):
-                        sa = sp[a]
-                        for b in range(nn):
-                            sb = sp[b]
+                        sa = spm[i, a]
+                        da = dvm[i, a]
+                        for b in range(a + 1):
+                            sb = spm[i, b]
                             if sa >= 0 and sb >= 0:
                                 pij = cc[cur, i, sa, sb]
                             elif a == b:
                                 pij = onset[gidx[j, a], 0] if a < n else onset[gidx[j, a - n], 1]
                             else:
                                 pij = 0.0
-                            Pa[a, b] += mu * (pij + dv[a] * dv[b])
+                            Pa[a, b] += mu * (pij + da * dvm[i, b])
+                for a in range(nn):
+                    for b in range(a):
+                        Pa[b, a] = Pa[a, b]
                 # predict: each component's (x, ẋ) through its 2×2 transition
                 for a in range(n):
                     c = gidx[j, a]
@@ -1264,8 +1327,9 @@ def _switching_block(info, kin, on, active, normal, trans, noise, onset, p, w, g
                 ll_out[t, j] = -np.inf
                 for a in range(nn):
                     cm[nxt, j, a] = m[a]
-                    for b in range(nn):
+                    for b in range(a + 1):  # its lower triangle, the one the Cholesky read
                         cc[nxt, j, a, b] = Pa[a, b]
+                        cc[nxt, j, b, a] = Pa[a, b]
                 continue
             zz = 0.0
             logdet = 0.0
@@ -1438,7 +1502,11 @@ def flag_contradictions(modes: np.ndarray, posterior: FloatArray, kinematic_prob
     """:func:`contact_flag_check` on its arrays (row by row: ``posterior (S, M)``,
     ``kinematic_probability (S, k)``, ``flags (S, k)``)."""
     flags = np.asarray(flags, dtype=bool)
-    allowed = ~(modes[None, :, :] & ~flags[:, None, :]).any(axis=2)  # (S, M): mode ⊆ flags
+    modes = np.asarray(modes, dtype=bool)
+    if modes.shape[1] <= _MAX_CODED_CONTACTS:  # mode ⊆ flags: no bit of the mode outside the flags' bits
+        allowed = (_set_codes(modes)[None, :] & ~_set_codes(flags)[:, None]) == 0  # (S, M)
+    else:
+        allowed = ~(modes[None, :, :] & ~flags[:, None, :]).any(axis=2)
     mass = (posterior * allowed).sum(axis=1)
     off_ground = (flags & (kinematic_probability < threshold)).any(axis=1)
     return (mass < threshold) | off_ground, mass
