@@ -817,9 +817,10 @@ def _switching_case(model: cg.RobotModel, S: int, seed: int):  # type: ignore[no
 def test_the_switching_chain_equals_its_reference_implementation(robot: str, model: cg.RobotModel, tmp_path) -> None:  # type: ignore[no-untyped-def]
     """The reduced update (the components' ``n × n`` factor instead of the ``2n × 2n`` one, triangular
     solves instead of dense ones, negligible sources left out of the mixing) gives the reference's
-    log-likelihoods, survivals and state to round-off (EXACT): the same model, other roundings. The
-    probabilities to SOLVER: they are ``exp`` of log-likelihoods of up to ~10³ nats, whose round-off
-    ``ε |ℓ|`` moves a probability ``p`` by ``ε |ℓ| p (1 − p)`` (here up to 2e-12)."""
+    log-likelihoods and state to round-off (EXACT): the same model, other roundings. The probabilities
+    to SOLVER: the mode probabilities are ``exp`` of log-likelihoods of up to ~10³ nats, whose round-off
+    ``ε |ℓ|`` moves a probability ``p`` by ``ε |ℓ| p (1 − p)``, the survivals ``Φ``-like functions of
+    ``m / σ`` of the state (up to ~10², times its round-off): here up to 2e-12."""
     from quadruped import write_quadruped
 
     m = model if robot == "exo2d" else cg.load_model(write_quadruped(tmp_path, kind="point"))
@@ -830,7 +831,7 @@ def test_the_switching_chain_equals_its_reference_implementation(robot: str, mod
     assert fin.all() and np.isfinite(new[0]).all()
     assert rel_err(new[0], ref[0]) < EXACT
     assert np.max(np.abs(new[1] - ref[1])) < SOLVER  # filtered probabilities
-    assert np.max(np.abs(new[2] - ref[2])) < EXACT  # survival probabilities
+    assert np.max(np.abs(new[2] - ref[2])) < SOLVER  # survival probabilities
     assert rel_err(new[3].mean, ref[3].mean) < EXACT and rel_err(new[3].cov, ref[3].cov) < EXACT
     M, k = sm.on.shape
     post = []

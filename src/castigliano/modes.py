@@ -1261,16 +1261,19 @@ def _switching_block(info, kin, on, active, normal, trans, noise, onset, p, w, g
                         continue
                     for a in range(nn):
                         sa = spm[i, a]
-                        da = dvm[i, a]
-                        for b in range(a + 1):
-                            sb = spm[i, b]
-                            if sa >= 0 and sb >= 0:
-                                pij = cc[cur, i, sa, sb]
-                            elif a == b:
-                                pij = onset[gidx[j, a], 0] if a < n else onset[gidx[j, a - n], 1]
-                            else:
-                                pij = 0.0
-                            Pa[a, b] += mu * (pij + da * dvm[i, b])
+                        mda = mu * dvm[i, a]
+                        if sa >= 0:  # a state of the source: its covariance with the source's other states
+                            for b in range(a + 1):
+                                sb = spm[i, b]
+                                if sb >= 0:
+                                    Pa[a, b] += mu * cc[cur, i, sa, sb] + mda * dvm[i, b]
+                                else:
+                                    Pa[a, b] += mda * dvm[i, b]
+                        else:  # a contact that starts: its onset variance, uncorrelated
+                            for b in range(a):
+                                Pa[a, b] += mda * dvm[i, b]
+                            ons = onset[gidx[j, a], 0] if a < n else onset[gidx[j, a - n], 1]
+                            Pa[a, a] += mu * ons + mda * dvm[i, a]
                 for a in range(nn):
                     for b in range(a):
                         Pa[b, a] = Pa[a, b]
