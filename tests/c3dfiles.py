@@ -97,10 +97,12 @@ def write_c3d(
     gen_scale: float = 1.0,
     omit: Sequence[str] = (),
     used: int | None = None,
+    zero: Sequence[int] | None = (0, 0),
 ) -> Path:
     """Write a C3D with one marker (zeros), ``channels (n, S)`` as analogs (``S`` a multiple of the
     analog / point ratio) and the plates' FORCE_PLATFORM group. ``omit``: FORCE_PLATFORM parameter
-    names left out (bad files)."""
+    names left out (bad files). ``zero``: FORCE_PLATFORM:ZERO (default (0, 0): no baseline, the
+    channels as written; None: no ZERO parameter)."""
     import ezc3d
 
     ratio = round(analog_rate / point_rate)
@@ -126,7 +128,8 @@ def write_c3d(
     fp = {"__METADATA__": {"DESCRIPTION": "", "IS_LOCKED": False}}
     fp["USED"] = _param([k if used is None else used], "int")
     fp["TYPE"] = _param([p.type for p in plates], "int")
-    fp["ZERO"] = _param([1, 10], "int")
+    if zero is not None:
+        fp["ZERO"] = _param(list(zero), "int")
     fp["CORNERS"] = _param(np.stack([np.asarray(p.corners, float).T for p in plates], axis=2), "float")
     fp["ORIGIN"] = _param(np.stack([np.asarray(p.origin, float) for p in plates], axis=1), "float")
     chans = [list(p.channels) or list(range(6 * i + 1, 6 * i + 7)) for i, p in enumerate(plates)]

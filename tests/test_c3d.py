@@ -211,6 +211,161 @@ def test_without_ezc3d_the_extra_is_named(monkeypatch, tmp_path: Path) -> None: 
         read_plates(tmp_path / "trial.c3d")
 
 
+# -- FORCE_PLATFORM:ZERO: the baseline -------------------------------------------------------------------
+
+
+#: a constant offset per channel (channel units: N, N mm for the TYPE 2 plate; V for the TYPE 4 one)
+CHANNEL_OFFSET = np.array([4.0, -3.0, 25.0, 900.0, -1500.0, 300.0, 0.02, -0.01, 0.05, 0.004, -0.006, 0.002])
+
+
+def _zero_files(tmp_path: Path, zero: tuple[int, ...] | None, *, unloaded_frames: int = 20):  # type: ignore[no-untyped-def]
+    """The two plates (TYPE 2 and TYPE 4) unloaded over their first ``unloaded_frames`` point frames
+    (10 analog samples each), then loaded: the clean file (ZERO = (0, 0)) and the same channels plus
+    :data:`CHANNEL_OFFSET` with ``ZERO = zero``."""
+    plates = _two_plates(np.random.default_rng(11))
+    S, k = 800, 10 * unloaded_frames
+    (F1, M1), (F2, M2) = _wrench(S, 21), _wrench(S, 22, fz=450.0)
+    for F, M in ((F1, M1), (F2, M2)):
+        F[:k] = 0.0
+        M[:k] = 0.0
+    ch = np.vstack([channels_for(plates[0], F1, M1, np.array([0.31, 0.17, 0.0]), 1e-3, 1e-3),
+                    channels_for(plates[1], F2, M2, np.array([0.92, 0.12, 0.003]), 1e-3, 1e-3)])  # fmt: skip
+    units = ANALOG_UNITS_MM + ["V"] * 6
+    clean = write_c3d(tmp_path / "clean.c3d", plates, ch, analog_units=units)
+    offset = write_c3d(tmp_path / "offset.c3d", plates, ch + CHANNEL_OFFSET[:, None], analog_units=units, zero=zero)
+    return clean, offset, plates
+
+
+def _same_plates(a: C3DPlates, b: C3DPlates, tol: float) -> None:
+    for p, q in zip(a.plates, b.plates, strict=True):
+        assert rel_err(p.force_in_lab, q.force_in_lab) < tol and rel_err(p.moment_at_origin, q.moment_at_origin) < tol
+        loaded = np.isfinite(q.cop[:, 0])
+        assert np.array_equal(np.isfinite(p.cop[:, 0]), loaded) and loaded.sum() > 500
+        assert rel_err(p.cop[loaded], q.cop[loaded]) < tol
+        assert rel_err(p.free_moment[loaded], q.free_moment[loaded]) < tol
+
+
+@pytest.mark.parametrize("zero", [(1, 10), (0, 10), (5, 20)])
+def test_the_zero_baseline_removes_a_constant_channel_offset(tmp_path: Path, zero: tuple[int, int]) -> None:
+    """A constant offset on every channel (before the calibration matrix for the TYPE 4 plate) and
+    ZERO over unloaded frames: the wrenches are the offset-free file's; the baseline removed is the
+    offset's wrench, said per plate in the notes."""
+    clean, offset, plates = _zero_files(tmp_path, zero)
+    ref, got = read_plates(clean), read_plates(offset)
+    assert ref.zero_frames is None and got.zero_frames == (max(zero[0], 1), zero[1])
+    _same_plates(got, ref, FLOAT32)
+    for p, plate in zip(got.plates, plates):
+        off = CHANNEL_OFFSET[6 * (p.index - 1) : 6 * p.index]
+        if plate.type == 4:
+            off = plate.cal @ off
+        R = p.rotation_lab_plate
+        assert rel_err(p.baseline_force_in_lab, -R @ off[:3]) < FLOAT32  # the reaction's share of the offset
+        assert rel_err(p.baseline_moment_at_origin, -R @ off[3:] * 1e-3) < FLOAT32  # N mm and N·mm (POINT:UNITS)
+        note = next(n for n in got.notes if n.startswith(f"force plate {p.index}: baseline"))
+        assert f"frames {max(zero[0], 1)}-{zero[1]}" in note and f"|F| {np.linalg.norm(off[:3]):.2f} N" in note
+    # without the correction, the offset stays: as ezc3d computes it (it does not apply ZERO)
+    raw = read_plates(offset, zero=False)
+    assert raw.zero_frames is None and any("not applied (zero=False)" in n for n in raw.notes)
+    assert rel_err(raw.plates[0].force_in_lab[:100], np.tile(-raw.plates[0].rotation_lab_plate @ CHANNEL_OFFSET[:3],
+                                                             (100, 1))) < FLOAT32  # fmt: skip
+    theirs = ezc3d.c3d(str(offset), extract_forceplat_data=True)["data"]["platform"]
+    for p, q in zip(raw.plates, theirs):
+        assert rel_err(p.force_in_lab, -q["force"].T) < EXACT
+        assert rel_err(p.moment_about(p.centre_in_lab), -q["moment"].T * 1e-3) < EXACT
+
+
+def test_zero_0_0_or_absent_changes_nothing(tmp_path: Path) -> None:
+    clean, offset, _ = _zero_files(tmp_path, (0, 0))
+    got, raw = read_plates(offset), read_plates(offset, zero=False)
+    assert got.zero_frames is None and any("(0, 0): no baseline" in n for n in got.notes)
+    for p, q in zip(got.plates, raw.plates):
+        assert np.array_equal(p.force_in_lab, q.force_in_lab) and not np.any(p.baseline_force_in_lab)
+    assert rel_err(got.plates[0].force_in_lab, read_plates(clean).plates[0].force_in_lab) > 1e-3  # the offset kept
+    (tmp_path / "default").mkdir()
+    _, default, _ = _zero_files(tmp_path / "default", None)  # no ZERO given: ezc3d writes its placeholder (1, 0)
+    assert list(ezc3d.c3d(str(default))["parameters"]["FORCE_PLATFORM"]["ZERO"]["value"]) == [1, 0]
+    none = read_plates(default)
+    assert none.zero_frames is None and any("(1, 0) ends at frame 0" in n for n in none.notes)
+    assert np.array_equal(none.plates[1].force_in_lab, raw.plates[1].force_in_lab)
+
+
+@pytest.mark.parametrize(
+    ("zero", "text"),
+    [((10, 5), "starts after it ends"), ((1, 81), "ends after the file's last frame \\(80\\)"),
+     ((-1, 10), "negative"), ((1, 10, 20), "two integer frame numbers"), ((3,), "two integer")],
+)
+def test_a_bad_zero_range_is_refused(tmp_path: Path, zero: tuple[int, ...], text: str) -> None:
+    _, offset, _ = _zero_files(tmp_path, zero)
+    with pytest.raises(InputError, match=text) as e:
+        read_plates(offset)
+    assert e.value.parameter == "FORCE_PLATFORM:ZERO" and str(offset) in str(e.value) and "--no-zero" in str(e.value)
+    assert read_plates(offset, zero=False).zero_frames is None  # the way out the message names
+
+
+def test_cli_plates_says_the_baseline_and_no_zero_turns_it_off(tmp_path: Path) -> None:
+    from castigliano.cli import app
+    from castigliano.io import write_table
+
+    est, c3d, toml, truth, offset = _bench(tmp_path, robot_rate=500.0)
+    write_table(est, tmp_path / "est.parquet")
+    e3d = ezc3d.c3d(str(c3d))  # the trial with an offset on the left plate's Fz channel and ZERO over unloaded frames
+    e3d["data"]["analogs"][0, 2, :] += 30.0
+    e3d["data"]["analogs"][0, :, :200] = 0.0  # frames 1-20 unloaded: the channels are 0 there ...
+    e3d["data"]["analogs"][0, 2, :200] = 30.0  # ... but for the offset
+    e3d["parameters"]["FORCE_PLATFORM"]["ZERO"]["value"] = np.array([1, 20])
+    e3d.write(str(tmp_path / "zero.c3d"))
+    args = ["plates", str(tmp_path / "zero.c3d"), "-e", str(tmp_path / "est.parquet"), "-p", str(toml),
+            "--offset", str(offset)]  # fmt: skip
+    res = CliRunner().invoke(app, [*args, "-o", str(tmp_path / "a.parquet")])
+    assert res.exit_code == 0, res.output
+    said = re.search(r"force plate 1: baseline of FORCE_PLATFORM:ZERO frames 1-20 subtracted: force \(([-+]0\.00), "
+                     r"([-+]0\.00), \+30\.00\) N, \|F\| 30\.00 N", res.output)  # the reaction of +30 N on Fz
+    assert said and "force plate 2: baseline" in res.output
+    res = CliRunner().invoke(app, [*args, "--no-zero", "-o", str(tmp_path / "b.parquet")])
+    assert res.exit_code == 0, res.output
+    assert "FORCE_PLATFORM:ZERO = (1, 20) not applied (zero=False)" in res.output
+    a, b = pd.read_parquet(tmp_path / "a.parquet"), pd.read_parquet(tmp_path / "b.parquet")
+    inside = a["meas.left.Fz"].notna().to_numpy() & (a["time"].to_numpy() > offset + 0.2)  # the rows after frame 20
+    assert rel_err(b["meas.left.Fz"][inside] - a["meas.left.Fz"][inside], np.full(inside.sum(), 30.0)) < FLOAT32
+    assert rel_err(a["meas.left.Fz"][inside], truth["left"]["Fz"][inside]) < FLOAT32
+
+
+def test_a_loaded_zero_range_is_refused(tmp_path: Path) -> None:
+    """ZERO over frames where the subject stands on the plates: subtracting it would make the plates
+    pull once unloaded (a silent wrong answer): refused, naming the parameter."""
+    plates = [Plate(rectangle(0, 0, 600, 400), np.array([0.0, 0.0, -40.0]))]
+    S = 800
+    F, M = _wrench(S, 23)
+    F[400:] = 0.0  # loaded over the first half (ZERO's frames), then the foot is lifted
+    M[400:] = 0.0
+    ch = channels_for(plates[0], F, M, np.array([0.3, 0.2, 0.0]), 1e-3, 1e-3)
+    path = write_c3d(tmp_path / "loaded.c3d", plates, ch, analog_units=ANALOG_UNITS_MM, zero=(1, 10))
+    with pytest.raises(InputError, match="the plate was loaded during those frames") as e:
+        read_plates(path)
+    assert e.value.parameter == "FORCE_PLATFORM:ZERO" and "frames 1-10" in str(e.value)
+    assert rel_err(read_plates(path, zero=False).plates[0].force_in_lab, F) < FLOAT32
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.one_of(st.integers(-5, 100), st.floats(allow_nan=True), st.text(max_size=2)), max_size=4),
+       st.integers(0, 90))  # fmt: skip
+def test_zero_parameter_parser_only_raises_input_errors(values: list, n_frames: int) -> None:  # type: ignore[type-arg]
+    from castigliano.c3d import _zero_range
+
+    params = {"FORCE_PLATFORM": {"ZERO": {"value": np.array(values, dtype=object)}}}
+    notes: list[str] = []
+    try:
+        frames, samples = _zero_range(params, n_frames, 10 * n_frames, "f.c3d", True, notes)
+    except InputError as e:
+        assert e.parameter == "FORCE_PLATFORM:ZERO"
+        return
+    if frames is None:
+        assert samples is None and notes
+    else:
+        a, b = frames
+        assert 1 <= a <= b <= n_frames and samples == (10 * (a - 1), 10 * b)
+
+
 # -- the plate setup and the transform ---------------------------------------------------------------------
 
 
@@ -463,6 +618,7 @@ def test_cli_plates_then_validate(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     found = float(re.search(r"offset ([-+][0-9.]+) s", res.output).group(1))
     assert abs(found - offset) < 1 / 500.0 and "peak correlation" in res.output and out.exists()
+    assert "FORCE_PLATFORM:ZERO = (0, 0): no baseline subtracted" in res.output  # the baseline is said
     res = runner.invoke(app, ["validate", str(out)])
     assert res.exit_code == 0, res.output
     assert "left.Fz" in res.output and "energy" in res.output

@@ -112,6 +112,9 @@ class PlateRecording:
             normal force is below ``min_normal_force``.
         free_moment: ``(S,)`` [N m] the reaction moment at the CoP about :attr:`normal_in_lab`.
         min_normal_force: [N] the CoP threshold used.
+        baseline_force_in_lab: ``(3,)`` [N] the reaction force the ``FORCE_PLATFORM:ZERO`` baseline
+            subtracted from :attr:`force_in_lab` (zeros when none was).
+        baseline_moment_at_origin: ``(3,)`` [N m] the same for :attr:`moment_at_origin`.
     """
 
     index: int
@@ -127,6 +130,8 @@ class PlateRecording:
     cop: np.ndarray
     free_moment: np.ndarray
     min_normal_force: float = MIN_NORMAL_FORCE
+    baseline_force_in_lab: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    baseline_moment_at_origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @property
     def rate(self) -> float:
@@ -183,6 +188,9 @@ class C3DPlates:
     point_units: str  #: POINT:UNITS as used (``mm``, ``m``, ``cm``)
     plates: tuple[PlateRecording, ...]
     notes: tuple[str, ...] = ()
+    #: the point frames (1-based, inclusive) whose channel means were subtracted
+    #: (``FORCE_PLATFORM:ZERO``); None: no baseline was subtracted
+    zero_frames: tuple[int, int] | None = None
 
     @property
     def time(self) -> np.ndarray:
@@ -206,6 +214,7 @@ def read_plates(
     load: str = "applied",
     moment_unit: str | None = None,
     min_normal_force: float = MIN_NORMAL_FORCE,
+    zero: bool = True,
 ) -> C3DPlates:
     """Read every force plate of a C3D file into the ground reaction wrench, CoP and free moment.
 
@@ -227,8 +236,16 @@ def read_plates(
       the normal out of the surface; free moment ``T = (M_C - (P - C) × F)·n``; the CoP and ``T``
       are NaN where ``n·F < min_normal_force``.
 
-    The ``ZERO`` baseline is not subtracted (the channels are used as stored). A loaded plate whose
-    reaction points into its surface is refused (the wrong ``load`` convention, or corners in the
+    Baseline (``zero=True``, docs/lab-data.md): ``FORCE_PLATFORM:ZERO = (a, b)`` names the point
+    frames (1-based, from the file's first frame; ``a = 0`` read as 1) over which the plates are
+    unloaded: each plate channel's mean over the analog samples ``(a-1) r .. b r - 1`` (``r`` analog
+    samples per point frame) is subtracted before the calibration matrix; ``(0, 0)`` or no ``ZERO``:
+    none. A range outside the file, ``a > b``, negative or not two values is refused (``zero=False``
+    reads the channels as stored), and so is a baseline that looked like a load (its normal
+    reaction above ``min_normal_force``) after which the plate pulls on the subject (the plate was
+    loaded during those frames). What was removed is said per plate in the notes.
+
+    A loaded plate whose reaction points into its surface is refused (the wrong ``load`` convention, or corners in the
     other order). Raises :class:`InputError` naming the parameter (``FORCE_PLATFORM:CHANNEL``...),
     or :class:`MissingExtraError` without ezc3d.
     """
@@ -285,6 +302,11 @@ def read_plates(
     t0 = first / point_rate if point_rate > 0 else 0.0
     time = t0 + np.arange(S) / analog_rate
     analog_units = [str(u).strip() for u in _strings(params, "ANALOG", "UNITS")]
+    points = np.asarray(c["data"]["points"])
+    n_frames = int(points.shape[2]) if points.ndim == 3 and points.shape[2] > 0 else 0
+    if n_frames == 0 and point_rate > 0:
+        n_frames = round(S * point_rate / analog_rate)
+    zero_frames, zero_samples = _zero_range(params, n_frames, S, where, zero, notes)
 
     unit_text = next(iter(_strings(params, "POINT", "UNITS")), "").strip()
     corners_raw = corners_all[: 12 * used].reshape(used, 4, 3)
@@ -316,16 +338,22 @@ def read_plates(
                 f"{where}: force plate {idx}: analog channel {chans[k]} is not finite at sample {s}",
                 parameter="ANALOG",
             )
+        base = np.zeros(6)
+        if zero_samples is not None:
+            base = raw[:, zero_samples[0] : zero_samples[1]].mean(axis=1)
+            raw = raw - base[:, None]
         if kind == 4:
             cal = _cal_matrix(cal_param, i, where)
             raw = cal @ raw
+            base = cal @ base
         f_unit, m_unit = _channel_units(kind, chans, analog_units, length, unit_text, where, idx, notes)
         if moment_factor is not None:
             m_unit = moment_factor
         corners = corners_raw[i] * length
         plates.append(
             _plate(idx, kind, time, raw[:3].T * f_unit, raw[3:].T * m_unit, corners,
-                   origin_all[3 * i : 3 * i + 3] * length, load, min_normal_force, where, notes)
+                   origin_all[3 * i : 3 * i + 3] * length, load, min_normal_force, where, notes,
+                   baseline=(base[:3] * f_unit, base[3:] * m_unit), zero_frames=zero_frames)
         )  # fmt: skip
     return C3DPlates(
         path=where,
@@ -334,7 +362,51 @@ def read_plates(
         point_units=unit_text,
         plates=tuple(plates),
         notes=tuple(notes),
+        zero_frames=zero_frames,
     )
+
+
+def _zero_range(
+    params: Any, n_frames: int, n_samples: int, where: str, apply: bool, notes: list[str]
+) -> tuple[tuple[int, int] | None, tuple[int, int] | None]:
+    """``FORCE_PLATFORM:ZERO`` as the point frames ``(a, b)`` (1-based, inclusive) and the analog
+    samples ``[i0, i1)`` to average, or ``(None, None)`` when no baseline is to be subtracted (said in
+    ``notes``). c3d.org: ``(0, 0)``: no correction; ``(0, b)`` means ``(1, b)``; ``(a, 0)``, the
+    placeholder BTK and ezc3d write: no correction."""
+    g = params["FORCE_PLATFORM"]
+    if "ZERO" not in g:
+        notes.append("no FORCE_PLATFORM:ZERO: no baseline subtracted (the channels are used as stored)")
+        return None, None
+    v = np.asarray(g["ZERO"]["value"]).ravel(order="F")
+    if not apply:
+        notes.append(f"FORCE_PLATFORM:ZERO = {tuple(v.tolist())} not applied (zero=False): the channels are used as "
+                     "stored")  # fmt: skip
+        return None, None
+    try:
+        vals = [float(x) for x in v]
+    except (TypeError, ValueError):
+        vals = []
+    if len(vals) != 2 or not all(math.isfinite(x) and x == int(x) for x in vals):
+        raise InputError(f"{where}: FORCE_PLATFORM:ZERO must be two integer frame numbers, got {v.tolist()!r} "
+                         "(zero=False / --no-zero reads the channels as stored)",
+                         parameter="FORCE_PLATFORM:ZERO")  # fmt: skip
+    a, b = int(vals[0]), int(vals[1])
+    if a == 0 and b == 0:
+        notes.append("FORCE_PLATFORM:ZERO = (0, 0): no baseline subtracted (the file says none)")
+        return None, None
+    if b == 0 and a >= 0:  # BTK's and ezc3d's placeholder when they create the group: no range
+        notes.append(f"FORCE_PLATFORM:ZERO = ({a}, 0) ends at frame 0 (the placeholder BTK and ezc3d write): "
+                     "no baseline subtracted")  # fmt: skip
+        return None, None
+    start = 1 if a == 0 else a
+    if start < 0 or b < 1 or start > b or b > n_frames:
+        why = ("negative" if min(a, b) < 0 else f"starts after it ends ({start} > {b})" if start > b
+               else f"ends after the file's last frame ({n_frames})" if b > n_frames else "empty")  # fmt: skip
+        raise InputError(f"{where}: FORCE_PLATFORM:ZERO = ({a}, {b}) is not a range of the file's point frames "
+                         f"1..{n_frames}: {why} (zero=False / --no-zero reads the channels as stored)",
+                         parameter="FORCE_PLATFORM:ZERO")  # fmt: skip
+    per = n_samples // n_frames
+    return (start, b), ((start - 1) * per, b * per)
 
 
 def _plate(
@@ -349,6 +421,9 @@ def _plate(
     min_normal_force: float,
     where: str,
     notes: list[str],
+    *,
+    baseline: tuple[np.ndarray, np.ndarray] | None = None,
+    zero_frames: tuple[int, int] | None = None,
 ) -> PlateRecording:
     x = corners[0] - corners[1]
     y = corners[0] - corners[3]
@@ -370,6 +445,21 @@ def _plate(
     n = -R[:, 2]
     M_C = M_O + np.cross(O - centre, F)
     fn = F @ n
+    base_F = np.zeros(3) if baseline is None else sign * R @ baseline[0]
+    base_M = np.zeros(3) if baseline is None else sign * R @ baseline[1]
+    if zero_frames is not None:
+        pulls = fn < -min_normal_force
+        if base_F @ n > min_normal_force and pulls.sum() >= max(10, 0.01 * len(fn)):
+            raise InputError(
+                f"{where}: force plate {idx}: the FORCE_PLATFORM:ZERO baseline (frames {zero_frames[0]}-"
+                f"{zero_frames[1]}) carries a load of {base_F @ n:.1f} N, and once it is subtracted the plate pulls "
+                f"on {100 * pulls.mean():.0f} % of the samples (down to {fn.min():.1f} N): the plate was loaded "
+                "during those frames; read with zero=False (--no-zero) or fix FORCE_PLATFORM:ZERO",
+                parameter="FORCE_PLATFORM:ZERO",
+            )
+        notes.append(f"force plate {idx}: baseline of FORCE_PLATFORM:ZERO frames {zero_frames[0]}-{zero_frames[1]} "
+                     f"subtracted: force ({', '.join(f'{v:+.2f}' for v in base_F)}) N, |F| {np.linalg.norm(base_F):.2f}"
+                     f" N, moment ({', '.join(f'{v:+.3f}' for v in base_M)}) N m (reaction, lab axes)")  # fmt: skip
     loaded = fn >= min_normal_force
     strong = np.linalg.norm(F, axis=1) >= min_normal_force
     if strong.sum() >= max(10, 0.01 * len(fn)) and np.median(fn[strong]) < 0:
@@ -397,6 +487,8 @@ def _plate(
         cop=cop,
         free_moment=free,
         min_normal_force=float(min_normal_force),
+        baseline_force_in_lab=base_F,
+        baseline_moment_at_origin=base_M,
     )
 
 
@@ -1268,10 +1360,12 @@ def attach_plates_file(
     output: str | Path,
     *,
     overwrite_input: bool = False,
+    zero: bool = True,
     **options: Any,
 ) -> PlatesRun:
-    """:func:`attach_plates` from files: read the C3D (with the setup's ``load`` and ``moment_unit``),
-    the estimate table and the setup, write the table with the plates' columns to ``output``."""
+    """:func:`attach_plates` from files: read the C3D (with the setup's ``load`` and ``moment_unit``;
+    ``zero``: subtract the ``FORCE_PLATFORM:ZERO`` baseline, :func:`read_plates`), the estimate table
+    and the setup, write the table with the plates' columns to ``output``."""
     from castigliano.io import check_table_path, read_log, write_table
 
     out = check_table_path(output)
@@ -1280,7 +1374,7 @@ def attach_plates_file(
         raise InputError(f"the output {str(out)!r} is the estimate table itself (pass overwrite_input=True)",
                          parameter="output")  # fmt: skip
     s = read_plate_setup(setup)
-    plates = read_plates(c3d, load=s.load, moment_unit=s.moment_unit)
+    plates = read_plates(c3d, load=s.load, moment_unit=s.moment_unit, zero=zero)
     run = attach_plates(read_log(est), plates, s, **options)
     write_table(run.table, out)
     return run

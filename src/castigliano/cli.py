@@ -454,11 +454,16 @@ def plates(
         False, "--register", help="move the plates (one translation) so that their surfaces are at the contact points' "
         "height and their CoPs on the reference method's on average: for a world the setup cannot know (odometry)"
     ),
+    zero: bool = typer.Option(
+        True, "--zero/--no-zero", help="subtract each plate channel's mean over the FORCE_PLATFORM:ZERO frames (the "
+        "baseline; the default) or read the channels as stored"
+    ),
     force: bool = typer.Option(False, "--force", help="allow the output to overwrite the estimate table"),
 ) -> None:
     """Lab force plates (C3D) into an estimate table, aligned in time, as its meas.* columns.
 
-    Reads the plates (ezc3d: pip install 'castigliano[c3d]'), moves them into the robot's world by
+    Reads the plates (ezc3d: pip install 'castigliano[c3d]'; the FORCE_PLATFORM:ZERO baseline
+    subtracted unless --no-zero, what was removed printed per plate), moves them into the robot's world by
     the setup's poses, finds the clock offset by cross-correlating the vertical forces (printed with
     its uncertainty and peak correlation; refused when weak or ambiguous) and writes each plate's
     wrench at its contact point, so that `castigliano validate OUTPUT` scores against the plates.
@@ -470,7 +475,7 @@ def plates(
     run = attach_plates_file(
         c3d, estimates, setup, output, overwrite_input=force, reference=reference, signal=signal, offset=offset,
         max_offset=max_offset, offset_guess=offset_guess, min_correlation=min_correlation, cutoff_hz=cutoff,
-        register=register,
+        register=register, zero=zero,
     )  # fmt: skip
     typer.echo(run.summary())
     typer.echo(f"wrote {len(run.table)} rows to {output}")
