@@ -269,6 +269,107 @@ def test_bad_input_is_refused(tmp_path: Path) -> None:
     assert not mot.exists() and not list(tmp_path.glob("*.partial"))  # nothing half-written is left
 
 
+# -- planar tables: the contacts' lateral position -------------------------------------------------------
+
+
+def two_feet(n: int = 6) -> pd.DataFrame:
+    """A planar table, both feet loaded (the right one only after row 2: its first rows hold a point)."""
+    df = planar_table(np.full(n, 12.0), np.linspace(300.0, 350.0, n), np.full(n, 2.0), np.full(n, 0.05))
+    df["energy.right.Fz"] = np.r_[np.zeros(2), np.full(n - 2, 180.0)]
+    df["energy.right.cop_x"] = np.r_[np.full(2, np.nan), np.full(n - 2, 0.31)]
+    return df
+
+
+def test_planar_lateral_positions_given(tmp_path: Path) -> None:
+    """--lateral: each foot's points of application at its world y (OpenSim z = -y); forces unchanged;
+    the held points of the unloaded rows too; the frontal-plane moment about the origin is y × Fz."""
+    df = two_feet()
+    base = export_opensim(df, tmp_path / "a.mot")
+    res = export_opensim(df, tmp_path / "b.mot", lateral="left=0.11,right=-0.09")
+    assert res.lateral_m == {"left": 0.11, "right": -0.09} and res.lateral_source == {"left": "lateral", "right": "lateral"}
+    assert not res.notes and "the CoP's world y: left +0.11 m (lateral), right -0.09 m (lateral)" in res.summary()
+    _, labels, a = read_mot(tmp_path / "a.mot")
+    _, _, b = read_mot(tmp_path / "b.mot")
+    for c, y in res.lateral_m.items():
+        fa, pa, ta = mot_vectors(labels, a, c)
+        fb, pb, tb = mot_vectors(labels, b, c)
+        assert np.array_equal(fa, fb) and np.array_equal(ta, tb) and np.array_equal(pa[:, :2], pb[:, :2])
+        assert np.array_equal(pb[:, 2], np.full(len(df), -y))  # z_os = -y, on every row (held ones included)
+        world = pb @ R_OPENSIM_FROM_WORLD  # back to world axes: the moment of the force about the world origin
+        mx = np.cross(world, fb @ R_OPENSIM_FROM_WORLD)[:, 0]
+        assert rel_err(mx, y * df[f"energy.{c}.Fz"].to_numpy()) < EXACT
+    assert base.lateral_source == {"left": "unknown", "right": "unknown"}
+    assert not mot_vectors(labels, a, "left")[1][:, 2].any()
+
+
+def test_planar_lateral_positions_from_the_model(tmp_path: Path) -> None:
+    from castigliano.exo2d import geometry
+
+    model = cg.load_model("exo2d")
+    half = geometry(model.spec["exo2d"]).hip_half_width  # the builder puts each leg at y = +/- hip_half_width
+    assert export.model_lateral_positions(model) == pytest.approx({"left": half, "right": -half}, abs=EXACT)
+    df = two_feet()
+    df.attrs["model"] = "exo2d"
+    res = export_opensim(df, tmp_path / "m.mot", model="exo2d")
+    assert res.lateral_source == {"left": "model exo2d", "right": "model exo2d"} and not res.notes
+    _, labels, data = read_mot(tmp_path / "m.mot")
+    assert rel_err(mot_vectors(labels, data, "left")[1][:, 2], np.full(len(df), -half)) < EXACT
+    # --lateral overrides the model per contact
+    res = export_opensim(df, tmp_path / "o.mot", model=model, lateral={"right": -0.2})
+    assert res.lateral_m == pytest.approx({"left": half, "right": -0.2}, abs=EXACT)
+    assert res.lateral_source == {"left": "model exo2d", "right": "lateral"}
+    # a model other than the table's is said
+    df.attrs["model"] = "mirad"
+    assert any("estimated with model 'mirad'" in n for n in export_opensim(df, tmp_path / "n.mot", model=model).notes)
+
+
+def test_planar_lateral_position_unknown_is_said(tmp_path: Path) -> None:
+    res = export_opensim(two_feet(), tmp_path / "u.mot", lateral="left=0.1")
+    assert res.lateral_source == {"left": "lateral", "right": "unknown"}
+    note = next(n for n in res.notes if "no lateral position" in n)
+    assert "for right;" in note and "--lateral right=-0.1" in note and "note: planar table" in res.summary()
+
+
+def test_lateral_position_errors(tmp_path: Path) -> None:
+    df = two_feet()
+    mot = tmp_path / "e.mot"
+    for bad, text in (("left:0.1", "expected contact=y"), ("front=0.1", "unknown contact 'front'"),
+                      ("left=nan", "finite number"), ("left=x", "finite number"), ("left=0.1,left=0.2", "twice")):
+        with pytest.raises(cg.InputError, match=text) as e:
+            export_opensim(df, mot, lateral=bad)
+        assert e.value.parameter == "lateral"
+    spatial = df.assign(**{"energy.left.Fy": 0.0, "energy.left.cop_y": 0.02})
+    with pytest.raises(cg.InputError, match="spatial table") as e:
+        export_opensim(spatial, mot, lateral="left=0.1")
+    assert e.value.parameter == "lateral" and not mot.exists()
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.text(alphabet="leftrighn=,.-+0123456789e xa", max_size=30))
+def test_lateral_parser_only_raises_input_errors(text: str) -> None:
+    try:
+        out = export.parse_lateral(text, ["left", "right"])
+    except cg.InputError as e:
+        assert e.parameter == "lateral"
+        return
+    assert set(out) <= {"left", "right"} and all(np.isfinite(v) for v in out.values())
+
+
+def test_cli_export_lateral(tmp_path: Path) -> None:
+    cg.io.write_table(two_feet(), tmp_path / "est.parquet")
+    args = ["export", str(tmp_path / "est.parquet"), "--opensim", str(tmp_path / "grf.mot")]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "note: planar table: no lateral position for left, right" in res.output
+    res = CliRunner().invoke(app, [*args, "--lateral", "left=0.1,right=-0.1"])
+    assert res.exit_code == 0 and "left +0.1 m (lateral), right -0.1 m (lateral)" in res.output, res.output
+    res = CliRunner().invoke(app, [*args, "--model", "exo2d"])
+    assert res.exit_code == 0 and "left +0.16 m (model exo2d)" in res.output, res.output
+    res = CliRunner().invoke(app, ["export", str(tmp_path / "est.parquet"), "--mcap", str(tmp_path / "a.mcap"),
+                                   "--lateral", "left=0.1"])  # fmt: skip
+    assert isinstance(res.exception, cg.InputError) and res.exception.parameter == "lateral"
+
+
 # -- MCAP -------------------------------------------------------------------------------------------
 
 

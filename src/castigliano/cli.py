@@ -571,6 +571,14 @@ def export_cmd(
     min_force: float = typer.Option(
         0.0, "--min-force", help="write rows with Fz below this [N] as zero force, e.g. 20 (gait labs' plate threshold)"
     ),
+    lateral: str | None = typer.Option(
+        None, "--lateral", help="planar tables: each contact's world y [m, left > 0], e.g. left=0.1,right=-0.1 "
+        "(default: from --model, else 0 with a note)"
+    ),
+    model: str | None = typer.Option(
+        None, "--model", "-m", help="planar tables: the model whose contacts give the lateral positions (built-in name "
+        "or model file; --lateral overrides it per contact)"
+    ),
 ) -> None:
     """Export an estimate table: OpenSim external loads (force at the CoP, free moment) and/or MCAP
     for Foxglove (docs/lab-data.md).
@@ -584,13 +592,14 @@ def export_cmd(
     if mcap is None and topics is not None:
         raise InputError("--topics applies to the MCAP export: give --mcap OUT.mcap", parameter="topics")
     if opensim is None:
-        for name, value in (("method", method), ("bodies", bodies), ("xml", xml)):
+        for name, value in (("method", method), ("bodies", bodies), ("xml", xml), ("lateral", lateral),
+                            ("model", model)):  # fmt: skip
             if value is not None:
                 raise InputError(f"--{name} applies to the OpenSim export: give --opensim OUT.mot", parameter=name)
     if opensim is not None:
         with _progress("writing the .mot", 100.0) as update:
             res = export_opensim(estimates, opensim, method=method, bodies=bodies, xml_path=xml,
-                                 ground_height_m=ground_height, min_force_n=min_force,
+                                 ground_height_m=ground_height, min_force_n=min_force, lateral=lateral, model=model,
                                  progress=lambda done, total: update(100.0 * done / max(total, 1)))  # fmt: skip
         typer.echo(res.summary())
         typer.echo(f"wrote {res.mot} and {res.xml}")

@@ -210,6 +210,11 @@ class OpenSimExport:
         ground_height_m: the world height given to the points of application [m]; ``None``: each
             contact point's own height (the table's ``point.<c>.z``).
         min_force_n: the load below which a row was written as zero force [N] (0: the CoP's own rule).
+        lateral_m: per contact of a planar table (no ``cop_y``), the world ``y`` given to its points
+            of application [m] (REP-103: left > 0; OpenSim ``z_os = -y``).
+        lateral_source: per such contact where that came from: ``"lateral"`` (given), ``"model <name>"``
+            (its contact frame and sole, :func:`model_lateral_positions`) or ``"unknown"`` (0: the midline).
+        notes: what the user should know (an unknown lateral position, a model other than the table's).
     """
 
     mot: Path
@@ -223,6 +228,9 @@ class OpenSimExport:
     spatial: bool
     ground_height_m: float | None
     min_force_n: float = 0.0
+    lateral_m: dict[str, float] = field(default_factory=dict)
+    lateral_source: dict[str, str] = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
 
     def summary(self) -> str:
         zeros = ", ".join(f"{c} {n}" for c, n in self.zero_rows.items())
@@ -231,7 +239,10 @@ class OpenSimExport:
                 + ", ".join(f"{c} -> {b}" for c, b in self.bodies.items())
                 + f"; zero-force rows (no contact / CoP undefined / NaN{below}): {zeros}"
                 + (f"; {self.not_ok_rows} rows not ok (written as estimated)" if self.not_ok_rows else "")
-                + ("" if self.spatial else "; planar table: Fy, Mx, Mz and the CoP's y written as zero"))  # fmt: skip
+                + ("" if self.spatial else "; planar table: Fy, Mx, Mz written as zero")
+                + ("; the CoP's world y: " + ", ".join(f"{c} {y:+.4g} m ({self.lateral_source.get(c, '')})"
+                                                        for c, y in self.lateral_m.items()) if self.lateral_m else "")
+                + "".join(f"\n  note: {n}" for n in self.notes))  # fmt: skip
 
 
 def parse_bodies(bodies: str | Mapping[str, str] | None, contacts: Sequence[str]) -> dict[str, str]:
@@ -264,6 +275,70 @@ def parse_bodies(bodies: str | Mapping[str, str] | None, contacts: Sequence[str]
     for c, b in out.items():
         if any(ch.isspace() for ch in b) or any(ch in b for ch in "<>&"):
             raise InputError(f"body name {b!r} of contact {c!r} has blanks or XML characters", parameter="bodies")
+    return out
+
+
+def parse_lateral(lateral: str | Mapping[str, float] | None, contacts: Sequence[str]) -> dict[str, float]:
+    """``contact -> world y`` [m] (REP-103: left > 0) from ``"left=0.1,right=-0.1"`` or a mapping; only
+    the contacts it names (each a contact of the table, a finite number)."""
+    if lateral is None or (isinstance(lateral, str) and not lateral.strip()):
+        return {}
+    if isinstance(lateral, str):
+        items: list[tuple[str, Any]] = []
+        for item in lateral.split(","):
+            key, eq, val = item.partition("=")
+            if not eq or not key.strip() or not val.strip():
+                raise InputError(f"expected contact=y items [m, world y, left > 0], e.g. left=0.1,right=-0.1; got "
+                                 f"{item!r}", parameter="lateral")  # fmt: skip
+            items.append((key.strip(), val.strip()))
+    elif isinstance(lateral, Mapping):
+        items = [(str(k), v) for k, v in lateral.items()]
+    else:
+        raise InputError(f"must be a 'contact=y,...' string or a mapping, got {type(lateral).__name__}",
+                         parameter="lateral")  # fmt: skip
+    out: dict[str, float] = {}
+    for key, val in items:
+        if key not in contacts:
+            raise InputError(f"unknown contact {key!r}; the table's contacts: {', '.join(contacts)}",
+                             parameter="lateral")  # fmt: skip
+        if key in out:
+            raise InputError(f"contact {key!r} is given twice", parameter="lateral")
+        try:
+            y = float(val) if not isinstance(val, bool) else math.nan
+        except (TypeError, ValueError):
+            y = math.nan
+        if not math.isfinite(y):
+            raise InputError(f"the lateral position of {key!r} must be a finite number [m], got {val!r}",
+                             parameter="lateral")  # fmt: skip
+        out[key] = y
+    return out
+
+
+def model_lateral_positions(model: Any) -> dict[str, float]:
+    """``contact -> world y`` [m] of each contact of a model (a :class:`~castigliano.model.RobotModel`,
+    a built-in name or a model file): its contact frame at the neutral configuration (base at the
+    origin), moved to the middle of its sole's width when it has a sole polygon. A planar model's
+    joints move in the x-z plane, so this ``y`` is its contacts' at every configuration (the exo2d
+    builder: ``± hip_half_width``)."""
+    import pinocchio as pin
+
+    from castigliano.model import RobotModel
+
+    if not isinstance(model, RobotModel):
+        from castigliano.modelfile import load_model
+
+        model = load_model(model)
+    data = model.pin.createData()
+    pin.framesForwardKinematics(model.pin, data, model.neutral())
+    out = {}
+    for c in model.contacts:
+        M = data.oMf[c.frame_id]
+        local = np.zeros(3)
+        if c.sole is not None and np.asarray(c.sole).size:
+            sole = np.asarray(c.sole, dtype=float)
+            local[:2] = 0.5 * (sole.min(axis=0)[:2] + sole.max(axis=0)[:2])
+            local[0] = 0.0  # only the width: the CoP's x is the table's
+        out[c.name] = float((M.translation + M.rotation @ local)[1])
     return out
 
 
@@ -324,6 +399,8 @@ def export_opensim(
     xml_path: str | Path | None = None,
     ground_height_m: float | None = None,
     min_force_n: float = 0.0,
+    lateral: str | Mapping[str, float] | None = None,
+    model: Any = None,
     block_rows: int = MOT_BLOCK_ROWS,
     progress: Callable[[int, int], None] | None = None,
 ) -> OpenSimExport:
@@ -333,7 +410,9 @@ def export_opensim(
     applied at the centre of pressure ``p = (cop_x, cop_y, h)`` (``h``: the height of the contact point,
     ``point.<c>.z`` of the table, whose horizontal plane holds the CoP; ``ground_height_m`` when given or
     when the table has no ``point.*`` columns (0 by default: the odometry's stance soles); planar
-    tables: ``cop_y = 0``), with the free moment about the vertical through it
+    tables, which have no ``cop_y``: the contact's world ``y`` from ``lateral`` (``"left=0.1,right=-0.1"``
+    or a mapping [m]), else from ``model`` (:func:`model_lateral_positions`), else 0 with a note),
+    with the free moment about the vertical through it
 
         T_z = Mz + (Mx Fx + My Fy) / Fz,   T = (0, 0, T_z)
 
@@ -396,6 +475,7 @@ def export_opensim(
                 raise LogError(f"contact name {c!r} has blanks: it cannot name .mot columns",
                                column=f"{m}.{c}.Fz")  # fmt: skip
         body_of = parse_bodies(bodies, contacts)
+        lateral_m, lateral_source, notes = _lateral(lateral, model, contacts, cops, table.attrs)
         labels = mot_labels(contacts)
         for c in contacts:  # OpenSim finds each vector by prefix: exactly three columns each
             for ident in _identifiers(c):
@@ -420,7 +500,7 @@ def export_opensim(
             M = np.stack([zero if v[k] is None else v[k] for k in ("Mx", "My", "Mz")], axis=1)
             cx, cy = (_floats(block, n_) for n_ in cops[c])
             hz = _floats(block, heights[c]) if heights[c] is not None else np.full(n, h)
-            P = np.stack([cx, zero if cy is None else cy, hz], axis=1)
+            P = np.stack([cx, np.full(n, lateral_m.get(c, 0.0)) if cy is None else cy, hz], axis=1)
             T = np.zeros_like(F)
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
                 T[:, 2] = M[:, 2] + (M[:, 0] * F[:, 0] + M[:, 1] * F[:, 1]) / F[:, 2]
@@ -440,7 +520,8 @@ def export_opensim(
                 ends = np.flatnonzero(valid & ~(np.r_[False, valid[:-1]] & np.r_[valid[1:], False]))
                 edge_points[c].update({row + int(i): P[i] for i in ends})  # a run's first and last rows
             row += block.num_rows
-        gaps = {c: _Gaps(np.concatenate(masks[c]), edge_points[c], np.array([0.0, 0.0, h])) for c in contacts}
+        gaps = {c: _Gaps(np.concatenate(masks[c]), edge_points[c], np.array([0.0, lateral_m.get(c, 0.0), h]))
+                for c in contacts}  # fmt: skip
         del masks, edge_points
 
         tmp = _temporary_beside(mot)
@@ -480,7 +561,59 @@ def export_opensim(
     return OpenSimExport(mot=mot, xml=xml, method=m, bodies=body_of, rows=table.n_rows, columns=len(labels),
                          zero_rows=zero_rows, not_ok_rows=not_ok, spatial=spatial,
                          ground_height_m=None if any(v is not None for v in heights.values()) else h,
-                         min_force_n=float(min_force_n))  # fmt: skip
+                         min_force_n=float(min_force_n), lateral_m=lateral_m, lateral_source=lateral_source,
+                         notes=tuple(notes))  # fmt: skip
+
+
+def _lateral(
+    lateral: str | Mapping[str, float] | None,
+    model: Any,
+    contacts: Sequence[str],
+    cops: Mapping[str, tuple[str, str | None]],
+    attrs: Mapping[str, Any],
+) -> tuple[dict[str, float], dict[str, str], list[str]]:
+    """The world y of the points of application of the contacts without ``cop_y``: given (``lateral``),
+    from ``model``, else 0 (a note); with where each came from and the notes."""
+    planar = [c for c in contacts if cops[c][1] is None]
+    given = parse_lateral(lateral, contacts)
+    spatial = [c for c in given if c not in planar]
+    if spatial:
+        raise InputError(f"contact {spatial[0]!r} has its CoP's y in the table (a spatial table): the lateral "
+                         "position applies to planar tables only", parameter="lateral")  # fmt: skip
+    notes: list[str] = []
+    from_model: dict[str, float] = {}
+    name = None
+    if model is not None and planar:
+        from castigliano.model import RobotModel
+
+        if not isinstance(model, RobotModel):
+            from castigliano.modelfile import load_model
+
+            model = load_model(model)
+        from_model, name = model_lateral_positions(model), model.name
+        missing = [c for c in planar if c not in from_model]
+        if missing:
+            notes.append(f"model {name!r} has no contact {', '.join(missing)}")
+        table_model = attrs.get("model")
+        if table_model and name and str(table_model) != name:
+            notes.append(f"the table was estimated with model {table_model!r}; the lateral positions are model "
+                         f"{name!r}'s")  # fmt: skip
+    ys: dict[str, float] = {}
+    source: dict[str, str] = {}
+    for c in planar:
+        if c in given:
+            ys[c], source[c] = given[c], "lateral"
+        elif c in from_model:
+            ys[c], source[c] = from_model[c], f"model {name}"
+        else:
+            ys[c], source[c] = 0.0, "unknown"
+    unknown = [c for c in planar if source[c] == "unknown"]
+    if unknown:
+        example = ",".join(f"{c}={0.1 if c == 'left' else -0.1 if c == 'right' else 0.0:g}" for c in unknown)
+        notes.append(f"planar table: no lateral position for {', '.join(unknown)}; written at world y = 0 (OpenSim "
+                     "z = 0: on the midline, a 3-D OpenSim model would get frontal-plane moments that are not "
+                     f"there): give --lateral {example} [m, world y, left > 0] or --model MODEL")  # fmt: skip
+    return ys, source, notes
 
 
 def _pick_method(method: str | None, methods: Sequence[str]) -> str:
