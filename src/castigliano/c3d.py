@@ -6,7 +6,8 @@ A gait lab records its force plates in a C3D file, on its own clock. This module
    (``USED``, ``TYPE`` 2 or 4, ``CORNERS``, ``ORIGIN``, ``CHANNEL``, ``CAL_MATRIX``), the analog
    channels as ezc3d scales them (``ANALOG:SCALE``, ``OFFSET``, ``GEN_SCALE``) and the units
    (``POINT:UNITS``, ``ANALOG:UNITS``) give, per plate, the ground reaction wrench at the plate's
-   origin in lab axes, the centre of pressure and the free moment (:class:`PlateRecording`);
+   origin in lab axes, the centre of pressure and the free moment (:class:`PlateRecording`), after
+   the ``FORCE_PLATFORM:ZERO`` baseline (each channel's mean over the unloaded frames it names);
 2. moves each plate into the robot's world frame by a declared pose (:func:`read_plate_setup`, a
    small TOML file: per plate its contact and the rotation/translation lab -> world);
 3. finds the time offset between the two clocks by cross-correlating the plates' total vertical
