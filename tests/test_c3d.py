@@ -328,6 +328,10 @@ def test_cli_plates_says_the_baseline_and_no_zero_turns_it_off(tmp_path: Path) -
     inside = a["meas.left.Fz"].notna().to_numpy() & (a["time"].to_numpy() > offset + 0.2)  # the rows after frame 20
     assert rel_err(b["meas.left.Fz"][inside] - a["meas.left.Fz"][inside], np.full(inside.sum(), 30.0)) < FLOAT32
     assert rel_err(a["meas.left.Fz"][inside], truth["left"]["Fz"][inside]) < FLOAT32
+    from castigliano.io import read_log
+
+    kept = read_log(tmp_path / "a.parquet").attrs["c3d"]  # and kept in the table's attributes
+    assert kept["zero_frames"] == [1, 20] and rel_err(kept["baseline_force_in_lab_n"]["1"], [0, 0, 30.0]) < FLOAT32
 
 
 def test_a_loaded_zero_range_is_refused(tmp_path: Path) -> None:

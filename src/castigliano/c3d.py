@@ -1201,6 +1201,8 @@ def attach_plates(
         "declared": al.declared,
         "registration_m": [float(v) for v in shift],
         "plates": {str(w.index): w.contact for w in world},
+        "zero_frames": None if plates.zero_frames is None else list(plates.zero_frames),
+        "baseline_force_in_lab_n": {str(p.index): [float(v) for v in p.baseline_force_in_lab] for p in plates.plates},
     }
     notes = [*plates.notes, *notes]
     return PlatesRun(table=out, alignment=al, plates=world, contacts=contacts, notes=notes, registration=shift,
