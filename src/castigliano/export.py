@@ -334,10 +334,9 @@ def model_lateral_positions(model: Any) -> dict[str, float]:
     for c in model.contacts:
         M = data.oMf[c.frame_id]
         local = np.zeros(3)
-        if c.sole is not None and np.asarray(c.sole).size:
-            sole = np.asarray(c.sole, dtype=float)
-            local[:2] = 0.5 * (sole.min(axis=0)[:2] + sole.max(axis=0)[:2])
-            local[0] = 0.0  # only the width: the CoP's x is the table's
+        sole = None if c.sole is None else np.asarray(c.sole, dtype=float)
+        if sole is not None and sole.ndim == 2 and sole.shape[0] and sole.shape[1] >= 2:  # (x, y) vertices
+            local[1] = 0.5 * (sole[:, 1].min() + sole[:, 1].max())  # only the width: the CoP's x is the table's
         out[c.name] = float((M.translation + M.rotation @ local)[1])
     return out
 
