@@ -321,6 +321,15 @@ def test_planar_lateral_positions_from_the_model(tmp_path: Path) -> None:
     # a model other than the table's is said
     df.attrs["model"] = "mirad"
     assert any("estimated with model 'mirad'" in n for n in export_opensim(df, tmp_path / "n.mot", model=model).notes)
+    # a sole off its frame's axis: the middle of its width (a model file)
+    from castigliano.modelfile import builtin_model_path
+
+    text = builtin_model_path("exo2d").read_text()
+    sole = "sole = [[-0.07, -0.05], [0.19, -0.05], [0.19, 0.05], [-0.07, 0.05]]"
+    assert text.count(sole) == 2
+    (tmp_path / "wide.toml").write_text(text.replace(sole, "sole = [[-0.07, 0.0], [0.19, 0.0], [0.19, 0.08], [-0.07, 0.08]]", 1))
+    assert export.model_lateral_positions(tmp_path / "wide.toml") == pytest.approx({"left": half + 0.04, "right": -half},
+                                                                                   abs=EXACT)  # fmt: skip
 
 
 def test_planar_lateral_position_unknown_is_said(tmp_path: Path) -> None:
