@@ -454,11 +454,16 @@ def plates(
         False, "--register", help="move the plates (one translation) so that their surfaces are at the contact points' "
         "height and their CoPs on the reference method's on average: for a world the setup cannot know (odometry)"
     ),
+    zero: bool = typer.Option(
+        True, "--zero/--no-zero", help="subtract each plate channel's mean over the FORCE_PLATFORM:ZERO frames (the "
+        "baseline; the default) or read the channels as stored"
+    ),
     force: bool = typer.Option(False, "--force", help="allow the output to overwrite the estimate table"),
 ) -> None:
     """Lab force plates (C3D) into an estimate table, aligned in time, as its meas.* columns.
 
-    Reads the plates (ezc3d: pip install 'castigliano[c3d]'), moves them into the robot's world by
+    Reads the plates (ezc3d: pip install 'castigliano[c3d]'; the FORCE_PLATFORM:ZERO baseline
+    subtracted unless --no-zero, what was removed printed per plate), moves them into the robot's world by
     the setup's poses, finds the clock offset by cross-correlating the vertical forces (printed with
     its uncertainty and peak correlation; refused when weak or ambiguous) and writes each plate's
     wrench at its contact point, so that `castigliano validate OUTPUT` scores against the plates.
@@ -470,7 +475,7 @@ def plates(
     run = attach_plates_file(
         c3d, estimates, setup, output, overwrite_input=force, reference=reference, signal=signal, offset=offset,
         max_offset=max_offset, offset_guess=offset_guess, min_correlation=min_correlation, cutoff_hz=cutoff,
-        register=register,
+        register=register, zero=zero,
     )  # fmt: skip
     typer.echo(run.summary())
     typer.echo(f"wrote {len(run.table)} rows to {output}")
@@ -566,6 +571,14 @@ def export_cmd(
     min_force: float = typer.Option(
         0.0, "--min-force", help="write rows with Fz below this [N] as zero force, e.g. 20 (gait labs' plate threshold)"
     ),
+    lateral: str | None = typer.Option(
+        None, "--lateral", help="planar tables: each contact's world y [m, left > 0], e.g. left=0.1,right=-0.1 "
+        "(default: from --model, else 0 with a note)"
+    ),
+    model: str | None = typer.Option(
+        None, "--model", "-m", help="planar tables: the model whose contacts give the lateral positions (built-in name "
+        "or model file; --lateral overrides it per contact)"
+    ),
 ) -> None:
     """Export an estimate table: OpenSim external loads (force at the CoP, free moment) and/or MCAP
     for Foxglove (docs/lab-data.md).
@@ -579,13 +592,14 @@ def export_cmd(
     if mcap is None and topics is not None:
         raise InputError("--topics applies to the MCAP export: give --mcap OUT.mcap", parameter="topics")
     if opensim is None:
-        for name, value in (("method", method), ("bodies", bodies), ("xml", xml)):
+        for name, value in (("method", method), ("bodies", bodies), ("xml", xml), ("lateral", lateral),
+                            ("model", model)):  # fmt: skip
             if value is not None:
                 raise InputError(f"--{name} applies to the OpenSim export: give --opensim OUT.mot", parameter=name)
     if opensim is not None:
         with _progress("writing the .mot", 100.0) as update:
             res = export_opensim(estimates, opensim, method=method, bodies=bodies, xml_path=xml,
-                                 ground_height_m=ground_height, min_force_n=min_force,
+                                 ground_height_m=ground_height, min_force_n=min_force, lateral=lateral, model=model,
                                  progress=lambda done, total: update(100.0 * done / max(total, 1)))  # fmt: skip
         typer.echo(res.summary())
         typer.echo(f"wrote {res.mot} and {res.xml}")
