@@ -227,6 +227,7 @@ def test_a_shared_trigger_scores_the_estimates_as_the_truth_does(trial) -> None:
 def test_the_mot_holds_the_fused_estimate_in_opensim_axes(trial) -> None:  # type: ignore[no-untyped-def]
     d, _, _, out = trial
     est = read_log(d / "est-plates.parquet")
+    half_width = cg.exo2d.geometry(cg.load_model(d / "robot.toml").spec["exo2d"]).hip_half_width  # [m]
     header, labels, data = read_mot(d / "grf.mot")
     assert header["name"] == "grf.mot" and int(header["nRows"]) == data.shape[0] == len(est)
     assert int(header["nColumns"]) == len(labels) == data.shape[1] == 1 + 9 * len(CONTACTS)
@@ -239,7 +240,10 @@ def test_the_mot_holds_the_fused_estimate_in_opensim_axes(trial) -> None:  # typ
         world = np.column_stack([est[f"fused.{c}.Fx"], np.zeros(len(est)), est[f"fused.{c}.Fz"]])
         assert np.array_equal(f, world @ R_OPENSIM_FROM_WORLD.T)  # exact: the shortest round-trip text
         assert np.array_equal(p[:, 0], est[f"fused.{c}.cop_x"].to_numpy())  # the CoP, on its x
-        assert np.array_equal(p[:, 1], est[f"point.{c}.z"].to_numpy()) and not p[:, 2].any() and not tq.any()
+        assert np.array_equal(p[:, 1], est[f"point.{c}.z"].to_numpy()) and not tq.any()
+        # the planar feet placed laterally from the model file (--model): world y = +/- hip_half_width, OpenSim z = -y
+        y = (1.0 if c == "left" else -1.0) * half_width
+        assert np.all(p[:, 2] == -y) and f"{c}" in out["export"]
     root = ET.parse(d / "grf.xml").getroot()
     loads = root.find("ExternalLoads")
     assert loads is not None and loads.findtext("datafile") == "grf.mot"
