@@ -423,6 +423,16 @@ def read_log(
 ROW_GROUP_ROWS = 65_536
 
 
+def dictionary_columns(schema: Any) -> list[str]:
+    """The columns castigliano writes to Parquet with dictionary encoding: all but the floating-point
+    ones. A float column of measurements rarely repeats a value, and trying a dictionary on it first
+    made the write 2.5x slower (0.85 -> 0.32 s of CPU for 2 min of a 1 kHz estimate table, 131
+    columns) for files 26 % smaller; flags, statuses and labels keep theirs."""
+    import pyarrow as pa
+
+    return [f.name for f in schema if not pa.types.is_floating(f.type)]
+
+
 class BatchWindows:
     """Rows ``[a, b)`` of a stream of pyarrow record batches as a pyarrow table. Windows come in order
     (``a`` never decreases; they may overlap); the batches before ``a`` are released."""
@@ -541,7 +551,8 @@ class TableWriter:
                 table = pa.Table.from_pandas(df, schema=self._schema, preserve_index=False)
                 if self._writer is None:
                     self._schema = table.schema
-                    self._writer = pq.ParquetWriter(self.path, self._schema)
+                    self._writer = pq.ParquetWriter(self.path, self._schema,
+                                                    use_dictionary=dictionary_columns(self._schema))  # fmt: skip
                 self._writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
             else:
                 import pyarrow.csv as pacsv
@@ -639,7 +650,11 @@ def write_table(df: pd.DataFrame, path: str | Path) -> Path:
         raise LogError(f"cannot create the directory: {exc}", path=where) from exc
     try:
         if kind == "parquet":
-            df.to_parquet(p, index=False)
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+
+            table = pa.Table.from_pandas(df, preserve_index=False)
+            pq.write_table(table, p, row_group_size=ROW_GROUP_ROWS, use_dictionary=dictionary_columns(table.schema))
         else:
             _write_csv(df, p, compressed=kind == "csv.gz")
     except OSError as exc:
