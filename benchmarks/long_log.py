@@ -4,8 +4,8 @@ Run with ``make bench`` or ``.venv/bin/python benchmarks/long_log.py [--minutes 
 
 The log is generated on the fly: a ``config2`` bench run (``castigliano simulate``, 25 s, its
 settle phase dropped) mirror-tiled to the length asked (forward, backward, forward, ...: the
-signals stay continuous; time is renumbered at 1 kHz), written as Parquet with castigliano's row
-groups. Each figure is one ``castigliano estimate --method energy`` (read, estimate, write; the
+signals stay continuous; time is renumbered at 1 kHz), written as Parquet as castigliano writes
+logs (``castigliano simulate``, ``import-bag``): its row groups, dictionaries for the non-float columns only. Each figure is one ``castigliano estimate --method energy`` (read, estimate, write; the
 odometry fixed point and the contact check included, i.e. the defaults) in a child process: wall
 time, rows per second and the child's peak resident memory (``getrusage``).
 """
@@ -32,7 +32,7 @@ def tile(src: Path, out: Path, seconds: float) -> int:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from castigliano.io import ROW_GROUP_ROWS
+    from castigliano.io import ROW_GROUP_ROWS, dictionary_columns
 
     df = pd.read_parquet(src)
     if "phase" in df.columns:
@@ -49,7 +49,7 @@ def tile(src: Path, out: Path, seconds: float) -> int:
         part["time"] = (done + np.arange(len(part))) * dt
         table = pa.Table.from_pandas(part, preserve_index=False, schema=None if writer is None else writer.schema)
         if writer is None:
-            writer = pq.ParquetWriter(out, table.schema)
+            writer = pq.ParquetWriter(out, table.schema, use_dictionary=dictionary_columns(table.schema))
         writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
         done += len(part)
         k += 1
