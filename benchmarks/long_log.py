@@ -5,9 +5,11 @@ Run with ``make bench`` or ``.venv/bin/python benchmarks/long_log.py [--minutes 
 The log is generated on the fly: a ``config2`` bench run (``castigliano simulate``, 25 s, its
 settle phase dropped) mirror-tiled to the length asked (forward, backward, forward, ...: the
 signals stay continuous; time is renumbered at 1 kHz), written as Parquet as castigliano writes
-logs (``castigliano simulate``, ``import-bag``): its row groups, dictionaries for the non-float columns only. Each figure is one ``castigliano estimate --method energy`` (read, estimate, write; the
-odometry fixed point and the contact check included, i.e. the defaults) in a child process: wall
-time, rows per second and the child's peak resident memory (``getrusage``).
+logs (``castigliano simulate``, ``import-bag``): its row groups, dictionaries for the non-float
+columns only. Each figure is one ``castigliano estimate --method energy`` (read, estimate, write;
+the odometry fixed point and the contact check included, i.e. the defaults) in a child process:
+wall time, CPU time, rows per second and the child's peak resident memory (``getrusage``);
+``--lean`` lengths also without the fixed point and the check.
 """
 
 from __future__ import annotations
