@@ -460,3 +460,25 @@ def test_a_parquet_log_with_time_as_its_index(tmp_path) -> None:  # type: ignore
     plain = tmp_path / "plain.parquet"
     df.reset_index().iloc[[2, 0, 1]].to_parquet(plain)  # an unnamed, shuffled index is not a column
     assert list(read_log(plain).columns) == ["time", "q.a"]
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.lists(st.floats(-1e3, 1e3, allow_nan=False), min_size=12, max_size=80),
+    st.integers(1, 5),
+    st.integers(0, 3),
+)
+def test_the_spike_detectors_compiled_medians_are_numpys(values, half_window, decimals) -> None:
+    """The spike detector's sliding medians (compiled, castigliano._hampel) are numpy.median's
+    numbers to the bit, ties (rounded values) and even windows (the steps') included."""
+    from castigliano._hampel import hampel_medians
+
+    y = np.round(np.asarray(values), decimals)
+    h = min(half_window, (y.size - 1) // 2)
+    pad = np.concatenate([y[h:0:-1], y, y[-2 : -h - 2 : -1]])
+    win = np.lib.stride_tricks.sliding_window_view(pad, 2 * h + 1)
+    med = np.median(win, axis=1)
+    mad = np.median(np.abs(win - med[:, None]), axis=1)
+    step = np.median(np.lib.stride_tricks.sliding_window_view(np.abs(np.diff(pad)), 2 * h), axis=1)
+    got = hampel_medians(pad, h)
+    assert all(np.array_equal(a, b) for a, b in zip(got, (med, mad, step), strict=True))

@@ -930,15 +930,15 @@ def outlier_rows(x: np.ndarray, *, half_window: int = SPIKE_HALF_WINDOW, sigmas:
     if not finite.all():
         good = np.flatnonzero(finite)
         y[~finite] = np.interp(np.flatnonzero(~finite), good, x[good])
+    from castigliano._hampel import hampel_medians
+
     pad = np.concatenate([y[half_window:0:-1], y, y[-2 : -half_window - 2 : -1]])
-    win = np.lib.stride_tricks.sliding_window_view(pad, 2 * half_window + 1)
-    med = np.median(win, axis=1)
-    mad = 1.4826 * np.median(np.abs(win - med[:, None]), axis=1)
+    # the windows' medians, their absolute deviations' and their steps' (compiled; numpy.median's numbers)
+    med, mad, step = hampel_medians(pad, half_window)
+    mad = 1.4826 * mad
     lo, hi = np.percentile(y, [1.0, 99.0])
     floor = max(range_floor * (hi - lo), 1e-3)
     # a coarsely sampled motion moves much between samples: the local median step sets a floor too
-    dpad = np.abs(np.diff(pad))
-    step = np.median(np.lib.stride_tricks.sliding_window_view(dpad, 2 * half_window), axis=1)[: y.size]
     out = finite & (np.abs(y - med) > sigmas * mad + np.maximum(floor, SPIKE_STEP_FACTOR * step))
     return out
 
