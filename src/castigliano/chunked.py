@@ -473,13 +473,15 @@ def _change_statistics(moved: _RowState) -> tuple[float, float]:
     takes them, with one array of the log's length (8 bytes per row) and no copy of it."""
     from castigliano.odometry import CHANGE_PERCENTILE
 
-    values = np.empty(moved.shape[0])
-    for a, block in moved.blocks():
-        values[a : a + block.shape[0]] = block[:, 0]
-    if not np.isfinite(values).any():  # every row in an edge zone: the one-shot takes them all, as 0
-        return float(np.percentile(np.nan_to_num(values), CHANGE_PERCENTILE, overwrite_input=True)), 0.0
-    most = float(np.nanmax(values))
-    return float(np.nanpercentile(values, CHANGE_PERCENTILE, overwrite_input=True)), most
+    values, n = np.empty(moved.shape[0]), 0  # the finite changes at the front (nanpercentile's numbers)
+    for _, block in moved.blocks():
+        v = block[:, 0][np.isfinite(block[:, 0])]
+        values[n : n + v.size] = v
+        n += v.size
+    if not n:  # every row in an edge zone: the one-shot takes them all, as 0
+        return 0.0, 0.0
+    most = float(np.max(values[:n]))
+    return float(np.percentile(values[:n], CHANGE_PERCENTILE, overwrite_input=True)), most
 
 
 def _slice_signals(sig: Signals, a: int, b: int) -> Signals:
@@ -679,6 +681,20 @@ class _ModesState:
         self.flags.write(w.keep_start, sig.contacts[kept].astype(float))
         part["contact_mode"] = mode_labels(self.model, sig.contacts[kept])
 
+    def _ground_height(self) -> float:
+        """The median over the rows of the lowest contact's height (``modes.contact_modes``' ground:
+        ``nanmedian``, 0 without any), from the files: the rows' finite values gathered at the front of
+        one array and partitioned in place (8 bytes per row, no copy; the median of the finite values is
+        ``nanmedian``'s number)."""
+        lows, n = np.empty(self.S), 0
+        for _, h in self.h.blocks():
+            fin = np.isfinite(h)
+            low = np.nanmin(np.where(fin, h, np.inf), axis=1)[fin.any(axis=1)]
+            low = low[np.isfinite(low)]
+            lows[n : n + low.size] = low
+            n += low.size
+        return float(np.median(lows[:n], overwrite_input=True)) if n else 0.0
+
     def finish(self, rate: float, staged: Path, output: Path, meths: Sequence[str], rows_ok: dict[str, int],
                counts: dict[str, Any]) -> tuple[int, int]:  # fmt: skip
         """The smoothing sweeps and the last pass; returns the rows flagged and the first of them."""
@@ -703,12 +719,7 @@ class _ModesState:
         from castigliano.results import Status
 
         o, modes, S, k = self.opts, self.modes, self.S, len(self.model.contacts)
-        lows = np.concatenate([np.where(np.isfinite(h).any(axis=1), np.nanmin(np.where(np.isfinite(h), h, np.inf),
-                                        axis=1), np.nan) for _, h in self.h.blocks()])  # fmt: skip
-        lows[~np.isfinite(lows)] = np.nan
-        g = o.ground_height if o.ground_height is not None else (
-            float(np.nanmedian(lows)) if np.isfinite(lows).any() else 0.0)  # fmt: skip
-        del lows
+        g = o.ground_height if o.ground_height is not None else self._ground_height()
         p_switch = switch_probability(o.switch_rate_hz, float(rate))
         T = transition_matrix(modes, p_switch)
         two = np.array([[False], [True]])
