@@ -39,6 +39,7 @@ import contextlib
 import difflib
 import gc
 import itertools
+import os
 import re
 import warnings
 import zlib
@@ -72,6 +73,8 @@ LINK_TOPIC = "/joint_states"
 CHECKED_MESSAGES = 16
 #: rows fetched per SQLite batch
 SQLITE_BATCH = 100_000
+#: bytes of SQLite leaf pages read and scanned at once
+DB3_READ_BYTES = 8 << 20
 #: read MCAP chunks and SQLite rows directly (False: rosbags' message iterator, one message at a time)
 FAST_PATH = True
 
@@ -560,6 +563,114 @@ def _scan_mcap(buf, channels):  # pragma: no cover - numba
     return ch[:m], st[:m], ln[:m], tm[:m], bad
 
 
+@njit(cache=True)
+def _varint(buf, pos):  # pragma: no cover - numba
+    """A SQLite varint at ``pos``: (value, position after it)."""
+    v = np.int64(0)
+    for k in range(8):
+        b = np.int64(buf[pos + k])
+        v = (v << 7) | (b & 0x7F)
+        if b < 0x80:
+            return v, pos + k + 1
+    return (v << 8) | np.int64(buf[pos + 8]), pos + 9
+
+
+@njit(cache=True)
+def _be_int(buf, pos, nbytes):  # pragma: no cover - numba
+    """A big-endian two's-complement integer of ``nbytes`` (1-8) at ``pos``."""
+    v = np.int64(0)
+    for k in range(nbytes):
+        v = (v << 8) | np.int64(buf[pos + k])
+    if nbytes < 8 and v >= (np.int64(1) << (8 * nbytes - 1)):
+        v -= np.int64(1) << (8 * nbytes)
+    return v
+
+
+@njit(cache=True)
+def _btree_children(page, hdr):  # pragma: no cover - numba
+    """The child page numbers of an interior table b-tree page, left to right (-1 at a malformed page)."""
+    n = (np.int64(page[hdr + 3]) << 8) | page[hdr + 4]
+    out = np.empty(n + 1, dtype=np.int64)
+    size = page.size
+    for i in range(n):
+        p = hdr + 12 + 2 * i
+        if p + 2 > size:
+            out[:] = -1
+            return out
+        c = (np.int64(page[p]) << 8) | page[p + 1]
+        if c + 4 > size:
+            out[:] = -1
+            return out
+        out[i] = _be_int(page, c, 4)
+    out[n] = _be_int(page, hdr + 8, 4)
+    return out
+
+
+@njit(cache=True)
+def _scan_db3_leaves(buf, npages, page_size, usable, topic_ids, last_rowid):  # pragma: no cover - numba
+    """The rows of ``npages`` leaf pages of the ``messages`` table (rosbag2's schema: ``id INTEGER
+    PRIMARY KEY, topic_id, timestamp, data``) laid one after another in ``buf``: every row's topic id,
+    and for the rows of ``topic_ids`` their data start, data length and timestamp. ``bad``: a page or
+    row this reader does not handle (not a leaf, another record layout, a row of ``topic_ids`` that
+    overflows its page, rowids not increasing), for SQLite itself to read."""
+    cap = npages * (usable // 9 + 1)  # a row takes at least 7 bytes and its 2-byte pointer
+    tid = np.empty(cap, dtype=np.int64)
+    st = np.empty(cap, dtype=np.int64)
+    ln = np.empty(cap, dtype=np.int64)
+    tm = np.empty(cap, dtype=np.int64)
+    m = 0
+    total = 0
+    x = usable - 35  # the largest payload kept whole in a table leaf page
+    prev = last_rowid
+    for pg in range(npages):
+        base = pg * page_size
+        if buf[base] != 13:
+            return tid[:0], st[:0], ln[:0], tm[:0], total, prev, True
+        ncell = (np.int64(buf[base + 3]) << 8) | buf[base + 4]
+        if 9 * ncell > usable:
+            return tid[:0], st[:0], ln[:0], tm[:0], total, prev, True
+        for i in range(ncell):
+            cp = base + 8 + 2 * i
+            c = base + ((np.int64(buf[cp]) << 8) | buf[cp + 1])
+            if c < base + 8 + 2 * ncell or c >= base + usable:  # (``buf`` has 64 bytes of slack at its end)
+                return tid[:0], st[:0], ln[:0], tm[:0], total, prev, True
+            plen, p = _varint(buf, c)
+            rowid, p = _varint(buf, p)
+            if rowid <= prev:
+                return tid[:0], st[:0], ln[:0], tm[:0], total, prev, True
+            prev = rowid
+            rec = p
+            hsize, h = _varint(buf, rec)
+            t0, h = _varint(buf, h)
+            t1, h = _varint(buf, h)
+            t2, h = _varint(buf, h)
+            t3, h = _varint(buf, h)
+            if (h > rec + hsize or t0 != 0 or t1 < 1 or t1 > 9 or t1 == 7 or t2 < 1 or t2 > 9 or t2 == 7
+                    or t3 < 12 or t3 % 2 == 1):
+                return tid[:0], st[:0], ln[:0], tm[:0], total, prev, True
+            n1 = t1 if t1 <= 4 else (6 if t1 == 5 else (8 if t1 == 6 else 0))
+            n2 = t2 if t2 <= 4 else (6 if t2 == 5 else (8 if t2 == 6 else 0))
+            p = rec + hsize
+            if p + n1 + n2 > base + usable:
+                return tid[:0], st[:0], ln[:0], tm[:0], total, prev, True
+            topic = _be_int(buf, p, n1) if n1 else np.int64(t1 - 8)
+            stamp = _be_int(buf, p + n1, n2) if n2 else np.int64(t2 - 8)
+            dlen = (t3 - 12) // 2
+            total += 1
+            for k in range(topic_ids.size):
+                if topic_ids[k] == topic:
+                    dstart = p + n1 + n2
+                    if plen > x or dstart + dlen > base + usable or dstart + dlen != rec + plen:
+                        return tid[:0], st[:0], ln[:0], tm[:0], total, prev, True  # overflow pages
+                    tid[m] = topic
+                    st[m] = dstart
+                    ln[m] = dlen
+                    tm[m] = stamp
+                    m += 1
+                    break
+    return tid[:m], st[:m], ln[:m], tm[:m], total, prev, False
+
+
 # -- one topic ------------------------------------------------------------------------------------
 
 
@@ -756,32 +867,225 @@ class _Decoder:
 # -- the bag --------------------------------------------------------------------------------------
 
 
+class _Unusual(Exception):
+    """A SQLite 3 bag the page reader does not read (a layout, a row or a file it does not expect)."""
+
+
+def _db3_files(path: Path) -> tuple[list[Path], dict[str, int]] | None:
+    """The ``.db3`` files of an uncompressed SQLite 3 bag and its metadata's message counts per topic
+    (none for a ``.db3`` file alone); None for any other bag, or metadata this does not parse."""
+    if path.is_file():
+        return ([path], {}) if path.suffix.lower() == ".db3" else None
+    try:
+        from ruamel.yaml import YAML
+
+        info = YAML(typ="safe").load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        if info.get("storage_identifier") != "sqlite3" or info.get("compression_mode") or info.get(
+            "compression_format"
+        ):
+            return None
+        files = [path / str(f) for f in info["relative_file_paths"]]
+        counts: dict[str, int] = {}
+        for t in info.get("topics_with_message_count") or ():
+            name = str(t["topic_metadata"]["name"])
+            counts[name] = counts.get(name, 0) + int(t["message_count"])
+    except Exception:  # rosbags reads it, or says what is wrong with it
+        return None
+    if not files or not all(f.suffix.lower() == ".db3" and f.is_file() for f in files):
+        return None
+    return files, counts
+
+
+class _Db3:
+    """One rosbag2 SQLite 3 file, its ``messages`` table read from the file's pages.
+
+    SQLite's row interface costs ~1 us a row and rosbags' ``Reader.open`` counts each topic's rows
+    with a join over the whole table; here ``sqlite3`` (read-only, immutable as rosbags opens it)
+    gives only the schema, the topics, the table's root page and its row count, and the table's
+    b-tree is walked from the file: its interior pages level by level, then its leaf pages in rowid
+    (= receive) order, read in runs into one reusable buffer and scanned by a compiled kernel
+    (:func:`_scan_db3_leaves`) whose rows feed the decoders as the MCAP records do. Anything else
+    (another column layout, a row of a read topic spilling onto overflow pages, a write-ahead log,
+    fewer rows found than SQLite counts) raises :class:`_Unusual`: rosbags and SQLite read the bag."""
+
+    def __init__(self, path: Path):
+        import sqlite3
+        from urllib.parse import quote
+
+        self.path = path
+        wal = Path(f"{path}-wal")
+        if wal.exists() and wal.stat().st_size:
+            raise _Unusual("a write-ahead log")
+        self.conn = sqlite3.connect(f"file:{quote(str(path.resolve()))}?mode=ro&immutable=1", uri=True)
+        try:
+            cols = [(r[1], r[2].upper(), r[5]) for r in self.conn.execute("PRAGMA table_info(messages)")]
+            if [c[0] for c in cols[:4]] != ["id", "topic_id", "timestamp", "data"] or cols[0][1:] != ("INTEGER", 1):
+                raise _Unusual("another messages table")
+            self.topics: dict[int, tuple[str, str]] = {}
+            for i, name, msgtype, fmt in self.conn.execute("SELECT id, name, type, serialization_format FROM topics"):
+                if fmt != "cdr":
+                    raise _Unusual(f"serialization format {fmt!r}")
+                self.topics[int(i)] = (str(name), str(msgtype))
+            (root,) = self.conn.execute("SELECT rootpage FROM sqlite_master WHERE type='table' AND name='messages'"
+                                        ).fetchone()  # fmt: skip
+            self.root = int(root)
+            (self.rows,) = self.conn.execute("SELECT count(*) FROM messages").fetchone()
+            with open(path, "rb") as f:
+                head = f.read(100)
+            if len(head) < 100 or head[:16] != b"SQLite format 3\x00":
+                raise _Unusual("not a SQLite 3 file")
+            ps = int.from_bytes(head[16:18], "big")
+            self.page_size = 65536 if ps == 1 else ps
+            self.usable = self.page_size - head[20]
+        except BaseException:
+            self.conn.close()
+            raise
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def counts(self) -> dict[int, int]:
+        return dict(self.conn.execute("SELECT topic_id, count(*) FROM messages GROUP BY topic_id").fetchall())
+
+    def _pread(self, fd: int, view: memoryview, offset: int) -> None:
+        got = 0
+        while got < len(view):
+            k = os.preadv(fd, [view[got:]], offset + got)
+            if not k:
+                raise _Unusual("the file ends inside the table")
+            got += k
+
+    def _leaves(self, fd: int) -> np.ndarray:
+        """The table's leaf pages in key order (every leaf of a SQLite b-tree is at the same depth)."""
+        ps = self.page_size
+        page = np.empty(ps, dtype=np.uint8)
+        level = np.array([self.root], dtype=np.int64)
+        for _ in range(64):
+            self._pread(fd, memoryview(page), (int(level[0]) - 1) * ps)
+            if page[0] == 13:
+                return level
+            if page[0] != 5:
+                raise _Unusual("not a table b-tree page")
+            nxt = []
+            for pg in level:
+                if pg != level[0]:
+                    self._pread(fd, memoryview(page), (int(pg) - 1) * ps)
+                if page[0] != 5:
+                    raise _Unusual("an unbalanced b-tree")
+                kids = _btree_children(page, 0)
+                if kids.size and kids[0] < 2:
+                    raise _Unusual("a malformed interior page")
+                nxt.append(kids)
+            level = np.concatenate(nxt)
+        raise _Unusual("a b-tree 64 levels deep")
+
+    def read(self, decs: Mapping[str, _Decoder]) -> None:
+        ids = {i: name for i, (name, _) in self.topics.items() if name in decs}
+        if not ids:
+            return
+        id_arr = np.array(sorted(ids), dtype=np.int64)
+        ps, chunk = self.page_size, max(1, DB3_READ_BYTES // self.page_size)
+        scratch = np.empty(chunk * ps + 64, dtype=np.uint8)  # slack: the kernel reads a cell's varints unchecked
+        view = memoryview(scratch)
+        fd = os.open(self.path, os.O_RDONLY)
+        try:
+            leaves = self._leaves(fd)
+            if leaves.size and leaves.min() < 2:
+                raise _Unusual("a leaf on the first page")
+            found, last = 0, np.int64(np.iinfo(np.int64).min)
+            for a in range(0, leaves.size, chunk):
+                pages = leaves[a : a + chunk]
+                cut = np.flatnonzero(np.diff(pages) != 1) + 1  # runs of consecutive pages: one read each
+                for s, e in zip(np.r_[0, cut], np.r_[cut, pages.size]):
+                    self._pread(fd, view[s * ps : e * ps], (int(pages[s]) - 1) * ps)
+                tid, start, length, recv, total, last, bad = _scan_db3_leaves(scratch, pages.size, ps, self.usable,
+                                                                             id_arr, last)  # fmt: skip
+                if bad:
+                    raise _Unusual("a row this reader does not read")
+                found += total
+                for cid, topic in ids.items():
+                    sel = tid == cid
+                    if sel.all():
+                        decs[topic].feed(scratch, start, length, recv)
+                    elif sel.any():
+                        decs[topic].feed(scratch, start[sel], length[sel], recv[sel])
+            if found != self.rows:
+                raise _Unusual(f"{found} rows found, {self.rows} counted")
+        finally:
+            os.close(fd)
+
+
 class _Bag:
     """An open rosbag2 bag (rosbags' Reader) and a reader of raw message batches per topic."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, exact_counts: bool = False):
         rb2 = _rosbags()
         from rosbags.typesys import Stores, get_typestore
 
         self.path = path
-        try:
-            self.reader = rb2.Reader(path)
-            self.reader.open()
-        except Exception as exc:  # ReaderError, FileNotFoundError, yaml errors, a corrupt file
-            raise LogError(f"cannot open the ROS 2 bag: {type(exc).__name__}: {exc}", path=str(path)) from exc
+        self.reader: Any = None
         self.typestore = get_typestore(Stores.LATEST)
         self.topics: dict[str, str] = {}
         self.counts: dict[str, int] = {}
-        for c in self.reader.connections:
-            if c.topic in self.topics and self.topics[c.topic] != c.msgtype:
+        self.db3: list[_Db3] | None = None
+        found = _db3_files(path) if FAST_PATH else None
+        if found is not None:  # SQLite 3: the page reader, without rosbags' Reader.open (its counts: ~10 s an hour)
+            import sqlite3
+
+            self.db3 = []
+            try:
+                for f in found[0]:
+                    self.db3.append(_Db3(f))
+            except (_Unusual, sqlite3.Error, OSError, TypeError, ValueError):
+                self._close_db3()
+            else:
+                try:
+                    for db in self.db3:
+                        self._add_topics((msgtype, name) for name, msgtype in db.topics.values())
+                except LogError:
+                    self._close_db3()
+                    raise
+                if found[1] and set(found[1]) >= set(self.topics):
+                    self.counts = found[1]
+                else:
+                    for db in self.db3:
+                        per = db.counts() if exact_counts else {i: db.rows for i in db.topics}  # a bound, to allocate
+                        for i, n in per.items():
+                            if i in db.topics:
+                                t = db.topics[i][0]
+                                self.counts[t] = self.counts.get(t, 0) + int(n)
+                return
+        self._open_reader(rb2)
+
+    def _close_db3(self) -> None:
+        for db in self.db3 or ():
+            db.close()
+        self.db3 = None
+
+    def _add_topics(self, pairs: Any) -> None:
+        for msgtype, topic in pairs:
+            if topic in self.topics and self.topics[topic] != msgtype:
                 raise LogError(
-                    f"topic {c.topic!r} carries two message types ({self.topics[c.topic]}, {c.msgtype})", path=str(path)
+                    f"topic {topic!r} carries two message types ({self.topics[topic]}, {msgtype})", path=str(self.path)
                 )
-            self.topics[c.topic] = c.msgtype
+            self.topics[topic] = msgtype
+
+    def _open_reader(self, rb2: Any) -> None:
+        """rosbags' Reader: every bag but an uncompressed SQLite 3 one, and the fallback for those."""
+        try:
+            self.reader = rb2.Reader(self.path)
+            self.reader.open()
+        except Exception as exc:  # ReaderError, FileNotFoundError, yaml errors, a corrupt file
+            raise LogError(f"cannot open the ROS 2 bag: {type(exc).__name__}: {exc}", path=str(self.path)) from exc
+        self.topics, self.counts = {}, {}
+        self._add_topics((c.msgtype, c.topic) for c in self.reader.connections)
+        for c in self.reader.connections:
             self.counts[c.topic] = self.counts.get(c.topic, 0) + int(c.msgcount)
 
     def close(self) -> None:
-        self.reader.close()
+        self._close_db3()
+        if self.reader is not None:
+            self.reader.close()
 
     def __enter__(self) -> _Bag:
         return self
@@ -796,10 +1100,23 @@ class _Bag:
     def decode(self, topics: Sequence[str], positions_only: Sequence[str] = ()) -> dict[str, _Topic]:
         """Every message of ``topics``, decoded; one pass over the bag's storage. ``positions_only``:
         JointState topics whose velocities are not read."""
-        decs = {t: _Decoder(t, self.topics[t], self.typestore, self.counts.get(t, 0), t not in positions_only)
-                for t in topics}  # fmt: skip
+        def decoders() -> dict[str, _Decoder]:
+            return {t: _Decoder(t, self.topics[t], self.typestore, self.counts.get(t, 0), t not in positions_only)
+                    for t in topics}  # fmt: skip
+
+        decs = decoders()
         if not decs:
             return {}
+        if self.db3 is not None:
+            try:
+                with self._errors():
+                    for db in self.db3:
+                        db.read(decs)
+                return {t: d.finish() for t, d in decs.items()}
+            except _Unusual:  # SQLite itself reads this bag, through rosbags
+                self._close_db3()
+                self._open_reader(_rosbags())
+                decs = decoders()
         import rosbags.rosbag2.storage_mcap as smcap
         from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
@@ -815,7 +1132,7 @@ class _Bag:
             or (isinstance(s, Sqlite3Reader) and getattr(s, "dbconn", None) is not None)
             for s in storages
         )
-        try:
+        with self._errors():
             if fast:
                 for s in storages:
                     if isinstance(s, smcap.McapReader):
@@ -824,14 +1141,20 @@ class _Bag:
                         self._sqlite(s, decs)
             else:
                 self._generic(decs)
-        except LogError as exc:
-            if exc.path is None:
+        return {t: d.finish() for t, d in decs.items()}
+
+    @contextlib.contextmanager
+    def _errors(self) -> Iterator[None]:
+        """A reader's error as a LogError naming the bag (:class:`_Unusual` passes)."""
+        try:
+            yield
+        except (LogError, _Unusual) as exc:
+            if isinstance(exc, LogError) and exc.path is None:
                 exc.path = str(self.path)
                 exc.args = (f"[{self.path}] {exc.args[0]}",)
             raise
         except Exception as exc:  # a corrupt container
             raise LogError(f"cannot read the bag's messages: {type(exc).__name__}: {exc}", path=str(self.path)) from exc
-        return {t: d.finish() for t, d in decs.items()}
 
     def _generic(self, decs: Mapping[str, _Decoder]) -> None:
         """rosbags' message iterator (compressed messages, unindexed MCAP): one message at a time."""
@@ -1429,7 +1752,7 @@ def _assemble(
 
 def topics(path: str | Path) -> dict[str, tuple[str, int]]:
     """``{topic: (message type, message count)}`` of a bag (what a mapping can name)."""
-    with _Bag(Path(path)) as bag:
+    with _Bag(Path(path), exact_counts=True) as bag:
         return {t: (bag.topics[t], bag.counts.get(t, 0)) for t in sorted(bag.topics)}
 
 
