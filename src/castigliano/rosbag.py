@@ -30,7 +30,9 @@ first message fixes a byte layout (checked against ``rosbags``' ``deserialize_cd
 first :data:`CHECKED_MESSAGES` messages) and a compiled kernel copies the values of every
 message whose length and non-numeric bytes (strings, counts) match it; any other message is
 deserialized by ``rosbags``. MCAP chunks are read and decompressed once for all topics and their
-records scanned by the kernel; SQLite rows are fetched in batches.
+records scanned by the kernel; an uncompressed SQLite 3 bag's ``messages`` table is read from the
+file's b-tree pages (:class:`_Db3`; ``sqlite3`` gives the schema and the row count), SQLite's rows
+through rosbags (fetched in batches) where that reader declines.
 """
 
 from __future__ import annotations
@@ -1073,10 +1075,11 @@ class _Bag:
     def _open_reader(self, rb2: Any) -> None:
         """rosbags' Reader: every bag but an uncompressed SQLite 3 one, and the fallback for those."""
         try:
-            self.reader = rb2.Reader(self.path)
-            self.reader.open()
+            reader = rb2.Reader(self.path)
+            reader.open()
         except Exception as exc:  # ReaderError, FileNotFoundError, yaml errors, a corrupt file
             raise LogError(f"cannot open the ROS 2 bag: {type(exc).__name__}: {exc}", path=str(self.path)) from exc
+        self.reader = reader
         self.topics, self.counts = {}, {}
         self._add_topics((c.msgtype, c.topic) for c in self.reader.connections)
         for c in self.reader.connections:
