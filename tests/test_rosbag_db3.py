@@ -159,6 +159,8 @@ def test_bags_the_page_reader_declines_are_read_by_rosbags(model, tmp_path, monk
     monkeypatch.setattr(rosbag._Bag, "_open_reader", lambda self, rb2: calls.append(1) or real(self, rb2))
     got = _read(target, model)
     assert len(calls) == (1 if case in ("read row overflows", "write-ahead log") else 0)
+    if case == "db3 alone":  # no metadata: SQLite counts each topic's rows
+        assert topics(db) == topics(bag) == {"/imu": (IMU, 60), "/joint_states": (JOINT_STATE, 60)}
     monkeypatch.undo()
     monkeypatch.setattr(rosbag, "FAST_PATH", False)
     pd.testing.assert_frame_equal(got, _read(target, model))

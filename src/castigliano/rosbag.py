@@ -975,7 +975,7 @@ class _Db3:
                 if page[0] != 5:
                     raise _Unusual("an unbalanced b-tree")
                 kids = _btree_children(page, 0)
-                if kids.size and kids[0] < 2:
+                if kids.size and kids.min() < 2:
                     raise _Unusual("a malformed interior page")
                 nxt.append(kids)
             level = np.concatenate(nxt)
