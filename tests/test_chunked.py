@@ -254,3 +254,24 @@ def test_independent_chains_solve_as_separate_batches(model):
         est.estimate_batch(Q, QD, QDD, contacts=C, chains=[0, 30, 20])
     assert exc.value.parameter == "chains"
     assert not FusedEstimator(model).supports_chains
+
+
+def test_the_contact_checks_sweeps_carry_across_their_blocks(model, long_log, tmp_path, monkeypatch):
+    """The check's forward and backward sweeps over its files (``_ModesState.finish``) in blocks of
+    701 rows give the table of one block: the HMM's state is carried, the same operations row by row."""
+    import castigliano.chunked as chunked
+
+    path, _ = long_log
+    kw = {"contacts": "check", "block_rows": 1500}
+    one = pd.read_parquet(estimate_file_chunked(path, tmp_path / "a.parquet", model, "energy", **kw).output)
+    monkeypatch.setattr(chunked, "_SWEEP_ROWS", 701)
+    many = pd.read_parquet(estimate_file_chunked(path, tmp_path / "b.parquet", model, "energy", **kw).output)
+    assert len(one) > 3 * 701 and list(one.columns) == list(many.columns)
+    for c in one.columns:
+        x, y = one[c].to_numpy(), many[c].to_numpy()
+        if x.dtype.kind == "f":
+            assert np.array_equal(np.isnan(x), np.isnan(y)), c
+            fin = np.isfinite(x)
+            assert not fin.any() or rel_err(y[fin], x[fin]) < EXACT, c
+        else:
+            assert np.array_equal(x, y), c

@@ -644,6 +644,12 @@ def _count(part: Any, meths: Sequence[str], rows_ok: dict[str, int], counts: dic
         counts[m] = counts.get(m, 0) + bits
 
 
+#: rows per block of the contact check's sweeps over its files (``_ModesState.finish``): a block holds
+#: ~30 floats of evidence and ~30 of likelihoods, filtered and smoothed probabilities per row (exo2d),
+#: ~2 kB a row; 2**16 rows keep that to ~0.1 GB where 2**18 made the hour's memory peak
+_SWEEP_ROWS = 1 << 16
+
+
 class _ModesState:
     """The ``check`` contact policy over blocks, exactly as :func:`castigliano.modes.contact_modes`
     on the whole log: the per-row terms of each block's kept rows go to files; then the ground
@@ -736,7 +742,8 @@ class _ModesState:
         sw_state = SwitchingState.initial(sm) if sm is not None else None
         prev = [np.full(m, 1.0 / m) for m, _ in chains]
         first = True
-        for a, ev in self.ev.blocks():
+        _release_memory()  # the final sweep's last window
+        for a, ev in self.ev.blocks(_SWEEP_ROWS):
             b = a + ev.shape[0]
             h, V = self.h.read(a, b), self.V.read(a, b).reshape(b - a, k, self.n_lin)
             kin = kinematic_log_likelihood(h, V, modes, o, g) if o.use_kinematics else np.zeros((b - a, M))
@@ -757,11 +764,11 @@ class _ModesState:
             prev = [al[-1].copy() for al in alpha]
             first = False
         P = _RowState(self.folder, "post", S, width)
-        starts = range(0, S, 1 << 18)  # the blocks of _RowState.blocks()
+        starts = range(0, S, _SWEEP_ROWS)  # the forward sweep's blocks
         nxt_lik = nxt_beta = None
         nxt_surv = np.ones((M, k))
         for a in reversed(starts):
-            b = min(a + (1 << 18), S)
+            b = min(a + _SWEEP_ROWS, S)
             lik_all, alpha_all = L.read(a, b), A.read(a, b)
             betas, o0 = [], 0
             for c, (m, Tc) in enumerate(chains):
