@@ -482,3 +482,29 @@ def test_the_spike_detectors_compiled_medians_are_numpys(values, half_window, de
     step = np.median(np.lib.stride_tricks.sliding_window_view(np.abs(np.diff(pad)), 2 * h), axis=1)
     got = hampel_medians(pad, h)
     assert all(np.array_equal(a, b) for a, b in zip(got, (med, mad, step), strict=True))
+
+
+def test_prefetched_iterates_in_order_forwards_errors_and_stops_early() -> None:
+    import threading
+    import time
+
+    from castigliano.io import prefetched
+
+    assert list(prefetched(iter(range(1000)), depth=3)) == list(range(1000))
+
+    def failing():  # type: ignore[no-untyped-def]
+        yield 1
+        raise ValueError("bad batch")
+
+    got = []
+    with pytest.raises(ValueError, match="bad batch"):
+        for x in prefetched(failing()):
+            got.append(x)
+    assert got == [1]
+    gen = prefetched(iter(range(10**9)), depth=2)
+    assert next(gen) == 0
+    gen.close()  # the consumer leaves: the thread stops instead of producing forever
+    deadline = time.monotonic() + 5.0
+    while any(t.name == "castigliano-prefetch" for t in threading.enumerate()) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not any(t.name == "castigliano-prefetch" for t in threading.enumerate())

@@ -433,6 +433,50 @@ def dictionary_columns(schema: Any) -> list[str]:
     return [f.name for f in schema if not pa.types.is_floating(f.type)]
 
 
+def prefetched(items: Any, depth: int = 2) -> Any:
+    """Iterate ``items`` (e.g. pyarrow's record batches) in a background thread, ``depth`` ahead, so
+    that decoding the next ones overlaps the work on the current one (pyarrow and castigliano's
+    compiled loops release the GIL). The thread's exception is raised here; leaving the loop early
+    stops the thread."""
+    import queue
+    import threading
+
+    q: queue.Queue[tuple[Any, BaseException | None]] = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+    end = object()
+
+    def put(item: Any, exc: BaseException | None = None) -> bool:
+        while not stop.is_set():
+            try:
+                q.put((item, exc), timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def run() -> None:
+        try:
+            for x in items:
+                if not put(x):
+                    return
+            put(end)
+        except BaseException as exc:  # forwarded to the consumer
+            put(end, exc)
+
+    thread = threading.Thread(target=run, name="castigliano-prefetch", daemon=True)
+    thread.start()
+    try:
+        while True:
+            x, exc = q.get()
+            if x is end:
+                if exc is not None:
+                    raise exc
+                return
+            yield x
+    finally:
+        stop.set()
+
+
 class BatchWindows:
     """Rows ``[a, b)`` of a stream of pyarrow record batches as a pyarrow table. Windows come in order
     (``a`` never decreases; they may overlap); the batches before ``a`` are released."""

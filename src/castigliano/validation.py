@@ -573,11 +573,13 @@ def scored_block(table: pd.DataFrame) -> np.ndarray:
 
 def _column_windows(pf: Any, columns: Sequence[str], batch_rows: int) -> Any:
     """Rows ``[a, b)`` of some columns of a Parquet file (:class:`castigliano.io.BatchWindows`).
-    Decoded on one thread: on 2 shared cores pyarrow's threads cost more wall time than they save
-    (1 h at 1 kHz: 4.7 s instead of 7.1 s, 0.49 GB instead of 0.53 GB, measured)."""
-    from castigliano.io import BatchWindows
+    Decoded on one thread (on 2 shared cores pyarrow's threads cost more wall time than they save:
+    1 h at 1 kHz, 4.7 s instead of 7.1 s, 0.49 GB instead of 0.53 GB, measured), a background one
+    (:func:`castigliano.io.prefetched`), ahead of the scoring."""
+    from castigliano.io import BatchWindows, prefetched
 
-    return BatchWindows(pf.iter_batches(batch_size=batch_rows, columns=list(columns), use_threads=False))
+    batches = pf.iter_batches(batch_size=batch_rows, columns=list(columns), use_threads=False)
+    return BatchWindows(prefetched(batches))  # the next batches decoded while one is scored
 
 
 def _floats(table: Any, name: str, factor: float) -> np.ndarray:
