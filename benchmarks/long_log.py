@@ -32,9 +32,8 @@ def tile(src: Path, out: Path, seconds: float) -> int:
     """Mirror-tile the non-settle rows of ``src`` to ``seconds`` of log in ``out`` (streamed)."""
     import pandas as pd
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
-    from castigliano.io import ROW_GROUP_ROWS, dictionary_columns
+    from castigliano.io import ROW_GROUP_ROWS, parquet_writer
 
     df = pd.read_parquet(src)
     if "phase" in df.columns:
@@ -51,7 +50,7 @@ def tile(src: Path, out: Path, seconds: float) -> int:
         part["time"] = (done + np.arange(len(part))) * dt
         table = pa.Table.from_pandas(part, preserve_index=False, schema=None if writer is None else writer.schema)
         if writer is None:
-            writer = pq.ParquetWriter(out, table.schema, use_dictionary=dictionary_columns(table.schema))
+            writer = parquet_writer(out, table.schema)
         writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
         done += len(part)
         k += 1

@@ -433,6 +433,14 @@ def dictionary_columns(schema: Any) -> list[str]:
     return [f.name for f in schema if not pa.types.is_floating(f.type)]
 
 
+def parquet_writer(path: str | Path, schema: Any) -> Any:
+    """The ``pyarrow.parquet.ParquetWriter`` every castigliano table and staged log is written with
+    (:func:`dictionary_columns`); pieces go in with ``row_group_size=ROW_GROUP_ROWS``."""
+    import pyarrow.parquet as pq
+
+    return pq.ParquetWriter(path, schema, use_dictionary=dictionary_columns(schema))
+
+
 def prefetched(items: Any, depth: int = 2) -> Any:
     """Iterate ``items`` (e.g. pyarrow's record batches) in a background thread, ``depth`` ahead, so
     that decoding the next ones overlaps the work on the current one (pyarrow and castigliano's
@@ -590,13 +598,10 @@ class TableWriter:
         _check_names(list(df.columns), str(self.path))
         try:
             if self._kind == "parquet":
-                import pyarrow.parquet as pq
-
                 table = pa.Table.from_pandas(df, schema=self._schema, preserve_index=False)
                 if self._writer is None:
                     self._schema = table.schema
-                    self._writer = pq.ParquetWriter(self.path, self._schema,
-                                                    use_dictionary=dictionary_columns(self._schema))  # fmt: skip
+                    self._writer = parquet_writer(self.path, self._schema)
                 self._writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
             else:
                 import pyarrow.csv as pacsv
@@ -670,11 +675,10 @@ def csv_to_parquet(path: str | Path, out: str | Path, *, chunk_rows: int = ROW_G
 
 def _write_piece(writer: Any, df: pd.DataFrame, out: str | Path) -> Any:
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     table = pa.Table.from_pandas(df, preserve_index=False, schema=None if writer is None else writer.schema)
     if writer is None:
-        writer = pq.ParquetWriter(out, table.schema)
+        writer = parquet_writer(out, table.schema)
     writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
     return writer
 
