@@ -338,7 +338,6 @@ def estimate_file_chunked(
         largest: list[float] = []
         report = None
         stored: _Stored | None = None  # the driver's columns of the last pass, when they are the final ones
-        chained = tuple(meths)  # as in the one-shot pipeline: chains aligned on the log's rows
         window_notes: list[str] = []
         if iterate:
             assert q_u is not None
@@ -435,7 +434,7 @@ def estimate_file_chunked(
                     laid = {stored.method: stored.read(w.start + a, w.start + b)}
                 table, _, more = finish_table(df.iloc[a:b].reset_index(drop=True), model, _slice_signals(sig, a, b),
                                               meths, "trust", estimator_options=estimator_options, columns=laid,
-                                              chained=chained, first_row=w.start + a)  # fmt: skip
+                                              first_row=w.start + a)  # fmt: skip
                 part = table.iloc[kept.start - a : kept.stop - a].reset_index(drop=True)
                 if modes_state is not None:
                     modes_state.add(df, sig, w, part)

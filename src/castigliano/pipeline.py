@@ -131,7 +131,6 @@ def estimate_table(
     progress: Callable[[str, int], None] | None = None,
     estimates: Mapping[str, Estimate] | None = None,
     columns: Mapping[str, Mapping[str, np.ndarray]] | None = None,
-    chained: Sequence[str] = (),
     first_row: int = 0,
 ) -> pd.DataFrame:
     """Estimate every valid row of ``signals`` with each method and lay the results out as columns.
@@ -139,9 +138,10 @@ def estimate_table(
     ``estimates``: results already made on these signals' estimable rows (e.g. the odometry fixed
     point's last pass), used instead of estimating that method again; ``columns``: a method's columns
     already laid out (:func:`method_columns`, the chunked pipeline's stored last pass).
-    ``chained``: methods solved in warm-start chains aligned on the log's rows, on all cores, as the
-    deflection fixed point's passes are (:func:`chain_starts`; the window's first row is the log's
-    row ``first_row``; :func:`estimate_log` chains every method that supports it)."""
+    Every method that supports it (``Estimator.supports_chains``: all but ``fused``) is solved in
+    warm-start chains aligned on the log's rows, on all cores, as the deflection fixed point's passes
+    are (:func:`chain_starts`; the window's first row is the log's row ``first_row``): a row's answer
+    is the same in the whole log and in any block of the chunked pipeline."""
     S = signals.time.shape[0]
     cols: dict[str, Any] = {"time": signals.time, "signal_flags": np.asarray(signals.flags, dtype=np.int64)}
     if source is not None:
@@ -171,7 +171,7 @@ def estimate_table(
                 # base rows soft, the SEAs are the faster and more precise sensor)
                 extra["measured_deflection"] = signals.full_band_deflection[idx]
                 extra["measured_deflection_rate"] = signals.full_band_deflection_rate[idx]
-            if m in chained and est.supports_chains:
+            if est.supports_chains:
                 extra["chains"] = chain_starts(idx, signals.rate, first_row)
             res = est.estimate_batch(
                 signals.Q[idx], signals.QD[idx], signals.QDD[idx], contacts=signals.contacts[idx], progress=cb, **extra
@@ -402,9 +402,6 @@ def estimate_log(
         policy_notes.append(f"contacts: detected from the evidence ({_mode_counts(cm)})")
     report: OdometryReport | None = None
     done: dict[str, Estimate] = {}
-    # every method that can is solved in chains aligned on the log's rows: on all cores, and the same
-    # answer for a row in the whole log as in any block of the chunked pipeline (docs/long-logs.md)
-    chained = tuple(meths)
     if odometry and odometry_applies(model, info):
         driver = next((m for m in meths if m.startswith("energy")), "energy")
         cb = (lambda k, n: progress(f"odometry pass {k} ({driver})", n)) if progress else None
@@ -431,7 +428,6 @@ def estimate_log(
         estimates=done,
         mode_options=mode_options,
         modes=cm,
-        chained=chained,
     )
     notes = list(sig.notes) + policy_notes + more
     if report is not None and report.passes > 1:
@@ -455,15 +451,14 @@ def finish_table(
     mode_options: Any = None,
     modes: Any = None,
     columns: Mapping[str, Mapping[str, np.ndarray]] | None = None,
-    chained: Sequence[str] = (),
     first_row: int = 0,
 ) -> tuple[pd.DataFrame, Any, list[str]]:
     """The estimate table of final signals: every method, then the contact policy's check and
     columns (``check``: :mod:`castigliano.modes` on these signals; ``detect``: ``modes`` already made).
-    ``estimates``, ``columns``, ``chained``, ``first_row``: see :func:`estimate_table`.
+    ``estimates``, ``columns``, ``first_row``: see :func:`estimate_table`.
     Returns the table, the contact modes (or ``None``) and notes."""
     table = estimate_table(model, sig, meths, source=log, estimator_options=estimator_options, progress=progress,
-                           estimates=estimates, columns=columns, chained=chained, first_row=first_row)  # fmt: skip
+                           estimates=estimates, columns=columns, first_row=first_row)  # fmt: skip
     table.attrs["weight"] = model.weight
     table.attrs["model"] = model.name
     notes: list[str] = []
