@@ -687,15 +687,14 @@ class _ModesState:
         part["contact_mode"] = mode_labels(self.model, sig.contacts[kept])
 
     def _ground_height(self) -> float:
-        """The median over the rows of the lowest contact's height (``modes.contact_modes``' ground:
-        ``nanmedian``, 0 without any), from the files: the rows' finite values gathered at the front of
-        one array and partitioned in place (8 bytes per row, no copy; the median of the finite values is
-        ``nanmedian``'s number)."""
+        """:func:`castigliano.modes.ground_height` of the whole log from the files: each block's
+        :func:`~castigliano.modes.lowest_heights` gathered at the front of one array and partitioned in
+        place (8 bytes per row, no copy)."""
+        from castigliano.modes import lowest_heights
+
         lows, n = np.empty(self.S), 0
         for _, h in self.h.blocks():
-            fin = np.isfinite(h)
-            low = np.nanmin(np.where(fin, h, np.inf), axis=1)[fin.any(axis=1)]
-            low = low[np.isfinite(low)]
+            low = lowest_heights(h)
             lows[n : n + low.size] = low
             n += low.size
         return float(np.median(lows[:n], overwrite_input=True)) if n else 0.0

@@ -682,6 +682,26 @@ def _forward_block(lik: np.ndarray, T: np.ndarray, prev: np.ndarray, first: bool
     return alpha
 
 
+@njit(cache=True, inline="always")
+def _backward_step(T, ln, bn, out):  # pragma: no cover - numba
+    """One row of the backward recursion: ``out ∝ T (ℓ_{t+1} ⊙ β_{t+1})``, normalized (uniform when
+    nothing is left)."""
+    M = out.shape[0]
+    tot = 0.0
+    for i in range(M):
+        s = 0.0
+        for j in range(M):
+            s += T[i, j] * ln[j] * bn[j]
+        out[i] = s
+        tot += s
+    if not (tot > 0.0):
+        for i in range(M):
+            out[i] = 1.0
+        tot = M
+    for i in range(M):
+        out[i] /= tot
+
+
 @njit(cache=True)
 def _backward_block(lik: np.ndarray, T: np.ndarray, lik_next: np.ndarray, beta_next: np.ndarray,
                     last: bool) -> np.ndarray:  # pragma: no cover - numba  # fmt: skip
@@ -696,19 +716,7 @@ def _backward_block(lik: np.ndarray, T: np.ndarray, lik_next: np.ndarray, beta_n
             continue
         ln = lik[t + 1] if t < S - 1 else lik_next
         bn = beta[t + 1] if t < S - 1 else beta_next
-        tot = 0.0
-        for i in range(M):
-            s = 0.0
-            for j in range(M):
-                s += T[i, j] * ln[j] * bn[j]
-            beta[t, i] = s
-            tot += s
-        if not (tot > 0.0):
-            for i in range(M):
-                beta[t, i] = 1.0
-            tot = M
-        for i in range(M):
-            beta[t, i] /= tot
+        _backward_step(T, ln, bn, beta[t])
     return beta
 
 
@@ -1438,19 +1446,7 @@ def _backward_block_tv(lik, surv, on, p, lik_next, surv_next, beta_next, last): 
             _transition_at(surv_next, on, p, T)
             ln = lik_next
             bn = beta_next
-        tot = 0.0
-        for i in range(M):
-            s = 0.0
-            for j in range(M):
-                s += T[i, j] * ln[j] * bn[j]
-            beta[t, i] = s
-            tot += s
-        if not (tot > 0.0):
-            for i in range(M):
-                beta[t, i] = 1.0
-            tot = M
-        for i in range(M):
-            beta[t, i] /= tot
+        _backward_step(T, ln, bn, beta[t])
     return beta
 
 
@@ -1688,14 +1684,18 @@ def mode_terms(
     return ModeTerms(modes, ev, h, V, rows, info)
 
 
+def lowest_heights(height: FloatArray) -> FloatArray:
+    """The lowest finite contact height [m] of each row ``(S, k)`` that has one, in row order."""
+    fin = np.isfinite(height).any(axis=1)
+    low = np.nanmin(height[fin], axis=1) if fin.any() else np.empty(0)
+    return low[np.isfinite(low)]
+
+
 def ground_height(height: FloatArray) -> float:
     """The ground's height [m] when not given (``ModeOptions.ground_height``): the median over the
-    rows of the lowest contact point."""
-    fin = np.isfinite(height).any(axis=1)
-    if not fin.any():
-        return 0.0
-    low = np.nanmin(height[fin], axis=1)
-    return float(np.nanmedian(low)) if np.isfinite(low).any() else 0.0
+    rows of the lowest contact point (:func:`lowest_heights`; 0 without any)."""
+    low = lowest_heights(height)
+    return float(np.median(low)) if low.size else 0.0
 
 
 def modes_from_terms(model: RobotModel, mt: ModeTerms, rate: float, options: ModeOptions | None = None,
