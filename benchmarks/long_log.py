@@ -59,6 +59,53 @@ def tile(src: Path, out: Path, seconds: float) -> int:
     return need
 
 
+def _best_cpu(fn, repeats: int = 3) -> float:  # type: ignore[no-untyped-def]
+    """The least CPU time [s] of ``repeats`` calls of ``fn``."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.process_time()
+        fn()
+        best = min(best, time.process_time() - t0)
+    return best
+
+
+def io_figures(table_path: Path, folder: Path) -> None:
+    """What two of the I/O choices save, on an estimate table ``castigliano estimate`` wrote: Parquet
+    with dictionaries for the non-float columns only (``io.parquet_writer``) against pyarrow's default
+    (a dictionary tried on every column), written and read back; and the spike detector's sliding
+    medians compiled (``castigliano._hampel``) against ``numpy.median`` over ``sliding_window_view``."""
+    import pyarrow.parquet as pq
+
+    from castigliano._hampel import hampel_medians
+    from castigliano.io import ROW_GROUP_ROWS, SPIKE_HALF_WINDOW, dictionary_columns
+
+    table = pq.read_table(table_path)
+    rows, cols = table.num_rows, table.num_columns
+    out = {"castigliano": folder / "io-ours.parquet", "pyarrow default": folder / "io-default.parquet"}
+    dicts = {"castigliano": dictionary_columns(table.schema), "pyarrow default": True}
+    for name, path in out.items():
+        d = dicts[name]
+        w = _best_cpu(lambda p=path, d=d: pq.write_table(table, p, row_group_size=ROW_GROUP_ROWS, use_dictionary=d))
+        r = _best_cpu(lambda p=path: pq.read_table(p, use_threads=False))
+        print(f"  Parquet, {name} dictionaries ({rows:,} rows x {cols} columns): write {w:.2f} s CPU, "
+              f"read {r:.2f} s CPU, {os.path.getsize(path) / 1e6:,.0f} MB")  # fmt: skip
+        os.remove(path)
+    h = SPIKE_HALF_WINDOW
+    y = np.nan_to_num(table.column("energy.left.Fz").to_numpy(zero_copy_only=False))
+    pad = np.concatenate([y[h:0:-1], y, y[-2 : -h - 2 : -1]])
+    hampel_medians(pad[: 4 * h + 1], h)  # compiled (or loaded from the cache) before timing
+
+    def numpy_medians() -> None:
+        win = np.lib.stride_tricks.sliding_window_view(pad, 2 * h + 1)
+        med = np.median(win, axis=1)
+        np.median(np.abs(win - med[:, None]), axis=1)
+        np.median(np.lib.stride_tricks.sliding_window_view(np.abs(np.diff(pad)), 2 * h), axis=1)
+
+    ours, ref = _best_cpu(lambda: hampel_medians(pad, h)), _best_cpu(numpy_medians)
+    print(f"  spike detector's medians on one column: compiled {1e6 * ours / rows:.2f} µs/row, "
+          f"numpy {1e6 * ref / rows:.2f} µs/row")  # fmt: skip
+
+
 def run(cmd: list[str]) -> tuple[float, float, float]:
     """Wall time [s], peak RSS [MB] and CPU time [s] (user + system) of one child process (its own
     ``rusage``, ``os.wait4``)."""
@@ -97,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
             cmd = [exe, "estimate", str(log), "-o", str(folder / "est.parquet"), "--method", "energy"]
             wall, peak, cpu = run(cmd)
             rows_line.append((minutes, n, wall, peak))
+            if len(rows_line) == 1 and n <= 1_000_000:  # the first table, if it fits in memory whole
+                io_figures(folder / "est.parquet", folder)
             print(f"  {minutes:g} min ({n:,} rows): {wall:.1f} s ({cpu:.1f} s CPU), {n / wall:,.0f} rows/s, "
                   f"peak RSS {peak:,.0f} MB")  # fmt: skip
             if minutes in lean:

@@ -426,8 +426,9 @@ ROW_GROUP_ROWS = 65_536
 def dictionary_columns(schema: Any) -> list[str]:
     """The columns castigliano writes to Parquet with dictionary encoding: all but the floating-point
     ones. A float column of measurements rarely repeats a value, and trying a dictionary on it first
-    made the write 2.5x slower (0.85 -> 0.32 s of CPU for 2 min of a 1 kHz estimate table, 131
-    columns) for files 26 % smaller; flags, statuses and labels keep theirs."""
+    made the write ~3x slower (0.72 against 0.22 s of CPU for 2 min of a 1 kHz estimate table,
+    134 columns; ``benchmarks/long_log.py`` prints it) for files ~20 % smaller and reads about as
+    fast; flags, statuses and labels keep theirs."""
     import pyarrow as pa
 
     return [f.name for f in schema if not pa.types.is_floating(f.type)]
