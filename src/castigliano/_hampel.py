@@ -3,8 +3,9 @@
 ``numpy.median`` over ``sliding_window_view`` partitions a copy of every window, for the three
 medians of every signal column of every window of every pass of the chunked pipeline; compiled they
 cost 2–3x less (``benchmarks/long_log.py`` prints both). Here each window is sorted in place in a
-small buffer (insertion sort: 10-11 values), and the medians are the same numbers to the bit: the middle value of an odd window, the
-mean ``(a + b) / 2`` of the two middle values of an even one, as ``numpy.median`` computes them.
+small buffer (insertion sort: 10-11 values), and the medians are the same numbers to the bit: the
+middle value of an odd window, the mean ``(a + b) / 2`` of the two middle values of an even one, as
+``numpy.median`` computes them.
 """
 
 from __future__ import annotations
