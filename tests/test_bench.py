@@ -11,7 +11,8 @@ import pinocchio as pin
 import pytest
 
 import castigliano as cg
-from castigliano import bench, exo2d
+from castigliano import bench, exo2d, odometry
+from castigliano.odometry import deflection_consistent_signals, unencoded_joints
 from castigliano.bench.sensors import SensorReader
 from tolerances import EXACT, rel_err
 
@@ -503,3 +504,34 @@ def test_imu_position_is_checked(model: cg.RobotModel) -> None:
     with pytest.raises(cg.InputError) as exc:
         bench.simulate(model, "config1", duration=0.01, sensors=bench.SensorModel(imu_position=(0.0, 0.0)))
     assert exc.value.parameter == "sensors"
+
+
+def test_the_cheap_first_pass_does_not_move_the_fixed_point(step_run: bench.BenchRun, model: cg.RobotModel,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    """The odometry fixed point (O4) on a 1 kHz step: its first pass on every 4th row with linearized
+    compatibility (the default) against every row with the exact geometry. The same fixed point, to
+    its tolerance; the cheap first pass solves a quarter of the rows."""
+    log = step_run.log
+    tol = 1e-8
+    solved: list[int] = []
+    real = odometry.solve_pass
+
+    def spy(estimator, sig, rows, *a, **k):  # type: ignore[no-untyped-def]
+        solved.append(rows.size)
+        return real(estimator, sig, rows, *a, **k)
+
+    monkeypatch.setattr(odometry, "solve_pass", spy)
+    cheap, rep_cheap, _ = deflection_consistent_signals(log, model, cg.EnergyEstimator(model), tol=tol, max_passes=10)
+    first_cheap, n_cheap = solved[0], len(solved)
+    monkeypatch.setattr(odometry, "first_pass_rows", lambda rows, *a, **k: rows)
+    monkeypatch.setattr(odometry, "first_pass_estimator", lambda e: e)
+    solved.clear()
+    full, rep_full, _ = deflection_consistent_signals(log, model, cg.EnergyEstimator(model), tol=tol, max_passes=10)
+    assert rep_cheap.converged and rep_full.converged
+    assert first_cheap <= solved[0] // 4 + 1 and all(n == solved[0] for n in solved)
+    assert rep_cheap.passes == n_cheap
+    iq = [model.pin.joints[model.pin.getJointId(j)].idx_q for j in unencoded_joints(model)]
+    assert np.abs(full.Q[:, iq]).max() > 1e-4  # the slides moved (about a millimetre)
+    # each within tol of the fixed point: a few tol of each other (the contraction's factor)
+    print(rep_cheap, rep_full, np.max(np.abs(cheap.Q[:, iq] - full.Q[:, iq])))
+    assert np.max(np.abs(cheap.Q[:, iq] - full.Q[:, iq])) < 10 * tol

@@ -13,6 +13,7 @@ from castigliano.odometry import (
     base_and_anchors,
     base_from_stance,
     deflection_consistent_signals,
+    first_pass_rows,
     unencoded_joints,
     unencoded_positions,
 )
@@ -248,3 +249,30 @@ def test_anchor_position_carries_the_odometry_into_a_window(model):
     assert np.allclose(pos, anchors.position[w0 + k], rtol=0, atol=1e-12)
     part, _ = base_and_anchors(model, J[w0:], base[w0:, 2], C[w0:], anchors=sub, anchor_position=(k, pos))
     assert np.max(np.abs(part - whole[w0:])) < 1e-12
+
+
+def test_the_first_pass_solves_rows_spaced_by_the_cutoff_the_same_in_any_window():
+    """(O4)'s first pass is the next pass's start only: rows every 1 / (40 f_c), chosen by the log's row."""
+    rows = np.arange(10_000)
+    opts = SignalOptions()  # 6 Hz
+    assert np.array_equal(first_pass_rows(rows, 1000.0, opts), rows[::4])  # 4 ms
+    assert np.array_equal(first_pass_rows(rows, 100.0, opts), rows)  # 100 Hz: every row
+    assert np.array_equal(first_pass_rows(rows, 1000.0, SignalOptions(cutoff_hz=None)), rows)  # no low-pass
+    assert np.array_equal(first_pass_rows(rows, 2000.0, SignalOptions(cutoff_hz=12.5)), rows[::4])
+    a, b = 1_234, 5_678  # a window starting at the log's row a: the same rows of the log
+    assert np.array_equal(first_pass_rows(rows[a:b] - a, 1000.0, opts, first_row=a) + a,
+                          first_pass_rows(rows, 1000.0, opts)[(rows[::4] >= a) & (rows[::4] < b)])  # fmt: skip
+
+
+def test_the_linearized_energy_estimator_keeps_every_other_option(model):
+    est = cg.EnergyEstimator(model, tol=1e-9, max_iter=17, constraints=False, min_normal_force=2.5)
+    lin = est.linearized()
+    assert lin.geometry == "linear" and lin.method == "energy_linear" and lin.linearized() is lin
+    assert (lin.tol, lin.max_iter, lin.constraints, lin.min_normal_force) == (1e-9, 17, False, 2.5)
+    log, _ = walk_log(model, rate=200.0)
+    sig = prepare(log, model)
+    ref = cg.EnergyEstimator(model, geometry="linear", tol=1e-9, max_iter=17, constraints=False, min_normal_force=2.5)
+    a = lin.estimate_batch(sig.Q, sig.QD, sig.QDD, contacts=sig.contacts)
+    b = ref.estimate_batch(sig.Q, sig.QD, sig.QDD, contacts=sig.contacts)
+    assert np.array_equal(a.wrench, b.wrench, equal_nan=True)
+

@@ -231,6 +231,7 @@ def estimate_file_chunked(
     from castigliano.io import _IRREGULAR, SEGMENT_GAP_STEPS, LogWindows, TableWriter, csv_to_parquet, segments_of
     from castigliano.odometry import (
         OdometryReport,
+        first_pass_estimator,
         odometry_applies,
         unencoded_joints,
     )
@@ -313,6 +314,7 @@ def estimate_file_chunked(
                 LogWindows(source, units=units, gravity=model.gravity))  # fmt: skip
             # the passes read the next window (Parquet decoding releases the GIL) while this one is
             # processed; the final sweep, whose windows have every column, holds one at a time
+            _release_memory()  # the last sweep's heap (then only pyarrow's pool, window by window)
             with ThreadPoolExecutor(1, thread_name_prefix="castigliano-read") as pool:
                 ahead = pool.submit(rd.read, windows[0].start, windows[0].stop)
                 for i, w in enumerate(windows):
@@ -326,7 +328,7 @@ def estimate_file_chunked(
                     info = infos[i]
                     yield w, df, info, windows[i + 1] if i + 1 < len(windows) else None
                     del df, info  # one window in memory at a time (and the next one being read)
-                    _release_memory()
+                    _release_memory(trim=False)
 
         # -- the deflection fixed point (O4), one sweep per pass ----------------------------------
         first = next(sweep(), None)
@@ -343,6 +345,7 @@ def estimate_file_chunked(
             assert q_u is not None
             driver = next((m for m in meths if m.startswith("energy")), "energy")
             estimator = make_estimator(driver, model, **method_options(driver, estimator_options))
+            first_estimator = first_pass_estimator(estimator)
             step_f = _RowState(folder, "step", S, len(names))
             prev_f = _RowState(folder, "prev_step", S, len(names))
             moved_f = _RowState(folder, "moved", S, 1, fill=np.nan)
@@ -362,7 +365,9 @@ def estimate_file_chunked(
                     _record_odometry(odo, sig, w, None if nxt is None else nxt.keep_start, first_sweep=k == 0)
                     kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
                     step = np.zeros((w.keep_stop - w.keep_start, len(names)))
-                    est, idx, good, new = _fixed_point_estimate(estimator, model, sig, kept, margin, w.start)
+                    start_only = k == 0 and max_passes > 1  # the next pass's start (odometry.first_pass_rows)
+                    est, idx, good, new = _fixed_point_estimate(first_estimator if start_only else estimator, model,
+                                                                sig, kept, margin, w.start, opts if start_only else None)
                     if keep:
                         store.add(sig, est, idx, kept, w)
                     if est is not None:
@@ -498,19 +503,23 @@ def _slice_signals(sig: Signals, a: int, b: int) -> Signals:
 
 
 def _fixed_point_estimate(estimator: Any, model: RobotModel, sig: Signals, kept: slice, margin: int,
-                          first_row: int = 0) -> tuple:  # fmt: skip
+                          first_row: int = 0, start_only: SignalOptions | None = None) -> tuple:  # fmt: skip
     """The fixed point's estimate of a window (whose first row is the log's row ``first_row``): only
     the block's rows and ``margin`` rows on each side (its step is taken on the block; the rows beyond
     bridge the rows that cannot be trusted near the block's ends by interpolation in time, as over the
     whole log), from the start of the solve's chain there (:func:`castigliano.odometry.solve_pass`:
     the rows solve as in the whole log). If no trusted row falls within the margin on a side, the
     whole window is estimated. Returns the estimate, the window rows it is of, which of them can be
-    trusted and the unencoded joints' positions they imply (``None`` four times: no estimable row)."""
-    from castigliano.odometry import solve_pass, unencoded_positions
+    trusted and the unencoded joints' positions they imply (``None`` four times: no estimable row).
+    ``start_only``: the signals' options of a first pass that is only the next one's start (its rows:
+    :func:`castigliano.odometry.first_pass_rows`; ``estimator`` is then ``first_pass_estimator``'s)."""
+    from castigliano.odometry import first_pass_rows, solve_pass, unencoded_positions
     from castigliano.pipeline import CHAIN_S, estimable_rows
     from castigliano.results import Status
 
     every = np.flatnonzero(estimable_rows(sig))
+    if start_only is not None:
+        every = first_pass_rows(every, sig.rate, start_only, first_row)
     n = sig.n_samples
     chain = max(1, round(CHAIN_S * sig.rate))
     lo, hi = max(0, kept.start - margin), min(n, kept.stop + margin)
@@ -620,14 +629,20 @@ class _Stored:
         return out
 
 
-def _release_memory() -> None:
-    """Give the freed memory of a window back to the system (pyarrow's pool, glibc's heap), so that
-    the peak resident size is one window's."""
+def _release_memory(trim: bool = True) -> None:
+    """Give freed memory back to the system: pyarrow's pool, and with ``trim`` glibc's heap (``malloc_trim``).
+
+    A sweep trims once, when it starts, and then only pyarrow's pool after each window: its windows
+    have the same size, so the heap that one frees holds the next one; trimming it in between made the
+    next window fault every page in again (on 2 min of 1 kHz log, 515 k page faults against 180 k, ~1.5 s
+    of system time; same peak)."""
     import ctypes
 
     import pyarrow as pa
 
     pa.default_memory_pool().release_unused()
+    if not trim:
+        return
     try:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):  # not glibc

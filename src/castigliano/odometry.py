@@ -61,6 +61,9 @@ FloatArray = np.ndarray
 #: transient rows; the largest change is reported too)
 CHANGE_PERCENTILE = 99.9
 
+#: rows per period of the signals' cutoff solved in the fixed point's first pass (:func:`first_pass_rows`)
+FIRST_PASS_ROWS_PER_PERIOD = 40
+
 
 # -- kinematics of the feet in the base frame --------------------------------------------------------
 
@@ -446,6 +449,36 @@ def solve_pass(
                                     chains=chain_starts(rows, sig.rate, first_row))  # fmt: skip
 
 
+def first_pass_rows(rows: np.ndarray, rate: float, options: SignalOptions, first_row: int = 0) -> np.ndarray:
+    """The rows of ``rows`` (of a window starting at the log's row ``first_row``) that the first pass of
+    (O4) solves: the log's rows at multiples of ``stride = floor(rate / (FIRST_PASS_ROWS_PER_PERIOD f_c))``
+    (``f_c``: the signals' cutoff, :func:`castigliano.signals.effective_cutoff`; every row without one).
+
+    The first pass starts from ``q_e = 0``, the whole deflection away (~1-2 mm on exo2d); the passes
+    after it contract that error by a few per cent each. Its answer is only the next pass's start, so it
+    need not be finer than the contraction leaves it: the signals it reads are low-passed at ``f_c``,
+    and interpolated in time from a row every ``1 / (40 f_c)`` (4 ms at 6 Hz, stride 4 at 1 kHz; 1 at
+    100 Hz) a sinusoid at ``f_c`` errs by ``(2 pi / 40)^2 / 8`` = 0.3 % of its amplitude. The rows are
+    chosen by the log's row number: a window and the whole log solve the same ones."""
+    from castigliano.signals import effective_cutoff
+
+    fc = effective_cutoff(rate, options)
+    if fc is None or not (np.isfinite(rate) and rate > 0):
+        return rows
+    stride = int(rate // (FIRST_PASS_ROWS_PER_PERIOD * fc))
+    return rows[(rows + first_row) % stride == 0] if stride > 1 else rows
+
+
+def first_pass_estimator(estimator: Estimator) -> Estimator:
+    """The estimator of the first pass of (O4): an exact-geometry energy estimator linearized
+    (:meth:`castigliano.estimators.EnergyEstimator.linearized`, ~half the solve). Its answer is the
+    next pass's start only (see :func:`first_pass_rows`): the exact geometry moves the deflections at
+    second order in them, far less than the error the start from zero leaves after one pass; the
+    passes after it are solved by ``estimator`` itself, so the fixed point is unchanged."""
+    linearized = getattr(estimator, "linearized", None)
+    return linearized() if callable(linearized) else estimator
+
+
 def deflection_consistent_signals(
     log: pd.DataFrame,
     model: RobotModel,
@@ -500,10 +533,14 @@ def deflection_consistent_signals(
     q_u = np.zeros((sig.n_samples, len(names)))
     for k in range(max_passes):
         idx = np.flatnonzero(estimable_rows(sig))
+        # the first pass is only the next one's start (unless it is the only one): cheaper (first_pass_*)
+        start_only = k == 0 and max_passes > 1
+        if start_only:
+            idx = first_pass_rows(idx, sig.rate, opts)
         est = None
         if idx.size:
             cb = None if progress is None else (lambda n, k=k: progress(k + 1, n))  # type: ignore[misc]
-            est = solve_pass(estimator, sig, idx, progress=cb)
+            est = solve_pass(first_pass_estimator(estimator) if start_only else estimator, sig, idx, progress=cb)
         if est is None:
             break
         new = unencoded_positions(model, est.deflection)
@@ -520,6 +557,8 @@ def deflection_consistent_signals(
         changes.append(float(np.percentile(moved, CHANGE_PERCENTILE)))
         largest.append(float(moved.max()))
         if changes[-1] <= tol:
+            if start_only:
+                est = None  # converged on the first pass's estimate: not the driver's own (solved again)
             break
         if len(changes) > 1 and changes[-1] > changes[-2]:
             relax = max(0.25, 0.5 * relax)  # diverging: under-relax

@@ -707,6 +707,14 @@ class EnergyEstimator(Estimator):
         super().__init__(model, **options)
         self.geometry_iterations = 0  # largest fixed-point iterations of a sample in the last batch call
 
+    def linearized(self) -> EnergyEstimator:
+        """This estimator with linearized compatibility (``geometry="linear"``, every other option the
+        same); itself if it is linearized already."""
+        if self.geometry == "linear":
+            return self
+        options = {name: getattr(self, name) for name in estimator_option_names("energy_linear")}
+        return EnergyEstimator(self.model, geometry="linear", **options)
+
     def solve(self, terms: DynamicsTerms, active: np.ndarray | None = None) -> Estimate:
         if self.geometry == "exact":  # the closure needs the configurations, not only the terms
             raise InputError(
