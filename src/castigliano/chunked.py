@@ -361,7 +361,7 @@ def estimate_file_chunked(
                     anchors = _window_anchors(odo, w) if anchors_fixed else None
                     carry = _carry(odo, w, segments)
                     sig = prepare(df, model, opts, info=info, unencoded_positions=qu if k else None, anchors=anchors,
-                                  carry=carry)  # fmt: skip
+                                  carry=carry, measurements=False)  # fmt: skip
                     _record_odometry(odo, sig, w, None if nxt is None else nxt.keep_start, first_sweep=k == 0)
                     kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
                     step = np.zeros((w.keep_stop - w.keep_start, len(names)))

@@ -512,7 +512,7 @@ def deflection_consistent_signals(
     from castigliano.io import validate_log
     from castigliano.pipeline import estimable_rows
     from castigliano.results import Status
-    from castigliano.signals import RowFlag, SignalOptions, prepare
+    from castigliano.signals import SEA_FIELDS, RowFlag, SignalOptions, prepare
 
     opts = options if options is not None else SignalOptions()
     if info is None:
@@ -567,7 +567,10 @@ def deflection_consistent_signals(
             gain = _aitken_gain(step, prev_step)
         prev_step = step
         q_u = q_u + relax * gain * step
-        sig = prepare(log, model, opts, info=info, unencoded_positions=q_u, anchors=anchors)
+        # the SEA measurements do not depend on q_e: taken over from the first signals
+        nxt = prepare(log, model, opts, info=info, unencoded_positions=q_u, anchors=anchors, measurements=False)
+        sig = replace(nxt, notes=nxt.notes + [n for n in sig.notes if n not in nxt.notes],
+                      **{f: getattr(sig, f) for f in SEA_FIELDS})  # fmt: skip
     converged = bool(changes) and changes[-1] <= tol
     report = OdometryReport(len(changes), tuple(changes), converged, estimator.method, tuple(largest))
     return sig, report, est

@@ -1062,6 +1062,7 @@ def prepare(
     unencoded_positions: FloatArray | None = None,
     anchors: Anchors | None = None,
     carry: OdometryCarry | None = None,
+    measurements: bool = True,
 ) -> Signals:
     """States, contacts and row validity for every row of a log (``docs/signals.md``).
 
@@ -1084,6 +1085,9 @@ def prepare(
             earlier call on the same log), instead of choosing them again.
         carry: the odometry of a window of a longer log, carried over from the rows before it
             (:class:`OdometryCarry`, the chunked pipeline); applies to the first segment.
+        measurements: ``False``: leave out the SEA measurements from the motor encoders
+            (:data:`SEA_FIELDS` are ``None``), e.g. for the odometry fixed point's passes, whose
+            energy estimate does not read them and which do not change them.
 
     Raises:
         LogError: the log does not follow the schema (from :func:`validate_log`), is too short
@@ -1104,8 +1108,8 @@ def prepare(
             x[rows] = np.nan
             df[c] = x
     if len(info.segments) > 1:
-        return _prepare_segments(df, model, opts, info, unencoded_positions, anchors, carry)
-    sig = _prepare_one(df, model, opts, info, unencoded_positions, anchors, carry)
+        return _prepare_segments(df, model, opts, info, unencoded_positions, anchors, carry, measurements)
+    sig = _prepare_one(df, model, opts, info, unencoded_positions, anchors, carry, measurements)
     if info.spikes:
         sig.flags[info.spike_rows] |= np.uint8(RowFlag.SPIKE)
     return sig
@@ -1126,6 +1130,7 @@ def _prepare_segments(
     unencoded_positions: FloatArray | None,
     anchors: Anchors | None,
     carry: OdometryCarry | None = None,
+    measurements: bool = True,
 ) -> Signals:
     """:func:`prepare` of each segment between holes in time, put back together (nothing is
     filtered, differentiated or anchored across a hole). Anchors are concatenated per segment
@@ -1148,7 +1153,8 @@ def _prepare_segments(
         sub_anchors = None if anchors is None else anchors.window(a, b)
         qu = None if unencoded_positions is None else unencoded_positions[a:b]
         part_carry = carry if a == 0 else None  # the carried odometry continues the first segment only
-        parts.append((a, b, _prepare_one(sub, model, opts, _sub_info(info, a, b), qu, sub_anchors, part_carry)))
+        parts.append((a, b, _prepare_one(sub, model, opts, _sub_info(info, a, b), qu, sub_anchors, part_carry,
+                                         measurements)))  # fmt: skip
     done = [p for _, _, p in parts if p is not None]
     if not done:
         raise LogError(
@@ -1212,6 +1218,7 @@ def _prepare_one(
     unencoded_positions: FloatArray | None,
     anchors: Anchors | None,
     carry: OdometryCarry | None = None,
+    measurements: bool = True,
 ) -> Signals:
     """:func:`prepare` of a log (or segment) without holes in time."""
     schema = info.schema
@@ -1391,7 +1398,7 @@ def _prepare_one(
     valid = (flags & np.uint8(RowFlag.FILLED | RowFlag.NO_CONTACT)) == 0
     anchors = anchors if sources.get("base") == "stance" else None
     measured = measured_rate = full_band = full_band_rate = None
-    motor_cols = info.groups.get("motor_encoders", ())
+    motor_cols = info.groups.get("motor_encoders", ()) if measurements else ()
     if motor_cols:
         measured = np.full((S, len(model.elements)), np.nan)
         measured_rate = np.full((S, len(model.elements)), np.nan)
