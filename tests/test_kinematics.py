@@ -20,7 +20,7 @@ import castigliano as cg
 from biped import write_biped
 from castigliano.errors import ModelError, UnknownNameError
 from castigliano.estimators import _kinematics as K
-from castigliano.kinematics import KinematicTree, log3
+from castigliano.kinematics import KinematicTree, body_inertias, log3
 from tolerances import EXACT, FD, rel_err
 
 # -- models -------------------------------------------------------------------------------------
@@ -400,3 +400,23 @@ def test_packed_frame_jacobians_equal_the_tuple_form(case: tuple[pin.Model, list
         expected = tree.frame_jacobians(q, (0, 2, 4), [len(frames) - 1, 0])
         for got, ref in zip((jac, pos, rot), expected):
             np.testing.assert_array_equal(got, ref)
+
+
+def test_mass_matrices_match_pinocchios_crba(case: tuple[pin.Model, list[str]]) -> None:
+    """The compiled composite-rigid-body inertia against ``pin.crba`` (both triangles) at random
+    configurations, with random body inertias (mass, off-centre CoM, full rotational inertia)."""
+    pm, frames = case
+    pm = pm.copy()
+    rng = np.random.default_rng(4)
+    for j in range(1, pm.njoints):
+        pin.seed(int(rng.integers(1 << 30)))
+        pm.inertias[j] = pin.Inertia.Random()
+    tree = KinematicTree.from_pinocchio(pm, frames)
+    M = tree.mass_matrices(_random_states(pm, 100, seed=5, v_scale=1.0)[0], body_inertias(pm))
+    data = pm.createData()
+    for q, Mc in zip(_random_states(pm, 100, seed=5, v_scale=1.0)[0], M):
+        ref = pin.crba(pm, data, q)
+        ref = np.triu(ref) + np.triu(ref, 1).T
+        assert np.max(np.abs(Mc - ref)) <= EXACT * np.max(np.abs(ref))
+    with pytest.raises(ModelError):
+        tree.mass_matrices(M[:1, 0, : pm.nq], body_inertias(pm)[:-1])

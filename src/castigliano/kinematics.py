@@ -34,7 +34,7 @@ p_ref, R_ref, out, q_work, oMi)``; its rows ``out[:, wrench_rows]`` are ``r(u)``
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -111,6 +111,8 @@ class KinematicTree:
         joint_names: name of each elementary joint (composite sub-joints: ``"root_joint[1]"``).
         frame_names: the frames, in the order of the frame rows.
         nq, nv: configuration and tangent sizes of the whole model.
+        body_joint: ``(njoints - 1,)`` int64 the elementary joint that carries the body of each
+            Pinocchio joint ``1 .. njoints - 1`` (a composite's last sub-joint).
     """
 
     joint_index: np.ndarray
@@ -122,6 +124,7 @@ class KinematicTree:
     frame_names: tuple[str, ...]
     nq: int
     nv: int
+    body_joint: np.ndarray = field(default_factory=lambda: _readonly(np.zeros(0, dtype=np.int64)))
 
     # -- construction ---------------------------------------------------------------------
     @classmethod
@@ -187,6 +190,7 @@ class KinematicTree:
             frame_names=tuple(frames),
             nq=int(pin_model.nq),
             nv=int(pin_model.nv),
+            body_joint=_readonly(np.array([last[j] for j in range(1, pin_model.njoints)], dtype=np.int64)),
         )
 
     @classmethod
@@ -258,6 +262,20 @@ class KinematicTree:
         return ints, floats
 
     # -- Python conveniences (allocate their outputs) -------------------------------------
+    def mass_matrices(self, Q: np.ndarray, inertias: np.ndarray) -> np.ndarray:
+        """Joint-space inertia matrices ``(S, nv, nv)`` [kg, kg m, kg m^2] of ``S`` configurations
+        ``Q (S, nq)`` (Pinocchio's ``crba``, both triangles), with the bodies' inertias
+        :func:`body_inertias` of the model this tree was taken from."""
+        Q = np.ascontiguousarray(np.atleast_2d(Q), dtype=float)
+        if inertias.shape != (self.body_joint.size, 13):
+            raise ModelError(f"inertias must have shape ({self.body_joint.size}, 13), got {inertias.shape}",
+                             parameter="inertias")  # fmt: skip
+        out = np.empty((Q.shape[0], self.nv, self.nv))
+        n = self.n_joints
+        _k.mass_matrix_batch(self.arrays, self.body_joint, np.ascontiguousarray(inertias, dtype=float), Q, out,
+                             self.work(), np.empty((6, self.nv)), np.empty((n, 6, 6)), np.empty(6))  # fmt: skip
+        return out
+
     def integrate(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """``q (+) v`` (``pin.integrate``), ``q (nq,)``, ``v (nv,)``."""
         out = np.empty(self.nq)
@@ -324,6 +342,19 @@ class KinematicTree:
             self.work(),
         )
         return out
+
+
+def body_inertias(pin_model: pin.Model) -> np.ndarray:
+    """``(njoints - 1, 13)`` the body of each Pinocchio joint ``1 .. njoints - 1``: mass [kg], centre of
+    mass (3) [m] in the joint's frame, rotational inertia about it (3 x 3, row-major) [kg m^2]
+    (:meth:`KinematicTree.mass_matrices`)."""
+    out = np.zeros((pin_model.njoints - 1, 13))
+    for j in range(1, pin_model.njoints):
+        Y = pin_model.inertias[j]
+        out[j - 1, 0] = Y.mass
+        out[j - 1, 1:4] = Y.lever
+        out[j - 1, 4:] = np.asarray(Y.inertia).reshape(9)
+    return out
 
 
 def log3(R: np.ndarray) -> np.ndarray:

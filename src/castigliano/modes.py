@@ -253,7 +253,14 @@ def _dof_is_translational(model: RobotModel) -> np.ndarray:
 
 
 def _mass_matrices(model: RobotModel, Q: FloatArray) -> FloatArray:
-    """``(S, nv, nv)`` joint-space inertia matrices (Pinocchio's CRBA, symmetrized)."""
+    """``(S, nv, nv)`` joint-space inertia matrices (Pinocchio's CRBA, symmetrized): compiled
+    (:meth:`castigliano.kinematics.KinematicTree.mass_matrices`, ~2x Pinocchio's per-row calls) where
+    the compiled kinematics know every joint of the model, else ``pin.crba`` row by row."""
+    from castigliano.kinematics import body_inertias
+
+    tree = model.contact_tree
+    if tree is not None:
+        return tree.mass_matrices(Q, body_inertias(model.pin))
     data = model.pin.createData()
     S, nv = Q.shape[0], model.nv
     out = np.empty((S, nv, nv))

@@ -460,3 +460,130 @@ def frame_jacobians_packed(ints, floats, q, jac_out, pos_out, rot_out):  # pragm
     o += 12 * k
     oMi = floats[o : o + 12 * n].reshape((n, 3, 4))
     frame_jacobians((jidx, jplace, jaxis, fj, fplace), q, frames_idx, rows, jac_out, pos_out, rot_out, oMi)
+
+
+# -- joint-space inertia (composite rigid bodies, in world axes) ---------------------------------------
+
+
+@njit(cache=True)
+def mass_matrix(tree, body_joint, body_inertia, q, M, oMi, S, Yc, F):  # pragma: no cover - compiled
+    """Joint-space inertia ``M (nv, nv)`` at ``q`` (Pinocchio's ``crba``, both triangles).
+
+    Every quantity in world axes at the world origin: the motion subspace of each elementary joint
+    ``S (6, nv)`` (rows ``[v_O; w]``: a revolute axis ``a`` through ``p`` is ``[p x a; a]``, a prismatic
+    direction ``[d; 0]``, the free flyer's local axes ``[R e_k; 0]`` and ``[p x R e_k; R e_k]``), each
+    body's spatial inertia ``Y = [[m 1, -m [c]x], [m [c]x, I_c - m [c]x [c]x]]`` summed over its
+    subtree into ``Yc (n, 6, 6)``, and ``M[v_i, v_j] = S_i^T Yc_i S_j`` for ``j`` an ancestor of ``i``
+    (or ``i``) — Featherstone's composite-rigid-body algorithm in one frame.
+
+    ``body_joint (b,)``: the elementary joint carrying each body; ``body_inertia (b, 13)``: mass [kg],
+    centre of mass (3) [m] in that joint's frame, inertia about it (3 x 3, row-major) [kg m^2].
+    Work buffers: ``oMi (n, 3, 4)``, ``S (6, nv)``, ``Yc (n, 6, 6)``, ``F (6,)``.
+    """
+    jidx, jaxis = tree[0], tree[2]
+    n = jidx.shape[0]
+    forward_kinematics(tree, q, oMi)
+    for j in range(n):
+        for r in range(6):
+            for c in range(6):
+                Yc[j, r, c] = 0.0
+    for b in range(body_joint.shape[0]):
+        j = body_joint[b]
+        m = body_inertia[b, 0]
+        c0 = oMi[j, 0, 3]
+        c1 = oMi[j, 1, 3]
+        c2 = oMi[j, 2, 3]
+        for r in range(3):
+            x = oMi[j, r, 0] * body_inertia[b, 1] + oMi[j, r, 1] * body_inertia[b, 2] + oMi[j, r, 2] * body_inertia[b, 3]
+            if r == 0:
+                c0 += x
+            elif r == 1:
+                c1 += x
+            else:
+                c2 += x
+        cc = c0 * c0 + c1 * c1 + c2 * c2
+        for r in range(3):
+            Yc[j, r, r] += m
+            # row r of R I_c, then of R I_c R^T (the world inertia about the centre of mass)
+            ri0 = oMi[j, r, 0] * body_inertia[b, 4] + oMi[j, r, 1] * body_inertia[b, 7] + oMi[j, r, 2] * body_inertia[b, 10]
+            ri1 = oMi[j, r, 0] * body_inertia[b, 5] + oMi[j, r, 1] * body_inertia[b, 8] + oMi[j, r, 2] * body_inertia[b, 11]
+            ri2 = oMi[j, r, 0] * body_inertia[b, 6] + oMi[j, r, 1] * body_inertia[b, 9] + oMi[j, r, 2] * body_inertia[b, 12]
+            cr = c0 if r == 0 else (c1 if r == 1 else c2)
+            for c in range(3):
+                ccol = c0 if c == 0 else (c1 if c == 1 else c2)
+                # - m [c]x [c]x = m (|c|^2 1 - c c^T)
+                Yc[j, 3 + r, 3 + c] += ri0 * oMi[j, c, 0] + ri1 * oMi[j, c, 1] + ri2 * oMi[j, c, 2] - m * cr * ccol
+            Yc[j, 3 + r, 3 + r] += m * cc
+        # m [c]x (lower left) and its transpose with the sign: -m [c]x (upper right)
+        Yc[j, 3, 1] -= m * c2
+        Yc[j, 3, 2] += m * c1
+        Yc[j, 4, 0] += m * c2
+        Yc[j, 4, 2] -= m * c0
+        Yc[j, 5, 0] -= m * c1
+        Yc[j, 5, 1] += m * c0
+        Yc[j, 1, 3] -= m * c2
+        Yc[j, 2, 3] += m * c1
+        Yc[j, 0, 4] += m * c2
+        Yc[j, 2, 4] -= m * c0
+        Yc[j, 0, 5] -= m * c1
+        Yc[j, 1, 5] += m * c0
+    for j in range(n - 1, -1, -1):  # composite inertias: children before parents (topological order)
+        par = jidx[j, 0]
+        if par >= 0:
+            for r in range(6):
+                for c in range(6):
+                    Yc[par, r, c] += Yc[j, r, c]
+    nv = M.shape[0]
+    for r in range(nv):  # the pairs of joints on different branches stay zero
+        for c in range(nv):
+            M[r, c] = 0.0
+    for r in range(6):
+        for c in range(nv):
+            S[r, c] = 0.0
+    for j in range(n):
+        typ, iv = jidx[j, 1], jidx[j, 3]
+        p0, p1, p2 = oMi[j, 0, 3], oMi[j, 1, 3], oMi[j, 2, 3]
+        if typ == FREEFLYER:
+            for k in range(3):
+                e0, e1, e2 = oMi[j, 0, k], oMi[j, 1, k], oMi[j, 2, k]
+                S[0, iv + k], S[1, iv + k], S[2, iv + k] = e0, e1, e2
+                S[0, iv + 3 + k] = p1 * e2 - p2 * e1
+                S[1, iv + 3 + k] = p2 * e0 - p0 * e2
+                S[2, iv + 3 + k] = p0 * e1 - p1 * e0
+                S[3, iv + 3 + k], S[4, iv + 3 + k], S[5, iv + 3 + k] = e0, e1, e2
+            continue
+        a0 = oMi[j, 0, 0] * jaxis[j, 0] + oMi[j, 0, 1] * jaxis[j, 1] + oMi[j, 0, 2] * jaxis[j, 2]
+        a1 = oMi[j, 1, 0] * jaxis[j, 0] + oMi[j, 1, 1] * jaxis[j, 1] + oMi[j, 1, 2] * jaxis[j, 2]
+        a2 = oMi[j, 2, 0] * jaxis[j, 0] + oMi[j, 2, 1] * jaxis[j, 1] + oMi[j, 2, 2] * jaxis[j, 2]
+        if typ == PRISMATIC:
+            S[0, iv], S[1, iv], S[2, iv] = a0, a1, a2
+        else:
+            S[0, iv] = p1 * a2 - p2 * a1
+            S[1, iv] = p2 * a0 - p0 * a2
+            S[2, iv] = p0 * a1 - p1 * a0
+            S[3, iv], S[4, iv], S[5, iv] = a0, a1, a2
+    for i in range(n):
+        iv, nvi = jidx[i, 3], 6 if jidx[i, 1] == FREEFLYER else 1
+        for ci in range(iv, iv + nvi):
+            for r in range(6):  # F = Yc_i S_i
+                s = 0.0
+                for c in range(6):
+                    s += Yc[i, r, c] * S[c, ci]
+                F[r] = s
+            j = i
+            while j >= 0:
+                jv, nvj = jidx[j, 3], 6 if jidx[j, 1] == FREEFLYER else 1
+                for cj in range(jv, jv + nvj):
+                    s = 0.0
+                    for r in range(6):
+                        s += F[r] * S[r, cj]
+                    M[ci, cj] = s
+                    M[cj, ci] = s
+                j = jidx[j, 0]
+
+
+@njit(cache=True)
+def mass_matrix_batch(tree, body_joint, body_inertia, Q, OUT, oMi, S, Yc, F):  # pragma: no cover - compiled
+    """:func:`mass_matrix` over samples ``Q (S, nq)`` into ``OUT (S, nv, nv)``."""
+    for s in range(Q.shape[0]):
+        mass_matrix(tree, body_joint, body_inertia, Q[s], OUT[s], oMi, S, Yc, F)
