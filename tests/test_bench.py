@@ -12,8 +12,8 @@ import pytest
 
 import castigliano as cg
 from castigliano import bench, exo2d, odometry
-from castigliano.odometry import deflection_consistent_signals, unencoded_joints
 from castigliano.bench.sensors import SensorReader
+from castigliano.odometry import deflection_consistent_signals, unencoded_joints
 from tolerances import EXACT, rel_err
 
 mujoco = pytest.importorskip("mujoco")

@@ -366,8 +366,9 @@ def estimate_file_chunked(
                     kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
                     step = np.zeros((w.keep_stop - w.keep_start, len(names)))
                     start_only = k == 0 and max_passes > 1  # the next pass's start (odometry.first_pass_rows)
-                    est, idx, good, new = _fixed_point_estimate(first_estimator if start_only else estimator, model,
-                                                                sig, kept, margin, w.start, opts if start_only else None)
+                    est, idx, good, new = _fixed_point_estimate(
+                        first_estimator if start_only else estimator, model, sig, kept, margin, w.start,
+                        opts if start_only else None)  # fmt: skip
                     if keep:
                         store.add(sig, est, idx, kept, w)
                     if est is not None:

@@ -494,7 +494,8 @@ def mass_matrix(tree, body_joint, body_inertia, q, M, oMi, S, Yc, F):  # pragma:
         c1 = oMi[j, 1, 3]
         c2 = oMi[j, 2, 3]
         for r in range(3):
-            x = oMi[j, r, 0] * body_inertia[b, 1] + oMi[j, r, 1] * body_inertia[b, 2] + oMi[j, r, 2] * body_inertia[b, 3]
+            x = oMi[j, r, 0] * body_inertia[b, 1] + oMi[j, r, 1] * body_inertia[b, 2]
+            x += oMi[j, r, 2] * body_inertia[b, 3]
             if r == 0:
                 c0 += x
             elif r == 1:
@@ -505,9 +506,10 @@ def mass_matrix(tree, body_joint, body_inertia, q, M, oMi, S, Yc, F):  # pragma:
         for r in range(3):
             Yc[j, r, r] += m
             # row r of R I_c, then of R I_c R^T (the world inertia about the centre of mass)
-            ri0 = oMi[j, r, 0] * body_inertia[b, 4] + oMi[j, r, 1] * body_inertia[b, 7] + oMi[j, r, 2] * body_inertia[b, 10]
-            ri1 = oMi[j, r, 0] * body_inertia[b, 5] + oMi[j, r, 1] * body_inertia[b, 8] + oMi[j, r, 2] * body_inertia[b, 11]
-            ri2 = oMi[j, r, 0] * body_inertia[b, 6] + oMi[j, r, 1] * body_inertia[b, 9] + oMi[j, r, 2] * body_inertia[b, 12]
+            R0, R1, R2 = oMi[j, r, 0], oMi[j, r, 1], oMi[j, r, 2]
+            ri0 = R0 * body_inertia[b, 4] + R1 * body_inertia[b, 7] + R2 * body_inertia[b, 10]
+            ri1 = R0 * body_inertia[b, 5] + R1 * body_inertia[b, 8] + R2 * body_inertia[b, 11]
+            ri2 = R0 * body_inertia[b, 6] + R1 * body_inertia[b, 9] + R2 * body_inertia[b, 12]
             cr = c0 if r == 0 else (c1 if r == 1 else c2)
             for c in range(3):
                 ccol = c0 if c == 0 else (c1 if c == 1 else c2)
