@@ -125,7 +125,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log", type=Path, default=None, help="a bench log to tile (default: simulate config2)")
     p.add_argument("--lean", default="6", help="lengths [min] also run --no-odometry --contacts trust, the "
                    "estimate without the fixed point and the check, to show what they cost ('' for none)")  # fmt: skip
+    p.add_argument("--io-figures", type=Path, default=None, help=argparse.SUPPRESS)  # the child of io_figures
     a = p.parse_args(argv)
+    if a.io_figures is not None:
+        io_figures(a.io_figures, a.io_figures.parent)
+        return 0
     lean = {float(m) for m in a.lean.split(",") if m}
     exe = str(Path(sys.executable).with_name("castigliano"))
     print("long logs: castigliano estimate --method energy (defaults: odometry, contact check), 1 kHz")
@@ -145,7 +149,9 @@ def main(argv: list[str] | None = None) -> int:
             wall, peak, cpu = run(cmd)
             rows_line.append((minutes, n, wall, peak))
             if len(rows_line) == 1 and n <= 1_000_000:  # the first table, if it fits in memory whole
-                io_figures(folder / "est.parquet", folder)
+                # in a child: a forked child's peak resident size starts at its parent's resident size,
+                # and the table read here would raise every later child's reported peak to it
+                subprocess.run([sys.executable, __file__, "--io-figures", str(folder / "est.parquet")], check=True)
             print(f"  {minutes:g} min ({n:,} rows): {wall:.1f} s ({cpu:.1f} s CPU), {n / wall:,.0f} rows/s, "
                   f"peak RSS {peak:,.0f} MB")  # fmt: skip
             if minutes in lean:

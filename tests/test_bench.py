@@ -512,7 +512,7 @@ def test_the_cheap_first_pass_does_not_move_the_fixed_point(step_run: bench.Benc
     compatibility (the default) against every row with the exact geometry. The same fixed point, to
     its tolerance; the cheap first pass solves a quarter of the rows."""
     log = step_run.log
-    tol = 1e-8
+    tol = 1e-7
     solved: list[int] = []
     real = odometry.solve_pass
 
@@ -532,6 +532,5 @@ def test_the_cheap_first_pass_does_not_move_the_fixed_point(step_run: bench.Benc
     assert rep_cheap.passes == n_cheap
     iq = [model.pin.joints[model.pin.getJointId(j)].idx_q for j in unencoded_joints(model)]
     assert np.abs(full.Q[:, iq]).max() > 1e-4  # the slides moved (about a millimetre)
-    # each within tol of the fixed point: a few tol of each other (the contraction's factor)
-    print(rep_cheap, rep_full, np.max(np.abs(cheap.Q[:, iq] - full.Q[:, iq])))
-    assert np.max(np.abs(cheap.Q[:, iq] - full.Q[:, iq])) < 10 * tol
+    # both converged to the fixed point: within its tolerance of each other
+    assert np.max(np.abs(cheap.Q[:, iq] - full.Q[:, iq])) < tol
