@@ -82,10 +82,14 @@ def tile_forward(src: Path, out: Path, seconds: float, start_s: float, period_s:
 
     df = pd.read_parquet(src)
     t = df["time"].to_numpy()
-    motion = t[df["phase"].astype(str).to_numpy() != "settle"][0] if "phase" in df.columns else t[0]
+    moving = t[df["phase"].astype(str).to_numpy() != "settle"] if "phase" in df.columns else t
+    if not moving.size:
+        raise SystemExit(f"{src}: every row is in the settle phase")
     dt = float(np.median(np.diff(t)))
-    a = int(np.searchsorted(t, motion + start_s))
+    a = int(np.searchsorted(t, moving[0] + start_s))
     b = a + round(period_s / dt)
+    if b <= a:
+        raise SystemExit(f"a period of {period_s} s is shorter than one sample ({dt} s)")
     if b + 1 > len(df):
         raise SystemExit(f"the log is too short for a period of {period_s} s from {start_s} s into its motion")
     q = df[[c for c in df.columns if c.startswith("q.")]].to_numpy()

@@ -534,3 +534,30 @@ def test_the_cheap_first_pass_does_not_move_the_fixed_point(step_run: bench.Benc
     assert np.abs(full.Q[:, iq]).max() > 1e-4  # the slides moved (about a millimetre)
     # both converged to the fixed point: within its tolerance of each other
     assert np.max(np.abs(cheap.Q[:, iq] - full.Q[:, iq])) < tol
+
+
+def test_the_fixed_points_signals_equal_a_full_prepare_of_its_last_pass(step_run: bench.BenchRun,
+                                                                        model: cg.RobotModel,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    """The passes after the first prepare their signals without the SEA measurements and take them
+    (and their notes) over from the first signals: the result equals a full ``prepare`` of the last pass."""
+    from castigliano import signals
+
+    log = step_run.log.drop(columns=["motor.left_knee"])  # a missing encoder: a measurement note
+    calls: list[tuple[tuple, dict]] = []
+    real = signals.prepare
+
+    def spy(*a, **k):  # type: ignore[no-untyped-def]
+        calls.append((a, k))
+        return real(*a, **k)
+
+    monkeypatch.setattr(signals, "prepare", spy)
+    sig, report, _ = deflection_consistent_signals(log, model, cg.EnergyEstimator(model), max_passes=3)
+    monkeypatch.undo()
+    args, kwargs = calls[-1]
+    assert report.passes == 3 and kwargs.get("measurements") is False
+    ref = signals.prepare(*args, **{k: v for k, v in kwargs.items() if k != "measurements"})
+    assert sig.notes == ref.notes and any("motor encoders missing for left_knee" in n for n in sig.notes)
+    for f in signals.SEA_FIELDS:
+        assert np.array_equal(getattr(sig, f), getattr(ref, f), equal_nan=True), f
+    assert np.array_equal(sig.Q, ref.Q) and np.array_equal(sig.QDD, ref.QDD)

@@ -412,11 +412,15 @@ def test_mass_matrices_match_pinocchios_crba(case: tuple[pin.Model, list[str]]) 
         pin.seed(int(rng.integers(1 << 30)))
         pm.inertias[j] = pin.Inertia.Random()
     tree = KinematicTree.from_pinocchio(pm, frames)
-    M = tree.mass_matrices(_random_states(pm, 100, seed=5, v_scale=1.0)[0], body_inertias(pm))
+    Q = _random_states(pm, 100, seed=5, v_scale=1.0)[0]
     data = pm.createData()
-    for q, Mc in zip(_random_states(pm, 100, seed=5, v_scale=1.0)[0], M):
-        ref = pin.crba(pm, data, q)
-        ref = np.triu(ref) + np.triu(ref, 1).T
-        assert np.max(np.abs(Mc - ref)) <= EXACT * np.max(np.abs(ref))
+    for armature in (None, rng.uniform(0.0, 0.1, pm.nv)):  # rotor inertias: crba adds them to the diagonal
+        if armature is not None:
+            pm.armature = armature
+        M = tree.mass_matrices(Q, body_inertias(pm), None if armature is None else np.asarray(pm.armature))
+        for q, Mc in zip(Q, M):
+            ref = pin.crba(pm, data, q)
+            ref = np.triu(ref) + np.triu(ref, 1).T
+            assert np.max(np.abs(Mc - ref)) <= EXACT * np.max(np.abs(ref))
     with pytest.raises(ModelError):
-        tree.mass_matrices(M[:1, 0, : pm.nq], body_inertias(pm)[:-1])
+        tree.mass_matrices(Q[:1], body_inertias(pm)[:-1])

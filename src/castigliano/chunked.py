@@ -504,7 +504,7 @@ def _slice_signals(sig: Signals, a: int, b: int) -> Signals:
 
 
 def _fixed_point_estimate(estimator: Any, model: RobotModel, sig: Signals, kept: slice, margin: int,
-                          first_row: int = 0, start_only: SignalOptions | None = None) -> tuple:  # fmt: skip
+                          first_row: int = 0, first_pass_options: SignalOptions | None = None) -> tuple:  # fmt: skip
     """The fixed point's estimate of a window (whose first row is the log's row ``first_row``): only
     the block's rows and ``margin`` rows on each side (its step is taken on the block; the rows beyond
     bridge the rows that cannot be trusted near the block's ends by interpolation in time, as over the
@@ -512,15 +512,15 @@ def _fixed_point_estimate(estimator: Any, model: RobotModel, sig: Signals, kept:
     the rows solve as in the whole log). If no trusted row falls within the margin on a side, the
     whole window is estimated. Returns the estimate, the window rows it is of, which of them can be
     trusted and the unencoded joints' positions they imply (``None`` four times: no estimable row).
-    ``start_only``: the signals' options of a first pass that is only the next one's start (its rows:
-    :func:`castigliano.odometry.first_pass_rows`; ``estimator`` is then ``first_pass_estimator``'s)."""
+    ``first_pass_options``: the signals' options of a first pass that is only the next one's start (its
+    rows: :func:`castigliano.odometry.first_pass_rows`; ``estimator`` is then ``first_pass_estimator``'s)."""
     from castigliano.odometry import first_pass_rows, solve_pass, unencoded_positions
     from castigliano.pipeline import CHAIN_S, estimable_rows
     from castigliano.results import Status
 
     every = np.flatnonzero(estimable_rows(sig))
-    if start_only is not None:
-        every = first_pass_rows(every, sig.rate, start_only, first_row)
+    if first_pass_options is not None:
+        every = first_pass_rows(every, sig.rate, first_pass_options, first_row)
     n = sig.n_samples
     chain = max(1, round(CHAIN_S * sig.rate))
     lo, hi = max(0, kept.start - margin), min(n, kept.stop + margin)
@@ -635,7 +635,7 @@ def _release_memory(trim: bool = True) -> None:
 
     A sweep trims once, when it starts, and then only pyarrow's pool after each window: its windows
     have the same size, so the heap that one frees holds the next one; trimming it in between made the
-    next window fault every page in again (on 2 min of 1 kHz log, 515 k page faults against 180 k, ~1.5 s
+    next window fault every page in again (on 2 min of 1 kHz log, 515 k page faults against ~240 k, ~1.5 s
     of system time; same peak)."""
     import ctypes
 

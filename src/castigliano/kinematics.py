@@ -262,10 +262,11 @@ class KinematicTree:
         return ints, floats
 
     # -- Python conveniences (allocate their outputs) -------------------------------------
-    def mass_matrices(self, Q: np.ndarray, inertias: np.ndarray) -> np.ndarray:
+    def mass_matrices(self, Q: np.ndarray, inertias: np.ndarray, armature: np.ndarray | None = None) -> np.ndarray:
         """Joint-space inertia matrices ``(S, nv, nv)`` [kg, kg m, kg m^2] of ``S`` configurations
         ``Q (S, nq)`` (Pinocchio's ``crba``, both triangles), with the bodies' inertias
-        :func:`body_inertias` of the model this tree was taken from."""
+        :func:`body_inertias` of the model this tree was taken from and its ``armature (nv,)``
+        (rotor inertias on the diagonal, as ``crba`` adds them; default none)."""
         Q = np.ascontiguousarray(np.atleast_2d(Q), dtype=float)
         if inertias.shape != (self.body_joint.size, 13):
             raise ModelError(f"inertias must have shape ({self.body_joint.size}, 13), got {inertias.shape}",
@@ -274,6 +275,9 @@ class KinematicTree:
         n = self.n_joints
         _k.mass_matrix_batch(self.arrays, self.body_joint, np.ascontiguousarray(inertias, dtype=float), Q, out,
                              self.work(), np.empty((6, self.nv)), np.empty((n, 6, 6)), np.empty(6))  # fmt: skip
+        if armature is not None and np.any(armature):
+            d = np.arange(self.nv)
+            out[:, d, d] += np.asarray(armature, dtype=float).reshape(self.nv)
         return out
 
     def integrate(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -260,7 +260,7 @@ def _mass_matrices(model: RobotModel, Q: FloatArray) -> FloatArray:
 
     tree = model.contact_tree
     if tree is not None:
-        return tree.mass_matrices(Q, body_inertias(model.pin))
+        return tree.mass_matrices(Q, body_inertias(model.pin), np.asarray(model.pin.armature))
     data = model.pin.createData()
     S, nv = Q.shape[0], model.nv
     out = np.empty((S, nv, nv))

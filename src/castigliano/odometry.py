@@ -465,7 +465,7 @@ def first_pass_rows(rows: np.ndarray, rate: float, options: SignalOptions, first
     fc = effective_cutoff(rate, options)
     if fc is None or not (np.isfinite(rate) and rate > 0):
         return rows
-    stride = int(rate // (FIRST_PASS_ROWS_PER_PERIOD * fc))
+    stride = math.floor(rate / (FIRST_PASS_ROWS_PER_PERIOD * fc) + 1e-9)  # 1e-9: a rate a hair below a multiple
     return rows[(rows + first_row) % stride == 0] if stride > 1 else rows
 
 
@@ -507,12 +507,13 @@ def deflection_consistent_signals(
     ``progress(pass, rows_done)`` is called every 1000 rows of each pass.
 
     Returns the final signals, the report, and the last estimate (on ``estimable_rows``; made
-    on the final signals only when the report says converged) or ``None``.
+    on the final signals only when the report says converged) or ``None`` (no estimable row, or the
+    loop ended on the first pass, whose cheap estimate is not the driver's: :func:`first_pass_rows`).
     """
     from castigliano.io import validate_log
     from castigliano.pipeline import estimable_rows
     from castigliano.results import Status
-    from castigliano.signals import SEA_FIELDS, RowFlag, SignalOptions, prepare
+    from castigliano.signals import SEA_FIELDS, RowFlag, SignalOptions, measurement_notes, prepare
 
     opts = options if options is not None else SignalOptions()
     if info is None:
@@ -557,8 +558,6 @@ def deflection_consistent_signals(
         changes.append(float(np.percentile(moved, CHANGE_PERCENTILE)))
         largest.append(float(moved.max()))
         if changes[-1] <= tol:
-            if start_only:
-                est = None  # converged on the first pass's estimate: not the driver's own (solved again)
             break
         if len(changes) > 1 and changes[-1] > changes[-2]:
             relax = max(0.25, 0.5 * relax)  # diverging: under-relax
@@ -567,10 +566,11 @@ def deflection_consistent_signals(
             gain = _aitken_gain(step, prev_step)
         prev_step = step
         q_u = q_u + relax * gain * step
-        # the SEA measurements do not depend on q_e: taken over from the first signals
+        # the SEA measurements (motor - link encoders) do not depend on q_e: taken over from the first signals
         nxt = prepare(log, model, opts, info=info, unencoded_positions=q_u, anchors=anchors, measurements=False)
-        sig = replace(nxt, notes=nxt.notes + [n for n in sig.notes if n not in nxt.notes],
-                      **{f: getattr(sig, f) for f in SEA_FIELDS})  # fmt: skip
+        sig = replace(nxt, notes=nxt.notes + measurement_notes(model, info), **{f: getattr(sig, f) for f in SEA_FIELDS})
+    if start_only:  # the loop ended on the cheap first pass: its estimate is not the driver's (solved again)
+        est = None
     converged = bool(changes) and changes[-1] <= tol
     report = OdometryReport(len(changes), tuple(changes), converged, estimator.method, tuple(largest))
     return sig, report, est

@@ -1210,6 +1210,16 @@ def _prepare_segments(
                    quasi_static=quasi, **sea)  # fmt: skip
 
 
+def measurement_notes(model: RobotModel, info: LogInfo) -> list[str]:
+    """The notes :func:`prepare` makes about the SEA measurements of a log (``measurements=True``):
+    the SEAs whose motor encoder is missing when the log has some."""
+    motor_cols = info.groups.get("motor_encoders", ())
+    missing = [e.joint for e in model.elements if e.encoder and f"motor.{e.joint}" not in motor_cols]
+    if not motor_cols or not missing:
+        return []
+    return [f"motor encoders missing for {', '.join(missing)}: those springs are not measured"]
+
+
 def _prepare_one(
     df: pd.DataFrame,
     model: RobotModel,
@@ -1420,9 +1430,7 @@ def _prepare_one(
             # the dampers' load at full bandwidth: a short quadratic Savitzky-Golay derivative
             # (FULL_BAND_RATE_WINDOW_S; quantization noise ~1e-3 rad/s at 1 kHz)
             full_band_rate[:, ks] = differentiate(raw, rate, 1, FULL_BAND_RATE_WINDOW_S, 2)
-        missing = [e.joint for e in model.elements if e.encoder and f"motor.{e.joint}" not in motor_cols]
-        if missing:
-            notes.append(f"motor encoders missing for {', '.join(missing)}: those springs are not measured")
+        notes += measurement_notes(model, info)
     return Signals(
         t.copy(),
         Q,

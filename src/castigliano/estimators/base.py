@@ -708,9 +708,10 @@ class EnergyEstimator(Estimator):
         self.geometry_iterations = 0  # largest fixed-point iterations of a sample in the last batch call
 
     def linearized(self) -> EnergyEstimator:
-        """This estimator with linearized compatibility (``geometry="linear"``, every other option the
-        same); itself if it is linearized already."""
-        if self.geometry == "linear":
+        """An :class:`EnergyEstimator` with linearized compatibility (``geometry="linear"``) and this
+        one's other energy options (a subclass's own options, e.g. the fused estimator's, are not
+        carried); itself if it is a linearized energy estimator already."""
+        if self.geometry == "linear" and type(self) is EnergyEstimator:
             return self
         options = {name: getattr(self, name) for name in estimator_option_names("energy_linear")}
         return EnergyEstimator(self.model, geometry="linear", **options)
