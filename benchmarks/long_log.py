@@ -10,24 +10,17 @@ columns only. Each figure is one ``castigliano estimate --method energy`` (read,
 the odometry fixed point and the contact check included, i.e. the defaults) in a child process:
 wall time, CPU time, rows per second and the child's peak resident memory (``getrusage``);
 ``--lean`` lengths also without the fixed point and the check.
-
-The mirror tiling reverses every velocity at each junction (~every 24 s), a kink no real log has, and
-the fixed point's convergence test waits for those rows (one more pass on this log). ``--period 70``
-repeats one period of config2's motion forward instead (its waves of 10 s and 7 s; the state jumps at
-each junction only by what the robot's response is not periodic, printed).
 """
 
 from __future__ import annotations
 
 import argparse
-import itertools
 import os
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -35,17 +28,24 @@ TARGET_HOUR_S = 30.0  # 1 h of 1 kHz log end to end
 TARGET_PEAK_MB = 1024.0  # whatever the log's length
 
 
-def _write_tiles(out: Path, tiles: Any, seconds: float, dt: float) -> int:
-    """Write the frames that ``tiles`` yields, one after the other, to ``seconds`` of log in ``out``
-    (time renumbered every ``dt``; streamed, castigliano's row groups and dictionaries). Returns the rows."""
+def tile(src: Path, out: Path, seconds: float) -> int:
+    """Mirror-tile the non-settle rows of ``src`` to ``seconds`` of log in ``out`` (streamed)."""
+    import pandas as pd
     import pyarrow as pa
 
     from castigliano.io import ROW_GROUP_ROWS, parquet_writer
 
-    need, done, writer = round(seconds / dt), 0, None
-    for part in tiles:
-        if done >= need:
-            break
+    df = pd.read_parquet(src)
+    if "phase" in df.columns:
+        df = df[df["phase"].astype(str) != "settle"].reset_index(drop=True)
+    dt = float(np.median(np.diff(df["time"].to_numpy())))
+    need = round(seconds / dt)
+    fwd, bwd = df, df.iloc[::-1].iloc[1:].reset_index(drop=True)
+    writer, done, k = None, 0, 0
+    while done < need:
+        part = fwd if k % 2 == 0 else bwd
+        if k > 1 and k % 2 == 0:
+            part = fwd.iloc[1:]
         part = part.iloc[: need - done].copy()
         part["time"] = (done + np.arange(len(part))) * dt
         table = pa.Table.from_pandas(part, preserve_index=False, schema=None if writer is None else writer.schema)
@@ -53,49 +53,10 @@ def _write_tiles(out: Path, tiles: Any, seconds: float, dt: float) -> int:
             writer = parquet_writer(out, table.schema)
         writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
         done += len(part)
+        k += 1
     assert writer is not None
     writer.close()
     return need
-
-
-def tile(src: Path, out: Path, seconds: float) -> int:
-    """Mirror-tile the non-settle rows of ``src`` to ``seconds`` of log in ``out`` (streamed)."""
-    import pandas as pd
-
-    df = pd.read_parquet(src)
-    if "phase" in df.columns:
-        df = df[df["phase"].astype(str) != "settle"].reset_index(drop=True)
-    dt = float(np.median(np.diff(df["time"].to_numpy())))
-    fwd, bwd = df, df.iloc[::-1].iloc[1:].reset_index(drop=True)
-    # forward, backward, forward (without its first row, the backward's last), ...
-    tiles = (fwd if k == 0 else bwd if k % 2 else fwd.iloc[1:] for k in itertools.count())
-    return _write_tiles(out, tiles, seconds, dt)
-
-
-def tile_forward(src: Path, out: Path, seconds: float, start_s: float, period_s: float) -> tuple[int, float]:
-    """Repeat one period of ``src``'s motion, forward, to ``seconds`` of log in ``out``: the rows from
-    ``start_s`` after the settle phase (the waves' ramp over) for ``period_s`` (the waves' common period,
-    where the commanded motion repeats). No velocity reversal at the joints, unlike :func:`tile`; the
-    robot's state is only nearly periodic, so each junction jumps by the returned amount [rad], the
-    largest change of a link encoder between the period's last row and its first."""
-    import pandas as pd
-
-    df = pd.read_parquet(src)
-    t = df["time"].to_numpy()
-    moving = t[df["phase"].astype(str).to_numpy() != "settle"] if "phase" in df.columns else t
-    if not moving.size:
-        raise SystemExit(f"{src}: every row is in the settle phase")
-    dt = float(np.median(np.diff(t)))
-    a = int(np.searchsorted(t, moving[0] + start_s))
-    b = a + round(period_s / dt)
-    if b <= a:
-        raise SystemExit(f"a period of {period_s} s is shorter than one sample ({dt} s)")
-    if b + 1 > len(df):
-        raise SystemExit(f"the log is too short for a period of {period_s} s from {start_s} s into its motion")
-    q = df[[c for c in df.columns if c.startswith("q.")]].to_numpy()
-    jump = float(np.max(np.abs(q[b] - q[a])))  # the row after the period's last, against its first
-    period = df.iloc[a:b].reset_index(drop=True)
-    return _write_tiles(out, itertools.repeat(period), seconds, dt), jump
 
 
 def _best_cpu(fn, repeats: int = 3) -> float:  # type: ignore[no-untyped-def]
@@ -164,9 +125,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log", type=Path, default=None, help="a bench log to tile (default: simulate config2)")
     p.add_argument("--lean", default="6", help="lengths [min] also run --no-odometry --contacts trust, the "
                    "estimate without the fixed point and the check, to show what they cost ('' for none)")  # fmt: skip
-    p.add_argument("--period", type=float, default=0.0, help="instead of the mirror tiling (the issue's log, whose "
-                   "velocities reverse at every junction), repeat this period [s] of the simulated motion forward: "
-                   "70 for config2 (its waves of 10 s and 7 s); simulated for 5 + period + 1 s of motion")  # fmt: skip
     p.add_argument("--io-figures", type=Path, default=None, help=argparse.SUPPRESS)  # the child of io_figures
     a = p.parse_args(argv)
     if a.io_figures is not None:
@@ -181,17 +139,12 @@ def main(argv: list[str] | None = None) -> int:
         if src is None:
             src = folder / "config2.parquet"
             t0 = time.perf_counter()
-            more = ["--duration", f"{5.0 + a.period + 1.0:g}"] if a.period > 0 else []
-            subprocess.run([exe, "simulate", "config2", "-o", str(src), *more], check=True, stdout=subprocess.DEVNULL)
+            subprocess.run([exe, "simulate", "config2", "-o", str(src)], check=True, stdout=subprocess.DEVNULL)
             print(f"simulated config2 in {time.perf_counter() - t0:.0f} s")
         rows_line = []
         for minutes in (float(m) for m in a.minutes.split(",")):
             log = folder / f"log-{minutes:g}min.parquet"
-            if a.period > 0:
-                n, jump = tile_forward(src, log, 60.0 * minutes, 5.0, a.period)
-                print(f"  tiled forward: {a.period:g} s of motion repeated, each junction jumps by {jump:.1e} rad")
-            else:
-                n = tile(src, log, 60.0 * minutes)
+            n = tile(src, log, 60.0 * minutes)
             cmd = [exe, "estimate", str(log), "-o", str(folder / "est.parquet"), "--method", "energy"]
             wall, peak, cpu = run(cmd)
             rows_line.append((minutes, n, wall, peak))
