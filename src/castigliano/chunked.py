@@ -233,6 +233,7 @@ def estimate_file_chunked(
         OdometryReport,
         first_pass_estimator,
         odometry_applies,
+        start_only_pass,
         unencoded_joints,
     )
     from castigliano.pipeline import (
@@ -356,6 +357,7 @@ def estimate_file_chunked(
                 dot_sp = dot_pp = 0.0
                 anchors_fixed = k > 0
                 keep = store.worth(changes, tol, k, max_passes)  # this pass may be the last: keep its columns
+                start_only = start_only_pass(k, max_passes)  # only the next pass's start: cheap
                 for w, df, info, nxt in sweep(signals_only=k > 0):
                     qu = q_u.read(w.start, w.stop)
                     anchors = _window_anchors(odo, w) if anchors_fixed else None
@@ -365,7 +367,6 @@ def estimate_file_chunked(
                     _record_odometry(odo, sig, w, None if nxt is None else nxt.keep_start, first_sweep=k == 0)
                     kept = slice(w.keep_start - w.start, w.keep_stop - w.start)
                     step = np.zeros((w.keep_stop - w.keep_start, len(names)))
-                    start_only = k == 0 and max_passes > 1  # the next pass's start (odometry.first_pass_rows)
                     est, idx, good, new = _fixed_point_estimate(
                         first_estimator if start_only else estimator, model, sig, kept, margin, w.start,
                         opts if start_only else None)  # fmt: skip
@@ -586,9 +587,13 @@ class _Stored:
 
     def worth(self, changes: Sequence[float], tol: float, k: int, max_passes: int) -> bool:
         """Whether pass ``k`` (0-based) may converge: its change predicted from the last two, which
-        shrink geometrically (the first pass is kept only when it is the only one)."""
+        shrink geometrically (a pass that is only the next one's start is never kept)."""
+        from castigliano.odometry import start_only_pass
+
+        if start_only_pass(k, max_passes):
+            return False
         if k == 0:
-            return max_passes == 1
+            return True  # the only pass
         last = changes[-1]
         ratio = min(1.0, last / changes[-2]) if len(changes) > 1 and changes[-2] > 0 else 1.0
         return last * ratio <= self.MARGIN * tol

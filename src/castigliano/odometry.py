@@ -449,6 +449,12 @@ def solve_pass(
                                     chains=chain_starts(rows, sig.rate, first_row))  # fmt: skip
 
 
+def start_only_pass(k: int, max_passes: int) -> bool:
+    """Whether pass ``k`` (0-based) of (O4) is only the next pass's start, hence cheap
+    (:func:`first_pass_rows`, :func:`first_pass_estimator`): the first one, unless it is the only one."""
+    return k == 0 and max_passes > 1
+
+
 def first_pass_rows(rows: np.ndarray, rate: float, options: SignalOptions, first_row: int = 0) -> np.ndarray:
     """The rows of ``rows`` (of a window starting at the log's row ``first_row``) that the first pass of
     (O4) solves: the log's rows at multiples of ``stride = floor(rate / (FIRST_PASS_ROWS_PER_PERIOD f_c))``
@@ -513,7 +519,7 @@ def deflection_consistent_signals(
     from castigliano.io import validate_log
     from castigliano.pipeline import estimable_rows
     from castigliano.results import Status
-    from castigliano.signals import SEA_FIELDS, RowFlag, SignalOptions, measurement_notes, prepare
+    from castigliano.signals import SEA_FIELDS, RowFlag, SignalOptions, prepare
 
     opts = options if options is not None else SignalOptions()
     if info is None:
@@ -534,8 +540,7 @@ def deflection_consistent_signals(
     q_u = np.zeros((sig.n_samples, len(names)))
     for k in range(max_passes):
         idx = np.flatnonzero(estimable_rows(sig))
-        # the first pass is only the next one's start (unless it is the only one): cheaper (first_pass_*)
-        start_only = k == 0 and max_passes > 1
+        start_only = start_only_pass(k, max_passes)
         if start_only:
             idx = first_pass_rows(idx, sig.rate, opts)
         est = None
@@ -568,7 +573,7 @@ def deflection_consistent_signals(
         q_u = q_u + relax * gain * step
         # the SEA measurements (motor - link encoders) do not depend on q_e: taken over from the first signals
         nxt = prepare(log, model, opts, info=info, unencoded_positions=q_u, anchors=anchors, measurements=False)
-        sig = replace(nxt, notes=nxt.notes + measurement_notes(model, info), **{f: getattr(sig, f) for f in SEA_FIELDS})
+        sig = replace(nxt, **{f: getattr(sig, f) for f in SEA_FIELDS})
     if start_only:  # the loop ended on the cheap first pass: its estimate is not the driver's (solved again)
         est = None
     converged = bool(changes) and changes[-1] <= tol

@@ -1086,8 +1086,8 @@ def prepare(
         carry: the odometry of a window of a longer log, carried over from the rows before it
             (:class:`OdometryCarry`, the chunked pipeline); applies to the first segment.
         measurements: ``False``: leave out the SEA measurements from the motor encoders
-            (:data:`SEA_FIELDS` are ``None``), e.g. for the odometry fixed point's passes, whose
-            energy estimate does not read them and which do not change them.
+            (:data:`SEA_FIELDS` are ``None``; the notes about them are kept), e.g. for the odometry
+            fixed point's passes, whose energy estimate does not read them and which do not change them.
 
     Raises:
         LogError: the log does not follow the schema (from :func:`validate_log`), is too short
@@ -1210,9 +1210,9 @@ def _prepare_segments(
                    quasi_static=quasi, **sea)  # fmt: skip
 
 
-def measurement_notes(model: RobotModel, info: LogInfo) -> list[str]:
-    """The notes :func:`prepare` makes about the SEA measurements of a log (``measurements=True``):
-    the SEAs whose motor encoder is missing when the log has some."""
+def _measurement_notes(model: RobotModel, info: LogInfo) -> list[str]:
+    """The notes :func:`prepare` makes about the SEA measurements of a log, whether it computes them
+    or not (``measurements``): the SEAs whose motor encoder is missing when the log has some."""
     motor_cols = info.groups.get("motor_encoders", ())
     missing = [e.joint for e in model.elements if e.encoder and f"motor.{e.joint}" not in motor_cols]
     if not motor_cols or not missing:
@@ -1430,7 +1430,7 @@ def _prepare_one(
             # the dampers' load at full bandwidth: a short quadratic Savitzky-Golay derivative
             # (FULL_BAND_RATE_WINDOW_S; quantization noise ~1e-3 rad/s at 1 kHz)
             full_band_rate[:, ks] = differentiate(raw, rate, 1, FULL_BAND_RATE_WINDOW_S, 2)
-        notes += measurement_notes(model, info)
+    notes += _measurement_notes(model, info)  # with or without the measurements themselves
     return Signals(
         t.copy(),
         Q,
