@@ -276,3 +276,33 @@ def test_the_linearized_energy_estimator_keeps_every_other_option(model):
     b = ref.estimate_batch(sig.Q, sig.QD, sig.QDD, contacts=sig.contacts)
     assert np.array_equal(a.wrench, b.wrench, equal_nan=True)
 
+
+
+@pytest.mark.parametrize("rho", [0.3, 0.7])
+def test_the_aitken_step_lands_a_single_mode_on_its_fixed_point(rho):
+    """(O4)'s step factor on x -> x* + rho (x - x*): after two plain steps, one step of
+    aitken_gain lands on x* (a plain step leaves rho of the error)."""
+    from castigliano.odometry import aitken_gain
+
+    rng = np.random.default_rng(3)
+    x_star, x = rng.normal(size=50), rng.normal(size=50)
+    step = lambda x: x_star + rho * (x - x_star) - x  # noqa: E731
+    s0 = step(x)
+    x = x + s0
+    s1 = step(x)
+    assert np.allclose(s1, rho * s0)
+    gain = aitken_gain(float(np.vdot(s1, s0)), float(np.vdot(s0, s0)))
+    assert gain == pytest.approx(1.0 / (1.0 - rho))
+    assert np.abs(x + gain * s1 - x_star).max() < 1e-12
+    assert np.abs(x + s1 - x_star).max() > 0.1 * np.abs(s1).max()
+
+
+def test_the_aitken_step_is_plain_outside_its_range():
+    from castigliano.odometry import AITKEN_RHO_MAX, aitken_gain
+
+    assert aitken_gain(1.0, 0.0) == 1.0  # no previous step
+    assert aitken_gain(0.95, 1.0) == 1.0  # rho >= 0.9: too slow to trust the extrapolation
+    assert aitken_gain(2.0, 1.0) == 1.0  # growing
+    assert aitken_gain(-0.5, 1.0) == 1.0  # overshooting: a plain step (damping tried, docs/signals.md)
+    assert aitken_gain(0.0, 1.0) == 1.0
+    assert AITKEN_RHO_MAX == 0.9

@@ -231,6 +231,7 @@ def estimate_file_chunked(
     from castigliano.io import _IRREGULAR, SEGMENT_GAP_STEPS, LogWindows, TableWriter, csv_to_parquet, segments_of
     from castigliano.odometry import (
         OdometryReport,
+        aitken_gain,
         first_pass_estimator,
         odometry_applies,
         start_only_pass,
@@ -399,9 +400,7 @@ def estimate_file_chunked(
                 if len(changes) > 1 and changes[-1] > changes[-2]:
                     relax, gain = max(0.25, 0.5 * relax), 1.0
                 else:
-                    # odometry._aitken_gain with the sums over the windows
-                    rho = dot_sp / dot_pp if have_prev and dot_pp > 0 else 0.0
-                    gain = 1.0 / (1.0 - rho) if have_prev and 0.0 < rho < 0.9 else 1.0
+                    gain = aitken_gain(dot_sp, dot_pp) if have_prev else 1.0  # the sums over the windows
                 for a, st in step_f.blocks():
                     q_u.write(a, q_u.read(a, a + st.shape[0]) + relax * gain * st)
                     prev_f.write(a, st)

@@ -64,6 +64,9 @@ CHANGE_PERCENTILE = 99.9
 #: rows per period of the signals' cutoff solved in the fixed point's first pass (:func:`first_pass_rows`)
 FIRST_PASS_ROWS_PER_PERIOD = 40
 
+#: the largest rho (per-pass ratio of the steps) that the fixed point's Aitken step extrapolates (:func:`aitken_gain`)
+AITKEN_RHO_MAX = 0.9
+
 
 # -- kinematics of the feet in the base frame --------------------------------------------------------
 
@@ -418,15 +421,22 @@ def odometry_applies(model: RobotModel, info: LogInfo) -> bool:
     )
 
 
+def aitken_gain(dot_step_prev: float, dot_prev_prev: float) -> float:
+    """Step factor ``1 / (1 - rho)`` of a linearly converging fixed point whose steps change by
+    ``rho = <s_k, s_k-1> / <s_k-1, s_k-1>`` per pass (Aitken's delta-squared along the dominant mode),
+    from the two inner products (sums over windows in the chunked pipeline).
+
+    ``0 < rho < 0.9``: a mode that creeps, extrapolated (gain 1-10); otherwise (or ``dot_prev_prev = 0``)
+    1, a plain step. A mode that overshoots (``rho < 0``) is not damped: tried, docs/signals.md."""
+    rho = dot_step_prev / dot_prev_prev if dot_prev_prev > 0 else 0.0
+    return 1.0 / (1.0 - rho) if 0.0 < rho < AITKEN_RHO_MAX else 1.0
+
+
 def _aitken_gain(step: np.ndarray, prev_step: np.ndarray | None) -> float:
-    """Extrapolation factor ``1 / (1 - rho)`` of a linearly converging fixed point whose steps shrink
-    by ``rho = <s_k, s_k-1> / <s_k-1, s_k-1>`` (Aitken's delta-squared along the dominant mode);
-    1 (a plain step) without a previous step or outside ``0 < rho < 0.9``."""
+    """:func:`aitken_gain` of the steps ``s_k`` and ``s_k-1`` (1 without a previous step)."""
     if prev_step is None:
         return 1.0
-    den = float(np.vdot(prev_step, prev_step))
-    rho = float(np.vdot(step, prev_step)) / den if den > 0 else 0.0
-    return 1.0 / (1.0 - rho) if 0.0 < rho < 0.9 else 1.0
+    return aitken_gain(float(np.vdot(step, prev_step)), float(np.vdot(prev_step, prev_step)))
 
 
 def solve_pass(
@@ -504,9 +514,9 @@ def deflection_consistent_signals(
     until the change of ``q_e`` is below ``tol`` [m | rad] (1 um: a tenth of what one link-encoder
     count moves a foot) in 99.9 % of the rows outside the filters'
     edge zones or after ``max_passes`` estimates. Steps are extrapolated along their dominant mode
-    (Aitken, :func:`_aitken_gain`: the exo2d pelvis five times softer contracts by ~0.7 per
-    plain pass); a pass whose change grows halves the steps instead (under-relaxation, down to
-    1/4). The anchors of the first pass are kept.
+    (Aitken, :func:`aitken_gain`): extrapolated when it creeps (the exo2d pelvis five times softer
+    contracts by ~0.7 per plain pass); a pass whose change grows halves the steps instead
+    (under-relaxation, down to 1/4). The anchors of the first pass are kept.
     Without unencoded compliances, or when the log measures the base position (``base.x``,
     ``base.z``) or the unencoded joints (``q.<joint>``), one pass (nothing to iterate).
 
