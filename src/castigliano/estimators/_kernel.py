@@ -1321,6 +1321,7 @@ IP_MY = 7  #: index of My
 IP_MX = 8  #: index of Mx, -1 if the wrench has none (planar)
 IP_GEOMETRY_EXACT = 9  #: 1: exact compatibility (closure fixed point, docs/design.md (G1)-(G3)); 0: linearized
 IP_GEOMETRY_MAX_ITER = 10  #: cap of the closure fixed-point iterations per sample
+GAP_HISTORY = 3  #: closure gaps of past samples kept for the next sample's start (quadratic extrapolation)
 IP_KINEMATICS = 11  #: 1: fill the contact Jacobians and poses from ``configuration`` first (streaming)
 IP_CONSTRAINTS = 12  #: 1: enforce the contact inequalities when violated (active set, docs/design.md §6)
 IP_SOFT_BASE = 13  #: 1: METHOD_FUSED corrects the base rows within their prior std (F7)
@@ -2025,9 +2026,10 @@ def solve_batch(
             encoder's error pass into the base rows).
             base_scale: ``(S,)`` factor of the base rows' prior std per sample (F7: larger near
             a contact change), ``(0,)``: 1.
-        gap_state: ``(2, m_w)`` closure gaps of the last two samples (exact geometry; row 1 NaN
-            when unknown): a warm-started sample starts its fixed point from their linear
-            extrapolation ``2 c_{t-1} - c_{t-2}`` (or ``c_{t-1}``); overwritten (streaming).
+        gap_state: ``(GAP_HISTORY, m_w)`` closure gaps of the last three samples, the latest first
+            (exact geometry; NaN when unknown): a warm-started sample starts its fixed point from their
+            quadratic extrapolation ``3 c_{t-1} - 3 c_{t-2} + c_{t-3}`` (linear ``2 c_{t-1} - c_{t-2}``,
+            or ``c_{t-1}``, with fewer known); overwritten (streaming).
         contact_position: ``(S, k, 3)`` [m]; rotation_contact_to_world: ``(S, k, 3, 3)``.
         sole_vertices: ``(k, n_max, 2)`` [m] sole polygons in the contact frames, the first
             ``n_sole_vertices (k,)`` of each (fewer than 3: no sole test).
@@ -2128,6 +2130,7 @@ def solve_batch(
     after_bad = False
     gap_last = gap_state[0].copy()
     gap_before = gap_state[1].copy()
+    gap_before2 = gap_state[2].copy()
     gap = np.zeros(mw)
     gap_next = np.zeros(mw)
     n_free = n_base + passive_index.shape[0]
@@ -2202,6 +2205,7 @@ def solve_batch(
             counts[i, OUT_GEOMETRY_ITERATIONS] = 0
             gap_last[:] = np.nan
             gap_before[:] = np.nan
+            gap_before2[:] = np.nan
             after_bad = True
             continue
         wrench = row[o_wrench : o_wrench + mw]
@@ -2210,13 +2214,18 @@ def solve_batch(
             if not use_start:  # a new contact set: the chain closes differently, start from 0
                 gap_last[:] = np.nan
                 gap_before[:] = np.nan
-            for j in range(mw):  # the gap moves smoothly in time: extrapolate the last two samples
+                gap_before2[:] = np.nan
+            # the gap moves smoothly in time: extrapolate the last three samples (docs/design.md, (G3):
+            # from the quadratic start one solve closes about half of the samples of a 1 kHz log)
+            for j in range(mw):
                 if np.isnan(gap_last[j]):
                     gap[j] = 0.0
                 elif np.isnan(gap_before[j]):
                     gap[j] = gap_last[j]
-                else:
+                elif np.isnan(gap_before2[j]):
                     gap[j] = 2.0 * gap_last[j] - gap_before[j]
+                else:
+                    gap[j] = 3.0 * (gap_last[j] - gap_before[j]) + gap_before2[j]
         geometry_iterations = 0
         n_eq = _kind_rows(active[i], dim, contact_model, rotation_contact_to_world[i], rows_eq)
         n_cand = 0
@@ -2376,11 +2385,13 @@ def solve_batch(
                     dynamics_state[1, e] = (1.0 - alpha) * (dynamics_state[1, e] + alpha * d * d)
         if exact:
             if geometry_iterations_history > 0:
+                gap_before2[:] = gap_before
                 gap_before[:] = gap_last
                 gap_last[:] = gap
             else:  # nothing closed (determinate): no history to extrapolate
                 gap_last[:] = np.nan
                 gap_before[:] = np.nan
+                gap_before2[:] = np.nan
         counts[i, OUT_STATUS] = status | _contact_sample(
             wrench,
             contact_position[i],
@@ -2418,6 +2429,7 @@ def solve_batch(
     start[mw : mw + m] = prev_a
     gap_state[0] = gap_last
     gap_state[1] = gap_before
+    gap_state[2] = gap_before2
 
 
 @njit(cache=True)
@@ -2618,7 +2630,7 @@ def solve_chains(
             tree,
             contact_frames,
             wrench_rows,
-            np.full((2, mw), np.nan),
+            np.full((GAP_HISTORY, mw), np.nan),
             meas,
             measurement_model,
             dynamics_state.copy(),
