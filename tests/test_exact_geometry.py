@@ -172,3 +172,24 @@ def test_method_names_of_the_energy_estimators(model: cg.RobotModel) -> None:
     with pytest.raises(cg.InputError) as exc:
         cg.make_estimator("energy_quadratic", model)
     assert exc.value.parameter == "method" and "energy_linear" in str(exc.value)
+
+
+def test_a_smooth_trajectory_closes_in_one_iteration_from_the_extrapolated_gap(model: cg.RobotModel) -> None:
+    """Each sample's closure starts from the quadratic extrapolation of the last three samples' gaps
+    (docs/design.md, (G3)): on a smooth 1 kHz trajectory that start is within the 1 nm tolerance, so
+    a warm sample closes in one iteration (from the linear start of two samples it took two), and the
+    answer is the one every sample reaches from a cold, zero gap (to the tolerance's effect)."""
+    from castigliano.exo2d import weight_shift
+
+    _, Q, QD, QDD = (x[:200] for x in weight_shift(model, duration=4.0, rate=1000.0))
+    ex = cg.EnergyEstimator(model, geometry="exact")
+    stream = ex.stream()
+    iters, wrench = [], []
+    for i in range(len(Q)):
+        wrench.append(stream.step(Q[i], QD[i], QDD[i]).wrench.copy())
+        iters.append(stream.geometry_iterations)
+    warm = np.array(iters[3:])  # three gaps known: the quadratic start
+    assert np.mean(warm == 1) >= 0.9, np.bincount(warm)
+    cold = np.array([cg.EnergyEstimator(model, geometry="exact").estimate(Q[i], QD[i], QDD[i]).wrench
+                     for i in range(0, len(Q), 20)])  # fmt: skip
+    assert np.abs(np.array(wrench)[::20] - cold).max() <= 1e-6 * model.weight
