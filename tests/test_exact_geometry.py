@@ -193,3 +193,30 @@ def test_a_smooth_trajectory_closes_in_one_iteration_from_the_extrapolated_gap(m
     cold = np.array([cg.EnergyEstimator(model, geometry="exact").estimate(Q[i], QD[i], QDD[i]).wrench
                      for i in range(0, len(Q), 20)])  # fmt: skip
     assert np.abs(np.array(wrench)[::20] - cold).max() <= 1e-6 * model.weight
+
+
+def test_constrained_samples_continue_their_own_closure_track(model: cg.RobotModel) -> None:
+    """A run of samples whose CoP sits at a sole's edge (a steady forward push of the base): each
+    one's constrained closure starts from the extrapolated gaps of the constrained samples before
+    it (docs/design.md §6), not from its own free closure's gap, so it closes in one iteration
+    after the free one (it took five more from the free gap), with the cold start's answers; the
+    feasible samples' track is untouched (test_bench_log_unchanged_where_feasible in test_contacts)."""
+    from castigliano.exo2d import weight_shift
+    from castigliano.results import Status
+
+    _, Q, QD, QDD = (x[:300] for x in weight_shift(model, duration=4.0, rate=1000.0))
+    QDD = QDD.copy()
+    QDD[:, 0] += 2.0  # [m/s^2] forward: the CoP reaches a sole's edge
+    stream = cg.EnergyEstimator(model, geometry="exact", constraints=True).stream()  # (this module's default: off)
+    iters, wrench, status = [], [], []
+    for i in range(len(Q)):
+        r = stream.step(Q[i], QD[i], QDD[i])
+        iters.append(stream.geometry_iterations)
+        wrench.append(r.wrench.copy())
+        status.append(int(r.status))
+    assert all(s & Status.CONSTRAINED and s & Status.CONVERGED for s in status), sorted({hex(s) for s in status})
+    warm = np.array(iters[3:])
+    assert np.mean(warm <= 2) >= 0.9, np.bincount(warm)  # free + constrained: one iteration each
+    cold = np.array([cg.EnergyEstimator(model, geometry="exact", constraints=True).estimate(Q[i], QD[i], QDD[i]).wrench
+                     for i in range(0, len(Q), 25)])  # fmt: skip
+    assert np.abs(np.array(wrench)[::25] - cold).max() <= 1e-6 * model.weight

@@ -1772,6 +1772,21 @@ def _solve_constrained(
 
 
 @njit(cache=True)
+def _extrapolate_gap(last, before, before2, out):  # pragma: no cover - compiled
+    """The start of a sample's closure from the gaps of the last samples (NaN: unknown): quadratic
+    ``3 (c_{t-1} - c_{t-2}) + c_{t-3}``, linear ``2 c_{t-1} - c_{t-2}``, the last, or 0, by what is known."""
+    for j in range(out.shape[0]):
+        if np.isnan(last[j]):
+            out[j] = 0.0
+        elif np.isnan(before[j]):
+            out[j] = last[j]
+        elif np.isnan(before2[j]):
+            out[j] = 2.0 * last[j] - before[j]
+        else:
+            out[j] = 3.0 * (last[j] - before[j]) + before2[j]
+
+
+@njit(cache=True)
 def _closure_gap(
     jacobian,
     cols,
@@ -2026,10 +2041,13 @@ def solve_batch(
             encoder's error pass into the base rows).
             base_scale: ``(S,)`` factor of the base rows' prior std per sample (F7: larger near
             a contact change), ``(0,)``: 1.
-        gap_state: ``(GAP_HISTORY, m_w)`` closure gaps of the last three samples, the latest first
+        gap_state: ``(2 GAP_HISTORY, m_w)`` closure gaps of the last three samples, the latest first
             (exact geometry; NaN when unknown): a warm-started sample starts its fixed point from their
             quadratic extrapolation ``3 c_{t-1} - 3 c_{t-2} + c_{t-3}`` (linear ``2 c_{t-1} - c_{t-2}``,
-            or ``c_{t-1}``, with fewer known); overwritten (streaming).
+            or ``c_{t-1}``, with fewer known, :func:`_extrapolate_gap`); rows ``GAP_HISTORY:`` the same
+            for the constrained closures of the last constrained samples (a run of them; NaN after a
+            feasible one), whose extrapolation starts the next constrained closure; overwritten
+            (streaming).
         contact_position: ``(S, k, 3)`` [m]; rotation_contact_to_world: ``(S, k, 3, 3)``.
         sole_vertices: ``(k, n_max, 2)`` [m] sole polygons in the contact frames, the first
             ``n_sole_vertices (k,)`` of each (fewer than 3: no sole test).
@@ -2131,6 +2149,11 @@ def solve_batch(
     gap_last = gap_state[0].copy()
     gap_before = gap_state[1].copy()
     gap_before2 = gap_state[2].copy()
+    # the constrained track (docs/design.md §6): the gaps of the last constrained samples, the start of
+    # the next one's constrained closure (its free closure keeps the unconstrained track above)
+    cgap_last = gap_state[GAP_HISTORY].copy()
+    cgap_before = gap_state[GAP_HISTORY + 1].copy()
+    cgap_before2 = gap_state[GAP_HISTORY + 2].copy()
     gap = np.zeros(mw)
     gap_next = np.zeros(mw)
     n_free = n_base + passive_index.shape[0]
@@ -2206,6 +2229,7 @@ def solve_batch(
             gap_last[:] = np.nan
             gap_before[:] = np.nan
             gap_before2[:] = np.nan
+            cgap_last[:] = np.nan
             after_bad = True
             continue
         wrench = row[o_wrench : o_wrench + mw]
@@ -2215,17 +2239,10 @@ def solve_batch(
                 gap_last[:] = np.nan
                 gap_before[:] = np.nan
                 gap_before2[:] = np.nan
+                cgap_last[:] = np.nan
             # the gap moves smoothly in time: extrapolate the last three samples (docs/design.md, (G3):
             # from the quadratic start one solve closes about half of the samples of a 1 kHz log)
-            for j in range(mw):
-                if np.isnan(gap_last[j]):
-                    gap[j] = 0.0
-                elif np.isnan(gap_before[j]):
-                    gap[j] = gap_last[j]
-                elif np.isnan(gap_before2[j]):
-                    gap[j] = 2.0 * gap_last[j] - gap_before[j]
-                else:
-                    gap[j] = 3.0 * (gap_last[j] - gap_before[j]) + gap_before2[j]
+            _extrapolate_gap(gap_last, gap_before, gap_before2, gap)
         geometry_iterations = 0
         n_eq = _kind_rows(active[i], dim, contact_model, rotation_contact_to_world[i], rows_eq)
         n_cand = 0
@@ -2358,6 +2375,8 @@ def solve_batch(
             free_w[:] = wrench
             free_a[:] = deflection
             free_gap[:] = gap
+            if exact and not np.isnan(cgap_last[0]):  # the constrained closure continues its own track
+                _extrapolate_gap(cgap_last, cgap_before, cgap_before2, gap)
             free_geometry = geometry_iterations
             geometry_iterations = 0
             have_free = True
@@ -2367,6 +2386,14 @@ def solve_batch(
             use_start = True
         counts[i, OUT_GEOMETRY_ITERATIONS] = geometry_iterations + free_geometry
         if have_free:
+            if exact and geometry_iterations > 0:  # this sample's constrained gap continues that track
+                if np.isnan(cgap_last[0]):
+                    cgap_before[:] = np.nan
+                cgap_before2[:] = cgap_before
+                cgap_before[:] = cgap_last
+                cgap_last[:] = gap
+            else:
+                cgap_last[:] = np.nan
             gap[:] = free_gap
             geometry_iterations_history = free_geometry
         else:
@@ -2430,6 +2457,9 @@ def solve_batch(
     gap_state[0] = gap_last
     gap_state[1] = gap_before
     gap_state[2] = gap_before2
+    gap_state[GAP_HISTORY] = cgap_last
+    gap_state[GAP_HISTORY + 1] = cgap_before
+    gap_state[GAP_HISTORY + 2] = cgap_before2
 
 
 @njit(cache=True)
@@ -2630,7 +2660,7 @@ def solve_chains(
             tree,
             contact_frames,
             wrench_rows,
-            np.full((GAP_HISTORY, mw), np.nan),
+            np.full((2 * GAP_HISTORY, mw), np.nan),
             meas,
             measurement_model,
             dynamics_state.copy(),

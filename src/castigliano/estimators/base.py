@@ -115,7 +115,7 @@ class Estimator:
         self._tree = (tree or KinematicTree.empty()).arrays
         self._contact_frames = np.arange(k, dtype=np.int64)
         self._wrench_rows = np.asarray(model.wrench_rows, dtype=np.int64)
-        self._gap_state = np.full((K.GAP_HISTORY, mw), np.nan)  # closure gaps of the last samples (exact geometry)
+        self._gap_state = np.full((2 * K.GAP_HISTORY, mw), np.nan)  # closure gaps of the last samples (exact geometry)
         self._no_configuration = np.empty((0, model.nq))  # linearized compatibility reads no q
         exact = getattr(self, "geometry", "linear") == "exact"
         # the fused solve's measurements: none by default (the FusedEstimator sets them per call)
@@ -472,7 +472,7 @@ class Stream:
         self._base_scale1 = np.ones(1 if e._code == K.METHOD_FUSED else 0)  # (F7) near a contact change
         self._since_change = 1 << 30  # samples since the contact set last changed
         self._stepped = False  # a step has run since the stream began or was reset
-        self._gap_state = np.full((K.GAP_HISTORY, k * dim), np.nan)
+        self._gap_state = np.full((2 * K.GAP_HISTORY, k * dim), np.nan)
         self._tau = np.empty((1, nv))
         self._jac = np.empty((1, k * dim, nv))
         self._pos = np.empty((1, k, 3))
