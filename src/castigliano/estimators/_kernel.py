@@ -1321,7 +1321,7 @@ IP_MY = 7  #: index of My
 IP_MX = 8  #: index of Mx, -1 if the wrench has none (planar)
 IP_GEOMETRY_EXACT = 9  #: 1: exact compatibility (closure fixed point, docs/design.md (G1)-(G3)); 0: linearized
 IP_GEOMETRY_MAX_ITER = 10  #: cap of the closure fixed-point iterations per sample
-GAP_HISTORY = 3  #: closure gaps of past samples kept for the next sample's start (quadratic extrapolation)
+GAP_HISTORY = 3  #: closure gaps of past samples kept for the next sample's start (quadratic extrapolation; docs/design.md (G3))
 IP_KINEMATICS = 11  #: 1: fill the contact Jacobians and poses from ``configuration`` first (streaming)
 IP_CONSTRAINTS = 12  #: 1: enforce the contact inequalities when violated (active set, docs/design.md §6)
 IP_SOFT_BASE = 13  #: 1: METHOD_FUSED corrects the base rows within their prior std (F7)
@@ -1772,18 +1772,30 @@ def _solve_constrained(
 
 
 @njit(cache=True)
-def _extrapolate_gap(last, before, before2, out):  # pragma: no cover - compiled
-    """The start of a sample's closure from the gaps of the last samples (NaN: unknown): quadratic
-    ``3 (c_{t-1} - c_{t-2}) + c_{t-3}``, linear ``2 c_{t-1} - c_{t-2}``, the last, or 0, by what is known."""
+def _extrapolate_gap(history, out):  # pragma: no cover - compiled
+    """The start of a sample's closure from the gaps of the last samples, ``history`` ``(GAP_HISTORY,
+    m_w)``, the latest first (NaN: unknown, from the first unknown row on): the polynomial through the
+    ``n`` known ones, ``sum_k (-1)^k C(n, k + 1) c_{t-1-k}`` — quadratic ``3 c_{t-1} - 3 c_{t-2} + c_{t-3}``
+    with three, linear ``2 c_{t-1} - c_{t-2}``, the last gap, or 0."""
+    n = 0
+    while n < history.shape[0] and not np.isnan(history[n, 0]):
+        n += 1
     for j in range(out.shape[0]):
-        if np.isnan(last[j]):
-            out[j] = 0.0
-        elif np.isnan(before[j]):
-            out[j] = last[j]
-        elif np.isnan(before2[j]):
-            out[j] = 2.0 * last[j] - before[j]
-        else:
-            out[j] = 3.0 * (last[j] - before[j]) + before2[j]
+        out[j] = 0.0
+    binom = 1.0  # C(n, k + 1), from C(n, 1) = n
+    for k in range(n):
+        binom = n if k == 0 else binom * (n - k) / (k + 1)
+        sign = 1.0 if k % 2 == 0 else -1.0
+        for j in range(out.shape[0]):
+            out[j] += sign * binom * history[k, j]
+
+
+@njit(cache=True)
+def _push_gap(history, gap):  # pragma: no cover - compiled
+    """``gap`` becomes the latest of ``history`` (the oldest drops out)."""
+    for r in range(history.shape[0] - 1, 0, -1):
+        history[r, :] = history[r - 1]
+    history[0, :] = gap
 
 
 @njit(cache=True)
@@ -2041,11 +2053,10 @@ def solve_batch(
             encoder's error pass into the base rows).
             base_scale: ``(S,)`` factor of the base rows' prior std per sample (F7: larger near
             a contact change), ``(0,)``: 1.
-        gap_state: ``(2 GAP_HISTORY, m_w)`` closure gaps of the last three samples, the latest first
-            (exact geometry; NaN when unknown): a warm-started sample starts its fixed point from their
-            quadratic extrapolation ``3 c_{t-1} - 3 c_{t-2} + c_{t-3}`` (linear ``2 c_{t-1} - c_{t-2}``,
-            or ``c_{t-1}``, with fewer known, :func:`_extrapolate_gap`); rows ``GAP_HISTORY:`` the same
-            for the constrained closures of the last constrained samples (a run of them; NaN after a
+        gap_state: ``(2 GAP_HISTORY, m_w)`` closure gaps of the last ``GAP_HISTORY`` samples, the latest
+            first (exact geometry; NaN when unknown): a warm-started sample starts its fixed point from
+            their polynomial extrapolation (:func:`_extrapolate_gap`); rows ``GAP_HISTORY:`` the same for
+            the constrained closures of the last constrained samples (a run of them; NaN after a
             feasible one), whose extrapolation starts the next constrained closure; overwritten
             (streaming).
         contact_position: ``(S, k, 3)`` [m]; rotation_contact_to_world: ``(S, k, 3, 3)``.
@@ -2146,14 +2157,10 @@ def solve_batch(
     nogap = np.empty(0)
     gap_work = np.zeros(mw)
     after_bad = False
-    gap_last = gap_state[0].copy()
-    gap_before = gap_state[1].copy()
-    gap_before2 = gap_state[2].copy()
+    free_history = gap_state[:GAP_HISTORY].copy()  # the gaps of the last samples, the latest first
     # the constrained track (docs/design.md §6): the gaps of the last constrained samples, the start of
     # the next one's constrained closure (its free closure keeps the unconstrained track above)
-    cgap_last = gap_state[GAP_HISTORY].copy()
-    cgap_before = gap_state[GAP_HISTORY + 1].copy()
-    cgap_before2 = gap_state[GAP_HISTORY + 2].copy()
+    constrained_history = gap_state[GAP_HISTORY:].copy()
     gap = np.zeros(mw)
     gap_next = np.zeros(mw)
     n_free = n_base + passive_index.shape[0]
@@ -2226,23 +2233,18 @@ def solve_batch(
             counts[i, OUT_NULL_DIM] = 0
             counts[i, OUT_UNRESOLVED_DIM] = 0
             counts[i, OUT_GEOMETRY_ITERATIONS] = 0
-            gap_last[:] = np.nan
-            gap_before[:] = np.nan
-            gap_before2[:] = np.nan
-            cgap_last[:] = np.nan
+            free_history[:] = np.nan
+            constrained_history[:] = np.nan
             after_bad = True
             continue
         wrench = row[o_wrench : o_wrench + mw]
         deflection = row[o_deflection : o_deflection + m]
         if exact:
             if not use_start:  # a new contact set: the chain closes differently, start from 0
-                gap_last[:] = np.nan
-                gap_before[:] = np.nan
-                gap_before2[:] = np.nan
-                cgap_last[:] = np.nan
-            # the gap moves smoothly in time: extrapolate the last three samples (docs/design.md, (G3):
-            # from the quadratic start one solve closes about half of the samples of a 1 kHz log)
-            _extrapolate_gap(gap_last, gap_before, gap_before2, gap)
+                free_history[:] = np.nan
+                constrained_history[:] = np.nan
+            # the gap moves smoothly in time: extrapolate the last samples' (docs/design.md, (G3))
+            _extrapolate_gap(free_history, gap)
         geometry_iterations = 0
         n_eq = _kind_rows(active[i], dim, contact_model, rotation_contact_to_world[i], rows_eq)
         n_cand = 0
@@ -2375,8 +2377,8 @@ def solve_batch(
             free_w[:] = wrench
             free_a[:] = deflection
             free_gap[:] = gap
-            if exact and not np.isnan(cgap_last[0]):  # the constrained closure continues its own track
-                _extrapolate_gap(cgap_last, cgap_before, cgap_before2, gap)
+            if exact and not np.isnan(constrained_history[0, 0]):  # the constrained closure: its own track
+                _extrapolate_gap(constrained_history, gap)
             free_geometry = geometry_iterations
             geometry_iterations = 0
             have_free = True
@@ -2387,13 +2389,9 @@ def solve_batch(
         counts[i, OUT_GEOMETRY_ITERATIONS] = geometry_iterations + free_geometry
         if have_free:
             if exact and geometry_iterations > 0:  # this sample's constrained gap continues that track
-                if np.isnan(cgap_last[0]):
-                    cgap_before[:] = np.nan
-                cgap_before2[:] = cgap_before
-                cgap_before[:] = cgap_last
-                cgap_last[:] = gap
+                _push_gap(constrained_history, gap)
             else:
-                cgap_last[:] = np.nan
+                constrained_history[:] = np.nan
             gap[:] = free_gap
             geometry_iterations_history = free_geometry
         else:
@@ -2412,13 +2410,9 @@ def solve_batch(
                     dynamics_state[1, e] = (1.0 - alpha) * (dynamics_state[1, e] + alpha * d * d)
         if exact:
             if geometry_iterations_history > 0:
-                gap_before2[:] = gap_before
-                gap_before[:] = gap_last
-                gap_last[:] = gap
+                _push_gap(free_history, gap)
             else:  # nothing closed (determinate): no history to extrapolate
-                gap_last[:] = np.nan
-                gap_before[:] = np.nan
-                gap_before2[:] = np.nan
+                free_history[:] = np.nan
         counts[i, OUT_STATUS] = status | _contact_sample(
             wrench,
             contact_position[i],
@@ -2454,12 +2448,8 @@ def solve_batch(
             prev_a[:] = deflection
     start[:mw] = prev_w  # the start point of the next call (streaming)
     start[mw : mw + m] = prev_a
-    gap_state[0] = gap_last
-    gap_state[1] = gap_before
-    gap_state[2] = gap_before2
-    gap_state[GAP_HISTORY] = cgap_last
-    gap_state[GAP_HISTORY + 1] = cgap_before
-    gap_state[GAP_HISTORY + 2] = cgap_before2
+    gap_state[:GAP_HISTORY] = free_history
+    gap_state[GAP_HISTORY:] = constrained_history
 
 
 @njit(cache=True)
