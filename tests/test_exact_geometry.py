@@ -220,3 +220,32 @@ def test_constrained_samples_continue_their_own_closure_track(model: cg.RobotMod
     cold = np.array([cg.EnergyEstimator(model, geometry="exact", constraints=True).estimate(Q[i], QD[i], QDD[i]).wrench
                      for i in range(0, len(Q), 25)])  # fmt: skip
     assert np.abs(np.array(wrench)[::25] - cold).max() <= 1e-6 * model.weight
+
+
+def test_a_feasible_sample_ends_the_constrained_closure_track(model: cg.RobotModel) -> None:
+    """The constrained track holds the gaps of the run of constrained samples just before a sample; a
+    feasible sample ends the run, so a later run starts from its own free gap, not from gaps of long ago
+    (the review found the track outliving feasible samples). Streaming == batch all along."""
+    from castigliano.estimators import _kernel as K
+    from castigliano.exo2d import weight_shift
+    from castigliano.results import Status
+
+    _, Q, QD, QDD = (x[:160] for x in weight_shift(model, duration=4.0, rate=1000.0))
+    QDD = QDD.copy()
+    push = np.zeros(len(Q), dtype=bool)
+    push[:60] = push[100:] = True  # constrained, feasible, constrained again
+    QDD[push, 0] += 2.0
+    est = cg.EnergyEstimator(model, geometry="exact", constraints=True)
+    stream = est.stream()
+    known = []
+    for i in range(len(Q)):
+        r = stream.step(Q[i], QD[i], QDD[i])
+        assert bool(r.status & Status.CONSTRAINED) == push[i]
+        known.append(int(np.isfinite(stream._gap_state[K.GAP_HISTORY:]).all(axis=1).sum()))
+    known = np.array(known)
+    assert (known[~push] == 0).all()  # cleared by every feasible sample
+    assert (known[3:60] == K.GAP_HISTORY).all() and known[100] == 1  # a new run starts afresh
+    batch = est.estimate_batch(Q, QD, QDD)
+    again = cg.EnergyEstimator(model, geometry="exact", constraints=True).stream()
+    w = np.array([again.step(Q[i], QD[i], QDD[i]).wrench.copy() for i in range(len(Q))])  # step() reuses its result
+    assert np.array_equal(w, batch.wrench)

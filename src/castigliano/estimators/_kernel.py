@@ -1774,11 +1774,11 @@ def _solve_constrained(
 @njit(cache=True)
 def _extrapolate_gap(history, out):  # pragma: no cover - compiled
     """The start of a sample's closure from the gaps of the last samples, ``history`` ``(GAP_HISTORY,
-    m_w)``, the latest first (NaN: unknown, from the first unknown row on): the polynomial through the
-    ``n`` known ones, ``sum_k (-1)^k C(n, k + 1) c_{t-1-k}`` — quadratic ``3 c_{t-1} - 3 c_{t-2} + c_{t-3}``
-    with three, linear ``2 c_{t-1} - c_{t-2}``, the last gap, or 0."""
+    m_w)``, the latest first: the polynomial through the ``n`` leading rows that are wholly finite (a
+    row with a NaN ends what is known), ``sum_k (-1)^k C(n, k + 1) c_{t-1-k}`` — quadratic
+    ``3 c_{t-1} - 3 c_{t-2} + c_{t-3}`` with three, linear ``2 c_{t-1} - c_{t-2}``, the last gap, or 0."""
     n = 0
-    while n < history.shape[0] and not np.isnan(history[n, 0]):
+    while n < history.shape[0] and np.isfinite(history[n]).all():
         n += 1
     for j in range(out.shape[0]):
         out[j] = 0.0
@@ -2377,7 +2377,7 @@ def solve_batch(
             free_w[:] = wrench
             free_a[:] = deflection
             free_gap[:] = gap
-            if exact and not np.isnan(constrained_history[0, 0]):  # the constrained closure: its own track
+            if exact and np.isfinite(constrained_history[0]).all():  # the constrained closure: its own track
                 _extrapolate_gap(constrained_history, gap)
             free_geometry = geometry_iterations
             geometry_iterations = 0
@@ -2394,7 +2394,8 @@ def solve_batch(
                 constrained_history[:] = np.nan
             gap[:] = free_gap
             geometry_iterations_history = free_geometry
-        else:
+        else:  # a feasible sample ends the run of constrained ones: the next run starts from its free gap
+            constrained_history[:] = np.nan
             geometry_iterations_history = geometry_iterations
         if has_measurements:  # the running innovation variance of the measured loads (F6)
             for e in range(m):
