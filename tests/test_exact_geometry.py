@@ -190,6 +190,10 @@ def test_a_smooth_trajectory_closes_in_one_iteration_from_the_extrapolated_gap(m
         iters.append(stream.geometry_iterations)
     warm = np.array(iters[3:])  # three gaps known: the quadratic start
     assert np.mean(warm == 1) >= 0.9, np.bincount(warm)
+    ex.estimate_batch(Q, QD, QDD)  # the batch counts each sample's iterations the same way
+    per_sample = ex.sample_geometry_iterations
+    assert per_sample.shape == (len(Q),) and per_sample.max() == ex.geometry_iterations
+    assert np.array_equal(per_sample[3:], warm)
     cold = np.array([cg.EnergyEstimator(model, geometry="exact").estimate(Q[i], QD[i], QDD[i]).wrench
                      for i in range(0, len(Q), 20)])  # fmt: skip
     assert np.abs(np.array(wrench)[::20] - cold).max() <= 1e-6 * model.weight

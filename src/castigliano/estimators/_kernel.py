@@ -1778,7 +1778,7 @@ def _extrapolate_gap(history, out):  # pragma: no cover - compiled
     row with a NaN ends what is known), ``sum_k (-1)^k C(n, k + 1) c_{t-1-k}`` — quadratic
     ``3 c_{t-1} - 3 c_{t-2} + c_{t-3}`` with three, linear ``2 c_{t-1} - c_{t-2}``, the last gap, or 0."""
     n = 0
-    while n < history.shape[0] and np.isfinite(history[n]).all():
+    while n < history.shape[0] and _finite_row(history[n]):
         n += 1
     for j in range(out.shape[0]):
         out[j] = 0.0
@@ -1788,6 +1788,15 @@ def _extrapolate_gap(history, out):  # pragma: no cover - compiled
         sign = 1.0 if k % 2 == 0 else -1.0
         for j in range(out.shape[0]):
             out[j] += sign * binom * history[k, j]
+
+
+@njit(cache=True)
+def _finite_row(row):  # pragma: no cover - compiled
+    """Whether every entry of ``row`` is finite (no temporary array: once or twice a sample)."""
+    for j in range(row.shape[0]):
+        if not np.isfinite(row[j]):
+            return False
+    return True
 
 
 @njit(cache=True)
@@ -2377,7 +2386,7 @@ def solve_batch(
             free_w[:] = wrench
             free_a[:] = deflection
             free_gap[:] = gap
-            if exact and np.isfinite(constrained_history[0]).all():  # the constrained closure: its own track
+            if exact and _finite_row(constrained_history[0]):  # the constrained closure: its own track
                 _extrapolate_gap(constrained_history, gap)
             free_geometry = geometry_iterations
             geometry_iterations = 0
@@ -2387,15 +2396,14 @@ def solve_batch(
             prev_a[:] = deflection
             use_start = True
         counts[i, OUT_GEOMETRY_ITERATIONS] = geometry_iterations + free_geometry
+        if have_free and exact and geometry_iterations > 0:  # its constrained gap continues that track
+            _push_gap(constrained_history, gap)
+        else:  # a feasible (or unclosed) sample ends the run of constrained ones: the next starts afresh
+            constrained_history[:] = np.nan
         if have_free:
-            if exact and geometry_iterations > 0:  # this sample's constrained gap continues that track
-                _push_gap(constrained_history, gap)
-            else:
-                constrained_history[:] = np.nan
             gap[:] = free_gap
             geometry_iterations_history = free_geometry
-        else:  # a feasible sample ends the run of constrained ones: the next run starts from its free gap
-            constrained_history[:] = np.nan
+        else:
             geometry_iterations_history = geometry_iterations
         if has_measurements:  # the running innovation variance of the measured loads (F6)
             for e in range(m):

@@ -421,7 +421,10 @@ class Estimator:
                 f"physical range (weight {self.model.weight:.6g} N)",
                 parameter="model",
             ) from None
-        self.geometry_iterations = int(counts[:, K.OUT_GEOMETRY_ITERATIONS].max()) if S else 0
+        iterations = counts[:, K.OUT_GEOMETRY_ITERATIONS]
+        self.geometry_iterations = int(iterations.max()) if S else 0
+        if not single:
+            self.sample_geometry_iterations = iterations.copy()  # (S,) of this batch
         if single:  # one-sample views, no leading axis
             values, counts, cop, cop_inside_sole = values[0], counts[0], cop[0], cop_inside_sole[0]
         return {**self._layout.views(values, counts), "cop": cop, "cop_inside_sole": cop_inside_sole}
@@ -675,9 +678,10 @@ class EnergyEstimator(Estimator):
     With ``geometry="exact"`` the result's ``compatibility_residual`` is the residual of the
     gapped equations ``B^T a = N^T S c`` of the last solve and ``iterations`` its Newton
     iterations; :attr:`geometry_iterations` is the largest number of fixed-point iterations of
-    a sample in the last batch call (``estimate_batch``; a stream's own count of its last step is
-    :attr:`Stream.geometry_iterations`). In ``RANK_DEFICIENT`` samples the unresolved directions keep the
-    minimum-norm rule, so the closure stays open along them (micrometres on exo2d).
+    a sample in the last batch call (``estimate_batch``; ``sample_geometry_iterations`` those of each
+    sample, ``(S,)``; a stream's own count of its last step is :attr:`Stream.geometry_iterations`).
+    In ``RANK_DEFICIENT`` samples the unresolved directions keep the minimum-norm rule, so the
+    closure stays open along them (micrometres on exo2d).
     """
 
     method = "energy"
@@ -706,6 +710,7 @@ class EnergyEstimator(Estimator):
             self.method = "energy_linear"
         super().__init__(model, **options)
         self.geometry_iterations = 0  # largest fixed-point iterations of a sample in the last batch call
+        self.sample_geometry_iterations = np.zeros(0, dtype=np.int64)  # each sample's, in that call
 
     def linearized(self) -> EnergyEstimator:
         """An :class:`EnergyEstimator` with linearized compatibility (``geometry="linear"``) and this
